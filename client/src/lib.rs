@@ -1,0 +1,1 @@
+//! lamp-client (to be written).

@@ -1,0 +1,1 @@
+//! lamp-daemon library (to be written).

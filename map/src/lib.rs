@@ -1,0 +1,1 @@
+//! lamp-map (to be written).

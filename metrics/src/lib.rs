@@ -1,0 +1,1 @@
+//! lamp-metrics (to be written).

@@ -1,0 +1,1 @@
+//! lamp-model (to be written).

@@ -1,0 +1,1 @@
+//! lamp-sim (to be written).

@@ -1,0 +1,1 @@
+//! Support for the end-to-end tests (to be written).
