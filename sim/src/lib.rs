@@ -1,1 +1,64 @@
-//! lamp-sim (to be written).
+//! lamp-sim: Argoverse 2 scenarios, synthetic traffic, data sets, and the synthetic
+//! perception and planner processes of soak and latency runs.
+//!
+//! - [`scenario`]: the [`Scenario`] type (AV2 semantics: tracks of object states over 110
+//!   steps at 10 Hz, with focal, scored, unscored and fragment categories), its
+//!   conversion to a checked [`lamp_shared::Scene`] at a "now" step, and the ground-truth
+//!   future of its scored agents.
+//! - [`av2_parquet`]: reader and writer of AV2 scenario parquet with exactly the real schema.
+//!
+//! ```no_run
+//! use std::path::Path;
+//! use lamp_sim::{read_scenario, NOW_STEP};
+//!
+//! let scenario = read_scenario(Path::new("scenario_0a1e6f0a.parquet"))?;
+//! let scene = scenario.to_scene(NOW_STEP, 0)?;
+//! let futures = scenario.ground_truth(NOW_STEP);
+//! println!("{} agents, {} scored", scene.agents.len(), futures.len());
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+#![warn(missing_docs)]
+
+pub mod av2_parquet;
+pub mod scenario;
+
+pub use av2_parquet::{
+    ReadScenarioError, WriteScenarioError, read_scenario, scenario_schema, write_scenario,
+};
+pub use scenario::{
+    GroundTruth, NOW_STEP, OBSERVED_STEPS, ObjectState, ObjectType, SCENARIO_STEPS, Scenario,
+    SceneConversionError, Track, TrackCategory, track_id_to_u64,
+};
+
+#[cfg(test)]
+pub(crate) mod test_data {
+    use std::path::PathBuf;
+
+    /// The real AV2 sample folder, or `None` (with a message) when it is missing.
+    pub fn av2_dir() -> Option<PathBuf> {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/av2");
+        if dir.is_dir() {
+            Some(dir)
+        } else {
+            eprintln!(
+                "skipping: the real Argoverse 2 sample is not at {}",
+                dir.display()
+            );
+            None
+        }
+    }
+
+    /// The real sample scenario parquet file.
+    pub fn real_scenario_file() -> Option<PathBuf> {
+        let dir = av2_dir()?.join("forecasting");
+        let entry = std::fs::read_dir(&dir).ok()?.flatten().find(|e| {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            name.starts_with("scenario_") && name.ends_with(".parquet")
+        });
+        if entry.is_none() {
+            eprintln!("skipping: no scenario parquet in {}", dir.display());
+        }
+        entry.map(|e| e.path())
+    }
+}
