@@ -6,6 +6,10 @@
 //!   conversion to a checked [`lamp_shared::Scene`] at a "now" step, and the ground-truth
 //!   future of its scored agents.
 //! - [`av2_parquet`]: reader and writer of AV2 scenario parquet with exactly the real schema.
+//! - [`dataset`]: data sets in the AV2 layout or LAMP's shared-map layout ([`Dataset`]).
+//! - [`traffic`]: traffic on a lane graph (IDM car following, curve speeds, stops and
+//!   yields, random routes at forks, lane changes, buses, cyclists, pedestrians).
+//! - [`generate`]: scenarios cut from simulated logs, observed through a tracker model.
 //!
 //! ```no_run
 //! use std::path::Path;
@@ -20,11 +24,21 @@
 #![warn(missing_docs)]
 
 pub mod av2_parquet;
+pub mod dataset;
+pub mod generate;
 pub mod scenario;
+pub mod synth_dataset;
+pub mod traffic;
 
 pub use av2_parquet::{
     ReadScenarioError, WriteScenarioError, read_scenario, scenario_schema, write_scenario,
 };
+pub use dataset::{
+    Dataset, DatasetEntry, DatasetError, LoadedScenario, MANIFEST_FILE, Manifest, Split,
+};
+pub use generate::{LogInfo, ObservationConfig, ScenarioGenerator};
+pub use synth_dataset::{DatasetSpec, MapSource, WriteDatasetError, split_leaks, write_dataset};
+pub use traffic::{Traffic, TrafficConfig, TrafficError, TrafficMap, TrueState};
 pub use scenario::{
     GroundTruth, NOW_STEP, OBSERVED_STEPS, ObjectState, ObjectType, SCENARIO_STEPS, Scenario,
     SceneConversionError, Track, TrackCategory, track_id_to_u64,

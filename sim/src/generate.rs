@@ -1,0 +1,460 @@
+//! Synthetic Argoverse 2 scenarios: traffic observed from an ego car through a
+//! tracker-like sensor model.
+//!
+//! A [`ScenarioGenerator`] runs one simulated sensor log: [`Traffic`] on one map, warmed
+//! up, then cut into consecutive 11 s windows, each one [`Scenario`]. In each window
+//! the ego car (track `AV`) is a vehicle likely to stay on the map; an agent is observed
+//! at a step when it is within sensor range of the ego and not in a tracker dropout, so
+//! tracks start and end as in real data. Observations carry correlated position,
+//! heading and velocity noise. Categories follow AV2: scored tracks are dynamic agents
+//! observed over all 110 steps near the ego; one of them (a moving vehicle where there is
+//! one) is the focal track; tracks seen at the last observed step with enough history
+//! are unscored; the rest are fragments; the ego track is unscored.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use lamp_shared::AgentType;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::scenario::{
+    NOW_STEP, OBSERVED_STEPS, ObjectState, ObjectType, SCENARIO_STEPS, Scenario, Track,
+    TrackCategory,
+};
+use crate::traffic::{Traffic, TrafficConfig, TrafficError, TrafficMap, TrueState};
+
+/// Nanoseconds per step (10 Hz).
+const STEP_NS: i64 = 100_000_000;
+
+/// The sensor and tracker model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObservationConfig {
+    /// Range at which lane agents are tracked, metres from the ego.
+    pub range: f64,
+    /// Range at which pedestrians are tracked.
+    pub pedestrian_range: f64,
+    /// Tracks scored when within this distance of the ego at the last observed step.
+    pub scored_radius: f64,
+    /// Chance per step that a track drops out for a while.
+    pub dropout_rate: f64,
+    /// Longest dropout, steps.
+    pub max_dropout: usize,
+    /// Position noise, metres (standard deviation, correlated over time).
+    pub position_noise: f64,
+    /// Heading noise, radians (larger when nearly stopped).
+    pub heading_noise: f64,
+    /// Velocity noise, m/s.
+    pub velocity_noise: f64,
+    /// Steps of warm-up before the first scenario of a log.
+    pub warmup_steps: usize,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        ObservationConfig {
+            range: 70.0,
+            pedestrian_range: 40.0,
+            scored_radius: 35.0,
+            dropout_rate: 0.004,
+            max_dropout: 12,
+            position_noise: 0.06,
+            heading_noise: 0.015,
+            velocity_noise: 0.12,
+            warmup_steps: 150,
+        }
+    }
+}
+
+/// Identity of one simulated sensor log.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogInfo {
+    /// Log id (written as the scenarios' `slice_id`).
+    pub log_id: String,
+    /// City name written into the scenarios (the map's name for synthetic maps).
+    pub city: String,
+    /// Map id written into the scenarios.
+    pub map_id: Option<u64>,
+    /// Time of the first step of the first scenario, nanoseconds (a multiple of 1 ms,
+    /// so it is exact as a double in the parquet file).
+    pub start_timestamp: i64,
+}
+
+/// Cuts scenarios out of one simulated log.
+#[derive(Debug, Clone)]
+pub struct ScenarioGenerator {
+    traffic: Traffic,
+    obs: ObservationConfig,
+    rng: ChaCha8Rng,
+    log: LogInfo,
+    produced: usize,
+}
+
+/// AR(1) noise with a given standard deviation and correlation per step.
+#[derive(Debug, Clone, Copy, Default)]
+struct Ar1 {
+    value: f64,
+}
+
+impl Ar1 {
+    fn next(&mut self, rng: &mut ChaCha8Rng, sd: f64, rho: f64) -> f64 {
+        let e: f64 = StandardNormal.sample(rng);
+        self.value = rho * self.value + (1.0 - rho * rho).sqrt() * sd * e;
+        self.value
+    }
+}
+
+fn object_type(t: AgentType) -> ObjectType {
+    match t {
+        AgentType::Vehicle => ObjectType::Vehicle,
+        AgentType::Pedestrian => ObjectType::Pedestrian,
+        AgentType::Cyclist => ObjectType::Cyclist,
+        AgentType::Motorcyclist => ObjectType::Motorcyclist,
+        AgentType::Bus => ObjectType::Bus,
+        AgentType::Static => ObjectType::Static,
+        AgentType::Unknown => ObjectType::Unknown,
+    }
+}
+
+/// A random UUID (version 4 layout) from a seeded generator.
+pub fn random_uuid(rng: &mut impl Rng) -> String {
+    let mut b: [u8; 16] = rng.random();
+    b[6] = (b[6] & 0x0f) | 0x40;
+    b[8] = (b[8] & 0x3f) | 0x80;
+    let h: String = b.iter().map(|x| format!("{x:02x}")).collect();
+    format!(
+        "{}-{}-{}-{}-{}",
+        &h[0..8],
+        &h[8..12],
+        &h[12..16],
+        &h[16..20],
+        &h[20..32]
+    )
+}
+
+impl ScenarioGenerator {
+    /// Starts a log on a prepared map and warms its traffic up.
+    pub fn new(
+        map: Arc<TrafficMap>,
+        traffic: TrafficConfig,
+        obs: ObservationConfig,
+        seed: u64,
+        log: LogInfo,
+    ) -> Result<ScenarioGenerator, TrafficError> {
+        let mut t = Traffic::new(map, traffic, seed)?;
+        for _ in 0..obs.warmup_steps {
+            t.step();
+        }
+        Ok(ScenarioGenerator {
+            traffic: t,
+            obs,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x0b5e_7fed),
+            log,
+            produced: 0,
+        })
+    }
+
+    /// The traffic of the log (true states).
+    pub fn traffic(&self) -> &Traffic {
+        &self.traffic
+    }
+
+    /// Scenarios produced so far.
+    pub fn produced(&self) -> usize {
+        self.produced
+    }
+
+    fn choose_ego(&mut self) -> Option<u64> {
+        let mut best: Vec<(f64, u64)> = self
+            .traffic
+            .states()
+            .filter(|s| s.agent_type == AgentType::Vehicle)
+            .map(|s| (self.traffic.forward_length(s.id), s.id))
+            .collect();
+        best.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        best.truncate(5);
+        if best.is_empty() {
+            return None;
+        }
+        Some(best[self.rng.random_range(0..best.len())].1)
+    }
+
+    /// Simulates the next 11 s of the log and returns them as a scenario.
+    pub fn next_scenario(&mut self) -> Scenario {
+        let ego = self.choose_ego();
+        self.traffic.set_ego(ego);
+        // True states per agent per step.
+        let mut index: HashMap<u64, usize> = HashMap::new();
+        let mut truth: Vec<(u64, AgentType, Vec<Option<TrueState>>)> = Vec::new();
+        let mut ego_states: Vec<Option<TrueState>> = vec![None; SCENARIO_STEPS];
+        for (t, ego_slot) in ego_states.iter_mut().enumerate() {
+            if t > 0 {
+                self.traffic.step();
+            }
+            for s in self.traffic.states() {
+                if Some(s.id) == ego {
+                    *ego_slot = Some(*s);
+                    continue;
+                }
+                let i = *index.entry(s.id).or_insert_with(|| {
+                    truth.push((s.id, s.agent_type, vec![None; SCENARIO_STEPS]));
+                    truth.len() - 1
+                });
+                truth[i].2[t] = Some(*s);
+            }
+        }
+        let start = self.log.start_timestamp + self.produced as i64 * SCENARIO_STEPS as i64 * STEP_NS;
+        self.produced += 1;
+        let scenario_id = random_uuid(&mut self.rng);
+        let mut tracks = Vec::new();
+        // The ego track: localisation, small noise.
+        let ego_track = self.observe_track("AV".to_string(), AgentType::Vehicle, &ego_states, None, 0.3);
+        let ego_at_now = ego_states[NOW_STEP];
+        let mut focal_candidates = Vec::new();
+        for (id, agent_type, states) in &truth {
+            let Some(track) = self.observe_track(id.to_string(), *agent_type, states, Some(&ego_states), 1.0) else {
+                continue;
+            };
+            let n = track.object_states.len();
+            let seen_now = track.state_at(NOW_STEP).is_some();
+            let observed = track.object_states.iter().filter(|s| s.observed).count();
+            let near_now = match (ego_at_now, states[NOW_STEP]) {
+                (Some(e), Some(s)) => (e.x - s.x).hypot(e.y - s.y) <= self.obs.scored_radius,
+                _ => false,
+            };
+            let category = if n == SCENARIO_STEPS && near_now && track.object_type.is_dynamic() {
+                TrackCategory::ScoredTrack
+            } else if seen_now && observed >= 10 {
+                TrackCategory::UnscoredTrack
+            } else {
+                TrackCategory::TrackFragment
+            };
+            if category == TrackCategory::ScoredTrack {
+                let first = track.object_states[0].position;
+                let last = track.object_states[n - 1].position;
+                let moved = (last[0] - first[0]).hypot(last[1] - first[1]);
+                let vehicle = track.object_type == ObjectType::Vehicle;
+                focal_candidates.push((tracks.len(), vehicle && moved > 10.0, moved > 2.0));
+            }
+            tracks.push(Track { category, ..track });
+        }
+        // The focal track: a moving vehicle if any, else a moving scored agent, else any
+        // scored agent, else the longest track.
+        let pick = |c: &[(usize, bool, bool)], f: fn(&(usize, bool, bool)) -> bool| -> Vec<usize> {
+            c.iter().filter(|x| f(x)).map(|x| x.0).collect()
+        };
+        let mut pool = pick(&focal_candidates, |x| x.1);
+        if pool.is_empty() {
+            pool = pick(&focal_candidates, |x| x.2);
+        }
+        if pool.is_empty() {
+            pool = focal_candidates.iter().map(|x| x.0).collect();
+        }
+        let focal = if pool.is_empty() {
+            (0..tracks.len()).max_by_key(|&i| tracks[i].object_states.len())
+        } else {
+            Some(pool[self.rng.random_range(0..pool.len())])
+        };
+        let focal_track_id = match focal {
+            Some(i) => {
+                tracks[i].category = TrackCategory::FocalTrack;
+                tracks[i].track_id.clone()
+            }
+            None => "AV".to_string(),
+        };
+        if let Some(mut ego_track) = ego_track {
+            ego_track.category = TrackCategory::UnscoredTrack;
+            tracks.push(ego_track);
+        }
+        Scenario {
+            scenario_id,
+            city: self.log.city.clone(),
+            focal_track_id,
+            start_timestamp: start,
+            end_timestamp: start + (SCENARIO_STEPS as i64 - 1) * STEP_NS,
+            num_timestamps: SCENARIO_STEPS,
+            map_id: self.log.map_id,
+            slice_id: Some(self.log.log_id.clone()),
+            tracks,
+        }
+    }
+
+    /// The observed track of one agent: visible steps (in range of the ego, outside
+    /// dropouts) with noise; `None` when it is seen at fewer than two steps.
+    fn observe_track(
+        &mut self,
+        track_id: String,
+        agent_type: AgentType,
+        states: &[Option<TrueState>],
+        ego: Option<&[Option<TrueState>]>,
+        noise_scale: f64,
+    ) -> Option<Track> {
+        let range = if agent_type == AgentType::Pedestrian {
+            self.obs.pedestrian_range
+        } else {
+            self.obs.range
+        };
+        let walker = if agent_type == AgentType::Pedestrian { 2.0 } else { 1.0 };
+        let (mut nx, mut ny, mut nh, mut nvx, mut nvy) =
+            (Ar1::default(), Ar1::default(), Ar1::default(), Ar1::default(), Ar1::default());
+        let mut dropout = 0usize;
+        let mut object_states = Vec::new();
+        for (t, s) in states.iter().enumerate() {
+            let Some(s) = s else { continue };
+            if let Some(ego) = ego {
+                let Some(e) = ego[t] else { continue };
+                if (e.x - s.x).hypot(e.y - s.y) > range {
+                    continue;
+                }
+                if dropout > 0 {
+                    dropout -= 1;
+                    continue;
+                }
+                if self.rng.random::<f64>() < self.obs.dropout_rate {
+                    dropout = self.rng.random_range(1..=self.obs.max_dropout.max(1));
+                    continue;
+                }
+            }
+            let rng = &mut self.rng;
+            let sp = self.obs.position_noise * noise_scale * walker;
+            let speed = s.vx.hypot(s.vy);
+            let sh = self.obs.heading_noise * noise_scale * if speed < 0.5 { 4.0 } else { 1.0 } * walker;
+            let sv = self.obs.velocity_noise * noise_scale * walker;
+            object_states.push(ObjectState {
+                observed: t < OBSERVED_STEPS,
+                timestep: t,
+                position: [s.x + nx.next(rng, sp, 0.9), s.y + ny.next(rng, sp, 0.9)],
+                heading: lamp_map::geometry::wrap_angle(s.heading + nh.next(rng, sh, 0.8)),
+                velocity: [s.vx + nvx.next(rng, sv, 0.7), s.vy + nvy.next(rng, sv, 0.7)],
+            });
+        }
+        if object_states.len() < 2 {
+            return None;
+        }
+        Some(Track {
+            track_id,
+            object_type: object_type(agent_type),
+            category: TrackCategory::TrackFragment,
+            object_states,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lamp_map::{LaneGraph, Point2};
+
+    fn generator(seed: u64) -> ScenarioGenerator {
+        let graph = Arc::new(LaneGraph::default_map());
+        let map = Arc::new(TrafficMap::new(graph, &TrafficConfig::default(), 1));
+        ScenarioGenerator::new(
+            map,
+            TrafficConfig::default(),
+            ObservationConfig::default(),
+            seed,
+            LogInfo {
+                log_id: "log".into(),
+                city: "synthetic".into(),
+                map_id: Some(1),
+                start_timestamp: 1_704_067_200_000_000_000,
+            },
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn scenarios_have_av2_categories_and_convert_to_scenes() {
+        let mut g = generator(9);
+        let mut fragments = 0;
+        let mut partial = 0;
+        for k in 0..4 {
+            let s = g.next_scenario();
+            assert_eq!(s.num_timestamps, SCENARIO_STEPS);
+            assert_eq!(s.start_timestamp, 1_704_067_200_000_000_000 + k * 110 * STEP_NS);
+            let focal: Vec<&Track> = s
+                .tracks
+                .iter()
+                .filter(|t| t.category == TrackCategory::FocalTrack)
+                .collect();
+            assert_eq!(focal.len(), 1);
+            assert_eq!(focal[0].track_id, s.focal_track_id);
+            assert_eq!(focal[0].object_states.len(), SCENARIO_STEPS);
+            let av = s.tracks.iter().find(|t| t.track_id == "AV").unwrap();
+            assert_eq!(av.category, TrackCategory::UnscoredTrack);
+            for t in &s.tracks {
+                if t.category.is_scored() {
+                    assert_eq!(t.object_states.len(), SCENARIO_STEPS);
+                    assert!(t.object_type.is_dynamic());
+                }
+                if t.category == TrackCategory::UnscoredTrack {
+                    assert!(t.state_at(NOW_STEP).is_some());
+                }
+                for st in &t.object_states {
+                    assert_eq!(st.observed, st.timestep < OBSERVED_STEPS);
+                }
+            }
+            assert!(s.tracks.len() > 5);
+            fragments += s
+                .tracks
+                .iter()
+                .filter(|t| t.category == TrackCategory::TrackFragment)
+                .count();
+            partial += s
+                .tracks
+                .iter()
+                .filter(|t| t.object_states.len() < SCENARIO_STEPS)
+                .count();
+            let scene = s.to_scene(NOW_STEP, 1).unwrap();
+            assert!(scene.agents.iter().any(|a| a.predict));
+            assert!(!s.ground_truth(NOW_STEP).is_empty());
+        }
+        assert!(fragments > 0 && partial > fragments, "tracks start and end");
+    }
+
+    #[test]
+    fn observed_vehicles_stay_in_the_drivable_area() {
+        let mut g = generator(21);
+        let graph = g.traffic().map().graph().clone();
+        let mut checked = 0;
+        for _ in 0..3 {
+            let s = g.next_scenario();
+            for t in s.tracks.iter().filter(|t| {
+                matches!(
+                    t.object_type,
+                    ObjectType::Vehicle | ObjectType::Bus | ObjectType::Motorcyclist
+                )
+            }) {
+                for st in &t.object_states {
+                    let p = Point2::new(st.position[0], st.position[1]);
+                    assert!(
+                        graph.in_drivable_area(&p),
+                        "track {} at step {} is off the drivable area",
+                        t.track_id,
+                        st.timestep
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 1000);
+    }
+
+    #[test]
+    fn a_log_is_deterministic_for_its_seed() {
+        let a: Vec<Scenario> = {
+            let mut g = generator(4);
+            (0..2).map(|_| g.next_scenario()).collect()
+        };
+        let b: Vec<Scenario> = {
+            let mut g = generator(4);
+            (0..2).map(|_| g.next_scenario()).collect()
+        };
+        assert_eq!(a, b);
+        let c = generator(5).next_scenario();
+        assert_ne!(a[0], c);
+    }
+}

@@ -1,0 +1,1165 @@
+//! Synthetic traffic on a lane graph at 10 Hz.
+//!
+//! Lane agents (cars, buses, motorcyclists, cyclists) follow lane centerlines:
+//! - car following with the Intelligent Driver Model (IDM) behind the nearest agent
+//!   ahead on the lane and on the lanes of the route already chosen;
+//! - a speed limit per lane from its curvature (`sqrt(a_lat / kappa)`), approached
+//!   with a comfortable deceleration;
+//! - at intersections, a stop (full stop at the line) or a yield (slow approach)
+//!   control per approach lane, and entry only when no conflicting intersection lane
+//!   (crossing or merging centerline) is occupied or reserved;
+//! - a route chosen at random among the allowed successors only when the agent comes
+//!   within a few seconds of the fork, so two agents with the same past can take
+//!   different successors;
+//! - lane changes to a same-direction neighbour when the gaps allow, either to pass a
+//!   slower leader or now and then at random, with a smooth lateral motion.
+//!
+//! Pedestrians walk between the ends of pedestrian crossings (or near lane edges on
+//! maps without crossings) with pauses and heading noise. Agents that reach a map
+//! edge leave; new ones enter at lanes with no predecessor.
+//!
+//! [`Traffic`] is the simulation (cheap to clone, deterministic for a seed); the true
+//! states it produces are what [`crate::generate`] observes with tracker noise.
+
+use std::sync::Arc;
+
+use lamp_map::{LaneGraph, LaneType, Point2};
+use lamp_shared::AgentType;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Time step of the simulation, seconds.
+pub const DT: f64 = 0.1;
+
+/// Parameters of the traffic simulation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrafficConfig {
+    /// Lane agents kept on the map (cars, buses, motorcyclists, cyclists).
+    pub lane_agents: usize,
+    /// Pedestrians on the map.
+    pub pedestrians: usize,
+    /// Share of lane agents that are buses.
+    pub bus_share: f64,
+    /// Share of lane agents that are cyclists.
+    pub cyclist_share: f64,
+    /// Share of lane agents that are motorcyclists.
+    pub motorcyclist_share: f64,
+    /// Speed limit on straight lanes, m/s.
+    pub speed_limit: f64,
+    /// Most lateral acceleration in curves, m/s^2 (sets the curve speed).
+    pub max_lateral_accel: f64,
+    /// Share of intersection approaches with a stop (the others yield).
+    pub stop_share: f64,
+    /// Random lane changes per agent per second (besides those to pass).
+    pub lane_change_rate: f64,
+    /// Seconds before a fork at which the route is chosen.
+    pub decision_seconds: f64,
+}
+
+impl Default for TrafficConfig {
+    fn default() -> Self {
+        TrafficConfig {
+            lane_agents: 60,
+            pedestrians: 8,
+            bus_share: 0.05,
+            cyclist_share: 0.05,
+            motorcyclist_share: 0.03,
+            speed_limit: 13.4,
+            max_lateral_accel: 2.0,
+            stop_share: 0.5,
+            lane_change_rate: 0.02,
+            decision_seconds: 3.0,
+        }
+    }
+}
+
+/// Why traffic cannot run on a map.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum TrafficError {
+    /// The map has no lane long enough to place an agent.
+    #[error("map has no lane segment to drive on ({lanes} lanes)")]
+    NoLanes {
+        /// Lanes in the map.
+        lanes: usize,
+    },
+    /// A configuration value is out of range.
+    #[error("traffic config: {field} = {value} is out of range")]
+    BadConfig {
+        /// Field name.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+    },
+}
+
+/// The intersection control of an approach lane.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Control {
+    Stop,
+    Yield,
+}
+
+/// Per-lane data precomputed from the lane graph.
+#[derive(Debug)]
+struct LaneInfo {
+    length: f64,
+    width: f64,
+    lane_type: LaneType,
+    is_intersection: bool,
+    successors: Vec<u32>,
+    has_predecessor: bool,
+    left: Option<u32>,
+    right: Option<u32>,
+    speed_limit: f64,
+    /// Intersection lanes whose centerline crosses or merges with this one.
+    conflicts: Vec<u32>,
+    /// Control when this lane leads into an intersection.
+    control: Control,
+    /// Longest route length ahead, capped (small near map-edge exits).
+    forward: f64,
+}
+
+/// The lane graph prepared for traffic: shared by every [`Traffic`] on one map.
+#[derive(Debug)]
+pub struct TrafficMap {
+    graph: Arc<LaneGraph>,
+    lanes: Vec<LaneInfo>,
+    entries: Vec<u32>,
+    drivable: Vec<u32>,
+    crossings: Vec<(Point2<f64>, Point2<f64>)>,
+}
+
+fn polylines_cross(a: &[Point2<f64>], b: &[Point2<f64>]) -> bool {
+    let orient = |p: &Point2<f64>, q: &Point2<f64>, r: &Point2<f64>| {
+        (q.x - p.x) * (r.y - p.y) - (q.y - p.y) * (r.x - p.x)
+    };
+    for sa in a.windows(2) {
+        for sb in b.windows(2) {
+            let d1 = orient(&sa[0], &sa[1], &sb[0]);
+            let d2 = orient(&sa[0], &sa[1], &sb[1]);
+            let d3 = orient(&sb[0], &sb[1], &sa[0]);
+            let d4 = orient(&sb[0], &sb[1], &sa[1]);
+            if d1 * d2 < 0.0 && d3 * d4 < 0.0 {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+const FORWARD_CAP: f64 = 400.0;
+
+impl TrafficMap {
+    /// Prepares a lane graph for traffic.
+    pub fn new(graph: Arc<LaneGraph>, config: &TrafficConfig, seed: u64) -> TrafficMap {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a11_c0de);
+        let segs = graph.lanes();
+        let index: std::collections::HashMap<u64, u32> = segs
+            .iter()
+            .enumerate()
+            .map(|(i, l)| (l.id, i as u32))
+            .collect();
+        let ids = |v: Vec<u64>| -> Vec<u32> { v.iter().filter_map(|id| index.get(id).copied()).collect() };
+        let mut lanes: Vec<LaneInfo> = segs
+            .iter()
+            .map(|l| {
+                let (left, right) = graph.lane_change_neighbors(l.id);
+                // Curvature: heading change over arc length, over windows of ~4 m.
+                let mut kappa: f64 = 0.0;
+                let n = l.centerline.len();
+                let mut j = 0;
+                for i in 0..n {
+                    while j + 1 < n && l.stations[j] - l.stations[i] < 4.0 {
+                        j += 1;
+                    }
+                    if j <= i + 1 || j + 1 > n {
+                        continue;
+                    }
+                    let ds = l.stations[j] - l.stations[i];
+                    if ds < 2.0 {
+                        continue;
+                    }
+                    let h0 = l.heading_at(l.stations[i] + 0.01);
+                    let h1 = l.heading_at(l.stations[j] - 0.01);
+                    let dh = lamp_map::geometry::heading_difference(h0, h1);
+                    kappa = kappa.max(dh / ds);
+                }
+                let curve = if kappa > 1e-6 {
+                    (config.max_lateral_accel / kappa).sqrt()
+                } else {
+                    f64::INFINITY
+                };
+                LaneInfo {
+                    length: l.length(),
+                    width: l.width,
+                    lane_type: l.lane_type,
+                    is_intersection: l.is_intersection,
+                    successors: ids(graph.successors_in_graph(l.id)),
+                    has_predecessor: !graph.predecessors_in_graph(l.id).is_empty(),
+                    left: left.and_then(|id| index.get(&id).copied()),
+                    right: right.and_then(|id| index.get(&id).copied()),
+                    speed_limit: curve.clamp(3.0, config.speed_limit),
+                    conflicts: Vec::new(),
+                    control: if rng.random::<f64>() < config.stop_share {
+                        Control::Stop
+                    } else {
+                        Control::Yield
+                    },
+                    forward: 0.0,
+                }
+            })
+            .collect();
+        // Conflicts between intersection lanes: crossing or merging, not diverging.
+        let inter: Vec<usize> = (0..lanes.len()).filter(|&i| lanes[i].is_intersection).collect();
+        let boxes: Vec<([f64; 2], [f64; 2])> = segs
+            .iter()
+            .map(|l| {
+                lamp_map::geometry::bounding_box(&l.centerline).unwrap_or(([0.0; 2], [0.0; 2]))
+            })
+            .collect();
+        for (k, &a) in inter.iter().enumerate() {
+            for &b in &inter[k + 1..] {
+                let (amin, amax) = boxes[a];
+                let (bmin, bmax) = boxes[b];
+                if amax[0] < bmin[0] || bmax[0] < amin[0] || amax[1] < bmin[1] || bmax[1] < amin[1]
+                {
+                    continue;
+                }
+                let same_origin = segs[a].predecessors.iter().any(|p| segs[b].predecessors.contains(p));
+                let merge = lanes[a].successors.iter().any(|s| lanes[b].successors.contains(s));
+                let cross = !same_origin && polylines_cross(&segs[a].centerline, &segs[b].centerline);
+                if merge || cross {
+                    lanes[a].conflicts.push(b as u32);
+                    lanes[b].conflicts.push(a as u32);
+                }
+            }
+        }
+        // Longest route ahead, capped: relax until stable (cycles reach the cap).
+        for _ in 0..64 {
+            let mut changed = false;
+            for i in 0..lanes.len() {
+                let best = lanes[i]
+                    .successors
+                    .iter()
+                    .map(|&s| lanes[s as usize].forward)
+                    .fold(0.0f64, f64::max);
+                let f = (lanes[i].length + best).min(FORWARD_CAP);
+                if f > lanes[i].forward + 1e-9 {
+                    lanes[i].forward = f;
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        let drivable: Vec<u32> = (0..lanes.len() as u32)
+            .filter(|&i| lanes[i as usize].length > 2.0 && !lanes[i as usize].is_intersection)
+            .collect();
+        let entries: Vec<u32> = drivable
+            .iter()
+            .copied()
+            .filter(|&i| !lanes[i as usize].has_predecessor)
+            .collect();
+        let crossings = graph
+            .pedestrian_crossings()
+            .iter()
+            .filter_map(|c| {
+                // The crossing's two ends: the ends of its edges, averaged.
+                let (a0, a1) = (c.edge1.first()?, c.edge1.last()?);
+                let (b0, b1) = (c.edge2.first()?, c.edge2.last()?);
+                Some((
+                    Point2::new(0.5 * (a0.x + b0.x), 0.5 * (a0.y + b0.y)),
+                    Point2::new(0.5 * (a1.x + b1.x), 0.5 * (a1.y + b1.y)),
+                ))
+            })
+            .collect();
+        TrafficMap {
+            graph,
+            lanes,
+            entries,
+            drivable,
+            crossings,
+        }
+    }
+
+    /// The lane graph.
+    pub fn graph(&self) -> &Arc<LaneGraph> {
+        &self.graph
+    }
+}
+
+/// IDM parameters of one agent.
+#[derive(Debug, Clone, Copy)]
+struct Idm {
+    /// Desired speed as a share of the lane limit.
+    speed_factor: f64,
+    /// Time headway, s.
+    headway: f64,
+    /// Maximum acceleration, m/s^2.
+    accel: f64,
+    /// Comfortable deceleration, m/s^2.
+    decel: f64,
+    /// Jam distance, m.
+    jam: f64,
+    /// Body length, m.
+    length: f64,
+    /// Speed cap, m/s (cyclists).
+    max_speed: f64,
+}
+
+#[derive(Debug, Clone)]
+struct LaneMotion {
+    lane: u32,
+    station: f64,
+    speed: f64,
+    /// Lanes chosen ahead, next first.
+    route: Vec<u32>,
+    /// Lateral offset from the centerline, metres (left positive), during a lane change.
+    lateral: f64,
+    idm: Idm,
+    /// Cleared to enter the intersection lane that follows.
+    cleared: bool,
+    /// Has come to a stop at the current stop line.
+    stopped: bool,
+    /// Holds a reservation on this intersection lane.
+    reserved: Option<u32>,
+    /// Seconds before another lane change may start.
+    change_cooldown: f64,
+}
+
+#[derive(Debug, Clone)]
+struct Walk {
+    pos: Point2<f64>,
+    heading: f64,
+    speed: f64,
+    target: Point2<f64>,
+    pause: f64,
+    /// The other end to walk to next.
+    other: Point2<f64>,
+}
+
+#[derive(Debug, Clone)]
+enum Motion {
+    Lane(LaneMotion),
+    Walk(Walk),
+}
+
+/// The true state of one simulated agent at the current step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrueState {
+    /// Agent id, unique within the simulation.
+    pub id: u64,
+    /// What kind of road user it is.
+    pub agent_type: AgentType,
+    /// Position, world metres.
+    pub x: f64,
+    /// Position, world metres.
+    pub y: f64,
+    /// Heading, radians.
+    pub heading: f64,
+    /// Velocity, m/s.
+    pub vx: f64,
+    /// Velocity, m/s.
+    pub vy: f64,
+    /// Lane the agent is on (lane agents).
+    pub lane: Option<u64>,
+}
+
+#[derive(Debug, Clone)]
+struct SimAgent {
+    id: u64,
+    agent_type: AgentType,
+    motion: Motion,
+    state: TrueState,
+}
+
+/// A running traffic simulation. Deterministic for a seed; clone it to branch.
+#[derive(Debug, Clone)]
+pub struct Traffic {
+    map: Arc<TrafficMap>,
+    config: TrafficConfig,
+    agents: Vec<SimAgent>,
+    rng: ChaCha8Rng,
+    next_id: u64,
+    steps: u64,
+    /// Scratch: per lane, (station, agent index), sorted by station.
+    occupancy: Vec<Vec<(f64, u32)>>,
+    /// Scratch: per lane, agents on or reserving it (intersection lanes).
+    busy: Vec<u16>,
+    /// The ego agent: its routes avoid map-edge exits.
+    ego: Option<u64>,
+}
+
+impl Traffic {
+    /// Starts traffic on a prepared map with its population placed at random.
+    pub fn new(
+        map: Arc<TrafficMap>,
+        config: TrafficConfig,
+        seed: u64,
+    ) -> Result<Traffic, TrafficError> {
+        for (field, value) in [
+            ("bus_share", config.bus_share),
+            ("cyclist_share", config.cyclist_share),
+            ("motorcyclist_share", config.motorcyclist_share),
+            ("stop_share", config.stop_share),
+        ] {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(TrafficError::BadConfig { field, value });
+            }
+        }
+        for (field, value) in [
+            ("speed_limit", config.speed_limit),
+            ("max_lateral_accel", config.max_lateral_accel),
+            ("decision_seconds", config.decision_seconds),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(TrafficError::BadConfig { field, value });
+            }
+        }
+        if map.drivable.is_empty() {
+            return Err(TrafficError::NoLanes {
+                lanes: map.lanes.len(),
+            });
+        }
+        let n = map.lanes.len();
+        let mut t = Traffic {
+            map,
+            config,
+            agents: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            next_id: 0,
+            steps: 0,
+            occupancy: vec![Vec::new(); n],
+            busy: vec![0; n],
+            ego: None,
+        };
+        t.next_id = 10_000 + t.rng.random_range(0..100_000u64);
+        t.rebuild_occupancy();
+        for _ in 0..t.config.lane_agents * 4 {
+            if t.lane_agent_count() >= t.config.lane_agents {
+                break;
+            }
+            let lane = t.map.drivable[t.rng.random_range(0..t.map.drivable.len())];
+            let len = t.map.lanes[lane as usize].length;
+            let station = t.rng.random_range(0.0..len);
+            t.try_spawn_lane_agent(lane, station);
+        }
+        for _ in 0..t.config.pedestrians {
+            t.spawn_pedestrian();
+        }
+        Ok(t)
+    }
+
+    /// Picks a new random stream for every later random choice (route choices, lane
+    /// changes, spawns): branches of one simulation then diverge from here.
+    pub fn reseed(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    /// Makes an agent the ego: from now on its routes avoid map-edge exits where the
+    /// map allows, so that it stays on the map.
+    pub fn set_ego(&mut self, id: Option<u64>) {
+        self.ego = id;
+    }
+
+    /// Steps simulated so far.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// The prepared map.
+    pub fn map(&self) -> &Arc<TrafficMap> {
+        &self.map
+    }
+
+    /// True states of every agent now.
+    pub fn states(&self) -> impl Iterator<Item = &TrueState> + '_ {
+        self.agents.iter().map(|a| &a.state)
+    }
+
+    /// The true state of one agent, if it is still on the map.
+    pub fn state(&self, id: u64) -> Option<&TrueState> {
+        self.agents.iter().find(|a| a.id == id).map(|a| &a.state)
+    }
+
+    /// Remaining route length ahead of a lane agent (capped at a few hundred metres),
+    /// used to pick an ego agent that will stay on the map.
+    pub fn forward_length(&self, id: u64) -> f64 {
+        self.agents
+            .iter()
+            .find(|a| a.id == id)
+            .and_then(|a| match &a.motion {
+                Motion::Lane(m) => {
+                    let l = &self.map.lanes[m.lane as usize];
+                    Some(l.forward - m.station)
+                }
+                Motion::Walk(_) => None,
+            })
+            .unwrap_or(0.0)
+    }
+
+    fn lane_agent_count(&self) -> usize {
+        self.agents
+            .iter()
+            .filter(|a| matches!(a.motion, Motion::Lane(_)))
+            .count()
+    }
+
+    fn allowed(agent_type: AgentType, lane_type: LaneType) -> bool {
+        match agent_type {
+            AgentType::Bus => lane_type != LaneType::Bike,
+            AgentType::Cyclist => true,
+            _ => lane_type == LaneType::Vehicle,
+        }
+    }
+
+    fn random_lane_type(&mut self) -> (AgentType, Idm) {
+        let r: f64 = self.rng.random();
+        let c = &self.config;
+        let jitter = |rng: &mut ChaCha8Rng, lo: f64, hi: f64| rng.random_range(lo..hi);
+        if r < c.bus_share {
+            let idm = Idm {
+                speed_factor: jitter(&mut self.rng, 0.75, 0.9),
+                headway: 1.8,
+                accel: 0.9,
+                decel: 1.5,
+                jam: 3.0,
+                length: 12.0,
+                max_speed: 30.0,
+            };
+            (AgentType::Bus, idm)
+        } else if r < c.bus_share + c.cyclist_share {
+            let idm = Idm {
+                speed_factor: 1.0,
+                headway: 1.2,
+                accel: 0.8,
+                decel: 1.5,
+                jam: 1.5,
+                length: 1.8,
+                max_speed: jitter(&mut self.rng, 3.5, 6.5),
+            };
+            (AgentType::Cyclist, idm)
+        } else if r < c.bus_share + c.cyclist_share + c.motorcyclist_share {
+            let idm = Idm {
+                speed_factor: jitter(&mut self.rng, 0.95, 1.15),
+                headway: 1.0,
+                accel: 2.5,
+                decel: 2.5,
+                jam: 2.0,
+                length: 2.2,
+                max_speed: 30.0,
+            };
+            (AgentType::Motorcyclist, idm)
+        } else {
+            let idm = Idm {
+                speed_factor: jitter(&mut self.rng, 0.8, 1.1),
+                headway: jitter(&mut self.rng, 1.0, 1.8),
+                accel: jitter(&mut self.rng, 1.2, 2.0),
+                decel: jitter(&mut self.rng, 1.8, 2.5),
+                jam: 2.0,
+                length: jitter(&mut self.rng, 4.2, 5.2),
+                max_speed: 30.0,
+            };
+            (AgentType::Vehicle, idm)
+        }
+    }
+
+    /// Places a lane agent if the lane has room around `station`.
+    fn try_spawn_lane_agent(&mut self, lane: u32, station: f64) -> bool {
+        let (agent_type, idm) = self.random_lane_type();
+        let map = self.map.clone();
+        let info = &map.lanes[lane as usize];
+        if !Self::allowed(agent_type, info.lane_type) {
+            return false;
+        }
+        let clear = self.occupancy[lane as usize]
+            .iter()
+            .all(|(s, _)| (s - station).abs() > 12.0 + idm.length);
+        if !clear {
+            return false;
+        }
+        let limit = (info.speed_limit * idm.speed_factor).min(idm.max_speed);
+        let speed = limit * self.rng.random_range(0.5..1.0);
+        let id = self.next_id;
+        self.next_id += 1 + self.rng.random_range(0..20u64);
+        let motion = LaneMotion {
+            lane,
+            station,
+            speed,
+            route: Vec::new(),
+            lateral: 0.0,
+            idm,
+            cleared: false,
+            stopped: false,
+            reserved: None,
+            change_cooldown: 2.0,
+        };
+        let state = self.lane_pose(id, agent_type, &motion, 0.0);
+        self.occupancy[lane as usize].push((station, self.agents.len() as u32));
+        self.occupancy[lane as usize].sort_by(|a, b| a.0.total_cmp(&b.0));
+        self.agents.push(SimAgent {
+            id,
+            agent_type,
+            motion: Motion::Lane(motion),
+            state,
+        });
+        true
+    }
+
+    fn spawn_pedestrian(&mut self) {
+        let (a, b) = if !self.map.crossings.is_empty() {
+            let (a, b) = self.map.crossings[self.rng.random_range(0..self.map.crossings.len())];
+            if self.rng.random::<bool>() { (a, b) } else { (b, a) }
+        } else {
+            // Beside a random lane, outside its edge, walking along it.
+            let map = self.map.clone();
+            let lane = map.drivable[self.rng.random_range(0..map.drivable.len())];
+            let seg = &map.graph.lanes()[lane as usize];
+            let s = self.rng.random_range(0.0..seg.length());
+            let h = seg.heading_at(s);
+            let side = if self.rng.random::<bool>() { 1.0 } else { -1.0 };
+            let off = side * (0.5 * seg.width + 2.0);
+            let p = seg.point_at(s);
+            let a = Point2::new(p.x - off * h.sin(), p.y + off * h.cos());
+            let b = Point2::new(a.x + 20.0 * h.cos(), a.y + 20.0 * h.sin());
+            (a, b)
+        };
+        let t: f64 = self.rng.random();
+        let pos = Point2::new(a.x + t * (b.x - a.x), a.y + t * (b.y - a.y));
+        let walk = Walk {
+            pos,
+            heading: (b.y - a.y).atan2(b.x - a.x),
+            speed: self.rng.random_range(1.0..1.6),
+            target: b,
+            pause: 0.0,
+            other: a,
+        };
+        let id = self.next_id;
+        self.next_id += 1 + self.rng.random_range(0..20u64);
+        self.agents.push(SimAgent {
+            id,
+            agent_type: AgentType::Pedestrian,
+            state: TrueState {
+                id,
+                agent_type: AgentType::Pedestrian,
+                x: pos.x,
+                y: pos.y,
+                heading: walk.heading,
+                vx: walk.speed * walk.heading.cos(),
+                vy: walk.speed * walk.heading.sin(),
+                lane: None,
+            },
+            motion: Motion::Walk(walk),
+        });
+    }
+
+    fn lane_pose(&self, id: u64, agent_type: AgentType, m: &LaneMotion, lateral_rate: f64) -> TrueState {
+        let seg = &self.map.graph.lanes()[m.lane as usize];
+        let p = seg.point_at(m.station);
+        let h = seg.heading_at(m.station);
+        let (x, y) = (p.x - m.lateral * h.sin(), p.y + m.lateral * h.cos());
+        let heading = h + lateral_rate.atan2(m.speed.max(0.5));
+        TrueState {
+            id,
+            agent_type,
+            x,
+            y,
+            heading: lamp_map::geometry::wrap_angle(heading),
+            vx: m.speed * heading.cos(),
+            vy: m.speed * heading.sin(),
+            lane: Some(seg.id),
+        }
+    }
+
+    fn rebuild_occupancy(&mut self) {
+        for o in &mut self.occupancy {
+            o.clear();
+        }
+        for b in &mut self.busy {
+            *b = 0;
+        }
+        for (i, a) in self.agents.iter().enumerate() {
+            if let Motion::Lane(m) = &a.motion {
+                self.occupancy[m.lane as usize].push((m.station, i as u32));
+                if self.map.lanes[m.lane as usize].is_intersection {
+                    self.busy[m.lane as usize] += 1;
+                }
+                if let Some(r) = m.reserved
+                    && r != m.lane
+                {
+                    self.busy[r as usize] += 1;
+                }
+            }
+        }
+        for o in &mut self.occupancy {
+            o.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
+    }
+
+    /// Chooses successors until the route reaches `horizon` metres ahead, stopping at a
+    /// fork farther than `decide` metres ahead (decided later).
+    fn extend_route(&mut self, m: &mut LaneMotion, agent_type: AgentType, decide: f64, ego_like: bool) {
+        let map = self.map.clone();
+        let lanes = &map.lanes;
+        let mut dist = lanes[m.lane as usize].length - m.station;
+        let mut last = m.lane;
+        for &r in &m.route {
+            dist += lanes[r as usize].length;
+            last = r;
+        }
+        while dist < decide.max(5.0) && m.route.len() < 8 {
+            let succ = &lanes[last as usize].successors;
+            let mut options: Vec<u32> = succ
+                .iter()
+                .copied()
+                .filter(|&s| Self::allowed(agent_type, lanes[s as usize].lane_type))
+                .collect();
+            if options.is_empty() {
+                options = succ.clone();
+            }
+            if ego_like {
+                let far: Vec<u32> = options
+                    .iter()
+                    .copied()
+                    .filter(|&s| lanes[s as usize].forward >= FORWARD_CAP * 0.75)
+                    .collect();
+                if !far.is_empty() {
+                    options = far;
+                }
+            }
+            if options.is_empty() {
+                break;
+            }
+            let next = options[self.rng.random_range(0..options.len())];
+            m.route.push(next);
+            dist += lanes[next as usize].length;
+            last = next;
+        }
+    }
+
+    /// The nearest agent ahead along the lane and the chosen route: (gap, its speed).
+    fn leader(&self, me: usize, m: &LaneMotion, horizon: f64) -> Option<(f64, f64)> {
+        let speed_of = |i: u32| match &self.agents[i as usize].motion {
+            Motion::Lane(o) => (o.speed, o.idm.length),
+            Motion::Walk(_) => (0.0, 0.0),
+        };
+        for &(s, i) in &self.occupancy[m.lane as usize] {
+            if i as usize != me && s > m.station {
+                let (v, len) = speed_of(i);
+                return Some((s - m.station - len, v));
+            }
+        }
+        let mut dist = self.map.lanes[m.lane as usize].length - m.station;
+        for &r in &m.route {
+            if dist > horizon {
+                break;
+            }
+            if let Some(&(s, i)) = self.occupancy[r as usize].iter().find(|(_, i)| *i as usize != me) {
+                let (v, len) = speed_of(i);
+                return Some((dist + s - len, v));
+            }
+            dist += self.map.lanes[r as usize].length;
+        }
+        None
+    }
+
+    fn idm_accel(idm: &Idm, v: f64, v0: f64, leader: Option<(f64, f64)>) -> f64 {
+        let v0 = v0.max(0.1);
+        let free = 1.0 - (v / v0).powi(4);
+        let interaction = match leader {
+            Some((gap, vl)) => {
+                let gap = gap.max(0.1);
+                let s_star = idm.jam
+                    + (v * idm.headway + v * (v - vl) / (2.0 * (idm.accel * idm.decel).sqrt())).max(0.0);
+                (s_star / gap).powi(2)
+            }
+            None => 0.0,
+        };
+        idm.accel * (free - interaction)
+    }
+
+    /// Advances the simulation by one step of [`DT`].
+    pub fn step(&mut self) {
+        self.rebuild_occupancy();
+        let mut remove = Vec::new();
+        for i in 0..self.agents.len() {
+            let agent_type = self.agents[i].agent_type;
+            let id = self.agents[i].id;
+            let motion = std::mem::replace(
+                &mut self.agents[i].motion,
+                Motion::Walk(Walk {
+                    pos: Point2::origin(),
+                    heading: 0.0,
+                    speed: 0.0,
+                    target: Point2::origin(),
+                    pause: 0.0,
+                    other: Point2::origin(),
+                }),
+            );
+            let (motion, state, alive) = match motion {
+                Motion::Lane(mut m) => {
+                    let (state, alive) = self.step_lane(i, id, agent_type, &mut m);
+                    (Motion::Lane(m), state, alive)
+                }
+                Motion::Walk(mut w) => {
+                    let state = self.step_walk(id, &mut w);
+                    (Motion::Walk(w), state, true)
+                }
+            };
+            self.agents[i].motion = motion;
+            self.agents[i].state = state;
+            if !alive {
+                remove.push(i);
+            }
+        }
+        for &i in remove.iter().rev() {
+            self.agents.remove(i);
+        }
+        // Keep the population: enter at map-edge entry lanes (or anywhere if none).
+        self.rebuild_occupancy();
+        let missing = self.config.lane_agents.saturating_sub(self.lane_agent_count());
+        for _ in 0..missing.min(2) {
+            if self.rng.random::<f64>() > 0.3 {
+                continue;
+            }
+            if self.map.entries.is_empty() {
+                let lane = self.map.drivable[self.rng.random_range(0..self.map.drivable.len())];
+                self.try_spawn_lane_agent(lane, 0.0);
+            } else {
+                let lane = self.map.entries[self.rng.random_range(0..self.map.entries.len())];
+                self.try_spawn_lane_agent(lane, 0.0);
+            }
+        }
+        self.steps += 1;
+    }
+
+    fn step_lane(&mut self, me: usize, id: u64, agent_type: AgentType, m: &mut LaneMotion) -> (TrueState, bool) {
+        let decide = m.speed * self.config.decision_seconds + 8.0;
+        let ego_like = self.ego == Some(id);
+        self.extend_route(m, agent_type, decide, ego_like);
+        let map = self.map.clone();
+        let lanes = &map.lanes;
+        let info = &lanes[m.lane as usize];
+        let v = m.speed;
+        let v_cap = |lane: u32| (lanes[lane as usize].speed_limit * m.idm.speed_factor).min(m.idm.max_speed);
+        let v0 = v_cap(m.lane);
+        let leader = self.leader(me, m, 80.0);
+        let mut accel = Self::idm_accel(&m.idm, v, v0, leader);
+        // Slow for curves and limits ahead on the route.
+        let mut dist = info.length - m.station;
+        for &r in &m.route {
+            if dist > 60.0 {
+                break;
+            }
+            let vl = v_cap(r);
+            if vl < v {
+                let need = (vl * vl - v * v) / (2.0 * dist.max(1.0));
+                accel = accel.min(need.max(-m.idm.decel * 1.5));
+            }
+            dist += lanes[r as usize].length;
+        }
+        // Intersection control before entering an intersection lane.
+        let to_line = info.length - m.station;
+        let next = m.route.first().copied();
+        if let Some(n) = next
+            && lanes[n as usize].is_intersection
+            && !info.is_intersection
+            && !m.cleared
+        {
+            if to_line < 4.0 && v < 0.3 {
+                m.stopped = true;
+            }
+            let free = self.busy[n as usize] == 0
+                && lanes[n as usize].conflicts.iter().all(|&c| self.busy[c as usize] == 0);
+            let may_go = match info.control {
+                Control::Stop => m.stopped && free,
+                Control::Yield => free && to_line < 12.0 && v < 6.0,
+            };
+            if may_go {
+                m.cleared = true;
+                m.reserved = Some(n);
+                self.busy[n as usize] += 1;
+            } else {
+                // A virtual stopped obstacle at the line.
+                let stop = Self::idm_accel(&m.idm, v, v0, Some(((to_line - 1.0).max(0.0), 0.0)));
+                accel = accel.min(stop);
+            }
+        }
+        // Lane change: to pass a slower leader, or now and then; never near or in
+        // intersections, and only with room on the target lane.
+        m.change_cooldown -= DT;
+        let info = &lanes[m.lane as usize];
+        if m.change_cooldown <= 0.0 && m.lateral == 0.0 && !info.is_intersection && v > 3.0 {
+            let wants_pass = leader.is_some_and(|(gap, vl)| gap < 30.0 && vl < v0 - 2.0);
+            let p_change = if wants_pass { 0.05 } else { self.config.lane_change_rate * DT };
+            if self.rng.random::<f64>() < p_change {
+                let sides: Vec<(u32, f64)> = [(info.left, 1.0), (info.right, -1.0)]
+                    .into_iter()
+                    .filter_map(|(l, sgn)| l.map(|l| (l, sgn)))
+                    .filter(|(l, _)| Self::allowed(agent_type, lanes[*l as usize].lane_type))
+                    .collect();
+                if !sides.is_empty() {
+                    let (target, sign) = sides[self.rng.random_range(0..sides.len())];
+                    self.try_lane_change(me, m, target, sign);
+                }
+            }
+        }
+        // Integrate.
+        let accel = accel.clamp(-8.0, m.idm.accel);
+        let v_new = (v + accel * DT).max(0.0);
+        let ds = 0.5 * (v + v_new) * DT;
+        m.speed = v_new;
+        m.station += ds;
+        let mut lateral_rate = 0.0;
+        if m.lateral != 0.0 {
+            // Lateral drift proportional to distance: a full lane in about 35 m.
+            let w = lanes[m.lane as usize].width.max(2.5);
+            let step = w / 35.0 * ds;
+            let before = m.lateral;
+            m.lateral = if m.lateral > 0.0 {
+                (m.lateral - step).max(0.0)
+            } else {
+                (m.lateral + step).min(0.0)
+            };
+            lateral_rate = (m.lateral - before) / DT;
+        }
+        let mut alive = true;
+        while m.station > lanes[m.lane as usize].length {
+            let over = m.station - lanes[m.lane as usize].length;
+            if m.route.is_empty() {
+                alive = false;
+                break;
+            }
+            let was_intersection = lanes[m.lane as usize].is_intersection;
+            m.lane = m.route.remove(0);
+            m.station = over;
+            m.stopped = false;
+            if lanes[m.lane as usize].is_intersection {
+                m.cleared = false;
+            } else if was_intersection || m.reserved.is_some() {
+                m.reserved = None;
+                m.cleared = false;
+            }
+        }
+        if !alive {
+            return (self.agents[me].state, false);
+        }
+        let state = self.lane_pose(id, agent_type, m, lateral_rate);
+        (state, true)
+    }
+
+    fn try_lane_change(&mut self, me: usize, m: &mut LaneMotion, target: u32, sign: f64) {
+        let seg = &self.map.graph.lanes()[target as usize];
+        let here = &self.agents[me].state;
+        let p = Point2::new(here.x, here.y);
+        let pr = lamp_map::geometry::project_on_polyline(&seg.centerline, &seg.stations, &p);
+        let len = self.map.lanes[target as usize].length;
+        if pr.station < 3.0 || pr.station > len - 15.0 || pr.distance > 2.0 * seg.width + 1.0 {
+            return;
+        }
+        let v = m.speed;
+        let mut ok = true;
+        for &(s, i) in &self.occupancy[target as usize] {
+            let (vo, lo) = match &self.agents[i as usize].motion {
+                Motion::Lane(o) => (o.speed, o.idm.length),
+                Motion::Walk(_) => (0.0, 0.0),
+            };
+            if s >= pr.station {
+                if s - lo - pr.station < (5.0 + v * 0.8).max(8.0) {
+                    ok = false;
+                }
+            } else if pr.station - m.idm.length - s < (5.0 + vo * 1.2).max(8.0) {
+                ok = false;
+            }
+        }
+        if !ok {
+            return;
+        }
+        m.lane = target;
+        m.station = pr.station;
+        // Where it is now, seen from the new lane: on the side it comes from.
+        m.lateral = -sign * pr.distance.min(seg.width * 1.5);
+        m.route.clear();
+        m.change_cooldown = 6.0;
+        m.cleared = false;
+        m.stopped = false;
+    }
+
+    fn step_walk(&mut self, id: u64, w: &mut Walk) -> TrueState {
+        let mut speed = w.speed;
+        if w.pause > 0.0 {
+            w.pause -= DT;
+            speed = 0.0;
+        } else {
+            let to = w.target - w.pos;
+            let d = to.norm();
+            if d < 0.5 {
+                std::mem::swap(&mut w.target, &mut w.other);
+                w.pause = self.rng.random_range(0.0..6.0);
+                speed = 0.0;
+            } else {
+                let want = to.y.atan2(to.x);
+                let err = lamp_map::geometry::wrap_angle(want - w.heading);
+                let noise: f64 = self.rng.random_range(-0.05..0.05);
+                w.heading = lamp_map::geometry::wrap_angle(w.heading + 0.3 * err + noise);
+                let step = (w.speed * DT).min(d);
+                w.pos.x += step * w.heading.cos();
+                w.pos.y += step * w.heading.sin();
+            }
+        }
+        TrueState {
+            id,
+            agent_type: AgentType::Pedestrian,
+            x: w.pos.x,
+            y: w.pos.y,
+            heading: w.heading,
+            vx: speed * w.heading.cos(),
+            vy: speed * w.heading.sin(),
+            lane: None,
+        }
+    }
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map() -> Arc<TrafficMap> {
+        let graph = LaneGraph::default_map();
+        Arc::new(TrafficMap::new(Arc::new(graph), &TrafficConfig::default(), 1))
+    }
+
+    fn snapshot(t: &Traffic) -> Vec<TrueState> {
+        t.states().copied().collect()
+    }
+
+    #[test]
+    fn same_seed_same_traffic_other_seed_other_traffic() {
+        let m = map();
+        let mut a = Traffic::new(m.clone(), TrafficConfig::default(), 5).unwrap();
+        let mut b = Traffic::new(m.clone(), TrafficConfig::default(), 5).unwrap();
+        let mut c = Traffic::new(m, TrafficConfig::default(), 6).unwrap();
+        for _ in 0..200 {
+            a.step();
+            b.step();
+            c.step();
+        }
+        assert_eq!(snapshot(&a), snapshot(&b));
+        assert_ne!(snapshot(&a), snapshot(&c));
+        assert!(a.states().count() > 10);
+    }
+
+    #[test]
+    fn vehicles_stay_in_the_drivable_area_and_move() {
+        let m = map();
+        let mut t = Traffic::new(m.clone(), TrafficConfig::default(), 11).unwrap();
+        let start: HashMap<u64, (f64, f64)> = t.states().map(|s| (s.id, (s.x, s.y))).collect();
+        let mut checked = 0;
+        for _ in 0..600 {
+            t.step();
+            for s in t.states() {
+                assert!(s.x.is_finite() && s.y.is_finite() && s.heading.is_finite());
+                if s.agent_type.is_vehicle_like() {
+                    assert!(
+                        m.graph().in_drivable_area(&Point2::new(s.x, s.y)),
+                        "agent {} ({:?}) left the drivable area at ({}, {}) on lane {:?}",
+                        s.id,
+                        s.agent_type,
+                        s.x,
+                        s.y,
+                        s.lane
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 10_000);
+        let moved = t
+            .states()
+            .filter(|s| start.get(&s.id).is_some_and(|p| (p.0 - s.x).hypot(p.1 - s.y) > 20.0))
+            .count();
+        assert!(moved > 5, "traffic flows ({moved} agents moved)");
+    }
+
+    use std::collections::HashMap;
+
+    #[test]
+    fn same_past_at_a_fork_can_take_different_successors() {
+        let m = map();
+        let mut t = Traffic::new(m.clone(), TrafficConfig::default(), 3).unwrap();
+        for _ in 0..50 {
+            t.step();
+        }
+        // Lane agents before a fork whose route there is not chosen yet.
+        let candidates: Vec<(u64, u32)> = t
+            .agents
+            .iter()
+            .filter_map(|a| match &a.motion {
+                Motion::Lane(mm)
+                    if mm.route.is_empty()
+                        && m.lanes[mm.lane as usize].successors.len() >= 2
+                        && m.lanes[mm.lane as usize].length - mm.station > 10.0 =>
+                {
+                    Some((a.id, mm.lane))
+                }
+                _ => None,
+            })
+            .collect();
+        assert!(!candidates.is_empty(), "some agent approaches a fork");
+        let mut diverged = 0;
+        for &(id, lane) in &candidates {
+            let mut taken = std::collections::BTreeSet::new();
+            for seed in 0..12 {
+                let mut branch = t.clone();
+                branch.reseed(1000 + seed);
+                for _ in 0..150 {
+                    branch.step();
+                    let Some(Motion::Lane(mm)) =
+                        branch.agents.iter().find(|a| a.id == id).map(|a| &a.motion)
+                    else {
+                        break;
+                    };
+                    if mm.lane != lane && !m.lanes[lane as usize].successors.is_empty() {
+                        if m.lanes[lane as usize].successors.contains(&mm.lane) {
+                            taken.insert(mm.lane);
+                        }
+                        break;
+                    }
+                }
+            }
+            if taken.len() >= 2 {
+                diverged += 1;
+            }
+        }
+        assert!(
+            diverged > 0,
+            "no agent of {} took two different successors",
+            candidates.len()
+        );
+    }
+
+    #[test]
+    fn bad_config_is_refused() {
+        let config = TrafficConfig {
+            bus_share: 2.0,
+            ..TrafficConfig::default()
+        };
+        assert!(matches!(
+            Traffic::new(map(), config, 1),
+            Err(TrafficError::BadConfig { field: "bus_share", .. })
+        ));
+        let empty = Arc::new(TrafficMap::new(
+            Arc::new(LaneGraph::empty()),
+            &TrafficConfig::default(),
+            1,
+        ));
+        assert!(matches!(
+            Traffic::new(empty, TrafficConfig::default(), 1),
+            Err(TrafficError::NoLanes { .. })
+        ));
+    }
+}
