@@ -1,0 +1,548 @@
+//! Per-agent metrics, their averages over scored agents (vehicles and all types), and
+//! the rows of the paper's table as markdown and JSON.
+
+use crate::accuracy::{Accuracy, accuracy};
+use crate::diversity::{Diversity, diversity, diversity_within_feasible};
+use crate::forecast::{GroundTruth, MetricsError, Modes};
+use lamp_shared::{AgentType, MODES};
+use serde::{Deserialize, Serialize};
+
+/// Which modes of a forecast are feasible, as judged against the map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Feasibility {
+    /// Mode k has every point in the drivable area (the DAC test).
+    pub in_drivable_area: [bool; MODES],
+    /// Mode k passes DAC and the lane rules (the FR test); implies `in_drivable_area[k]`.
+    pub feasible: [bool; MODES],
+}
+
+impl Feasibility {
+    /// DAC of one agent: the share of its modes wholly in the drivable area.
+    pub fn dac(&self) -> f64 {
+        share(&self.in_drivable_area)
+    }
+
+    /// FR of one agent: the share of its modes feasible under the lane rules.
+    pub fn fr(&self) -> f64 {
+        share(&self.feasible)
+    }
+}
+
+fn share(flags: &[bool; MODES]) -> f64 {
+    flags.iter().filter(|&&f| f).count() as f64 / MODES as f64
+}
+
+/// Every metric of one scored agent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AgentMetrics {
+    /// minADE6, minFDE6, miss and brier.
+    pub accuracy: Accuracy,
+    /// APD6, FPD6.
+    pub diversity: Diversity,
+    /// DAC and FR per mode, where a map was there to judge them.
+    pub feasibility: Option<Feasibility>,
+    /// DwF, where `feasibility` is there.
+    pub dwf: Option<f64>,
+}
+
+/// Computes every metric of one scored agent from its forecast, its ground truth and,
+/// where a map is there, the feasibility of its modes (see
+/// [`crate::feasibility`] for how that is judged).
+pub fn agent_metrics(
+    modes: &Modes,
+    probs: &[f32; MODES],
+    gt: &GroundTruth,
+    feasibility: Option<Feasibility>,
+) -> Result<AgentMetrics, MetricsError> {
+    let accuracy = accuracy(modes, probs, gt)?;
+    let dwf = feasibility.map(|f| diversity_within_feasible(modes, &f.feasible));
+    Ok(AgentMetrics {
+        accuracy,
+        diversity: diversity(modes),
+        feasibility,
+        dwf,
+    })
+}
+
+/// The agents a table row averages over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Subset {
+    /// Scored agents of type [`AgentType::Vehicle`] (the Argoverse 2 `vehicle` type:
+    /// cars, vans, trucks; buses and motorcyclists are their own types).
+    Vehicles,
+    /// Every scored agent, of any type.
+    All,
+}
+
+impl Subset {
+    /// Both subsets, in table order.
+    pub const BOTH: [Subset; 2] = [Subset::Vehicles, Subset::All];
+
+    /// Whether an agent of this type is in the subset.
+    pub fn contains(self, agent_type: AgentType) -> bool {
+        match self {
+            Subset::Vehicles => agent_type == AgentType::Vehicle,
+            Subset::All => true,
+        }
+    }
+
+    /// The name used in tables and JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Subset::Vehicles => "vehicles",
+            Subset::All => "all",
+        }
+    }
+}
+
+/// Running sums of the metrics of one subset.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Sums {
+    count: u64,
+    brier_min_ade: f64,
+    brier_min_fde: f64,
+    min_ade: f64,
+    min_fde: f64,
+    misses: u64,
+    apd: f64,
+    fpd: f64,
+    /// Agents with a feasibility judgement.
+    judged: u64,
+    dac: f64,
+    fr: f64,
+    dwf: f64,
+}
+
+impl Sums {
+    fn add(&mut self, m: &AgentMetrics) {
+        self.count += 1;
+        self.brier_min_ade += m.accuracy.brier_min_ade;
+        self.brier_min_fde += m.accuracy.brier_min_fde;
+        self.min_ade += m.accuracy.min_ade;
+        self.min_fde += m.accuracy.min_fde;
+        self.misses += u64::from(m.accuracy.miss);
+        self.apd += m.diversity.apd;
+        self.fpd += m.diversity.fpd;
+        if let (Some(f), Some(dwf)) = (m.feasibility, m.dwf) {
+            self.judged += 1;
+            self.dac += f.dac();
+            self.fr += f.fr();
+            self.dwf += dwf;
+        }
+    }
+
+    fn merge(&mut self, o: &Sums) {
+        self.count += o.count;
+        self.brier_min_ade += o.brier_min_ade;
+        self.brier_min_fde += o.brier_min_fde;
+        self.min_ade += o.min_ade;
+        self.min_fde += o.min_fde;
+        self.misses += o.misses;
+        self.apd += o.apd;
+        self.fpd += o.fpd;
+        self.judged += o.judged;
+        self.dac += o.dac;
+        self.fr += o.fr;
+        self.dwf += o.dwf;
+    }
+
+    fn row(&self, predictor: &str, subset: Subset) -> EvalRow {
+        let mean = |sum: f64, n: u64| (n > 0).then(|| sum / n as f64);
+        let n = self.count;
+        let j = self.judged;
+        EvalRow {
+            predictor: predictor.to_string(),
+            subset,
+            count: n,
+            brier_min_ade: mean(self.brier_min_ade, n),
+            brier_min_fde: mean(self.brier_min_fde, n),
+            min_ade: mean(self.min_ade, n),
+            min_fde: mean(self.min_fde, n),
+            miss_rate: mean(self.misses as f64, n),
+            dac: mean(self.dac, j),
+            fr: mean(self.fr, j),
+            apd: mean(self.apd, n),
+            fpd: mean(self.fpd, n),
+            dwf: mean(self.dwf, j),
+        }
+    }
+}
+
+/// Averages agent metrics over scored agents, for vehicles and for all types.
+///
+/// Every mean is an unweighted mean over agents (each scored agent counts once, as
+/// in the Argoverse 2 evaluation); DAC, FR and DwF average over the agents that had a
+/// feasibility judgement.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Aggregator {
+    vehicles: Sums,
+    all: Sums,
+}
+
+impl Aggregator {
+    /// An empty aggregator.
+    pub fn new() -> Aggregator {
+        Aggregator::default()
+    }
+
+    /// Adds one scored agent.
+    pub fn add(&mut self, agent_type: AgentType, metrics: &AgentMetrics) {
+        if Subset::Vehicles.contains(agent_type) {
+            self.vehicles.add(metrics);
+        }
+        self.all.add(metrics);
+    }
+
+    /// Adds everything another aggregator has seen (for per-thread aggregators).
+    pub fn merge(&mut self, other: &Aggregator) {
+        self.vehicles.merge(&other.vehicles);
+        self.all.merge(&other.all);
+    }
+
+    /// How many agents of a subset have been added.
+    pub fn count(&self, subset: Subset) -> u64 {
+        self.sums(subset).count
+    }
+
+    fn sums(&self, subset: Subset) -> &Sums {
+        match subset {
+            Subset::Vehicles => &self.vehicles,
+            Subset::All => &self.all,
+        }
+    }
+
+    /// The table row of one subset, labelled with `predictor`.
+    pub fn row(&self, predictor: &str, subset: Subset) -> EvalRow {
+        self.sums(subset).row(predictor, subset)
+    }
+
+    /// The rows of both subsets (vehicles, then all).
+    pub fn rows(&self, predictor: &str) -> Vec<EvalRow> {
+        Subset::BOTH
+            .iter()
+            .map(|&s| self.row(predictor, s))
+            .collect()
+    }
+}
+
+/// One row of the paper's table: the means of one predictor over one subset.
+///
+/// A mean is `None` (JSON `null`, `-` in markdown) where nothing was averaged: no agent
+/// in the subset, or, for DAC, FR and DwF, no map to judge feasibility against.
+/// DAC, FR and MR are shares in [0, 1]; the others are metres.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalRow {
+    /// The predictor's name, e.g. `kinematic`.
+    pub predictor: String,
+    /// Which agents were averaged.
+    pub subset: Subset,
+    /// How many scored agents were averaged.
+    pub count: u64,
+    /// brier-minADE6.
+    #[serde(rename = "b_minADE6")]
+    pub brier_min_ade: Option<f64>,
+    /// brier-minFDE6.
+    #[serde(rename = "b_minFDE6")]
+    pub brier_min_fde: Option<f64>,
+    /// minADE6.
+    #[serde(rename = "minADE6")]
+    pub min_ade: Option<f64>,
+    /// minFDE6.
+    #[serde(rename = "minFDE6")]
+    pub min_fde: Option<f64>,
+    /// Miss rate (minFDE6 > 2 m).
+    #[serde(rename = "MR")]
+    pub miss_rate: Option<f64>,
+    /// Drivable-area compliance.
+    #[serde(rename = "DAC")]
+    pub dac: Option<f64>,
+    /// Feasibility rate under the lane rules.
+    #[serde(rename = "FR")]
+    pub fr: Option<f64>,
+    /// Average pairwise displacement between modes.
+    #[serde(rename = "APD6")]
+    pub apd: Option<f64>,
+    /// Final pairwise displacement between modes.
+    #[serde(rename = "FPD6")]
+    pub fpd: Option<f64>,
+    /// Diversity (final pairwise displacement) within the feasible modes.
+    #[serde(rename = "DwF")]
+    pub dwf: Option<f64>,
+}
+
+/// The figures of one evaluation: the JSON of `lampd eval --json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// The data set evaluated (its folder name or path as given).
+    pub dataset: String,
+    /// One row per predictor and subset.
+    pub rows: Vec<EvalRow>,
+}
+
+/// The columns of the markdown table, in order.
+pub const TABLE_COLUMNS: [&str; 10] = [
+    "b-minADE6",
+    "b-minFDE6",
+    "minADE6",
+    "minFDE6",
+    "DAC",
+    "FR",
+    "APD6",
+    "FPD6",
+    "DwF",
+    "MR",
+];
+
+impl EvalRow {
+    /// The values of [`TABLE_COLUMNS`], in order.
+    pub fn values(&self) -> [Option<f64>; 10] {
+        [
+            self.brier_min_ade,
+            self.brier_min_fde,
+            self.min_ade,
+            self.min_fde,
+            self.dac,
+            self.fr,
+            self.apd,
+            self.fpd,
+            self.dwf,
+            self.miss_rate,
+        ]
+    }
+}
+
+impl EvalReport {
+    /// The paper's table as markdown: one line per row, columns predictor, subset,
+    /// count, then [`TABLE_COLUMNS`] with three decimals.
+    pub fn to_markdown(&self) -> String {
+        let mut out = String::new();
+        out.push_str("| predictor | subset | count |");
+        for c in TABLE_COLUMNS {
+            out.push_str(&format!(" {c} |"));
+        }
+        out.push_str("\n|---|---|---:|");
+        for _ in TABLE_COLUMNS {
+            out.push_str("---:|");
+        }
+        out.push('\n');
+        for row in &self.rows {
+            out.push_str(&format!(
+                "| {} | {} | {} |",
+                row.predictor,
+                row.subset.name(),
+                row.count
+            ));
+            for v in row.values() {
+                match v {
+                    Some(v) => out.push_str(&format!(" {v:.3} |")),
+                    None => out.push_str(" - |"),
+                }
+            }
+            out.push('\n');
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lamp_shared::FUTURE_STEPS;
+
+    /// An agent's metrics with the given displacement numbers (built by hand, not from
+    /// trajectories, so that the averages are easy to check).
+    fn metrics(
+        ade: f64,
+        fde: f64,
+        p: f64,
+        feas: Option<([bool; MODES], [bool; MODES])>,
+    ) -> AgentMetrics {
+        let brier = (1.0 - p).powi(2);
+        AgentMetrics {
+            accuracy: Accuracy {
+                best_mode: 0,
+                min_ade: ade,
+                min_fde: fde,
+                miss: fde > 2.0,
+                brier_min_ade: ade + brier,
+                brier_min_fde: fde + brier,
+                best_prob: p,
+            },
+            diversity: Diversity {
+                apd: ade * 10.0,
+                fpd: fde * 10.0,
+            },
+            feasibility: feas.map(|(d, f)| Feasibility {
+                in_drivable_area: d,
+                feasible: f,
+            }),
+            dwf: feas.map(|_| 1.5),
+        }
+    }
+
+    #[test]
+    fn averages_over_vehicles_and_all() {
+        // Vehicle A: ADE 1, FDE 3 (miss), p 0.5 (brier +0.25); DAC 6/6, FR 3/6; DwF 1.5.
+        // Vehicle B: ADE 2, FDE 1, p 1 (brier 0); DAC 3/6, FR 0/6; DwF 1.5.
+        // Pedestrian C: ADE 0.5, FDE 0.5, p 0 (brier +1); no feasibility judgement.
+        // Vehicles: minADE (1+2)/2 = 1.5; minFDE 2; MR 1/2; b-minADE (1.25 + 2)/2 = 1.625;
+        //   b-minFDE (3.25 + 1)/2 = 2.125; DAC (1 + 0.5)/2 = 0.75; FR (0.5 + 0)/2 = 0.25;
+        //   APD (10 + 20)/2 = 15; FPD (30 + 10)/2 = 20; DwF 1.5.
+        // All: minADE 3.5/3; minFDE 4.5/3 = 1.5; MR 1/3; b-minADE (1.25 + 2 + 1.5)/3 =
+        //   4.75/3; DAC and FR over the two judged agents only: 0.75, 0.25.
+        let t = [true; MODES];
+        let half = [true, true, true, false, false, false];
+        let none = [false; MODES];
+        let mut agg = Aggregator::new();
+        agg.add(AgentType::Vehicle, &metrics(1.0, 3.0, 0.5, Some((t, half))));
+        agg.add(
+            AgentType::Vehicle,
+            &metrics(2.0, 1.0, 1.0, Some((half, none))),
+        );
+        agg.add(AgentType::Pedestrian, &metrics(0.5, 0.5, 0.0, None));
+        let v = agg.row("x", Subset::Vehicles);
+        assert_eq!(v.count, 2);
+        let eq = |a: Option<f64>, b: f64| (a.unwrap() - b).abs() < 1e-12;
+        assert!(eq(v.min_ade, 1.5));
+        assert!(eq(v.min_fde, 2.0));
+        assert!(eq(v.miss_rate, 0.5));
+        assert!(eq(v.brier_min_ade, 1.625));
+        assert!(eq(v.brier_min_fde, 2.125));
+        assert!(eq(v.dac, 0.75));
+        assert!(eq(v.fr, 0.25));
+        assert!(eq(v.apd, 15.0));
+        assert!(eq(v.fpd, 20.0));
+        assert!(eq(v.dwf, 1.5));
+        let a = agg.row("x", Subset::All);
+        assert_eq!(a.count, 3);
+        assert!(eq(a.min_ade, 3.5 / 3.0));
+        assert!(eq(a.min_fde, 1.5));
+        assert!(eq(a.miss_rate, 1.0 / 3.0));
+        assert!(eq(a.brier_min_ade, 4.75 / 3.0));
+        assert!(eq(a.dac, 0.75));
+        assert!(eq(a.fr, 0.25));
+    }
+
+    #[test]
+    fn merge_equals_adding_in_one() {
+        let t = [true; MODES];
+        let ms = [
+            (AgentType::Vehicle, metrics(1.0, 3.0, 0.5, Some((t, t)))),
+            (
+                AgentType::Cyclist,
+                metrics(0.2, 0.4, 0.9, Some((t, [false; MODES]))),
+            ),
+            (AgentType::Bus, metrics(4.0, 8.0, 0.1, None)),
+        ];
+        let mut one = Aggregator::new();
+        for (ty, m) in &ms {
+            one.add(*ty, m);
+        }
+        let mut first = Aggregator::new();
+        first.add(ms[0].0, &ms[0].1);
+        let mut rest = Aggregator::new();
+        for (ty, m) in &ms[1..] {
+            rest.add(*ty, m);
+        }
+        first.merge(&rest);
+        assert_eq!(first.rows("p"), one.rows("p"));
+        // A bus is not in "vehicles".
+        assert_eq!(one.count(Subset::Vehicles), 1);
+        assert_eq!(one.count(Subset::All), 3);
+    }
+
+    #[test]
+    fn empty_subset_gives_null_means() {
+        // No agent: count 0, every mean null in JSON and "-" in markdown.
+        let report = EvalReport {
+            dataset: "d".into(),
+            rows: Aggregator::new().rows("kinematic"),
+        };
+        let json: serde_json::Value = serde_json::to_value(&report).unwrap();
+        assert_eq!(json["rows"][0]["count"], 0);
+        assert!(json["rows"][0]["minADE6"].is_null());
+        assert!(
+            report
+                .to_markdown()
+                .contains("| kinematic | vehicles | 0 | - |")
+        );
+    }
+
+    #[test]
+    fn json_has_the_issue_field_names_and_round_trips() {
+        let gt = GroundTruth::full(std::array::from_fn(|t| [t as f32, 0.0]));
+        let modes: Modes = [gt.points; MODES];
+        let feas = Feasibility {
+            in_drivable_area: [true; MODES],
+            feasible: [true; MODES],
+        };
+        let m = agent_metrics(&modes, &[1.0 / 6.0; MODES], &gt, Some(feas)).unwrap();
+        let mut agg = Aggregator::new();
+        agg.add(AgentType::Vehicle, &m);
+        let report = EvalReport {
+            dataset: "synthetic-val".into(),
+            rows: agg.rows("lane"),
+        };
+        let json: serde_json::Value = serde_json::to_value(&report).unwrap();
+        assert_eq!(json["dataset"], "synthetic-val");
+        let row = &json["rows"][1];
+        assert_eq!(row["predictor"], "lane");
+        assert_eq!(row["subset"], "all");
+        assert_eq!(row["count"], 1);
+        let keys: Vec<&str> = row
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        for key in [
+            "predictor",
+            "subset",
+            "count",
+            "b_minADE6",
+            "b_minFDE6",
+            "minADE6",
+            "minFDE6",
+            "MR",
+            "DAC",
+            "FR",
+            "APD6",
+            "FPD6",
+            "DwF",
+        ] {
+            assert!(keys.contains(&key), "missing {key} in {keys:?}");
+        }
+        assert_eq!(keys.len(), 13);
+        // Exact modes, uniform probabilities: minADE = 0, brier = (5/6)^2.
+        assert_eq!(row["minADE6"], 0.0);
+        let b = row["b_minFDE6"].as_f64().unwrap();
+        assert!((b - 25.0 / 36.0).abs() < 1e-6);
+        assert_eq!(row["DAC"], 1.0);
+        let back: EvalReport = serde_json::from_value(json).unwrap();
+        assert_eq!(back, report);
+        assert_eq!(FUTURE_STEPS, 60);
+    }
+
+    #[test]
+    fn markdown_has_the_paper_columns() {
+        let mut agg = Aggregator::new();
+        agg.add(AgentType::Vehicle, &metrics(1.0, 3.0, 0.5, None));
+        let md = EvalReport {
+            dataset: "d".into(),
+            rows: agg.rows("kinematic"),
+        }
+        .to_markdown();
+        let header = md.lines().next().unwrap();
+        assert_eq!(
+            header,
+            "| predictor | subset | count | b-minADE6 | b-minFDE6 | minADE6 | minFDE6 | DAC | FR | APD6 | FPD6 | DwF | MR |"
+        );
+        // b-minADE 1.25, b-minFDE 3.25, minADE 1, minFDE 3, no DAC/FR, APD 10, FPD 30,
+        // no DwF, MR 1.
+        assert_eq!(
+            md.lines().nth(2).unwrap(),
+            "| kinematic | vehicles | 1 | 1.250 | 3.250 | 1.000 | 3.000 | - | - | 10.000 | 30.000 | - | 1.000 |"
+        );
+    }
+}
