@@ -611,8 +611,10 @@ pub fn write_scenario_to<W: Write + Send>(
         path: path_for_errors.to_path_buf(),
         source,
     };
+    // As the real files: snappy, plain encoding (no dictionary), one row group.
     let props = WriterProperties::builder()
         .set_compression(Compression::SNAPPY)
+        .set_dictionary_enabled(false)
         .build();
     let mut writer =
         ArrowWriter::try_new(sink, scenario_schema(), Some(props)).map_err(parquet_error)?;
@@ -623,12 +625,8 @@ pub fn write_scenario_to<W: Write + Send>(
 /// Writes a scenario as an AV2 scenario parquet file (it reads back identical with
 /// [`read_scenario`]).
 pub fn write_scenario(scenario: &Scenario, path: &Path) -> Result<(), WriteScenarioError> {
-    let file = File::create(path).map_err(|source| WriteScenarioError::Create {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut file = write_scenario_to(scenario, std::io::BufWriter::new(file), path)?;
-    file.flush().map_err(|source| WriteScenarioError::Create {
+    let bytes = write_scenario_to(scenario, Vec::with_capacity(256 * 1024), path)?;
+    std::fs::write(path, bytes).map_err(|source| WriteScenarioError::Create {
         path: path.to_path_buf(),
         source,
     })

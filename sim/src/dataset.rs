@@ -214,11 +214,10 @@ fn find_manifest(dir: &Path) -> Option<PathBuf> {
 /// Reads and checks a manifest file.
 pub fn read_manifest(path: &Path) -> Result<Manifest, DatasetError> {
     let text = std::fs::read_to_string(path).map_err(io_error(path))?;
-    let manifest: Manifest =
-        serde_json::from_str(&text).map_err(|e| DatasetError::Manifest {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+    let manifest: Manifest = serde_json::from_str(&text).map_err(|e| DatasetError::Manifest {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
     if manifest.format != MANIFEST_FORMAT {
         return Err(DatasetError::Manifest {
             path: path.to_path_buf(),
@@ -327,7 +326,9 @@ impl Dataset {
             let in_manifest = listed.get(scenario_id.as_str());
             let entry = if let Some(map_path) = map_beside(&file, &scenario_id) {
                 DatasetEntry {
-                    split: in_manifest.map(|s| s.split).or_else(|| split_in_path(&file)),
+                    split: in_manifest
+                        .map(|s| s.split)
+                        .or_else(|| split_in_path(&file)),
                     map_id: 0,
                     log_id: in_manifest.map(|s| s.log_id.clone()),
                     scenario_id,
@@ -441,10 +442,12 @@ impl DatasetIter<'_> {
         if let Some(m) = self.cache.get(path) {
             return Ok(m.clone());
         }
-        let map = Arc::new(LaneGraph::load_av2(path).map_err(|source| DatasetError::Map {
-            path: path.to_path_buf(),
-            source,
-        })?);
+        let map = Arc::new(
+            LaneGraph::load_av2(path).map_err(|source| DatasetError::Map {
+                path: path.to_path_buf(),
+                source,
+            })?,
+        );
         if self.shared.contains(path) {
             self.cache.insert(path.to_path_buf(), map.clone());
         }
@@ -489,9 +492,10 @@ mod tests {
         assert_eq!(ds.len(), 1);
         let e = &ds.entries()[0];
         assert_eq!(e.scenario_id, "0a1e6f0a-1817-4a98-b02e-db8c9327d151");
-        assert!(e.map_path.ends_with(
-            "log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json"
-        ));
+        assert!(
+            e.map_path
+                .ends_with("log_map_archive_0a1e6f0a-1817-4a98-b02e-db8c9327d151.json")
+        );
         assert_eq!(e.split, None);
         let loaded: Vec<_> = ds.iter().collect::<Result<_, _>>().unwrap();
         assert_eq!(loaded.len(), 1);

@@ -12,6 +12,7 @@
 //! are unscored; the rest are fragments; the ego track is unscored.
 
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
 use std::sync::Arc;
 
 use lamp_shared::AgentType;
@@ -25,6 +26,24 @@ use crate::scenario::{
     TrackCategory,
 };
 use crate::traffic::{Traffic, TrafficConfig, TrafficError, TrafficMap, TrueState};
+
+/// A cheap hasher for agent ids (multiplicative, ids are not adversarial).
+#[derive(Default)]
+struct IdHasher(u64);
+
+impl Hasher for IdHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.0 = (self.0 ^ u64::from(*b)).wrapping_mul(0x100_0000_01b3);
+        }
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (v ^ (v >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    }
+}
 
 /// Nanoseconds per step (10 Hz).
 const STEP_NS: i64 = 100_000_000;
@@ -187,7 +206,7 @@ impl ScenarioGenerator {
         let ego = self.choose_ego();
         self.traffic.set_ego(ego);
         // True states per agent per step.
-        let mut index: HashMap<u64, usize> = HashMap::new();
+        let mut index: HashMap<u64, usize, BuildHasherDefault<IdHasher>> = HashMap::default();
         let mut truth: Vec<(u64, AgentType, Vec<Option<TrueState>>)> = Vec::new();
         let mut ego_states: Vec<Option<TrueState>> = vec![None; SCENARIO_STEPS];
         for (t, ego_slot) in ego_states.iter_mut().enumerate() {
@@ -206,16 +225,20 @@ impl ScenarioGenerator {
                 truth[i].2[t] = Some(*s);
             }
         }
-        let start = self.log.start_timestamp + self.produced as i64 * SCENARIO_STEPS as i64 * STEP_NS;
+        let start =
+            self.log.start_timestamp + self.produced as i64 * SCENARIO_STEPS as i64 * STEP_NS;
         self.produced += 1;
         let scenario_id = random_uuid(&mut self.rng);
         let mut tracks = Vec::new();
         // The ego track: localisation, small noise.
-        let ego_track = self.observe_track("AV".to_string(), AgentType::Vehicle, &ego_states, None, 0.3);
+        let ego_track =
+            self.observe_track("AV".to_string(), AgentType::Vehicle, &ego_states, None, 0.3);
         let ego_at_now = ego_states[NOW_STEP];
         let mut focal_candidates = Vec::new();
         for (id, agent_type, states) in &truth {
-            let Some(track) = self.observe_track(id.to_string(), *agent_type, states, Some(&ego_states), 1.0) else {
+            let Some(track) =
+                self.observe_track(id.to_string(), *agent_type, states, Some(&ego_states), 1.0)
+            else {
                 continue;
             };
             let n = track.object_states.len();
@@ -297,16 +320,26 @@ impl ScenarioGenerator {
         } else {
             self.obs.range
         };
-        let walker = if agent_type == AgentType::Pedestrian { 2.0 } else { 1.0 };
-        let (mut nx, mut ny, mut nh, mut nvx, mut nvy) =
-            (Ar1::default(), Ar1::default(), Ar1::default(), Ar1::default(), Ar1::default());
+        let walker = if agent_type == AgentType::Pedestrian {
+            2.0
+        } else {
+            1.0
+        };
+        let (mut nx, mut ny, mut nh, mut nvx, mut nvy) = (
+            Ar1::default(),
+            Ar1::default(),
+            Ar1::default(),
+            Ar1::default(),
+            Ar1::default(),
+        );
         let mut dropout = 0usize;
-        let mut object_states = Vec::new();
+        let mut object_states = Vec::with_capacity(states.len());
         for (t, s) in states.iter().enumerate() {
             let Some(s) = s else { continue };
             if let Some(ego) = ego {
                 let Some(e) = ego[t] else { continue };
-                if (e.x - s.x).hypot(e.y - s.y) > range {
+                let (dx, dy) = (e.x - s.x, e.y - s.y);
+                if dx * dx + dy * dy > range * range {
                     continue;
                 }
                 if dropout > 0 {
@@ -321,7 +354,8 @@ impl ScenarioGenerator {
             let rng = &mut self.rng;
             let sp = self.obs.position_noise * noise_scale * walker;
             let speed = s.vx.hypot(s.vy);
-            let sh = self.obs.heading_noise * noise_scale * if speed < 0.5 { 4.0 } else { 1.0 } * walker;
+            let sh =
+                self.obs.heading_noise * noise_scale * if speed < 0.5 { 4.0 } else { 1.0 } * walker;
             let sv = self.obs.velocity_noise * noise_scale * walker;
             object_states.push(ObjectState {
                 observed: t < OBSERVED_STEPS,
@@ -374,7 +408,10 @@ mod tests {
         for k in 0..4 {
             let s = g.next_scenario();
             assert_eq!(s.num_timestamps, SCENARIO_STEPS);
-            assert_eq!(s.start_timestamp, 1_704_067_200_000_000_000 + k * 110 * STEP_NS);
+            assert_eq!(
+                s.start_timestamp,
+                1_704_067_200_000_000_000 + k * 110 * STEP_NS
+            );
             let focal: Vec<&Track> = s
                 .tracks
                 .iter()

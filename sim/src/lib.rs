@@ -37,12 +37,12 @@ pub use dataset::{
     Dataset, DatasetEntry, DatasetError, LoadedScenario, MANIFEST_FILE, Manifest, Split,
 };
 pub use generate::{LogInfo, ObservationConfig, ScenarioGenerator};
-pub use synth_dataset::{DatasetSpec, MapSource, WriteDatasetError, split_leaks, write_dataset};
-pub use traffic::{Traffic, TrafficConfig, TrafficError, TrafficMap, TrueState};
 pub use scenario::{
     GroundTruth, NOW_STEP, OBSERVED_STEPS, ObjectState, ObjectType, SCENARIO_STEPS, Scenario,
     SceneConversionError, Track, TrackCategory, track_id_to_u64,
 };
+pub use synth_dataset::{DatasetSpec, MapSource, WriteDatasetError, split_leaks, write_dataset};
+pub use traffic::{Traffic, TrafficConfig, TrafficError, TrafficMap, TrueState};
 
 #[cfg(test)]
 pub(crate) mod test_data {

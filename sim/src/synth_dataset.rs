@@ -43,16 +43,25 @@ impl MapSource {
         let Some(rest) = text.strip_prefix("synthetic") else {
             return Ok(MapSource::File(PathBuf::from(text)));
         };
-        let parts: Vec<&str> = rest.strip_prefix(':').map(|r| r.split(':').collect()).unwrap_or_default();
+        let parts: Vec<&str> = rest
+            .strip_prefix(':')
+            .map(|r| r.split(':').collect())
+            .unwrap_or_default();
         let (config, seed) = match parts.as_slice() {
             [] => (SyntheticMapConfig::default(), lamp_map::DEFAULT_MAP_SEED),
             [seed] => (SyntheticMapConfig::default(), parse_seed(seed)?),
             [file, seed] => {
-                let text = std::fs::read_to_string(file).map_err(|e| format!("map config {file}: {e}"))?;
-                let config = SyntheticMapConfig::from_toml_str(&text).map_err(|e| format!("map config {file}: {e}"))?;
+                let text =
+                    std::fs::read_to_string(file).map_err(|e| format!("map config {file}: {e}"))?;
+                let config = SyntheticMapConfig::from_toml_str(&text)
+                    .map_err(|e| format!("map config {file}: {e}"))?;
                 (config, parse_seed(seed)?)
             }
-            _ => return Err(format!("`{text}`: expected synthetic, synthetic:SEED or synthetic:CONFIG.toml:SEED")),
+            _ => {
+                return Err(format!(
+                    "`{text}`: expected synthetic, synthetic:SEED or synthetic:CONFIG.toml:SEED"
+                ));
+            }
         };
         Ok(MapSource::Synthetic { config, seed })
     }
@@ -70,7 +79,8 @@ impl MapSource {
 }
 
 fn parse_seed(text: &str) -> Result<u64, String> {
-    text.parse().map_err(|_| format!("`{text}` is not a seed (an unsigned integer)"))
+    text.parse()
+        .map_err(|_| format!("`{text}` is not a seed (an unsigned integer)"))
 }
 
 /// What to generate.
@@ -160,7 +170,9 @@ pub fn write_dataset(
         return Err(WriteDatasetError::Spec("no map given".into()));
     }
     if spec.scenarios_per_log == 0 {
-        return Err(WriteDatasetError::Spec("scenarios_per_log must be at least 1".into()));
+        return Err(WriteDatasetError::Spec(
+            "scenarios_per_log must be at least 1".into(),
+        ));
     }
     let io = |path: &Path| {
         let path = path.to_path_buf();
@@ -175,13 +187,20 @@ pub fn write_dataset(
             name = format!("{name}_{i}");
         }
         let graph = match source {
-            MapSource::File(path) => LaneGraph::load_av2(path).map_err(|source| WriteDatasetError::Map {
-                path: path.clone(),
-                source,
-            })?,
-            MapSource::Synthetic { config, seed } => config
-                .generate(*seed)
-                .map_err(|source| WriteDatasetError::Synthetic { name: name.clone(), source })?,
+            MapSource::File(path) => {
+                LaneGraph::load_av2(path).map_err(|source| WriteDatasetError::Map {
+                    path: path.clone(),
+                    source,
+                })?
+            }
+            MapSource::Synthetic { config, seed } => {
+                config
+                    .generate(*seed)
+                    .map_err(|source| WriteDatasetError::Synthetic {
+                        name: name.clone(),
+                        source,
+                    })?
+            }
         };
         let file = format!("maps/{name}.json");
         let path = out.join(&file);
@@ -190,7 +209,11 @@ pub fn write_dataset(
             MapSource::Synthetic { .. } => std::fs::write(&path, graph.to_av2_json()),
         }
         .map_err(io(&path))?;
-        let tmap = Arc::new(TrafficMap::new(Arc::new(graph), &spec.traffic, spec.seed ^ i as u64));
+        let tmap = Arc::new(TrafficMap::new(
+            Arc::new(graph),
+            &spec.traffic,
+            spec.seed ^ i as u64,
+        ));
         prepared.push((
             ManifestMap {
                 name,
@@ -270,9 +293,18 @@ pub fn write_dataset(
 /// Pairs of (test or val scenario, train scenario) that share a map and overlap in time.
 pub fn split_leaks(manifest: &Manifest) -> Vec<(String, String)> {
     let mut leaks = Vec::new();
-    for a in manifest.scenarios.iter().filter(|s| s.split != Split::Train) {
-        for b in manifest.scenarios.iter().filter(|s| s.split == Split::Train) {
-            let overlap = a.start_timestamp <= b.end_timestamp && b.start_timestamp <= a.end_timestamp;
+    for a in manifest
+        .scenarios
+        .iter()
+        .filter(|s| s.split != Split::Train)
+    {
+        for b in manifest
+            .scenarios
+            .iter()
+            .filter(|s| s.split == Split::Train)
+        {
+            let overlap =
+                a.start_timestamp <= b.end_timestamp && b.start_timestamp <= a.end_timestamp;
             if a.map == b.map && (overlap || a.log_id == b.log_id) {
                 leaks.push((a.scenario_id.clone(), b.scenario_id.clone()));
             }
@@ -309,7 +341,10 @@ mod tests {
                 if p.is_dir() {
                     stack.push(p);
                 } else {
-                    out.push((p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+                    out.push((
+                        p.strip_prefix(dir).unwrap().to_path_buf(),
+                        std::fs::read(&p).unwrap(),
+                    ));
                 }
             }
         }
@@ -328,18 +363,33 @@ mod tests {
         assert_eq!(files(a.path()), files(b.path()), "same seed, same bytes");
         assert_eq!(manifest.scenarios.len(), 22);
         for split in Split::ALL {
-            assert!(manifest.scenarios.iter().any(|s| s.split == split), "{split:?} present");
+            assert!(
+                manifest.scenarios.iter().any(|s| s.split == split),
+                "{split:?} present"
+            );
         }
         assert!(split_leaks(&manifest).is_empty());
         let ds = Dataset::open(a.path()).unwrap();
         assert_eq!(ds.len(), 22);
         let loaded: Vec<_> = ds.iter().collect::<Result<_, _>>().unwrap();
-        assert!(loaded.iter().all(|l| l.entry.map_id >= 1 && !l.map.lanes().is_empty()));
+        assert!(
+            loaded
+                .iter()
+                .all(|l| l.entry.map_id >= 1 && !l.map.lanes().is_empty())
+        );
         let test_only = Dataset::open(&a.path().join("test")).unwrap();
-        assert!(test_only.entries().iter().all(|e| e.split == Some(Split::Test)));
+        assert!(
+            test_only
+                .entries()
+                .iter()
+                .all(|e| e.split == Some(Split::Test))
+        );
         let other = tempfile::tempdir().unwrap();
         let m2 = write_dataset(&spec(4), other.path(), |_| {}).unwrap();
-        assert_ne!(m2.scenarios[0].scenario_id, manifest.scenarios[0].scenario_id);
+        assert_ne!(
+            m2.scenarios[0].scenario_id,
+            manifest.scenarios[0].scenario_id
+        );
     }
 
     #[test]

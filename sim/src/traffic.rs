@@ -119,6 +119,10 @@ struct LaneInfo {
     control: Control,
     /// Longest route length ahead, capped (small near map-edge exits).
     forward: f64,
+    /// Heading of each centerline segment, radians.
+    seg_heading: Vec<f64>,
+    /// Unit direction (cos, sin) of each centerline segment.
+    seg_dir: Vec<[f64; 2]>,
 }
 
 /// The lane graph prepared for traffic: shared by every [`Traffic`] on one map.
@@ -161,7 +165,9 @@ impl TrafficMap {
             .enumerate()
             .map(|(i, l)| (l.id, i as u32))
             .collect();
-        let ids = |v: Vec<u64>| -> Vec<u32> { v.iter().filter_map(|id| index.get(id).copied()).collect() };
+        let ids = |v: Vec<u64>| -> Vec<u32> {
+            v.iter().filter_map(|id| index.get(id).copied()).collect()
+        };
         let mut lanes: Vec<LaneInfo> = segs
             .iter()
             .map(|l| {
@@ -208,11 +214,22 @@ impl TrafficMap {
                         Control::Yield
                     },
                     forward: 0.0,
+                    seg_heading: (0..n.saturating_sub(1))
+                        .map(|k| lamp_map::geometry::segment_heading(&l.centerline, k))
+                        .collect(),
+                    seg_dir: (0..n.saturating_sub(1))
+                        .map(|k| {
+                            let h = lamp_map::geometry::segment_heading(&l.centerline, k);
+                            [h.cos(), h.sin()]
+                        })
+                        .collect(),
                 }
             })
             .collect();
         // Conflicts between intersection lanes: crossing or merging, not diverging.
-        let inter: Vec<usize> = (0..lanes.len()).filter(|&i| lanes[i].is_intersection).collect();
+        let inter: Vec<usize> = (0..lanes.len())
+            .filter(|&i| lanes[i].is_intersection)
+            .collect();
         let boxes: Vec<([f64; 2], [f64; 2])> = segs
             .iter()
             .map(|l| {
@@ -227,9 +244,16 @@ impl TrafficMap {
                 {
                     continue;
                 }
-                let same_origin = segs[a].predecessors.iter().any(|p| segs[b].predecessors.contains(p));
-                let merge = lanes[a].successors.iter().any(|s| lanes[b].successors.contains(s));
-                let cross = !same_origin && polylines_cross(&segs[a].centerline, &segs[b].centerline);
+                let same_origin = segs[a]
+                    .predecessors
+                    .iter()
+                    .any(|p| segs[b].predecessors.contains(p));
+                let merge = lanes[a]
+                    .successors
+                    .iter()
+                    .any(|s| lanes[b].successors.contains(s));
+                let cross =
+                    !same_origin && polylines_cross(&segs[a].centerline, &segs[b].centerline);
                 if merge || cross {
                     lanes[a].conflicts.push(b as u32);
                     lanes[b].conflicts.push(a as u32);
@@ -291,6 +315,21 @@ impl TrafficMap {
     }
 }
 
+/// The centerline segment holding `station`, searched forward from `hint` (stations
+/// only grow along a lane), or from the start when the hint is past it.
+fn segment_hint(stations: &[f64], station: f64, hint: usize) -> usize {
+    let last = stations.len().saturating_sub(2);
+    let mut k = if stations.get(hint).is_some_and(|&s| s <= station) {
+        hint.min(last)
+    } else {
+        0
+    };
+    while k < last && stations[k + 1] <= station {
+        k += 1;
+    }
+    k
+}
+
 /// IDM parameters of one agent.
 #[derive(Debug, Clone, Copy)]
 struct Idm {
@@ -328,6 +367,8 @@ struct LaneMotion {
     reserved: Option<u32>,
     /// Seconds before another lane change may start.
     change_cooldown: f64,
+    /// Centerline segment the station was on last step (a search hint).
+    segment: usize,
 }
 
 #[derive(Debug, Clone)]
@@ -391,6 +432,8 @@ pub struct Traffic {
     busy: Vec<u16>,
     /// The ego agent: its routes avoid map-edge exits.
     ego: Option<u64>,
+    /// Scratch: per agent, (speed, body length) at the start of the step.
+    kin: Vec<(f64, f64)>,
 }
 
 impl Traffic {
@@ -435,6 +478,7 @@ impl Traffic {
             occupancy: vec![Vec::new(); n],
             busy: vec![0; n],
             ego: None,
+            kin: Vec::new(),
         };
         t.next_id = 10_000 + t.rng.random_range(0..100_000u64);
         t.rebuild_occupancy();
@@ -596,7 +640,10 @@ impl Traffic {
             stopped: false,
             reserved: None,
             change_cooldown: 2.0,
+            segment: 0,
         };
+        let mut motion = motion;
+        motion.segment = segment_hint(&map.graph.lanes()[lane as usize].stations, station, 0);
         let state = self.lane_pose(id, agent_type, &motion, 0.0);
         self.occupancy[lane as usize].push((station, self.agents.len() as u32));
         self.occupancy[lane as usize].sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -612,7 +659,11 @@ impl Traffic {
     fn spawn_pedestrian(&mut self) {
         let (a, b) = if !self.map.crossings.is_empty() {
             let (a, b) = self.map.crossings[self.rng.random_range(0..self.map.crossings.len())];
-            if self.rng.random::<bool>() { (a, b) } else { (b, a) }
+            if self.rng.random::<bool>() {
+                (a, b)
+            } else {
+                (b, a)
+            }
         } else {
             // Beside a random lane, outside its edge, walking along it.
             let map = self.map.clone();
@@ -656,20 +707,37 @@ impl Traffic {
         });
     }
 
-    fn lane_pose(&self, id: u64, agent_type: AgentType, m: &LaneMotion, lateral_rate: f64) -> TrueState {
+    fn lane_pose(
+        &self,
+        id: u64,
+        agent_type: AgentType,
+        m: &LaneMotion,
+        lateral_rate: f64,
+    ) -> TrueState {
         let seg = &self.map.graph.lanes()[m.lane as usize];
-        let p = seg.point_at(m.station);
-        let h = seg.heading_at(m.station);
-        let (x, y) = (p.x - m.lateral * h.sin(), p.y + m.lateral * h.cos());
-        let heading = h + lateral_rate.atan2(m.speed.max(0.5));
+        let info = &self.map.lanes[m.lane as usize];
+        let k = m.segment.min(info.seg_dir.len().saturating_sub(1));
+        let h = info.seg_heading.get(k).copied().unwrap_or(0.0);
+        let [c, sn] = info.seg_dir.get(k).copied().unwrap_or([1.0, 0.0]);
+        let s0 = seg.stations.get(k).copied().unwrap_or(0.0);
+        let base = seg.centerline.get(k).copied().unwrap_or(Point2::origin());
+        let along = m.station - s0;
+        let p = Point2::new(base.x + along * c, base.y + along * sn);
+        let (x, y) = (p.x - m.lateral * sn, p.y + m.lateral * c);
+        let (heading, dir) = if lateral_rate == 0.0 {
+            (h, [c, sn])
+        } else {
+            let hh = lamp_map::geometry::wrap_angle(h + lateral_rate.atan2(m.speed.max(0.5)));
+            (hh, [hh.cos(), hh.sin()])
+        };
         TrueState {
             id,
             agent_type,
             x,
             y,
-            heading: lamp_map::geometry::wrap_angle(heading),
-            vx: m.speed * heading.cos(),
-            vy: m.speed * heading.sin(),
+            heading,
+            vx: m.speed * dir[0],
+            vy: m.speed * dir[1],
             lane: Some(seg.id),
         }
     }
@@ -681,6 +749,11 @@ impl Traffic {
         for b in &mut self.busy {
             *b = 0;
         }
+        self.kin.clear();
+        self.kin.extend(self.agents.iter().map(|a| match &a.motion {
+            Motion::Lane(m) => (m.speed, m.idm.length),
+            Motion::Walk(_) => (0.0, 0.0),
+        }));
         for (i, a) in self.agents.iter().enumerate() {
             if let Motion::Lane(m) = &a.motion {
                 self.occupancy[m.lane as usize].push((m.station, i as u32));
@@ -701,8 +774,14 @@ impl Traffic {
 
     /// Chooses successors until the route reaches `horizon` metres ahead, stopping at a
     /// fork farther than `decide` metres ahead (decided later).
-    fn extend_route(&mut self, m: &mut LaneMotion, agent_type: AgentType, decide: f64, ego_like: bool) {
-        let map = self.map.clone();
+    fn extend_route(
+        &mut self,
+        map: &TrafficMap,
+        m: &mut LaneMotion,
+        agent_type: AgentType,
+        decide: f64,
+        ego_like: bool,
+    ) {
         let lanes = &map.lanes;
         let mut dist = lanes[m.lane as usize].length - m.station;
         let mut last = m.lane;
@@ -742,10 +821,7 @@ impl Traffic {
 
     /// The nearest agent ahead along the lane and the chosen route: (gap, its speed).
     fn leader(&self, me: usize, m: &LaneMotion, horizon: f64) -> Option<(f64, f64)> {
-        let speed_of = |i: u32| match &self.agents[i as usize].motion {
-            Motion::Lane(o) => (o.speed, o.idm.length),
-            Motion::Walk(_) => (0.0, 0.0),
-        };
+        let speed_of = |i: u32| self.kin[i as usize];
         for &(s, i) in &self.occupancy[m.lane as usize] {
             if i as usize != me && s > m.station {
                 let (v, len) = speed_of(i);
@@ -757,7 +833,10 @@ impl Traffic {
             if dist > horizon {
                 break;
             }
-            if let Some(&(s, i)) = self.occupancy[r as usize].iter().find(|(_, i)| *i as usize != me) {
+            if let Some(&(s, i)) = self.occupancy[r as usize]
+                .iter()
+                .find(|(_, i)| *i as usize != me)
+            {
                 let (v, len) = speed_of(i);
                 return Some((dist + s - len, v));
             }
@@ -773,7 +852,8 @@ impl Traffic {
             Some((gap, vl)) => {
                 let gap = gap.max(0.1);
                 let s_star = idm.jam
-                    + (v * idm.headway + v * (v - vl) / (2.0 * (idm.accel * idm.decel).sqrt())).max(0.0);
+                    + (v * idm.headway + v * (v - vl) / (2.0 * (idm.accel * idm.decel).sqrt()))
+                        .max(0.0);
                 (s_star / gap).powi(2)
             }
             None => 0.0,
@@ -785,42 +865,30 @@ impl Traffic {
     pub fn step(&mut self) {
         self.rebuild_occupancy();
         let mut remove = Vec::new();
-        for i in 0..self.agents.len() {
-            let agent_type = self.agents[i].agent_type;
-            let id = self.agents[i].id;
-            let motion = std::mem::replace(
-                &mut self.agents[i].motion,
-                Motion::Walk(Walk {
-                    pos: Point2::origin(),
-                    heading: 0.0,
-                    speed: 0.0,
-                    target: Point2::origin(),
-                    pause: 0.0,
-                    other: Point2::origin(),
-                }),
-            );
-            let (motion, state, alive) = match motion {
-                Motion::Lane(mut m) => {
-                    let (state, alive) = self.step_lane(i, id, agent_type, &mut m);
-                    (Motion::Lane(m), state, alive)
+        let mut agents = std::mem::take(&mut self.agents);
+        let map = self.map.clone();
+        for (i, a) in agents.iter_mut().enumerate() {
+            match &mut a.motion {
+                Motion::Lane(m) => {
+                    let (state, alive) = self.step_lane(&map, i, a.id, a.agent_type, m, &a.state);
+                    a.state = state;
+                    if !alive {
+                        remove.push(i);
+                    }
                 }
-                Motion::Walk(mut w) => {
-                    let state = self.step_walk(id, &mut w);
-                    (Motion::Walk(w), state, true)
-                }
-            };
-            self.agents[i].motion = motion;
-            self.agents[i].state = state;
-            if !alive {
-                remove.push(i);
+                Motion::Walk(w) => a.state = self.step_walk(a.id, w),
             }
         }
+        self.agents = agents;
         for &i in remove.iter().rev() {
             self.agents.remove(i);
         }
         // Keep the population: enter at map-edge entry lanes (or anywhere if none).
         self.rebuild_occupancy();
-        let missing = self.config.lane_agents.saturating_sub(self.lane_agent_count());
+        let missing = self
+            .config
+            .lane_agents
+            .saturating_sub(self.lane_agent_count());
         for _ in 0..missing.min(2) {
             if self.rng.random::<f64>() > 0.3 {
                 continue;
@@ -836,15 +904,25 @@ impl Traffic {
         self.steps += 1;
     }
 
-    fn step_lane(&mut self, me: usize, id: u64, agent_type: AgentType, m: &mut LaneMotion) -> (TrueState, bool) {
+    fn step_lane(
+        &mut self,
+        map: &TrafficMap,
+        me: usize,
+        id: u64,
+        agent_type: AgentType,
+        m: &mut LaneMotion,
+        prev: &TrueState,
+    ) -> (TrueState, bool) {
         let decide = m.speed * self.config.decision_seconds + 8.0;
         let ego_like = self.ego == Some(id);
-        self.extend_route(m, agent_type, decide, ego_like);
-        let map = self.map.clone();
+        self.extend_route(map, m, agent_type, decide, ego_like);
+
         let lanes = &map.lanes;
         let info = &lanes[m.lane as usize];
         let v = m.speed;
-        let v_cap = |lane: u32| (lanes[lane as usize].speed_limit * m.idm.speed_factor).min(m.idm.max_speed);
+        let v_cap = |lane: u32| {
+            (lanes[lane as usize].speed_limit * m.idm.speed_factor).min(m.idm.max_speed)
+        };
         let v0 = v_cap(m.lane);
         let leader = self.leader(me, m, 80.0);
         let mut accel = Self::idm_accel(&m.idm, v, v0, leader);
@@ -873,7 +951,10 @@ impl Traffic {
                 m.stopped = true;
             }
             let free = self.busy[n as usize] == 0
-                && lanes[n as usize].conflicts.iter().all(|&c| self.busy[c as usize] == 0);
+                && lanes[n as usize]
+                    .conflicts
+                    .iter()
+                    .all(|&c| self.busy[c as usize] == 0);
             let may_go = match info.control {
                 Control::Stop => m.stopped && free,
                 Control::Yield => free && to_line < 12.0 && v < 6.0,
@@ -894,7 +975,11 @@ impl Traffic {
         let info = &lanes[m.lane as usize];
         if m.change_cooldown <= 0.0 && m.lateral == 0.0 && !info.is_intersection && v > 3.0 {
             let wants_pass = leader.is_some_and(|(gap, vl)| gap < 30.0 && vl < v0 - 2.0);
-            let p_change = if wants_pass { 0.05 } else { self.config.lane_change_rate * DT };
+            let p_change = if wants_pass {
+                0.05
+            } else {
+                self.config.lane_change_rate * DT
+            };
             if self.rng.random::<f64>() < p_change {
                 let sides: Vec<(u32, f64)> = [(info.left, 1.0), (info.right, -1.0)]
                     .into_iter()
@@ -903,7 +988,7 @@ impl Traffic {
                     .collect();
                 if !sides.is_empty() {
                     let (target, sign) = sides[self.rng.random_range(0..sides.len())];
-                    self.try_lane_change(me, m, target, sign);
+                    self.try_lane_change(m, prev, target, sign);
                 }
             }
         }
@@ -936,6 +1021,7 @@ impl Traffic {
             let was_intersection = lanes[m.lane as usize].is_intersection;
             m.lane = m.route.remove(0);
             m.station = over;
+            m.segment = 0;
             m.stopped = false;
             if lanes[m.lane as usize].is_intersection {
                 m.cleared = false;
@@ -945,15 +1031,19 @@ impl Traffic {
             }
         }
         if !alive {
-            return (self.agents[me].state, false);
+            return (*prev, false);
         }
+        m.segment = segment_hint(
+            &self.map.graph.lanes()[m.lane as usize].stations,
+            m.station,
+            m.segment,
+        );
         let state = self.lane_pose(id, agent_type, m, lateral_rate);
         (state, true)
     }
 
-    fn try_lane_change(&mut self, me: usize, m: &mut LaneMotion, target: u32, sign: f64) {
+    fn try_lane_change(&mut self, m: &mut LaneMotion, here: &TrueState, target: u32, sign: f64) {
         let seg = &self.map.graph.lanes()[target as usize];
-        let here = &self.agents[me].state;
         let p = Point2::new(here.x, here.y);
         let pr = lamp_map::geometry::project_on_polyline(&seg.centerline, &seg.stations, &p);
         let len = self.map.lanes[target as usize].length;
@@ -963,10 +1053,7 @@ impl Traffic {
         let v = m.speed;
         let mut ok = true;
         for &(s, i) in &self.occupancy[target as usize] {
-            let (vo, lo) = match &self.agents[i as usize].motion {
-                Motion::Lane(o) => (o.speed, o.idm.length),
-                Motion::Walk(_) => (0.0, 0.0),
-            };
+            let (vo, lo) = self.kin[i as usize];
             if s >= pr.station {
                 if s - lo - pr.station < (5.0 + v * 0.8).max(8.0) {
                     ok = false;
@@ -980,6 +1067,7 @@ impl Traffic {
         }
         m.lane = target;
         m.station = pr.station;
+        m.segment = pr.segment;
         // Where it is now, seen from the new lane: on the side it comes from.
         m.lateral = -sign * pr.distance.min(seg.width * 1.5);
         m.route.clear();
@@ -1023,14 +1111,17 @@ impl Traffic {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn map() -> Arc<TrafficMap> {
         let graph = LaneGraph::default_map();
-        Arc::new(TrafficMap::new(Arc::new(graph), &TrafficConfig::default(), 1))
+        Arc::new(TrafficMap::new(
+            Arc::new(graph),
+            &TrafficConfig::default(),
+            1,
+        ))
     }
 
     fn snapshot(t: &Traffic) -> Vec<TrueState> {
@@ -1080,7 +1171,11 @@ mod tests {
         assert!(checked > 10_000);
         let moved = t
             .states()
-            .filter(|s| start.get(&s.id).is_some_and(|p| (p.0 - s.x).hypot(p.1 - s.y) > 20.0))
+            .filter(|s| {
+                start
+                    .get(&s.id)
+                    .is_some_and(|p| (p.0 - s.x).hypot(p.1 - s.y) > 20.0)
+            })
             .count();
         assert!(moved > 5, "traffic flows ({moved} agents moved)");
     }
@@ -1090,56 +1185,59 @@ mod tests {
     #[test]
     fn same_past_at_a_fork_can_take_different_successors() {
         let m = map();
-        let mut t = Traffic::new(m.clone(), TrafficConfig::default(), 3).unwrap();
-        for _ in 0..50 {
-            t.step();
-        }
-        // Lane agents before a fork whose route there is not chosen yet.
-        let candidates: Vec<(u64, u32)> = t
-            .agents
-            .iter()
-            .filter_map(|a| match &a.motion {
-                Motion::Lane(mm)
-                    if mm.route.is_empty()
-                        && m.lanes[mm.lane as usize].successors.len() >= 2
-                        && m.lanes[mm.lane as usize].length - mm.station > 10.0 =>
-                {
-                    Some((a.id, mm.lane))
-                }
-                _ => None,
-            })
-            .collect();
-        assert!(!candidates.is_empty(), "some agent approaches a fork");
-        let mut diverged = 0;
-        for &(id, lane) in &candidates {
-            let mut taken = std::collections::BTreeSet::new();
-            for seed in 0..12 {
-                let mut branch = t.clone();
-                branch.reseed(1000 + seed);
-                for _ in 0..150 {
-                    branch.step();
-                    let Some(Motion::Lane(mm)) =
-                        branch.agents.iter().find(|a| a.id == id).map(|a| &a.motion)
-                    else {
-                        break;
-                    };
-                    if mm.lane != lane && !m.lanes[lane as usize].successors.is_empty() {
-                        if m.lanes[lane as usize].successors.contains(&mm.lane) {
-                            taken.insert(mm.lane);
+        for sim_seed in [3, 4, 5] {
+            let mut t = Traffic::new(m.clone(), TrafficConfig::default(), sim_seed).unwrap();
+            for _ in 0..80 {
+                t.step();
+            }
+            // Lane agents before a fork whose route there is not chosen yet.
+            let candidates: Vec<(u64, u32)> = t
+                .agents
+                .iter()
+                .filter_map(|a| match &a.motion {
+                    Motion::Lane(mm)
+                        if mm.route.is_empty()
+                            && m.lanes[mm.lane as usize].successors.len() >= 2
+                            && m.lanes[mm.lane as usize].length - mm.station > 10.0 =>
+                    {
+                        Some((a.id, mm.lane))
+                    }
+                    _ => None,
+                })
+                .collect();
+            assert!(!candidates.is_empty(), "some agent approaches a fork");
+            let mut diverged = 0;
+            for &(id, lane) in &candidates {
+                // Branches share the whole past; only the random stream differs.
+                let mut taken = std::collections::BTreeSet::new();
+                for seed in 0..12 {
+                    let mut branch = t.clone();
+                    branch.reseed(1000 + seed);
+                    for _ in 0..400 {
+                        branch.step();
+                        let Some(Motion::Lane(mm)) =
+                            branch.agents.iter().find(|a| a.id == id).map(|a| &a.motion)
+                        else {
+                            break;
+                        };
+                        if mm.lane != lane {
+                            if m.lanes[lane as usize].successors.contains(&mm.lane) {
+                                taken.insert(mm.lane);
+                            }
+                            break;
                         }
-                        break;
                     }
                 }
+                if taken.len() >= 2 {
+                    diverged += 1;
+                }
             }
-            if taken.len() >= 2 {
-                diverged += 1;
-            }
+            assert!(
+                diverged > 0,
+                "seed {sim_seed}: no agent of {} took two different successors",
+                candidates.len()
+            );
         }
-        assert!(
-            diverged > 0,
-            "no agent of {} took two different successors",
-            candidates.len()
-        );
     }
 
     #[test]
@@ -1150,7 +1248,10 @@ mod tests {
         };
         assert!(matches!(
             Traffic::new(map(), config, 1),
-            Err(TrafficError::BadConfig { field: "bus_share", .. })
+            Err(TrafficError::BadConfig {
+                field: "bus_share",
+                ..
+            })
         ));
         let empty = Arc::new(TrafficMap::new(
             Arc::new(LaneGraph::empty()),
