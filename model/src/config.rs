@@ -1,0 +1,364 @@
+//! The model configuration: every size and loss weight of LAMP and its MTR-style baseline,
+//! read from TOML (`configs/lamp-s.toml`, `configs/mtr-s.toml`, `configs/paper.toml`).
+
+use serde::{Deserialize, Serialize};
+
+use lamp_shared::limits::{FUTURE_STEPS, HISTORY_STEPS, MODES};
+
+/// Features per agent history step (see [`crate::features`]).
+pub const AGENT_STEP_FEATURES: usize = 16;
+/// Features per map polyline point (see [`crate::features`]).
+pub const MAP_POINT_FEATURES: usize = 8;
+/// Parameters of the GMM head per future step: mu_x, mu_y, log sigma_x, log sigma_y, rho.
+pub const GMM_PARAMS: usize = 5;
+
+/// Which vector quantizer the motion-primitive autoencoder uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QuantizerKind {
+    /// Noise-substitution vector quantization (the paper's choice).
+    Nsvq,
+    /// Plain VQ-VAE: straight-through estimator with a commitment loss.
+    Vq,
+    /// Finite scalar quantization: a fixed grid, `fsq_levels` per dimension.
+    Fsq,
+}
+
+/// Where the intention queries come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum IntentionKind {
+    /// LAMP: one query per motion primitive, a selector keeps the top L.
+    Lamp,
+    /// MTR-style: one query per k-means endpoint, all of them decoded, no selector.
+    Mtr,
+}
+
+/// Every size and weight of the model; see DESIGN.md section 6.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Short name that starts the model id, e.g. `lamp-s` (at most 16 ASCII bytes).
+    pub name: String,
+    /// Width d of every token.
+    pub d_model: usize,
+    /// Attention heads (divides `d_model`).
+    pub heads: usize,
+    /// Hidden width of the feed-forward blocks.
+    pub ffn_dim: usize,
+    /// Transformer encoder layers over agent and map tokens.
+    pub encoder_layers: usize,
+    /// Decoder layers (each refines the paths).
+    pub decoder_layers: usize,
+    /// Hidden width of the PointNet polyline encoders.
+    pub polyline_hidden: usize,
+    /// Agents in a target's context, the target included (slot 0).
+    pub n_agents_ctx: usize,
+    /// Map polylines in a target's context.
+    pub n_polylines: usize,
+    /// Points per map polyline.
+    pub n_points: usize,
+    /// Spacing of the resampled map polyline points, metres.
+    pub polyline_spacing: f32,
+    /// Radius around the target in which map polylines are taken, metres.
+    pub map_radius: f32,
+    /// Radius around the target in which neighbour agents are taken, metres.
+    pub agent_radius: f32,
+    /// Number of intentions K (codebook size for LAMP, k-means endpoints for MTR).
+    pub k: usize,
+    /// Intentions L passed to the decoder (top-L of the selector; K for MTR).
+    pub l: usize,
+    /// Dimension D_e of the primitive codes.
+    pub d_e: usize,
+    /// Hidden width of the primitive encoder and decoder MLPs.
+    pub primitive_hidden: usize,
+    /// Which quantizer the primitive autoencoder uses.
+    pub quantizer: QuantizerKind,
+    /// Levels per dimension of FSQ (their product is K); unused for other quantizers.
+    #[serde(default)]
+    pub fsq_levels: Vec<usize>,
+    /// Where the intention queries come from.
+    pub intention: IntentionKind,
+    /// Sharpness alpha of the lane prior P_lane = softmax(-alpha d_k), 1/metres.
+    pub alpha: f32,
+    /// Weight of the intention-selector KL loss.
+    pub lambda_is: f32,
+    /// Weight of the dense future prediction loss.
+    pub lambda_dmp: f32,
+    /// Commitment weight beta of the plain VQ-VAE.
+    #[serde(default = "default_vq_beta")]
+    pub vq_beta: f32,
+    /// Endpoint distance under which NMS suppresses a mode, metres.
+    pub nms_threshold: f32,
+}
+
+fn default_vq_beta() -> f32 {
+    0.25
+}
+
+/// Why a model configuration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read model config {path}: {source}")]
+    Read {
+        /// The file.
+        path: String,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// The TOML did not parse into a model config.
+    #[error("model config {path} does not parse: {source}")]
+    Parse {
+        /// The file (or `<string>`).
+        path: String,
+        /// What the parser said.
+        source: Box<toml::de::Error>,
+    },
+    /// A field has a value the model cannot be built with.
+    #[error("model config field `{field}`: {reason}")]
+    Invalid {
+        /// Which field.
+        field: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
+}
+
+impl ModelConfig {
+    /// Parses and checks a config from TOML text; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<ModelConfig, ConfigError> {
+        let config: ModelConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            source: Box::new(e),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reads, parses and checks a config file.
+    pub fn from_file(path: &std::path::Path) -> Result<ModelConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            path: path.display().to_string(),
+            source: e,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The built-in small CPU config (`configs/lamp-s.toml`).
+    pub fn lamp_s() -> ModelConfig {
+        Self::from_toml_str(LAMP_S_TOML, "configs/lamp-s.toml")
+            .unwrap_or_else(|e| unreachable!("the built-in lamp-s config is valid: {e}"))
+    }
+
+    /// The built-in MTR-style baseline at the lamp-s size (`configs/mtr-s.toml`).
+    pub fn mtr_s() -> ModelConfig {
+        Self::from_toml_str(MTR_S_TOML, "configs/mtr-s.toml")
+            .unwrap_or_else(|e| unreachable!("the built-in mtr-s config is valid: {e}"))
+    }
+
+    /// The paper's sizes (`configs/paper.toml`).
+    pub fn paper() -> ModelConfig {
+        Self::from_toml_str(PAPER_TOML, "configs/paper.toml")
+            .unwrap_or_else(|e| unreachable!("the built-in paper config is valid: {e}"))
+    }
+
+    /// Checks that the model can be built with these values.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid =
+            |field: &'static str, reason: String| Err(ConfigError::Invalid { field, reason });
+        if self.name.is_empty() || self.name.len() > 16 || !self.name.is_ascii() {
+            return invalid(
+                "name",
+                format!("{:?} must be 1 to 16 ASCII bytes", self.name),
+            );
+        }
+        for (field, value) in [
+            ("d_model", self.d_model),
+            ("heads", self.heads),
+            ("ffn_dim", self.ffn_dim),
+            ("decoder_layers", self.decoder_layers),
+            ("polyline_hidden", self.polyline_hidden),
+            ("n_agents_ctx", self.n_agents_ctx),
+            ("n_polylines", self.n_polylines),
+            ("d_e", self.d_e),
+            ("primitive_hidden", self.primitive_hidden),
+            ("k", self.k),
+        ] {
+            if value == 0 {
+                return invalid(field, "must be at least 1".to_string());
+            }
+        }
+        if self.n_points < 2 {
+            return invalid("n_points", format!("{} must be at least 2", self.n_points));
+        }
+        if !self.d_model.is_multiple_of(self.heads) {
+            return invalid(
+                "heads",
+                format!("{} does not divide d_model {}", self.heads, self.d_model),
+            );
+        }
+        if self.l < MODES || self.l > self.k {
+            return invalid(
+                "l",
+                format!("{} must lie in {MODES}..={} (modes..=k)", self.l, self.k),
+            );
+        }
+        if self.intention == IntentionKind::Mtr && self.l != self.k {
+            return invalid(
+                "l",
+                format!(
+                    "MTR-style intentions decode all K = {} (l is {})",
+                    self.k, self.l
+                ),
+            );
+        }
+        if self.quantizer == QuantizerKind::Fsq {
+            let product: usize = self.fsq_levels.iter().product();
+            if self.fsq_levels.is_empty() || self.fsq_levels.iter().any(|&n| n < 2) {
+                return invalid(
+                    "fsq_levels",
+                    "needs at least one level count, each >= 2".into(),
+                );
+            }
+            if product != self.k {
+                return invalid(
+                    "fsq_levels",
+                    format!("product {product} must equal k {}", self.k),
+                );
+            }
+        }
+        for (field, value) in [
+            ("polyline_spacing", self.polyline_spacing),
+            ("map_radius", self.map_radius),
+            ("agent_radius", self.agent_radius),
+            ("alpha", self.alpha),
+            ("nms_threshold", self.nms_threshold),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return invalid(field, format!("{value} must be finite and positive"));
+            }
+        }
+        for (field, value) in [
+            ("lambda_is", self.lambda_is),
+            ("lambda_dmp", self.lambda_dmp),
+            ("vq_beta", self.vq_beta),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return invalid(field, format!("{value} must be finite and non-negative"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Tokens per target: context agents plus map polylines.
+    pub fn tokens(&self) -> usize {
+        self.n_agents_ctx + self.n_polylines
+    }
+
+    /// Width of one intention query before its projection to `d_model`:
+    /// the code e_k (D_e) concatenated with the embedded endpoint (d_model).
+    pub fn query_input_dim(&self) -> usize {
+        match self.intention {
+            IntentionKind::Lamp => self.d_e + self.d_model,
+            IntentionKind::Mtr => self.d_model,
+        }
+    }
+
+    /// Multiply-add FLOPs (2 per multiply-add) of one forward pass for one target,
+    /// counted from the layer shapes: matmuls and attention products, not elementwise ops.
+    pub fn flops_per_target(&self) -> u64 {
+        let d = self.d_model as u64;
+        let h = self.polyline_hidden as u64;
+        let ffn = self.ffn_dim as u64;
+        let a = self.n_agents_ctx as u64;
+        let p = self.n_polylines as u64;
+        let n = self.tokens() as u64;
+        let l = self.l as u64;
+        let k = self.k as u64;
+        let t = HISTORY_STEPS as u64;
+        let f = FUTURE_STEPS as u64;
+        let mm = |m: u64, kk: u64, nn: u64| 2 * m * kk * nn;
+        // PointNet polyline encoders: in -> h -> h per point, max-pool, h -> d per polyline.
+        let agents = mm(a * t, AGENT_STEP_FEATURES as u64, h) + mm(a * t, h, h) + mm(a, h, d);
+        let map_points = p * self.n_points as u64;
+        let map = mm(map_points, MAP_POINT_FEATURES as u64, h) + mm(map_points, h, h) + mm(p, h, d);
+        let pos = mm(n, 2, d);
+        // Encoder layer: qkv + out projections, scores and weighted sum, feed-forward.
+        let enc_layer =
+            mm(n, d, 3 * d) + mm(n, d, d) + 2 * mm(n, d, n) + mm(n, d, ffn) + mm(n, ffn, d);
+        let encoder = self.encoder_layers as u64 * enc_layer;
+        let dense = mm(a, d, 2 * f);
+        // Selector: the context against K projected queries.
+        let selector = match self.intention {
+            IntentionKind::Lamp => mm(1, d, k),
+            IntentionKind::Mtr => 0,
+        };
+        // Decoder layer: self-attention among L, cross-attention to N tokens, FFN,
+        // the query-position embedding of the path endpoint, and the GMM head.
+        let dec_layer = mm(l, d, 3 * d)
+            + mm(l, d, d)
+            + 2 * mm(l, d, l)
+            + mm(l, d, d)
+            + mm(n, d, 2 * d)
+            + mm(l, d, d)
+            + 2 * mm(l, d, n)
+            + mm(l, d, ffn)
+            + mm(l, ffn, d)
+            + mm(l, 2, d)
+            + mm(l, d, d)
+            + mm(l, d, GMM_PARAMS as u64 * f + 1);
+        let decoder = self.decoder_layers as u64 * dec_layer;
+        agents + map + pos + encoder + dense + selector + decoder
+    }
+}
+
+/// The text of `configs/lamp-s.toml`, built in.
+pub const LAMP_S_TOML: &str = include_str!("../../configs/lamp-s.toml");
+/// The text of `configs/mtr-s.toml`, built in.
+pub const MTR_S_TOML: &str = include_str!("../../configs/mtr-s.toml");
+/// The text of `configs/paper.toml`, built in.
+pub const PAPER_TOML: &str = include_str!("../../configs/paper.toml");
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn built_in_configs_parse_and_validate() {
+        let s = ModelConfig::lamp_s();
+        assert_eq!(s.intention, IntentionKind::Lamp);
+        let m = ModelConfig::mtr_s();
+        assert_eq!(m.intention, IntentionKind::Mtr);
+        assert_eq!(m.l, m.k);
+        let p = ModelConfig::paper();
+        assert_eq!((p.d_e, p.k, p.l, p.d_model), (512, 64, 16, 256));
+        assert_eq!((p.encoder_layers, p.decoder_layers), (6, 6));
+    }
+
+    #[test]
+    fn invalid_values_are_refused_with_the_field() {
+        let mut c = ModelConfig::lamp_s();
+        c.heads = 3;
+        let err = c.validate().unwrap_err().to_string();
+        assert!(err.contains("heads"), "{err}");
+        let mut c = ModelConfig::lamp_s();
+        c.l = 2;
+        assert!(c.validate().unwrap_err().to_string().contains("`l`"));
+        let mut c = ModelConfig::lamp_s();
+        c.quantizer = QuantizerKind::Fsq;
+        c.fsq_levels = vec![4, 4];
+        assert!(c.validate().unwrap_err().to_string().contains("fsq_levels"));
+        let err = ModelConfig::from_toml_str("name = 3", "<test>").unwrap_err();
+        assert!(err.to_string().contains("<test>"));
+    }
+
+    #[test]
+    fn flops_grow_with_layers() {
+        let mut c = ModelConfig::lamp_s();
+        let base = c.flops_per_target();
+        c.encoder_layers += 1;
+        assert!(c.flops_per_target() > base);
+        assert!(ModelConfig::paper().flops_per_target() > base);
+    }
+}

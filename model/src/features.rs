@@ -1,0 +1,498 @@
+//! Features: what the model sees of one target agent, built from a checked
+//! [`lamp_shared::Scene`] and a map, in the target's [`AgentFrame`]; the same code path for
+//! training, evaluation and serving.
+//!
+//! Per target, slot 0 of the agents is the target itself, then up to `n_agents_ctx - 1`
+//! neighbours by distance (within `agent_radius`), each with its 50 history steps:
+//! x, y, cos h, sin h, vx, vy (agent frame, positions and velocities scaled by
+//! [`POSITION_SCALE`]), valid, time, is-target, and the agent type one-hot (16 values).
+//! Up to `n_polylines` map polylines of `n_points` points come from a [`MapContext`], each
+//! point: x, y (scaled), unit direction, and the polyline kind one-hot (8 values).
+//! Validity masks say which steps, points, agents and polylines are real.
+
+use burn::prelude::*;
+
+use lamp_shared::limits::HISTORY_STEPS;
+use lamp_shared::{AgentType, Scene};
+
+use crate::config::{AGENT_STEP_FEATURES, MAP_POINT_FEATURES, ModelConfig};
+use crate::frame::AgentFrame;
+
+/// Scale applied to positions and velocities (metres, m/s) before they enter the model.
+pub const POSITION_SCALE: f32 = 0.05;
+
+/// What a map polyline traces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PolylineKind {
+    /// A lane centerline, in driving direction.
+    LaneCenterline = 0,
+    /// A lane boundary (painted line or road edge).
+    LaneBoundary = 1,
+    /// A pedestrian crossing.
+    Crosswalk = 2,
+    /// Anything else drawn on the map.
+    Other = 3,
+}
+
+/// Number of [`PolylineKind`]s (the width of its one-hot).
+pub const POLYLINE_KINDS: usize = 4;
+
+/// One resampled piece of a map polyline, in the frame it was asked for.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapPolyline {
+    /// Points, at most `points_per_polyline`, at the asked spacing (metres).
+    pub points: Vec<[f32; 2]>,
+    /// What the polyline traces.
+    pub kind: PolylineKind,
+}
+
+/// A map that can give the polylines near a pose (lamp-map's lane graph, or a plain
+/// polyline set).
+pub trait MapContext {
+    /// Up to `max_polylines` pieces of `points_per_polyline` points at `spacing` metres,
+    /// within `radius` metres of the frame's origin, nearest first, in the frame `frame`.
+    fn polylines_near(
+        &self,
+        frame: &AgentFrame,
+        radius: f32,
+        max_polylines: usize,
+        points_per_polyline: usize,
+        spacing: f32,
+    ) -> Vec<MapPolyline>;
+}
+
+/// A map given as plain world-frame polylines (for data without a lane graph); pieces are
+/// cut and resampled along each polyline.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PolylineMap {
+    /// World-frame polylines and their kinds.
+    pub polylines: Vec<(Vec<[f32; 2]>, PolylineKind)>,
+}
+
+impl MapContext for PolylineMap {
+    fn polylines_near(
+        &self,
+        frame: &AgentFrame,
+        radius: f32,
+        max_polylines: usize,
+        points_per_polyline: usize,
+        spacing: f32,
+    ) -> Vec<MapPolyline> {
+        let mut pieces: Vec<(f32, MapPolyline)> = Vec::new();
+        for (line, kind) in &self.polylines {
+            let local: Vec<[f32; 2]> = line.iter().map(|p| frame.to_local(*p)).collect();
+            let resampled = resample(&local, spacing);
+            for chunk in resampled.chunks(points_per_polyline.max(1)) {
+                let nearest = chunk
+                    .iter()
+                    .map(|p| (p[0] * p[0] + p[1] * p[1]).sqrt())
+                    .fold(f32::INFINITY, f32::min);
+                if nearest <= radius && chunk.len() >= 2 {
+                    pieces.push((
+                        nearest,
+                        MapPolyline {
+                            points: chunk.to_vec(),
+                            kind: *kind,
+                        },
+                    ));
+                }
+            }
+        }
+        // Nearest first; ties (to the centimetre) broken by the piece's first point in the
+        // asked frame, so that the order does not depend on the world frame.
+        let key = |(d, p): &(f32, MapPolyline)| {
+            let cm = |v: f32| (v * 100.0).round() as i64;
+            (cm(*d), cm(p.points[0][0]), cm(p.points[0][1]))
+        };
+        pieces.sort_by_key(key);
+        pieces.truncate(max_polylines);
+        pieces.into_iter().map(|(_, p)| p).collect()
+    }
+}
+
+/// Points along `line` every `spacing` metres, the first point included.
+pub fn resample(line: &[[f32; 2]], spacing: f32) -> Vec<[f32; 2]> {
+    let Some(first) = line.first() else {
+        return Vec::new();
+    };
+    let mut out = vec![*first];
+    let mut carried = 0.0f32;
+    for w in line.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        let seg = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+        if seg <= 0.0 {
+            continue;
+        }
+        let mut s = spacing - carried;
+        // A millimetre of slack so that a point at the very end survives rounding.
+        while s <= seg + 1e-3 {
+            let t = s / seg;
+            out.push([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]);
+            s += spacing;
+        }
+        carried = seg - (s - spacing);
+    }
+    out
+}
+
+/// Why a target agent could not be featurised.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FeatureError {
+    /// The index is not an agent of the scene.
+    #[error("agent index {index} is out of the scene's {count} agents")]
+    NoSuchAgent {
+        /// The index asked for.
+        index: usize,
+        /// Agents in the scene.
+        count: usize,
+    },
+    /// The target has no valid history step.
+    #[error("agent {track_id} has no valid history step")]
+    NoValidHistory {
+        /// The agent's track id.
+        track_id: u64,
+    },
+    /// The target's history does not hold `HISTORY_STEPS` states.
+    #[error("agent {track_id} has {steps} history steps, not {HISTORY_STEPS}")]
+    HistoryLength {
+        /// The agent's track id.
+        track_id: u64,
+        /// Steps it has.
+        steps: usize,
+    },
+    /// No map polyline lies within the map radius (off the map).
+    #[error("agent {track_id} has no map polyline within {radius} m")]
+    OffMap {
+        /// The agent's track id.
+        track_id: u64,
+        /// The radius searched, metres.
+        radius: f32,
+    },
+}
+
+/// The features of one target agent (flat row-major buffers; shapes in the field docs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TargetFeatures {
+    /// Track id of the target.
+    pub track_id: u64,
+    /// The target's frame at its last observed step.
+    pub frame: AgentFrame,
+    /// `[A, HISTORY_STEPS, AGENT_STEP_FEATURES]`, A = `n_agents_ctx`.
+    pub agents: Vec<f32>,
+    /// `[A, HISTORY_STEPS]`: which steps are observed.
+    pub agent_step_valid: Vec<bool>,
+    /// `[A]`: which agent slots hold an agent.
+    pub agent_valid: Vec<bool>,
+    /// `[A, 2]`: each agent's last observed position (scaled, agent frame).
+    pub agent_pos: Vec<f32>,
+    /// `[P, N, MAP_POINT_FEATURES]`, P = `n_polylines`, N = `n_points`.
+    pub map: Vec<f32>,
+    /// `[P, N]`: which points are real.
+    pub map_point_valid: Vec<bool>,
+    /// `[P]`: which polyline slots hold a polyline.
+    pub map_valid: Vec<bool>,
+    /// `[P, 2]`: each polyline's middle point (scaled, agent frame).
+    pub map_pos: Vec<f32>,
+}
+
+/// Builds the features of agent `index` of `scene` with polylines from `map`.
+pub fn featurise_target(
+    config: &ModelConfig,
+    scene: &Scene,
+    index: usize,
+    map: &dyn MapContext,
+) -> Result<TargetFeatures, FeatureError> {
+    let target = scene.agents.get(index).ok_or(FeatureError::NoSuchAgent {
+        index,
+        count: scene.agents.len(),
+    })?;
+    if target.history.len() != HISTORY_STEPS {
+        return Err(FeatureError::HistoryLength {
+            track_id: target.track_id,
+            steps: target.history.len(),
+        });
+    }
+    let (_, last) = target.last_valid().ok_or(FeatureError::NoValidHistory {
+        track_id: target.track_id,
+    })?;
+    let frame = AgentFrame::of_state(last);
+    let polylines = map.polylines_near(
+        &frame,
+        config.map_radius,
+        config.n_polylines,
+        config.n_points,
+        config.polyline_spacing,
+    );
+    if polylines.iter().all(|p| p.points.len() < 2) {
+        return Err(FeatureError::OffMap {
+            track_id: target.track_id,
+            radius: config.map_radius,
+        });
+    }
+
+    // Neighbours: nearest first by their last observed position, within the radius.
+    let mut neighbours: Vec<(f32, usize)> = scene
+        .agents
+        .iter()
+        .enumerate()
+        .filter(|(j, a)| *j != index && a.history.len() == HISTORY_STEPS)
+        .filter_map(|(j, a)| {
+            let (_, s) = a.last_valid()?;
+            let d = ((s.x - last.x).powi(2) + (s.y - last.y).powi(2)).sqrt();
+            (d <= config.agent_radius).then_some((d, j))
+        })
+        .collect();
+    // Nearest first (to the centimetre), then scene order: independent of the world frame.
+    neighbours.sort_by_key(|&(d, j)| ((d * 100.0).round() as i64, j));
+    neighbours.truncate(config.n_agents_ctx - 1);
+
+    let a_slots = config.n_agents_ctx;
+    let mut f = TargetFeatures {
+        track_id: target.track_id,
+        frame,
+        agents: vec![0.0; a_slots * HISTORY_STEPS * AGENT_STEP_FEATURES],
+        agent_step_valid: vec![false; a_slots * HISTORY_STEPS],
+        agent_valid: vec![false; a_slots],
+        agent_pos: vec![0.0; a_slots * 2],
+        map: vec![0.0; config.n_polylines * config.n_points * MAP_POINT_FEATURES],
+        map_point_valid: vec![false; config.n_polylines * config.n_points],
+        map_valid: vec![false; config.n_polylines],
+        map_pos: vec![0.0; config.n_polylines * 2],
+    };
+    let slots = std::iter::once(index).chain(neighbours.iter().map(|(_, j)| *j));
+    for (slot, j) in slots.enumerate() {
+        let agent = &scene.agents[j];
+        let type_code = agent.agent_type.code() as usize;
+        for (t, s) in agent.history.iter().enumerate() {
+            if !s.valid {
+                continue;
+            }
+            let p = frame.to_local([s.x, s.y]);
+            let v = frame.vector_to_local([s.vx, s.vy]);
+            let h = frame.heading_to_local(s.heading);
+            let base = (slot * HISTORY_STEPS + t) * AGENT_STEP_FEATURES;
+            let row = &mut f.agents[base..base + AGENT_STEP_FEATURES];
+            row[0] = p[0] * POSITION_SCALE;
+            row[1] = p[1] * POSITION_SCALE;
+            row[2] = h.cos();
+            row[3] = h.sin();
+            row[4] = v[0] * POSITION_SCALE;
+            row[5] = v[1] * POSITION_SCALE;
+            row[6] = 1.0;
+            row[7] = (t as f32 + 1.0 - HISTORY_STEPS as f32) / HISTORY_STEPS as f32;
+            row[8] = if slot == 0 { 1.0 } else { 0.0 };
+            row[9 + type_code.min(AgentType::ALL.len() - 1)] = 1.0;
+            f.agent_step_valid[slot * HISTORY_STEPS + t] = true;
+            f.agent_pos[slot * 2] = row[0];
+            f.agent_pos[slot * 2 + 1] = row[1];
+        }
+        f.agent_valid[slot] = f.agent_step_valid[slot * HISTORY_STEPS..(slot + 1) * HISTORY_STEPS]
+            .iter()
+            .any(|v| *v);
+    }
+
+    for (slot, line) in polylines.iter().take(config.n_polylines).enumerate() {
+        let n = line.points.len().min(config.n_points);
+        if n < 2 {
+            continue;
+        }
+        for i in 0..n {
+            let p = line.points[i];
+            let (a, b) = if i + 1 < n {
+                (p, line.points[i + 1])
+            } else {
+                (line.points[i - 1], p)
+            };
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let norm = (dx * dx + dy * dy).sqrt().max(1e-6);
+            let base = (slot * config.n_points + i) * MAP_POINT_FEATURES;
+            let row = &mut f.map[base..base + MAP_POINT_FEATURES];
+            row[0] = p[0] * POSITION_SCALE;
+            row[1] = p[1] * POSITION_SCALE;
+            row[2] = dx / norm;
+            row[3] = dy / norm;
+            row[4 + line.kind as usize] = 1.0;
+            f.map_point_valid[slot * config.n_points + i] = true;
+        }
+        let mid = line.points[n / 2];
+        f.map_pos[slot * 2] = mid[0] * POSITION_SCALE;
+        f.map_pos[slot * 2 + 1] = mid[1] * POSITION_SCALE;
+        f.map_valid[slot] = true;
+    }
+    Ok(f)
+}
+
+/// The features of several targets as tensors, targets along the batch dimension B.
+#[derive(Debug, Clone)]
+pub struct BatchTensors {
+    /// `[B, A, T, AGENT_STEP_FEATURES]`.
+    pub agents: Tensor<4>,
+    /// `[B, A, T]`, true where the step is observed.
+    pub agent_step_valid: Tensor<3, Bool>,
+    /// `[B, A]`, true where the slot holds an agent.
+    pub agent_valid: Tensor<2, Bool>,
+    /// `[B, A, 2]`.
+    pub agent_pos: Tensor<3>,
+    /// `[B, P, N, MAP_POINT_FEATURES]`.
+    pub map: Tensor<4>,
+    /// `[B, P, N]`.
+    pub map_point_valid: Tensor<3, Bool>,
+    /// `[B, P]`.
+    pub map_valid: Tensor<2, Bool>,
+    /// `[B, P, 2]`.
+    pub map_pos: Tensor<3>,
+}
+
+/// Stacks the features of `targets` (at least one) into tensors on `device`.
+pub fn batch_tensors(
+    config: &ModelConfig,
+    targets: &[TargetFeatures],
+    device: &Device,
+) -> BatchTensors {
+    let b = targets.len();
+    let (a, t, p, n) = (
+        config.n_agents_ctx,
+        HISTORY_STEPS,
+        config.n_polylines,
+        config.n_points,
+    );
+    let floats = |get: fn(&TargetFeatures) -> &Vec<f32>| -> Vec<f32> {
+        targets
+            .iter()
+            .flat_map(|f| get(f).iter().copied())
+            .collect()
+    };
+    let bools = |get: fn(&TargetFeatures) -> &Vec<bool>| -> Vec<bool> {
+        targets
+            .iter()
+            .flat_map(|f| get(f).iter().copied())
+            .collect()
+    };
+    BatchTensors {
+        agents: Tensor::from_data(
+            TensorData::new(floats(|f| &f.agents), [b, a, t, AGENT_STEP_FEATURES]),
+            device,
+        ),
+        agent_step_valid: Tensor::from_data(
+            TensorData::new(bools(|f| &f.agent_step_valid), [b, a, t]),
+            device,
+        ),
+        agent_valid: Tensor::from_data(TensorData::new(bools(|f| &f.agent_valid), [b, a]), device),
+        agent_pos: Tensor::from_data(TensorData::new(floats(|f| &f.agent_pos), [b, a, 2]), device),
+        map: Tensor::from_data(
+            TensorData::new(floats(|f| &f.map), [b, p, n, MAP_POINT_FEATURES]),
+            device,
+        ),
+        map_point_valid: Tensor::from_data(
+            TensorData::new(bools(|f| &f.map_point_valid), [b, p, n]),
+            device,
+        ),
+        map_valid: Tensor::from_data(TensorData::new(bools(|f| &f.map_valid), [b, p]), device),
+        map_pos: Tensor::from_data(TensorData::new(floats(|f| &f.map_pos), [b, p, 2]), device),
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use lamp_shared::AgentState;
+
+    pub(crate) use crate::synthetic::straight_road_scene;
+
+    fn moved_scene(
+        scene: &Scene,
+        map: &PolylineMap,
+        shift: [f32; 2],
+        angle: f32,
+    ) -> (Scene, PolylineMap) {
+        let motion = AgentFrame::new(shift[0], shift[1], angle);
+        let mut s = scene.clone();
+        for a in &mut s.agents {
+            for st in &mut a.history {
+                let p = motion.to_world([st.x, st.y]);
+                let v = motion.iso.rotation * nalgebra::Vector2::new(st.vx, st.vy);
+                *st = AgentState {
+                    x: p[0],
+                    y: p[1],
+                    heading: st.heading + angle,
+                    vx: v.x,
+                    vy: v.y,
+                    valid: st.valid,
+                };
+            }
+        }
+        let m = PolylineMap {
+            polylines: map
+                .polylines
+                .iter()
+                .map(|(l, k)| (l.iter().map(|p| motion.to_world(*p)).collect(), *k))
+                .collect(),
+        };
+        (s, m)
+    }
+
+    #[test]
+    fn features_of_a_rotated_and_shifted_scene_are_unchanged() {
+        let config = ModelConfig::lamp_s();
+        let (scene, map) = straight_road_scene(20);
+        let (moved, moved_map) = moved_scene(&scene, &map, [1234.5, -678.25], 2.1);
+        let mut compared = 0;
+        for i in 0..scene.agents.len() {
+            let a = featurise_target(&config, &scene, i, &map).unwrap();
+            let b = featurise_target(&config, &moved, i, &moved_map).unwrap();
+            assert_eq!(a.agent_valid, b.agent_valid);
+            assert_eq!(a.agent_step_valid, b.agent_step_valid);
+            assert_eq!(a.map_valid, b.map_valid);
+            assert_eq!(a.map_point_valid, b.map_point_valid);
+            for (x, y) in a
+                .agents
+                .iter()
+                .zip(&b.agents)
+                .chain(a.map.iter().zip(&b.map))
+            {
+                assert!((x - y).abs() < 2e-3, "agent {i}: {x} vs {y}");
+                compared += 1;
+            }
+            // The frames differ by exactly the motion.
+            let o = b.frame.origin();
+            let expected = AgentFrame::new(1234.5, -678.25, 2.1).to_world(a.frame.origin());
+            assert!((o[0] - expected[0]).abs() < 1e-2 && (o[1] - expected[1]).abs() < 1e-2);
+        }
+        assert!(compared > 0);
+        // The features are not trivially zero: the target's own last step is at the origin
+        // with valid flag 1 and neighbours are present.
+        let f = featurise_target(&config, &scene, 0, &map).unwrap();
+        assert!(f.agent_valid.iter().filter(|v| **v).count() > 1);
+        assert!(f.map_valid.iter().filter(|v| **v).count() > 1);
+    }
+
+    #[test]
+    fn off_map_target_is_refused() {
+        let config = ModelConfig::lamp_s();
+        let (scene, _) = straight_road_scene(3);
+        let far = PolylineMap {
+            polylines: vec![(
+                vec![[5000.0, 0.0], [5100.0, 0.0]],
+                PolylineKind::LaneCenterline,
+            )],
+        };
+        assert!(matches!(
+            featurise_target(&config, &scene, 0, &far),
+            Err(FeatureError::OffMap { track_id: 100, .. })
+        ));
+        assert!(matches!(
+            featurise_target(&config, &scene, 9, &far),
+            Err(FeatureError::NoSuchAgent { index: 9, count: 3 })
+        ));
+    }
+
+    #[test]
+    fn resample_keeps_spacing() {
+        let pts = resample(&[[0.0, 0.0], [3.0, 0.0], [3.0, 4.0]], 1.0);
+        assert_eq!(pts.len(), 8);
+        for w in pts.windows(2) {
+            let d = ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt();
+            assert!((d - 1.0).abs() < 1e-4, "{d}");
+        }
+    }
+}

@@ -1,0 +1,296 @@
+//! The loss terms of DESIGN.md section 6 and the lane prior, for stage 1 (primitive
+//! autoencoder) and stage 2 (backbone, selector and decoder, primitives frozen).
+//!
+//! Ground truth enters in metres in the target's agent frame (as [`crate::frame::AgentFrame::to_local`]
+//! gives it) and is scaled like the features inside.
+
+use burn::prelude::*;
+use burn::tensor::activation::{log_softmax, softmax};
+
+use lamp_shared::limits::FUTURE_STEPS;
+
+use crate::features::{BatchTensors, POSITION_SCALE};
+use crate::frame::AgentFrame;
+use crate::model::{LampModel, LayerPrediction};
+use crate::primitives::PrimitiveAutoencoder;
+
+/// The lane prior P_lane = softmax(-alpha d_k) over the K intentions, `d [B, K]` in metres.
+pub fn lane_prior(distances: Tensor<2>, alpha: f32) -> Tensor<2> {
+    softmax(distances.mul_scalar(-alpha), 1)
+}
+
+/// KL(P_lane || P_pred) averaged over the batch, `prior [B, K]` probabilities and
+/// `logits [B, K]` of the selector.
+pub fn selector_kl(prior: Tensor<2>, logits: Tensor<2>) -> Tensor<1> {
+    let b = prior.dims()[0];
+    let log_prior = prior.clone().clamp_min(1e-12).log();
+    (prior * (log_prior - log_softmax(logits, 1)))
+        .sum()
+        .div_scalar(b as f32)
+}
+
+/// The distances d_k `[K]` (metres) from the endpoint of each primitive (agent frame,
+/// metres) to the reachable-lane set, given `distance_to` of a world-frame point.
+pub fn endpoint_distances(
+    frame: &AgentFrame,
+    primitive_endpoints: &[[f32; 2]],
+    distance_to: impl Fn([f32; 2]) -> f32,
+) -> Vec<f32> {
+    primitive_endpoints
+        .iter()
+        .map(|p| distance_to(frame.to_world(*p)))
+        .collect()
+}
+
+/// The endpoints `[K]` of the model's primitives (LAMP) or anchors (MTR), metres, agent frame.
+pub fn intention_endpoints(model: &LampModel) -> Vec<[f32; 2]> {
+    let (_, paths) = model.intention_queries();
+    let k = paths.dims()[0];
+    let ends = paths.narrow(1, FUTURE_STEPS - 1, 1).reshape([k * 2]);
+    ends.into_data()
+        .try_to_vec::<f32>()
+        .map(|v| {
+            v.chunks(2)
+                .map(|c| [c[0] / POSITION_SCALE, c[1] / POSITION_SCALE])
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// A stage-2 training batch: features and the ground truth of every target.
+#[derive(Debug, Clone)]
+pub struct TrainingTargets {
+    /// Ground-truth future of each target `[B, 60, 2]`, metres, agent frame.
+    pub future: Tensor<3>,
+    /// Which future steps are observed `[B, 60]` (1 or 0).
+    pub future_valid: Tensor<2>,
+    /// Distances d_k from each intention's endpoint to the target's reachable lanes
+    /// `[B, K]`, metres (LAMP only; ignored for MTR).
+    pub lane_distances: Option<Tensor<2>>,
+    /// Ground-truth futures of every context agent `[B, A, 60, 2]`, metres, target frame.
+    pub agent_futures: Tensor<4>,
+    /// Which of those steps are observed `[B, A, 60]` (1 or 0).
+    pub agent_futures_valid: Tensor<3>,
+}
+
+/// The terms of the stage-2 loss (each `[1]`).
+#[derive(Debug, Clone)]
+pub struct Stage2Loss {
+    /// Everything, weighted: what to call `backward` on.
+    pub total: Tensor<1>,
+    /// GMM negative log-likelihood of the best-matching mode, summed over decoder layers.
+    pub nll: Tensor<1>,
+    /// Cross-entropy of the mode scores against the best-matching mode, summed over layers.
+    pub score_ce: Tensor<1>,
+    /// KL(P_lane || P_pred) of the selector (zero for MTR).
+    pub selector_kl: Tensor<1>,
+    /// Dense future prediction loss L_DMP.
+    pub dmp: Tensor<1>,
+}
+
+/// Bivariate Gaussian NLL per step `[B, 60]` of the modes picked by `best [B]`.
+fn gmm_nll_of(layer: &LayerPrediction, best: Tensor<1, Int>, gt: Tensor<3>) -> Tensor<2> {
+    let [b, _, t, _] = layer.mu.dims();
+    let pick4 = |x: Tensor<4>| {
+        let idx = best.clone().reshape([b, 1, 1, 1]).expand([b, 1, t, 2]);
+        x.gather(1, idx).reshape([b, t, 2])
+    };
+    let mu = pick4(layer.mu.clone());
+    let log_sigma = pick4(layer.log_sigma.clone());
+    let rho = layer
+        .rho
+        .clone()
+        .gather(1, best.reshape([b, 1, 1]).expand([b, 1, t]))
+        .reshape([b, t]);
+    let diff = gt - mu;
+    let dx = diff.clone().narrow(2, 0, 1).reshape([b, t]);
+    let dy = diff.narrow(2, 1, 1).reshape([b, t]);
+    let lsx = log_sigma.clone().narrow(2, 0, 1).reshape([b, t]);
+    let lsy = log_sigma.narrow(2, 1, 1).reshape([b, t]);
+    let sx = lsx.clone().exp();
+    let sy = lsy.clone().exp();
+    let one_minus = rho
+        .clone()
+        .powi_scalar(2)
+        .neg()
+        .add_scalar(1.0)
+        .clamp_min(1e-6);
+    let zx = dx / sx;
+    let zy = dy / sy;
+    let quad =
+        zx.clone().powi_scalar(2) + zy.clone().powi_scalar(2) - (rho * zx * zy).mul_scalar(2.0);
+    lsx + lsy + one_minus.clone().log().mul_scalar(0.5) + quad / one_minus.mul_scalar(2.0)
+}
+
+/// The stage-2 loss: for each decoder layer the GMM NLL of the mode nearest the ground
+/// truth (mean distance over observed steps) and the score cross-entropy towards it; the
+/// selector KL to the lane prior (weight `lambda_is`, LAMP only); the dense future loss
+/// (weight `lambda_dmp`). Call on the autodiff device.
+pub fn stage2_loss(
+    model: &LampModel,
+    batch: &BatchTensors,
+    targets: &TrainingTargets,
+) -> Stage2Loss {
+    let config = &model.config;
+    let out = model.forward(batch);
+    let device = targets.future.device();
+    let gt = targets.future.clone().mul_scalar(POSITION_SCALE);
+    let [b, t, _] = gt.dims();
+    let valid = targets.future_valid.clone();
+    let valid_count = valid.clone().sum_dim(1).clamp_min(1.0); // [B, 1]
+    let mut nll = Tensor::<1>::zeros([1], &device);
+    let mut score_ce = Tensor::<1>::zeros([1], &device);
+    for layer in &out.layers {
+        let l = layer.mu.dims()[1];
+        let dist = (layer.mu.clone().detach() - gt.clone().reshape([b, 1, t, 2]))
+            .powi_scalar(2)
+            .sum_dim(3)
+            .add_scalar(1e-9)
+            .sqrt()
+            .reshape([b, l, t]);
+        let ade = (dist * valid.clone().reshape([b, 1, t]))
+            .sum_dim(2)
+            .reshape([b, l])
+            / valid_count.clone();
+        let best = ade.argmin(1).reshape([b]);
+        let step_nll = gmm_nll_of(layer, best.clone(), gt.clone());
+        nll = nll + ((step_nll * valid.clone()).sum_dim(1) / valid_count.clone()).mean();
+        let log_p = log_softmax(layer.scores.clone(), 1);
+        let picked = log_p.gather(1, best.reshape([b, 1]));
+        score_ce = score_ce - picked.mean();
+    }
+    let selector = match (&out.selector_logits, &targets.lane_distances) {
+        (Some(logits), Some(d)) => selector_kl(lane_prior(d.clone(), config.alpha), logits.clone()),
+        _ => Tensor::zeros([1], &device),
+    };
+    let agent_gt = targets.agent_futures.clone().mul_scalar(POSITION_SCALE);
+    let agent_valid = targets.agent_futures_valid.clone();
+    let dmp_err = (out.dense_future - agent_gt)
+        .abs()
+        .sum_dim(3)
+        .squeeze_dim::<3>(3);
+    let dmp = (dmp_err * agent_valid.clone()).sum() / agent_valid.sum().clamp_min(1.0);
+    let total = nll.clone()
+        + score_ce.clone()
+        + selector.clone().mul_scalar(config.lambda_is)
+        + dmp.clone().mul_scalar(config.lambda_dmp);
+    Stage2Loss {
+        total,
+        nll,
+        score_ce,
+        selector_kl: selector,
+        dmp,
+    }
+}
+
+/// The terms of the stage-1 loss (each `[1]`).
+#[derive(Debug, Clone)]
+pub struct Stage1Loss {
+    /// Reconstruction plus the quantizer's own loss.
+    pub total: Tensor<1>,
+    /// Mean squared reconstruction error (scaled units).
+    pub reconstruction: Tensor<1>,
+    /// Which code each trajectory used `[N]` (for dead-code replacement).
+    pub indices: Tensor<1, Int>,
+}
+
+/// The stage-1 loss of the primitive autoencoder over ground-truth futures `[N, 60, 2]`
+/// (metres, agent frame), quantized as in training. Call on the autodiff device.
+pub fn stage1_loss(autoencoder: &PrimitiveAutoencoder, futures: Tensor<3>) -> Stage1Loss {
+    let x = futures.mul_scalar(POSITION_SCALE);
+    let out = autoencoder.forward(x.clone(), true);
+    let reconstruction = (out.reconstruction - x).powi_scalar(2).mean();
+    Stage1Loss {
+        total: reconstruction.clone() + out.quantized.loss,
+        reconstruction,
+        indices: out.quantized.indices,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ModelConfig;
+    use crate::features::tests::straight_road_scene;
+    use crate::features::{batch_tensors, featurise_target};
+
+    #[test]
+    fn lane_prior_puts_more_mass_near_reachable_lanes() {
+        // Reachable lane: the x axis of the world. Primitive endpoints in an agent frame
+        // turned by 90 degrees: ahead (on the lane), left and right (off it).
+        let frame = AgentFrame::new(5.0, 0.0, 0.0);
+        let endpoints = [[30.0, 0.0], [20.0, 8.0], [10.0, -15.0], [25.0, 1.0]];
+        let d = endpoint_distances(&frame, &endpoints, |p| p[1].abs());
+        assert_eq!(d, vec![0.0, 8.0, 15.0, 1.0]);
+        let device = Device::flex();
+        let prior = lane_prior(Tensor::from_data(TensorData::new(d, [1, 4]), &device), 1.0)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!(
+            prior[0] > prior[3] && prior[3] > prior[1] && prior[1] > prior[2],
+            "{prior:?}"
+        );
+        assert!((prior.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn selector_kl_is_zero_at_the_prior_and_positive_elsewhere() {
+        let device = Device::flex();
+        let d = Tensor::<2>::from_data(
+            TensorData::new(vec![0.0f32, 1.0, 4.0, 2.0], [1, 4]),
+            &device,
+        );
+        let prior = lane_prior(d.clone(), 1.0);
+        let at_prior = selector_kl(prior.clone(), d.clone().neg()).into_scalar::<f32>();
+        assert!(at_prior.abs() < 1e-5, "{at_prior}");
+        let elsewhere = selector_kl(prior, d).into_scalar::<f32>();
+        assert!(elsewhere > 0.1, "{elsewhere}");
+    }
+
+    #[test]
+    fn stage_losses_are_finite_and_give_gradients() {
+        let device = Device::flex().autodiff();
+        let config = ModelConfig::lamp_s();
+        let model = LampModel::new(&config, &device);
+        let (scene, map) = straight_road_scene(3);
+        let feats: Vec<_> = (0..2)
+            .map(|i| featurise_target(&config, &scene, i, &map).unwrap())
+            .collect();
+        let batch = batch_tensors(&config, &feats, &device);
+        let future: Vec<f32> = (0..2)
+            .flat_map(|_| (1..=60).flat_map(|t| [t as f32 * 0.8, 0.0]))
+            .collect();
+        let a = config.n_agents_ctx;
+        let targets = TrainingTargets {
+            future: Tensor::from_data(TensorData::new(future.clone(), [2, 60, 2]), &device),
+            future_valid: Tensor::ones([2, 60], &device),
+            lane_distances: Some(Tensor::random(
+                [2, config.k],
+                burn::tensor::Distribution::Uniform(0.0, 10.0),
+                &device,
+            )),
+            agent_futures: Tensor::zeros([2, a, 60, 2], &device),
+            agent_futures_valid: Tensor::ones([2, a, 60], &device),
+        };
+        let loss = stage2_loss(&model, &batch, &targets);
+        let total = loss.total.clone().into_scalar::<f32>();
+        assert!(total.is_finite(), "{total}");
+        assert!(loss.selector_kl.clone().into_scalar::<f32>() > 0.0);
+        let grads = loss.total.backward();
+        let g = model.encoder[0]
+            .attn
+            .query
+            .weight
+            .val()
+            .grad(&grads)
+            .expect("encoder gradient");
+        assert!(g.abs().sum().into_scalar::<f32>() > 0.0);
+        let s1 = stage1_loss(
+            &model.primitives,
+            Tensor::from_data(TensorData::new(future, [2, 60, 2]), &device),
+        );
+        assert!(s1.total.into_scalar::<f32>().is_finite());
+        assert_eq!(s1.indices.dims(), [2]);
+    }
+}

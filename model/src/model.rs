@@ -1,0 +1,486 @@
+//! The LAMP network: MTR-style backbone (polyline encoders, transformer encoder, dense
+//! future head), intention queries from motion primitives (or k-means endpoints for the
+//! MTR-style baseline), the intention selector, and the refining decoder with a GMM head.
+//!
+//! Internally every position is in the scaled agent frame (metres times
+//! [`crate::features::POSITION_SCALE`]); [`ModelOutput`] converts back to metres.
+
+use burn::module::Param;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+
+use lamp_shared::limits::FUTURE_STEPS;
+
+use crate::config::{
+    AGENT_STEP_FEATURES, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig,
+};
+use crate::features::{BatchTensors, POSITION_SCALE};
+use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
+use crate::primitives::PrimitiveAutoencoder;
+
+/// Frequency bands of the sinusoidal endpoint encoding.
+const PE_BANDS: usize = 8;
+/// Longest wavelength of the endpoint encoding, in scaled units (160 m).
+const PE_MAX_WAVELENGTH: f32 = 8.0;
+
+/// The LAMP model (or its MTR-style baseline, by [`ModelConfig::intention`]).
+#[derive(Module, Debug)]
+pub struct LampModel {
+    /// PointNet encoder of agent histories.
+    pub agent_encoder: PolylineEncoder,
+    /// PointNet encoder of map polylines.
+    pub map_encoder: PolylineEncoder,
+    /// Embedding of each token's position, added to the token.
+    pub token_pos: Linear,
+    /// Transformer encoder layers over all tokens.
+    pub encoder: Vec<EncoderLayer>,
+    /// Norm after the encoder.
+    pub encoder_norm: LayerNorm,
+    /// Dense future prediction of every context agent (auxiliary loss L_DMP).
+    pub dense_head: Mlp,
+    /// Motion-primitive autoencoder (trained in stage 1, frozen in stage 2).
+    pub primitives: PrimitiveAutoencoder,
+    /// k-means endpoint intentions `[K, 2]` (scaled) of the MTR-style baseline.
+    pub anchors: Option<Param<Tensor<2>>>,
+    /// MLP over the sinusoidal encoding of an intention's endpoint.
+    pub endpoint_mlp: Mlp,
+    /// Intention query (code and embedded endpoint) to the token width.
+    pub query_proj: Linear,
+    /// Selector: the target's context projected against the queries.
+    pub selector_context: Option<Linear>,
+    /// Selector: the queries projected against the context.
+    pub selector_query: Option<Linear>,
+    /// Decoder layers.
+    pub decoder: Vec<DecoderLayer>,
+    /// Embedding of the current path endpoint, the query position of the next layer.
+    pub query_pos: Mlp,
+    /// GMM head of each decoder layer: 5 values per future step and a score.
+    pub heads: Vec<Linear>,
+    /// The configuration it was built with.
+    #[module(skip)]
+    pub config: ModelConfig,
+}
+
+/// What one decoder layer predicts, scaled agent frame.
+#[derive(Debug, Clone)]
+pub struct LayerPrediction {
+    /// Means `[B, L, 60, 2]`.
+    pub mu: Tensor<4>,
+    /// Log standard deviations `[B, L, 60, 2]`.
+    pub log_sigma: Tensor<4>,
+    /// Correlations `[B, L, 60]`, in (-1, 1).
+    pub rho: Tensor<3>,
+    /// Mode scores (logits) `[B, L]`.
+    pub scores: Tensor<2>,
+}
+
+/// What a forward pass gives.
+#[derive(Debug, Clone)]
+pub struct ModelOutput {
+    /// The prediction of each decoder layer, the last is the final one.
+    pub layers: Vec<LayerPrediction>,
+    /// Selector logits over the K intentions `[B, K]` (LAMP only).
+    pub selector_logits: Option<Tensor<2>>,
+    /// Which intentions went to the decoder `[B, L]`.
+    pub selected: Tensor<2, Int>,
+    /// Dense future of every context agent `[B, A, 60, 2]`, scaled target frame.
+    pub dense_future: Tensor<4>,
+}
+
+/// The initial MTR-style anchors: a fan of endpoints ahead of the agent (scaled units),
+/// replaced by k-means endpoints of the training set.
+fn fan_anchors(k: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(k * 2);
+    let rings = [2.0f32, 10.0, 25.0, 45.0, 70.0];
+    for i in 0..k {
+        let ring = rings[i % rings.len()];
+        let j = i / rings.len();
+        let per_ring = k.div_ceil(rings.len()).max(1);
+        let angle = -0.9 + 1.8 * (j as f32 + 0.5) / per_ring as f32;
+        out.push(ring * angle.cos() * POSITION_SCALE);
+        out.push(ring * angle.sin() * POSITION_SCALE);
+    }
+    out
+}
+
+impl LampModel {
+    /// A freshly initialised model of the sizes of `config` on `device`.
+    pub fn new(config: &ModelConfig, device: &Device) -> LampModel {
+        let d = config.d_model;
+        let lamp = config.intention == IntentionKind::Lamp;
+        LampModel {
+            agent_encoder: PolylineEncoder::new(
+                AGENT_STEP_FEATURES,
+                config.polyline_hidden,
+                d,
+                device,
+            ),
+            map_encoder: PolylineEncoder::new(
+                MAP_POINT_FEATURES,
+                config.polyline_hidden,
+                d,
+                device,
+            ),
+            token_pos: LinearConfig::new(2, d).init(device),
+            encoder: (0..config.encoder_layers)
+                .map(|_| EncoderLayer::new(d, config.heads, config.ffn_dim, device))
+                .collect(),
+            encoder_norm: LayerNormConfig::new(d).init(device),
+            dense_head: Mlp::new(d, d, FUTURE_STEPS * 2, device),
+            primitives: PrimitiveAutoencoder::new(config, device),
+            anchors: (!lamp).then(|| {
+                Param::from_tensor(Tensor::from_data(
+                    TensorData::new(fan_anchors(config.k), [config.k, 2]),
+                    device,
+                ))
+            }),
+            endpoint_mlp: Mlp::new(4 * PE_BANDS, d, d, device),
+            query_proj: LinearConfig::new(config.query_input_dim(), d).init(device),
+            selector_context: lamp.then(|| LinearConfig::new(d, d).init(device)),
+            selector_query: lamp.then(|| LinearConfig::new(d, d).init(device)),
+            decoder: (0..config.decoder_layers)
+                .map(|_| DecoderLayer::new(d, config.heads, config.ffn_dim, device))
+                .collect(),
+            query_pos: Mlp::new(4 * PE_BANDS, d, d, device),
+            heads: (0..config.decoder_layers)
+                .map(|_| LinearConfig::new(d, GMM_PARAMS * FUTURE_STEPS + 1).init(device))
+                .collect(),
+            config: config.clone(),
+        }
+    }
+
+    /// Number of scalar parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.num_params()
+    }
+
+    /// The K intention queries `[K, d]` and their initial paths `[K, 60, 2]` (scaled).
+    /// LAMP: Q_k = proj(concat(e_k, MLP(PE(endpoint of primitive k)))), path = primitive k;
+    /// MTR: Q_k = proj(MLP(PE(anchor k))), path = straight line to anchor k.
+    /// In LAMP the codebook and primitive decoder are detached (frozen in stage 2).
+    pub fn intention_queries(&self) -> (Tensor<2>, Tensor<3>) {
+        let k = self.config.k;
+        match &self.anchors {
+            None => {
+                let codes = self.primitives.quantizer.codes().detach();
+                let paths = self.primitives.decode(codes.clone()).detach();
+                let endpoints = paths.clone().narrow(1, FUTURE_STEPS - 1, 1).reshape([k, 2]);
+                let pe = self.endpoint_mlp.forward(sine_encoding(
+                    endpoints,
+                    PE_BANDS,
+                    PE_MAX_WAVELENGTH,
+                ));
+                let q = self.query_proj.forward(Tensor::cat(vec![codes, pe], 1));
+                (q, paths)
+            }
+            Some(anchors) => {
+                let anchors = anchors.val().detach();
+                let device = anchors.device();
+                let pe = self.endpoint_mlp.forward(sine_encoding(
+                    anchors.clone(),
+                    PE_BANDS,
+                    PE_MAX_WAVELENGTH,
+                ));
+                let q = self.query_proj.forward(pe);
+                let fractions: Vec<f32> = (1..=FUTURE_STEPS)
+                    .map(|t| t as f32 / FUTURE_STEPS as f32)
+                    .collect();
+                let fractions = Tensor::<3>::from_data(
+                    TensorData::new(fractions, [1, FUTURE_STEPS, 1]),
+                    &device,
+                );
+                let paths = anchors.reshape([k, 1, 2]) * fractions;
+                (q, paths)
+            }
+        }
+    }
+
+    /// Encodes the tokens: `(memory [B, S, d], invalid [B, S])`, agents first (slot 0 is the
+    /// target), then map polylines.
+    pub fn encode(&self, batch: &BatchTensors) -> (Tensor<3>, Tensor<2, Bool>) {
+        let agents = self
+            .agent_encoder
+            .forward(batch.agents.clone(), batch.agent_step_valid.clone());
+        let map = self
+            .map_encoder
+            .forward(batch.map.clone(), batch.map_point_valid.clone());
+        let tokens = Tensor::cat(vec![agents, map], 1);
+        let pos = Tensor::cat(vec![batch.agent_pos.clone(), batch.map_pos.clone()], 1);
+        let mut x = tokens + linear_rows(&self.token_pos, pos);
+        let invalid =
+            Tensor::cat(vec![batch.agent_valid.clone(), batch.map_valid.clone()], 1).bool_not();
+        for layer in &self.encoder {
+            x = layer.forward(x, invalid.clone());
+        }
+        (self.encoder_norm.forward(x), invalid)
+    }
+
+    /// The forward pass over a batch of targets.
+    pub fn forward(&self, batch: &BatchTensors) -> ModelOutput {
+        let config = &self.config;
+        let [b, a, _, _] = batch.agents.dims();
+        let d = config.d_model;
+        let (memory, invalid) = self.encode(batch);
+
+        // Dense future of every context agent.
+        let agent_tokens = memory.clone().narrow(1, 0, a);
+        let dense_future = linear_rows(&self.dense_head.hidden, agent_tokens);
+        let dense_future = linear_rows(&self.dense_head.output, relu(dense_future)).reshape([
+            b,
+            a,
+            FUTURE_STEPS,
+            2,
+        ]);
+
+        let (queries, paths) = self.intention_queries();
+        let k = config.k;
+        let l = config.l;
+        let device = memory.device();
+
+        // Selector (LAMP) or all intentions (MTR).
+        let (selector_logits, selected) = match (&self.selector_context, &self.selector_query) {
+            (Some(ctx_proj), Some(q_proj)) => {
+                let context = memory.clone().narrow(1, 0, 1).reshape([b, d]);
+                let c = ctx_proj.forward(context);
+                let q = q_proj.forward(queries.clone());
+                let logits = c.matmul(q.transpose()).div_scalar((d as f32).sqrt());
+                let (_, idx) = logits.clone().topk_with_indices(l, 1);
+                (Some(logits), idx)
+            }
+            _ => {
+                let all: Vec<i64> = (0..b).flat_map(|_| 0..k as i64).collect();
+                (
+                    None,
+                    Tensor::<2, Int>::from_data(TensorData::new(all, [b, k]), &device),
+                )
+            }
+        };
+        let flat = selected.clone().reshape([b * l]);
+        let mut x = queries.select(0, flat.clone()).reshape([b, l, d]);
+        let mut path = paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]);
+
+        let mut layers = Vec::with_capacity(self.decoder.len());
+        for (layer, head) in self.decoder.iter().zip(&self.heads) {
+            let endpoint = path
+                .clone()
+                .narrow(2, FUTURE_STEPS - 1, 1)
+                .reshape([b, l, 2]);
+            let qpos = self
+                .query_pos
+                .forward(sine_encoding(endpoint, PE_BANDS, PE_MAX_WAVELENGTH));
+            x = layer.forward(x, qpos, memory.clone(), invalid.clone());
+            let out = linear_rows(head, x.clone());
+            let gmm = out
+                .clone()
+                .narrow(2, 0, GMM_PARAMS * FUTURE_STEPS)
+                .reshape([b, l, FUTURE_STEPS, GMM_PARAMS]);
+            let scores = out.narrow(2, GMM_PARAMS * FUTURE_STEPS, 1).reshape([b, l]);
+            let mu = path + gmm.clone().narrow(3, 0, 2);
+            let log_sigma = gmm.clone().narrow(3, 2, 2).clamp(-6.0, 3.0);
+            let rho = gmm
+                .narrow(3, 4, 1)
+                .reshape([b, l, FUTURE_STEPS])
+                .tanh()
+                .mul_scalar(0.95);
+            path = mu.clone().detach();
+            layers.push(LayerPrediction {
+                mu,
+                log_sigma,
+                rho,
+                scores,
+            });
+        }
+        ModelOutput {
+            layers,
+            selector_logits,
+            selected,
+            dense_future,
+        }
+    }
+}
+
+/// The modes of one target read back from a forward pass: agent frame, metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TargetModes {
+    /// `L` paths of 60 points, metres, agent frame.
+    pub paths: Vec<[[f32; 2]; FUTURE_STEPS]>,
+    /// Softmax of the scores over the L modes.
+    pub probs: Vec<f32>,
+}
+
+/// Why the model output could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    /// The tensor data could not be read back as f32.
+    #[error("model output {what} could not be read: {reason}")]
+    Read {
+        /// Which output.
+        what: &'static str,
+        /// What burn said.
+        reason: String,
+    },
+    /// The model produced a non-finite number.
+    #[error("model output {what} holds a non-finite value for target {target}")]
+    NonFinite {
+        /// Which output.
+        what: &'static str,
+        /// Target index in the batch.
+        target: usize,
+    },
+}
+
+impl ModelOutput {
+    /// The final layer's modes of every target, metres in the agent frame.
+    pub fn final_modes(&self) -> Result<Vec<TargetModes>, OutputError> {
+        let Some(last) = self.layers.last() else {
+            return Ok(Vec::new());
+        };
+        let [b, l, t, _] = last.mu.dims();
+        let mu = last
+            .mu
+            .clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| OutputError::Read {
+                what: "mu",
+                reason: format!("{e:?}"),
+            })?;
+        let probs = burn::tensor::activation::softmax(last.scores.clone(), 1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| OutputError::Read {
+                what: "scores",
+                reason: format!("{e:?}"),
+            })?;
+        let mut out = Vec::with_capacity(b);
+        for target in 0..b {
+            let mut paths = Vec::with_capacity(l);
+            for mode in 0..l {
+                let mut path = [[0.0f32; 2]; FUTURE_STEPS];
+                for (step, p) in path.iter_mut().enumerate().take(t) {
+                    let i = ((target * l + mode) * t + step) * 2;
+                    *p = [mu[i] / POSITION_SCALE, mu[i + 1] / POSITION_SCALE];
+                }
+                if path.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
+                    return Err(OutputError::NonFinite { what: "mu", target });
+                }
+                paths.push(path);
+            }
+            let p = probs[target * l..(target + 1) * l].to_vec();
+            if p.iter().any(|v| !v.is_finite()) {
+                return Err(OutputError::NonFinite {
+                    what: "scores",
+                    target,
+                });
+            }
+            out.push(TargetModes { paths, probs: p });
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::tests::straight_road_scene;
+    use crate::features::{batch_tensors, featurise_target};
+
+    fn check_shapes(config: &ModelConfig, targets: usize) {
+        let device = Device::flex();
+        let model = LampModel::new(config, &device);
+        let (scene, map) = straight_road_scene(targets.max(2));
+        let feats: Vec<_> = (0..targets)
+            .map(|i| featurise_target(config, &scene, i, &map).unwrap())
+            .collect();
+        let batch = batch_tensors(config, &feats, &device);
+        let (a, p, n) = (config.n_agents_ctx, config.n_polylines, config.n_points);
+        assert_eq!(batch.agents.dims(), [targets, a, 50, AGENT_STEP_FEATURES]);
+        assert_eq!(batch.map.dims(), [targets, p, n, MAP_POINT_FEATURES]);
+        let agent_tokens = model
+            .agent_encoder
+            .forward(batch.agents.clone(), batch.agent_step_valid.clone());
+        assert_eq!(agent_tokens.dims(), [targets, a, config.d_model]);
+        let map_tokens = model
+            .map_encoder
+            .forward(batch.map.clone(), batch.map_point_valid.clone());
+        assert_eq!(map_tokens.dims(), [targets, p, config.d_model]);
+        let (memory, invalid) = model.encode(&batch);
+        assert_eq!(memory.dims(), [targets, a + p, config.d_model]);
+        assert_eq!(invalid.dims(), [targets, a + p]);
+        let (q, paths) = model.intention_queries();
+        assert_eq!(q.dims(), [config.k, config.d_model]);
+        assert_eq!(paths.dims(), [config.k, FUTURE_STEPS, 2]);
+        let out = model.forward(&batch);
+        assert_eq!(out.layers.len(), config.decoder_layers);
+        for layer in &out.layers {
+            assert_eq!(layer.mu.dims(), [targets, config.l, FUTURE_STEPS, 2]);
+            assert_eq!(layer.log_sigma.dims(), [targets, config.l, FUTURE_STEPS, 2]);
+            assert_eq!(layer.rho.dims(), [targets, config.l, FUTURE_STEPS]);
+            assert_eq!(layer.scores.dims(), [targets, config.l]);
+        }
+        assert_eq!(out.selected.dims(), [targets, config.l]);
+        assert_eq!(out.dense_future.dims(), [targets, a, FUTURE_STEPS, 2]);
+        match config.intention {
+            IntentionKind::Lamp => {
+                assert_eq!(
+                    out.selector_logits.as_ref().map(|t| t.dims()),
+                    Some([targets, config.k])
+                )
+            }
+            IntentionKind::Mtr => assert!(out.selector_logits.is_none()),
+        }
+        let modes = out.final_modes().unwrap();
+        assert_eq!(modes.len(), targets);
+        for m in &modes {
+            assert_eq!(m.paths.len(), config.l);
+            let sum: f32 = m.probs.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-4, "{sum}");
+        }
+    }
+
+    #[test]
+    fn shapes_through_every_block_lamp_s() {
+        check_shapes(&ModelConfig::lamp_s(), 3);
+    }
+
+    #[test]
+    fn shapes_through_every_block_mtr_s() {
+        check_shapes(&ModelConfig::mtr_s(), 2);
+    }
+
+    #[test]
+    fn paper_size_builds_and_runs_a_forward_pass() {
+        check_shapes(&ModelConfig::paper(), 1);
+    }
+
+    #[test]
+    fn selected_intentions_are_the_top_l_of_the_selector() {
+        let config = ModelConfig::lamp_s();
+        let device = Device::flex();
+        let model = LampModel::new(&config, &device);
+        let (scene, map) = straight_road_scene(2);
+        let feats = vec![featurise_target(&config, &scene, 0, &map).unwrap()];
+        let out = model.forward(&batch_tensors(&config, &feats, &device));
+        let logits = out
+            .selector_logits
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let selected = out.selected.into_data().iter::<i64>().collect::<Vec<i64>>();
+        let threshold = selected
+            .iter()
+            .map(|&i| logits[i as usize])
+            .fold(f32::INFINITY, f32::min);
+        let above = logits.iter().filter(|&&v| v > threshold).count();
+        assert!(
+            above < config.l,
+            "{above} logits above the smallest selected one"
+        );
+        let mut unique = selected.clone();
+        unique.sort();
+        unique.dedup();
+        assert_eq!(unique.len(), config.l);
+    }
+}

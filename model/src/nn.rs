@@ -1,0 +1,255 @@
+//! Building blocks: MLPs, PointNet polyline encoder, attention layers, positional encoding.
+//!
+//! Everything runs per-token work as one matmul over all tokens of the batch, uses ReLU,
+//! and has no dropout (cheap on a CPU; see the burn notes of the project).
+
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
+
+/// Large negative value used to mask before a max-pool.
+const MASKED: f32 = -1.0e9;
+
+/// Linear, ReLU, Linear.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    /// First layer.
+    pub hidden: Linear,
+    /// Output layer.
+    pub output: Linear,
+}
+
+impl Mlp {
+    /// An MLP `input -> hidden -> output`.
+    pub fn new(input: usize, hidden: usize, output: usize, device: &Device) -> Mlp {
+        Mlp {
+            hidden: LinearConfig::new(input, hidden).init(device),
+            output: LinearConfig::new(hidden, output).init(device),
+        }
+    }
+
+    /// Applies it over the last dimension.
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        self.output.forward(relu(self.hidden.forward(x)))
+    }
+}
+
+/// Applies a linear layer to `[.., d_in]` as one 2-D matmul over all rows.
+pub fn linear_rows<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    let dims = x.dims();
+    let rows: usize = dims[..D - 1].iter().product();
+    let y = layer.forward(x.reshape([rows, dims[D - 1]]));
+    let mut out = dims;
+    out[D - 1] = y.dims()[1];
+    y.reshape(out)
+}
+
+/// PointNet-style polyline encoder: a per-point MLP, a masked max-pool over the points,
+/// and a projection to the token width.
+#[derive(Module, Debug)]
+pub struct PolylineEncoder {
+    /// Per-point MLP.
+    pub point_mlp: Mlp,
+    /// Pooled features to the token width.
+    pub out: Linear,
+}
+
+impl PolylineEncoder {
+    /// An encoder of `input`-wide points into `d_model`-wide tokens.
+    pub fn new(input: usize, hidden: usize, d_model: usize, device: &Device) -> PolylineEncoder {
+        PolylineEncoder {
+            point_mlp: Mlp::new(input, hidden, hidden, device),
+            out: LinearConfig::new(hidden, d_model).init(device),
+        }
+    }
+
+    /// `points [B, S, N, F]`, `point_valid [B, S, N]` to tokens `[B, S, d_model]`; a
+    /// polyline with no valid point gives a zero token.
+    pub fn forward(&self, points: Tensor<4>, point_valid: Tensor<3, Bool>) -> Tensor<3> {
+        let [b, s, n, f] = points.dims();
+        let x = points.reshape([b * s * n, f]);
+        let h = relu(self.point_mlp.forward(x));
+        let hidden = h.dims()[1];
+        let h = h.reshape([b * s, n, hidden]);
+        let invalid = point_valid
+            .bool_not()
+            .reshape([b * s, n, 1])
+            .expand([b * s, n, hidden]);
+        let pooled = h
+            .mask_fill(invalid, MASKED)
+            .max_dim(1)
+            .reshape([b * s, hidden]);
+        // Rows without any valid point pooled to MASKED: clamp them to zero after ReLU.
+        let pooled = relu(pooled);
+        let out = self.out.forward(pooled);
+        let d = out.dims()[1];
+        out.reshape([b, s, d])
+    }
+}
+
+/// Multi-head attention on burn's fused attention op, with a key padding mask.
+#[derive(Module, Debug)]
+pub struct Attention {
+    /// Query projection.
+    pub query: Linear,
+    /// Key and value projection (one matmul).
+    pub key_value: Linear,
+    /// Output projection.
+    pub output: Linear,
+    /// Number of heads.
+    pub heads: usize,
+}
+
+impl Attention {
+    /// Attention of width `d_model` with `heads` heads.
+    pub fn new(d_model: usize, heads: usize, device: &Device) -> Attention {
+        Attention {
+            query: LinearConfig::new(d_model, d_model).init(device),
+            key_value: LinearConfig::new(d_model, 2 * d_model).init(device),
+            output: LinearConfig::new(d_model, d_model).init(device),
+            heads,
+        }
+    }
+
+    /// `query [B, Sq, d]` attends to `memory [B, Sk, d]`; `key_invalid [B, Sk]`, where given,
+    /// is true for keys to ignore.
+    pub fn forward(
+        &self,
+        query: Tensor<3>,
+        memory: Tensor<3>,
+        key_invalid: Option<Tensor<2, Bool>>,
+    ) -> Tensor<3> {
+        let [b, sq, d] = query.dims();
+        let sk = memory.dims()[1];
+        let h = self.heads;
+        let dk = d / h;
+        let q = linear_rows(&self.query, query)
+            .reshape([b, sq, h, dk])
+            .swap_dims(1, 2);
+        let kv = linear_rows(&self.key_value, memory).reshape([b, sk, 2, h, dk]);
+        let k = kv
+            .clone()
+            .slice([0..b, 0..sk, 0..1, 0..h, 0..dk])
+            .reshape([b, sk, h, dk])
+            .swap_dims(1, 2);
+        let v = kv
+            .slice([0..b, 0..sk, 1..2, 0..h, 0..dk])
+            .reshape([b, sk, h, dk])
+            .swap_dims(1, 2);
+        let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
+        let ctx = attention(q, k, v, mask, None, AttentionModuleOptions::default());
+        let ctx = ctx.swap_dims(1, 2).reshape([b, sq, d]);
+        linear_rows(&self.output, ctx)
+    }
+}
+
+/// Pre-norm transformer layer: self-attention over the tokens, then a feed-forward block.
+#[derive(Module, Debug)]
+pub struct EncoderLayer {
+    /// Norm before attention.
+    pub norm_attn: LayerNorm,
+    /// Self-attention.
+    pub attn: Attention,
+    /// Norm before the feed-forward block.
+    pub norm_ffn: LayerNorm,
+    /// Feed-forward block.
+    pub ffn: Mlp,
+}
+
+impl EncoderLayer {
+    /// A layer of width `d_model`.
+    pub fn new(d_model: usize, heads: usize, ffn_dim: usize, device: &Device) -> EncoderLayer {
+        EncoderLayer {
+            norm_attn: LayerNormConfig::new(d_model).init(device),
+            attn: Attention::new(d_model, heads, device),
+            norm_ffn: LayerNormConfig::new(d_model).init(device),
+            ffn: Mlp::new(d_model, ffn_dim, d_model, device),
+        }
+    }
+
+    /// `x [B, S, d]` with `invalid [B, S]` (padding) to `[B, S, d]`.
+    pub fn forward(&self, x: Tensor<3>, invalid: Tensor<2, Bool>) -> Tensor<3> {
+        let n = self.norm_attn.forward(x.clone());
+        let x = x + self.attn.forward(n.clone(), n, Some(invalid));
+        let n = self.norm_ffn.forward(x.clone());
+        x + self.ffn.forward(n)
+    }
+}
+
+/// Pre-norm decoder layer: self-attention among the queries, cross-attention to the
+/// encoded tokens, a feed-forward block.
+#[derive(Module, Debug)]
+pub struct DecoderLayer {
+    /// Norm before self-attention.
+    pub norm_self: LayerNorm,
+    /// Self-attention among the queries.
+    pub self_attn: Attention,
+    /// Norm before cross-attention.
+    pub norm_cross: LayerNorm,
+    /// Cross-attention to agent and map tokens.
+    pub cross_attn: Attention,
+    /// Norm before the feed-forward block.
+    pub norm_ffn: LayerNorm,
+    /// Feed-forward block.
+    pub ffn: Mlp,
+}
+
+impl DecoderLayer {
+    /// A layer of width `d_model`.
+    pub fn new(d_model: usize, heads: usize, ffn_dim: usize, device: &Device) -> DecoderLayer {
+        DecoderLayer {
+            norm_self: LayerNormConfig::new(d_model).init(device),
+            self_attn: Attention::new(d_model, heads, device),
+            norm_cross: LayerNormConfig::new(d_model).init(device),
+            cross_attn: Attention::new(d_model, heads, device),
+            norm_ffn: LayerNormConfig::new(d_model).init(device),
+            ffn: Mlp::new(d_model, ffn_dim, d_model, device),
+        }
+    }
+
+    /// `queries [B, L, d]` (with their position embedding `query_pos [B, L, d]` added before
+    /// attention) over `memory [B, S, d]` with `memory_invalid [B, S]`.
+    pub fn forward(
+        &self,
+        queries: Tensor<3>,
+        query_pos: Tensor<3>,
+        memory: Tensor<3>,
+        memory_invalid: Tensor<2, Bool>,
+    ) -> Tensor<3> {
+        let n = self.norm_self.forward(queries.clone()) + query_pos.clone();
+        let x = queries + self.self_attn.forward(n.clone(), n, None);
+        let n = self.norm_cross.forward(x.clone()) + query_pos;
+        let x = x + self.cross_attn.forward(n, memory, Some(memory_invalid));
+        let n = self.norm_ffn.forward(x.clone());
+        x + self.ffn.forward(n)
+    }
+}
+
+/// Sinusoidal encoding of 2-D points: `[.., 2]` to `[.., 4 * bands]`
+/// (sin and cos of x and y at `bands` frequencies, the finest at `1 / min_wavelength`).
+pub fn sine_encoding<const D: usize>(
+    points: Tensor<D>,
+    bands: usize,
+    max_wavelength: f32,
+) -> Tensor<D> {
+    let device = points.device();
+    let freqs: Vec<f32> = (0..bands)
+        .map(|i| std::f32::consts::TAU / (max_wavelength * (0.5f32).powi(i as i32)))
+        .collect();
+    let mut shape = [1usize; D];
+    shape[D - 1] = bands;
+    let freqs = Tensor::<1>::from_data(TensorData::new(freqs, [bands]), &device).reshape(shape);
+    let dims = points.dims();
+    let x = points.clone().narrow(D - 1, 0, 1);
+    let y = points.narrow(D - 1, 1, 1);
+    let mut rep = dims;
+    rep[D - 1] = bands;
+    let ax = x.expand(rep) * freqs.clone();
+    let ay = y.expand(rep) * freqs;
+    Tensor::cat(
+        vec![ax.clone().sin(), ax.cos(), ay.clone().sin(), ay.cos()],
+        D - 1,
+    )
+}

@@ -1,0 +1,257 @@
+//! Serving the model: every target agent of a scene in one forward pass, NMS down to
+//! `MODES` modes, back to the world frame.
+
+use std::sync::Arc;
+
+use burn::prelude::*;
+
+/// The burn device type, re-exported for crates that do not depend on burn.
+pub use burn::tensor::Device;
+
+use lamp_shared::limits::{FUTURE_STEPS, MODES};
+use lamp_shared::{AgentPrediction, AgentStatus, Scene};
+
+use crate::checkpoint::{self, CheckpointError};
+use crate::config::ModelConfig;
+use crate::features::{FeatureError, MapContext, TargetFeatures, batch_tensors, featurise_target};
+use crate::frame::AgentFrame;
+use crate::model::{LampModel, OutputError};
+use crate::nms::nms_endpoints;
+
+/// A loaded model ready to predict scenes on the CPU.
+#[derive(Debug)]
+pub struct ScenePredictor {
+    model: LampModel,
+    device: Device,
+    model_id: String,
+}
+
+/// The model's answer for one target of a scene.
+#[derive(Debug)]
+pub enum TargetOutcome {
+    /// Predicted by the model (status [`AgentStatus::Ok`]).
+    Predicted(Box<AgentPrediction>),
+    /// The target could not be featurised; the caller decides the fallback.
+    NotFeaturised {
+        /// Index of the agent in the scene.
+        index: usize,
+        /// Why.
+        reason: FeatureError,
+    },
+}
+
+impl ScenePredictor {
+    /// Wraps a model (moved to inference mode) and its id.
+    pub fn new(model: LampModel, model_id: String, device: Device) -> ScenePredictor {
+        ScenePredictor {
+            model: model.valid(),
+            device,
+            model_id,
+        }
+    }
+
+    /// The model of `config` from burnpack `bytes`, with its id from the bytes.
+    pub fn from_checkpoint_bytes(
+        config: &ModelConfig,
+        bytes: &[u8],
+        device: Device,
+    ) -> Result<ScenePredictor, CheckpointError> {
+        let model = checkpoint::from_bytes(config, bytes, &device)?;
+        Ok(ScenePredictor::new(
+            model,
+            checkpoint::model_id(config, bytes),
+            device,
+        ))
+    }
+
+    /// The built-in lamp-s checkpoint on the flex CPU backend.
+    pub fn default_flex() -> Result<ScenePredictor, CheckpointError> {
+        let device = Device::flex();
+        let (model, id) = checkpoint::default_model(&device)?;
+        Ok(ScenePredictor::new(model, id, device))
+    }
+
+    /// Loads a model on the flex CPU backend: `config` (TOML) or lamp-s, and `checkpoint`
+    /// (`.bpk`) or, without one, the built-in checkpoint for lamp-s and a fresh
+    /// initialisation (id `<name>@fresh`) for other configs.
+    pub fn load(
+        config: Option<&std::path::Path>,
+        checkpoint: Option<&std::path::Path>,
+    ) -> Result<ScenePredictor, LoadError> {
+        let device = Device::flex();
+        let config = match config {
+            Some(path) => ModelConfig::from_file(path)?,
+            None => ModelConfig::lamp_s(),
+        };
+        match checkpoint {
+            Some(path) => {
+                let (model, bytes) = checkpoint::load_file(&config, path, &device)?;
+                Ok(ScenePredictor::new(
+                    model,
+                    checkpoint::model_id(&config, &bytes),
+                    device,
+                ))
+            }
+            None if config == ModelConfig::lamp_s() => Ok(ScenePredictor::default_flex()?),
+            None => {
+                let id = format!("{}@fresh", config.name);
+                Ok(ScenePredictor::new(
+                    LampModel::new(&config, &device),
+                    id,
+                    device,
+                ))
+            }
+        }
+    }
+
+    /// The model id (`<name>@<hash>`).
+    pub fn model_id(&self) -> &str {
+        &self.model_id
+    }
+
+    /// The model's configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.model.config
+    }
+
+    /// The model.
+    pub fn model(&self) -> &LampModel {
+        &self.model
+    }
+
+    /// Predicts every agent of `scene` with its `predict` flag set, in scene order, with
+    /// map polylines from `map`: one forward pass for all targets that featurise.
+    pub fn predict_targets(
+        &self,
+        scene: &Scene,
+        map: &dyn MapContext,
+    ) -> Result<Vec<TargetOutcome>, OutputError> {
+        let config = &self.model.config;
+        let mut outcomes: Vec<Option<TargetOutcome>> = Vec::new();
+        let mut features: Vec<TargetFeatures> = Vec::new();
+        let mut slots: Vec<usize> = Vec::new();
+        for (index, agent) in scene.agents.iter().enumerate() {
+            if !agent.predict {
+                continue;
+            }
+            match featurise_target(config, scene, index, map) {
+                Ok(f) => {
+                    slots.push(outcomes.len());
+                    outcomes.push(None);
+                    features.push(f);
+                }
+                Err(reason) => outcomes.push(Some(TargetOutcome::NotFeaturised { index, reason })),
+            }
+        }
+        if !features.is_empty() {
+            let batch = batch_tensors(config, &features, &self.device);
+            let modes = self.model.forward(&batch).final_modes()?;
+            for ((slot, f), m) in slots.iter().zip(&features).zip(modes) {
+                let endpoints: Vec<[f32; 2]> =
+                    m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
+                let (chosen, probs) =
+                    nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
+                let mut prediction = AgentPrediction::empty(f.track_id, AgentStatus::Ok);
+                for (mode, (&i, &p)) in chosen.iter().zip(&probs).enumerate() {
+                    prediction.modes[mode] = to_world_path(&f.frame, &m.paths[i]);
+                    prediction.probs[mode] = p;
+                }
+                outcomes[*slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
+            }
+        }
+        Ok(outcomes.into_iter().flatten().collect())
+    }
+}
+
+/// A path of the agent frame in the world frame.
+pub fn to_world_path(
+    frame: &AgentFrame,
+    path: &[[f32; 2]; FUTURE_STEPS],
+) -> [[f32; 2]; FUTURE_STEPS] {
+    let mut out = [[0.0; 2]; FUTURE_STEPS];
+    for (o, p) in out.iter_mut().zip(path) {
+        *o = frame.to_world(*p);
+    }
+    out
+}
+
+/// Why a model could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The config was refused.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// The checkpoint was refused.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+}
+
+/// GFLOP/s of a plain `n x n` by `n x n` f32 matmul on `device`: the median of `repeats`
+/// timed runs after two untimed ones.
+pub fn matmul_gflops(device: &Device, n: usize, repeats: usize) -> f64 {
+    let a = Tensor::<2>::random([n, n], burn::tensor::Distribution::Normal(0.0, 1.0), device);
+    let b = Tensor::<2>::random([n, n], burn::tensor::Distribution::Normal(0.0, 1.0), device);
+    let mut times = Vec::with_capacity(repeats);
+    for i in 0..repeats + 2 {
+        let start = std::time::Instant::now();
+        let c = a.clone().matmul(b.clone());
+        let _ = c.into_data();
+        if i >= 2 {
+            times.push(start.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = times.get(times.len() / 2).copied().unwrap_or(f64::NAN);
+    2.0 * (n as f64).powi(3) / median / 1e9
+}
+
+/// The burn backend the predictors run on, in words.
+pub const BACKEND: &str = "flex (burn 0.22.1: std, simd, rayon)";
+
+/// A map shared between predictors on several worker threads.
+pub type SharedMap = Arc<dyn MapContext + Send + Sync>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::tests::straight_road_scene;
+
+    #[test]
+    fn same_checkpoint_gives_the_same_predictions_twice_and_after_a_fresh_load() {
+        let config = ModelConfig::lamp_s();
+        let device = Device::flex();
+        let bytes = checkpoint::to_bytes(LampModel::new(&config, &device)).unwrap();
+        let (scene, map) = straight_road_scene(9);
+        let first = ScenePredictor::from_checkpoint_bytes(&config, &bytes, device.clone()).unwrap();
+        let a = first.predict_targets(&scene, &map).unwrap();
+        let b = first.predict_targets(&scene, &map).unwrap();
+        let again = ScenePredictor::from_checkpoint_bytes(&config, &bytes, device).unwrap();
+        let c = again.predict_targets(&scene, &map).unwrap();
+        assert_eq!(first.model_id(), again.model_id());
+        assert_eq!(a.len(), 9);
+        let preds = |v: &[TargetOutcome]| -> Vec<AgentPrediction> {
+            v.iter()
+                .map(|o| match o {
+                    TargetOutcome::Predicted(p) => (**p).clone(),
+                    TargetOutcome::NotFeaturised { reason, .. } => panic!("{reason}"),
+                })
+                .collect()
+        };
+        let (pa, pb, pc) = (preds(&a), preds(&b), preds(&c));
+        assert_eq!(pa, pb);
+        assert_eq!(pa, pc);
+        for p in &pa {
+            assert!((p.probs.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+            assert!(
+                p.modes
+                    .iter()
+                    .flatten()
+                    .all(|q| q[0].is_finite() && q[1].is_finite())
+            );
+        }
+        // Scene order and track ids are kept.
+        let ids: Vec<u64> = pa.iter().map(|p| p.track_id).collect();
+        let expected: Vec<u64> = scene.agents.iter().map(|a| a.track_id).collect();
+        assert_eq!(ids, expected);
+    }
+}
