@@ -54,6 +54,9 @@ pub struct ModelConfig {
     pub polyline_hidden: usize,
     /// Agents in a target's context, the target included (slot 0).
     pub n_agents_ctx: usize,
+    /// Every how many history steps the model sees (1: all 50; 2: 25 steps ending now).
+    #[serde(default = "default_history_stride")]
+    pub history_stride: usize,
     /// Map polylines in a target's context.
     pub n_polylines: usize,
     /// Points per map polyline.
@@ -94,6 +97,10 @@ pub struct ModelConfig {
 
 fn default_vq_beta() -> f32 {
     0.25
+}
+
+fn default_history_stride() -> usize {
+    1
 }
 
 /// Why a model configuration was refused.
@@ -180,6 +187,7 @@ impl ModelConfig {
             ("decoder_layers", self.decoder_layers),
             ("polyline_hidden", self.polyline_hidden),
             ("n_agents_ctx", self.n_agents_ctx),
+            ("history_stride", self.history_stride),
             ("n_polylines", self.n_polylines),
             ("d_e", self.d_e),
             ("primitive_hidden", self.primitive_hidden),
@@ -251,6 +259,11 @@ impl ModelConfig {
         Ok(())
     }
 
+    /// History steps the model sees per agent: every `history_stride`-th, the last included.
+    pub fn history_len(&self) -> usize {
+        HISTORY_STEPS.div_ceil(self.history_stride.max(1))
+    }
+
     /// Tokens per target: context agents plus map polylines.
     pub fn tokens(&self) -> usize {
         self.n_agents_ctx + self.n_polylines
@@ -276,7 +289,7 @@ impl ModelConfig {
         let n = self.tokens() as u64;
         let l = self.l as u64;
         let k = self.k as u64;
-        let t = HISTORY_STEPS as u64;
+        let t = self.history_len() as u64;
         let f = FUTURE_STEPS as u64;
         let mm = |m: u64, kk: u64, nn: u64| 2 * m * kk * nn;
         // PointNet polyline encoders: in -> h -> h per point, max-pool, h -> d per polyline.

@@ -177,9 +177,9 @@ pub struct TargetFeatures {
     pub track_id: u64,
     /// The target's frame at its last observed step.
     pub frame: AgentFrame,
-    /// `[A, HISTORY_STEPS, AGENT_STEP_FEATURES]`, A = `n_agents_ctx`.
+    /// `[A, T, AGENT_STEP_FEATURES]`, A = `n_agents_ctx`, T = `config.history_len()`.
     pub agents: Vec<f32>,
-    /// `[A, HISTORY_STEPS]`: which steps are observed.
+    /// `[A, T]`: which steps are observed.
     pub agent_step_valid: Vec<bool>,
     /// `[A]`: which agent slots hold an agent.
     pub agent_valid: Vec<bool>,
@@ -247,11 +247,13 @@ pub fn featurise_target(
     neighbours.truncate(config.n_agents_ctx - 1);
 
     let a_slots = config.n_agents_ctx;
+    let steps = config.history_len();
+    let stride = config.history_stride.max(1);
     let mut f = TargetFeatures {
         track_id: target.track_id,
         frame,
-        agents: vec![0.0; a_slots * HISTORY_STEPS * AGENT_STEP_FEATURES],
-        agent_step_valid: vec![false; a_slots * HISTORY_STEPS],
+        agents: vec![0.0; a_slots * steps * AGENT_STEP_FEATURES],
+        agent_step_valid: vec![false; a_slots * steps],
         agent_valid: vec![false; a_slots],
         agent_pos: vec![0.0; a_slots * 2],
         map: vec![0.0; config.n_polylines * config.n_points * MAP_POINT_FEATURES],
@@ -263,14 +265,17 @@ pub fn featurise_target(
     for (slot, j) in slots.enumerate() {
         let agent = &scene.agents[j];
         let type_code = agent.agent_type.code() as usize;
-        for (t, s) in agent.history.iter().enumerate() {
+        for j in 0..steps {
+            // Step j of the model is history step t; the last model step is "now".
+            let t = HISTORY_STEPS - 1 - (steps - 1 - j) * stride;
+            let s = &agent.history[t];
             if !s.valid {
                 continue;
             }
             let p = frame.to_local([s.x, s.y]);
             let v = frame.vector_to_local([s.vx, s.vy]);
             let h = frame.heading_to_local(s.heading);
-            let base = (slot * HISTORY_STEPS + t) * AGENT_STEP_FEATURES;
+            let base = (slot * steps + j) * AGENT_STEP_FEATURES;
             let row = &mut f.agents[base..base + AGENT_STEP_FEATURES];
             row[0] = p[0] * POSITION_SCALE;
             row[1] = p[1] * POSITION_SCALE;
@@ -282,11 +287,11 @@ pub fn featurise_target(
             row[7] = (t as f32 + 1.0 - HISTORY_STEPS as f32) / HISTORY_STEPS as f32;
             row[8] = if slot == 0 { 1.0 } else { 0.0 };
             row[9 + type_code.min(AgentType::ALL.len() - 1)] = 1.0;
-            f.agent_step_valid[slot * HISTORY_STEPS + t] = true;
+            f.agent_step_valid[slot * steps + j] = true;
             f.agent_pos[slot * 2] = row[0];
             f.agent_pos[slot * 2 + 1] = row[1];
         }
-        f.agent_valid[slot] = f.agent_step_valid[slot * HISTORY_STEPS..(slot + 1) * HISTORY_STEPS]
+        f.agent_valid[slot] = f.agent_step_valid[slot * steps..(slot + 1) * steps]
             .iter()
             .any(|v| *v);
     }
@@ -352,7 +357,7 @@ pub fn batch_tensors(
     let b = targets.len();
     let (a, t, p, n) = (
         config.n_agents_ctx,
-        HISTORY_STEPS,
+        config.history_len(),
         config.n_polylines,
         config.n_points,
     );

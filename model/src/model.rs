@@ -395,7 +395,10 @@ mod tests {
             .collect();
         let batch = batch_tensors(config, &feats, &device);
         let (a, p, n) = (config.n_agents_ctx, config.n_polylines, config.n_points);
-        assert_eq!(batch.agents.dims(), [targets, a, 50, AGENT_STEP_FEATURES]);
+        assert_eq!(
+            batch.agents.dims(),
+            [targets, a, config.history_len(), AGENT_STEP_FEATURES]
+        );
         assert_eq!(batch.map.dims(), [targets, p, n, MAP_POINT_FEATURES]);
         let agent_tokens = model
             .agent_encoder

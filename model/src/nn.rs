@@ -70,7 +70,8 @@ impl PolylineEncoder {
     pub fn forward(&self, points: Tensor<4>, point_valid: Tensor<3, Bool>) -> Tensor<3> {
         let [b, s, n, f] = points.dims();
         let x = points.reshape([b * s * n, f]);
-        let h = relu(self.point_mlp.forward(x));
+        // No ReLU before the pool: max(relu(h)) = relu(max(h)), so it runs on the pooled rows.
+        let h = self.point_mlp.forward(x);
         let hidden = h.dims()[1];
         let h = h.reshape([b * s, n, hidden]);
         let invalid = point_valid
