@@ -7,11 +7,14 @@
 
 pub mod bench_infer;
 pub mod bench_ipc;
+pub mod config;
 pub mod demo;
 pub mod eval;
+pub mod inproc;
 pub mod plot_map;
 pub mod plot_primitives;
 pub mod plot_scene;
+pub mod predictors;
 pub mod serve;
 pub mod soak;
 pub mod train;

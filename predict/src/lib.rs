@@ -4,6 +4,8 @@
 //! (Doc comment to be completed: kinematic multimodal baseline, lane following.)
 #![warn(missing_docs)]
 
+pub mod kinematic;
+
 use lamp_shared::{AgentPrediction, Scene};
 
 /// Why a predictor could not answer a scene at all.

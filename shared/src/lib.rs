@@ -1,14 +1,47 @@
 //! lamp-shared: the wire contract between perception, `lampd` and planning.
 //!
-//! (Doc comment to be completed with the wire types: `SceneSnapshot`, `PredictionSet`,
-//! `DaemonStatus`, validation and service names.)
+//! - [`wire`]: the shared-memory message types [`SceneSnapshot`] (about 150 KB),
+//!   [`PredictionSet`] (about 370 KB) and [`DaemonStatus`], `#[repr(C)]` and
+//!   `ZeroCopySend` with versioned type names (`lamp.scene.v1`, ...), and the wire codes
+//!   [`SceneStatus`], [`AgentStatus`], [`AgentType`].
+//! - [`service`]: the service names under a configurable namespace ([`ServiceNames`]) and
+//!   the cross-process clock [`monotonic_ns`].
+//! - [`validate`]: a borrowed snapshot into a checked [`Scene`] plus per-target statuses,
+//!   or a precise [`SceneError`]; no byte pattern panics it.
+//! - [`scene`]: the checked plain types every crate past validation works with: the
+//!   model, the baselines, the metrics and the simulator. [`limits`]: the capacities.
+//! - [`plain`]: zeroed heap values and byte views of the wire types.
 //!
-//! The plain, checked types in [`scene`] are what every crate past validation works
-//! with: the model, the baselines, the metrics and the simulator.
+//! ```
+//! use lamp_shared::{SceneSnapshot, ServiceNames, validate, zeroed_box};
+//!
+//! let names = ServiceNames::new("lamp").unwrap();
+//! assert_eq!(names.scene, "lamp/scene");
+//!
+//! // A snapshot on the heap (never on the stack: it is about 150 KB).
+//! let mut snap = zeroed_box::<SceneSnapshot>();
+//! snap.header.sequence = 1;
+//! snap.header.capture_time_ns = 1_000;
+//! snap.header.agent_count = 1;
+//! snap.agents[0].track_id = 42;
+//! snap.agents[0].predict = 1;
+//! snap.agents[0].history[49].valid = 1;
+//! let checked = validate(&snap).unwrap();
+//! assert_eq!(checked.scene.agents[0].track_id, 42);
+//! assert_eq!(checked.targets.len(), 1);
+//! ```
 #![warn(missing_docs)]
 
 pub mod limits;
+pub mod plain;
 pub mod scene;
+pub mod service;
+pub mod validate;
+pub mod wire;
 
 pub use limits::*;
+pub use plain::{Plain, bytes, bytes_mut, zeroed_box};
 pub use scene::*;
+pub use service::{DEFAULT_NAMESPACE, NamespaceError, ServiceNames, monotonic_ns};
+pub use validate::{SceneError, TargetSlot, Validated, ValidationLimits, Validator, validate};
+pub use wire::*;

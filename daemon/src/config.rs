@@ -1,0 +1,278 @@
+//! The serve configuration: `configs/default.toml` is compiled in as the defaults, and a
+//! config file found by the documented lookup order is laid over it key by key.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use lamp_client::IpcSettings;
+use serde::Deserialize;
+
+/// The built-in defaults: `configs/default.toml`, word for word.
+pub const DEFAULT_TOML: &str = include_str!("../../configs/default.toml");
+
+/// Environment variable naming a config file (lookup step 2).
+pub const CONFIG_ENV: &str = "LAMP_CONFIG";
+/// Config file looked for in the current directory (lookup step 3).
+pub const LOCAL_CONFIG: &str = "lampd.toml";
+
+/// The whole serve configuration.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServeConfig {
+    /// `[ipc]`: namespace, iceoryx2 isolation and service capacities.
+    pub ipc: IpcConfig,
+    /// `[serve]`: loop mode, workers, heartbeat.
+    pub serve: LoopConfig,
+    /// `[predictor]`: what predicts.
+    pub predictor: PredictorConfig,
+    /// `[validation]`: plausibility bounds.
+    pub validation: ValidationConfig,
+    /// `[map]`: the HD map.
+    pub map: MapConfig,
+}
+
+/// `[ipc]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IpcConfig {
+    /// Service namespace.
+    pub namespace: String,
+    /// iceoryx2 file prefix ("" for iceoryx2's default).
+    pub iceoryx_prefix: String,
+    /// iceoryx2 root folder ("" for iceoryx2's default).
+    pub iceoryx_root: String,
+    /// Most scene publishers.
+    pub max_scene_publishers: usize,
+    /// Most prediction readers.
+    pub max_prediction_readers: usize,
+    /// Sets buffered per reader.
+    pub reader_buffer: usize,
+    /// Sets one reader may hold at once.
+    pub reader_max_borrowed: usize,
+    /// Most nodes per service.
+    pub max_nodes: usize,
+}
+
+/// How the IPC thread waits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LoopMode {
+    /// Sleep on a WaitSet.
+    Event,
+    /// Spin.
+    BusyPoll,
+}
+
+impl LoopMode {
+    /// The code carried in `DaemonStatus::mode`.
+    pub fn code(self) -> u32 {
+        match self {
+            LoopMode::Event => 0,
+            LoopMode::BusyPoll => 1,
+        }
+    }
+}
+
+impl std::str::FromStr for LoopMode {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<LoopMode> {
+        match s {
+            "event" => Ok(LoopMode::Event),
+            "busy-poll" => Ok(LoopMode::BusyPoll),
+            other => bail!("unknown mode {other:?}: use \"event\" or \"busy-poll\""),
+        }
+    }
+}
+
+/// `[serve]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoopConfig {
+    /// Event or busy-poll.
+    pub mode: LoopMode,
+    /// Worker threads (0: inline).
+    pub workers: usize,
+    /// Heartbeat period, ms.
+    pub heartbeat_ms: u64,
+}
+
+/// `[predictor]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PredictorConfig {
+    /// Predictor name, see `predictors::build_predictor`.
+    pub name: String,
+}
+
+/// `[validation]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ValidationConfig {
+    /// Fastest plausible speed, m/s.
+    pub max_speed_mps: f32,
+    /// Largest plausible |coordinate|, m.
+    pub max_coordinate_m: f32,
+}
+
+/// `[map]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapConfig {
+    /// Map file ("" for none).
+    pub file: String,
+}
+
+/// Lays `over` onto `base`, table by table (values of `over` win).
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
+impl ServeConfig {
+    /// The built-in defaults.
+    pub fn builtin() -> ServeConfig {
+        Self::from_toml_str(DEFAULT_TOML, "built-in configs/default.toml")
+            .unwrap_or_else(|e| panic!("the built-in default config is broken: {e:#}"))
+    }
+
+    /// Parses `text` (from `origin`, for messages) laid over the built-in defaults.
+    pub fn from_toml_str(text: &str, origin: &str) -> anyhow::Result<ServeConfig> {
+        let mut base: toml::Table =
+            toml::from_str(DEFAULT_TOML).context("parsing the built-in default config")?;
+        let over: toml::Table =
+            toml::from_str(text).with_context(|| format!("parsing config {origin}"))?;
+        merge(&mut base, over);
+        let config: ServeConfig = toml::Value::Table(base)
+            .try_into()
+            .with_context(|| format!("config {origin}"))?;
+        config.check().with_context(|| format!("config {origin}"))?;
+        Ok(config)
+    }
+
+    /// Reads a config file laid over the built-in defaults.
+    pub fn from_file(path: &Path) -> anyhow::Result<ServeConfig> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config file {}", path.display()))?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Finds and loads the config by the lookup order: `explicit`, then `$LAMP_CONFIG`,
+    /// then `./lampd.toml`, then the built-in defaults. Returns where it came from.
+    pub fn load(explicit: Option<&Path>) -> anyhow::Result<(ServeConfig, String)> {
+        if let Some(path) = explicit {
+            return Ok((Self::from_file(path)?, path.display().to_string()));
+        }
+        if let Some(env) = std::env::var_os(CONFIG_ENV).filter(|v| !v.is_empty()) {
+            let path = PathBuf::from(env);
+            let config = Self::from_file(&path).with_context(|| format!("(from ${CONFIG_ENV})"))?;
+            return Ok((config, path.display().to_string()));
+        }
+        let local = Path::new(LOCAL_CONFIG);
+        if local.is_file() {
+            return Ok((Self::from_file(local)?, LOCAL_CONFIG.to_string()));
+        }
+        Ok((Self::builtin(), "built-in defaults".to_string()))
+    }
+
+    /// Checks values serde cannot.
+    pub fn check(&self) -> anyhow::Result<()> {
+        lamp_shared::ServiceNames::new(&self.ipc.namespace).context("[ipc] namespace")?;
+        if self.ipc.max_scene_publishers == 0 || self.ipc.max_prediction_readers == 0 {
+            bail!("[ipc] max_scene_publishers and max_prediction_readers must be at least 1");
+        }
+        if self.ipc.reader_buffer == 0 || self.ipc.reader_max_borrowed == 0 {
+            bail!("[ipc] reader_buffer and reader_max_borrowed must be at least 1");
+        }
+        if self.ipc.max_nodes < 2 + self.serve.workers {
+            bail!(
+                "[ipc] max_nodes = {} is too small for {} workers",
+                self.ipc.max_nodes,
+                self.serve.workers
+            );
+        }
+        if self.serve.workers > 64 {
+            bail!("[serve] workers = {} is over 64", self.serve.workers);
+        }
+        if self.serve.heartbeat_ms == 0 {
+            bail!("[serve] heartbeat_ms must be at least 1");
+        }
+        if !(self.validation.max_speed_mps > 0.0 && self.validation.max_coordinate_m > 0.0) {
+            bail!("[validation] bounds must be positive");
+        }
+        Ok(())
+    }
+
+    /// The client-side view of `[ipc]` (the same settings clients must use).
+    pub fn ipc_settings(&self) -> IpcSettings {
+        let non_empty = |s: &str| (!s.is_empty()).then(|| s.to_string());
+        IpcSettings {
+            namespace: self.ipc.namespace.clone(),
+            iceoryx_prefix: non_empty(&self.ipc.iceoryx_prefix),
+            iceoryx_root: non_empty(&self.ipc.iceoryx_root),
+        }
+    }
+
+    /// The validation bounds.
+    pub fn validation_limits(&self) -> lamp_shared::ValidationLimits {
+        lamp_shared::ValidationLimits {
+            max_speed_mps: self.validation.max_speed_mps,
+            max_coordinate_m: self.validation.max_coordinate_m,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_builtin_defaults_parse_and_are_sensible() {
+        let c = ServeConfig::builtin();
+        assert_eq!(c.ipc.namespace, "lamp");
+        assert_eq!(c.serve.mode, LoopMode::Event);
+        assert_eq!(c.predictor.name, "kinematic");
+        assert_eq!(c.map.file, "");
+        assert_eq!(c.ipc_settings().iceoryx_prefix, None);
+    }
+
+    #[test]
+    fn a_file_overrides_only_what_it_sets() {
+        let c = ServeConfig::from_toml_str(
+            "[serve]\nmode = \"busy-poll\"\n[ipc]\nnamespace = \"t/x\"\n",
+            "test",
+        )
+        .unwrap();
+        assert_eq!(c.serve.mode, LoopMode::BusyPoll);
+        assert_eq!(c.ipc.namespace, "t/x");
+        assert_eq!(c.serve.workers, ServeConfig::builtin().serve.workers);
+        assert_eq!(c.predictor, ServeConfig::builtin().predictor);
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_errors() {
+        let e = ServeConfig::from_toml_str("[serve]\nworkerz = 3\n", "test").unwrap_err();
+        assert!(format!("{e:#}").contains("workerz"), "{e:#}");
+        let e = ServeConfig::from_toml_str("[serve]\nmode = \"fast\"\n", "test").unwrap_err();
+        assert!(format!("{e:#}").contains("fast"), "{e:#}");
+        let e = ServeConfig::from_toml_str("[ipc]\nnamespace = \"a b\"\n", "test").unwrap_err();
+        assert!(format!("{e:#}").contains("namespace"), "{e:#}");
+        assert!(ServeConfig::from_toml_str("[serve]\nheartbeat_ms = 0\n", "test").is_err());
+    }
+
+    #[test]
+    fn an_explicit_file_wins_the_lookup() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.toml");
+        std::fs::write(&path, "[predictor]\nname = \"noop\"\n").unwrap();
+        let (c, origin) = ServeConfig::load(Some(&path)).unwrap();
+        assert_eq!(c.predictor.name, "noop");
+        assert!(origin.ends_with("x.toml"));
+        assert!(ServeConfig::load(Some(&dir.path().join("missing.toml"))).is_err());
+    }
+}
