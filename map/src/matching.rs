@@ -315,3 +315,125 @@ impl ReachableSet<'_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::SyntheticMapConfig;
+    use nalgebra::Vector2;
+
+    fn graph() -> LaneGraph {
+        SyntheticMapConfig {
+            min_lanes: 2,
+            max_lanes: 2,
+            ..SyntheticMapConfig::default()
+        }
+        .generate(5)
+        .unwrap()
+    }
+
+    /// A lane with a successor, not in an intersection, at least 20 m long.
+    fn road_lane(g: &LaneGraph) -> &crate::LaneSegment {
+        g.lanes()
+            .iter()
+            .find(|l| {
+                !l.is_intersection && l.length() > 20.0 && !g.successors_in_graph(l.id).is_empty()
+            })
+            .unwrap()
+    }
+
+    fn pose_on(l: &crate::LaneSegment, s: f64) -> Isometry2<f64> {
+        let p = l.point_at(s);
+        Isometry2::new(Vector2::new(p.x, p.y), l.heading_at(s))
+    }
+
+    #[test]
+    fn driving_along_a_lane_and_into_its_successor_follows_the_rules() {
+        let g = graph();
+        let l = road_lane(&g);
+        let route = g.lane_routes(l.id, 1.0, 60.0, 1).remove(0);
+        let line = route.centerline(&g);
+        let st = crate::geometry::cumulative_lengths(&line);
+        let pts: Vec<Point2<f64>> = (1..=60)
+            .map(|t| crate::geometry::point_at_station(&line, &st, t as f64 * 0.8).0)
+            .collect();
+        let m = g.match_trajectory(&pose_on(l, 1.0), &pts);
+        assert!(m.follows_lane_rules(), "{:?}", m.steps);
+        assert!(m.lane_sequence().len() >= 2);
+        assert_eq!(m.lane_sequence()[0], l.id);
+    }
+
+    #[test]
+    fn driving_backwards_is_against_the_direction() {
+        let g = graph();
+        let l = road_lane(&g);
+        let s0 = l.length() - 2.0;
+        let pts: Vec<Point2<f64>> = (1..=10).map(|t| l.point_at(s0 - t as f64)).collect();
+        // The agent faces backwards too, so its pose matches no lane with heading.
+        let back = Isometry2::new(
+            pose_on(l, s0).translation.vector,
+            l.heading_at(s0) + std::f64::consts::PI,
+        );
+        let m = g.match_trajectory(&back, &pts);
+        assert!(m.any_against_direction() || !m.start_lane_reachable);
+        assert!(!m.follows_lane_rules());
+        // Starting on the lane facing forward then reversing: against the direction.
+        let m2 = g.match_trajectory(&pose_on(l, s0), &pts);
+        assert!(m2.any_against_direction());
+    }
+
+    #[test]
+    fn leaving_the_lanes_is_unmatched() {
+        let g = graph();
+        let l = road_lane(&g);
+        let pose = pose_on(l, 2.0);
+        let side = Vector2::new(-l.heading_at(2.0).sin(), l.heading_at(2.0).cos());
+        let pts: Vec<Point2<f64>> = (1..=20)
+            .map(|t| l.point_at(2.0) + side * (t as f64 * 2.0))
+            .collect();
+        let m = g.match_trajectory(&pose, &pts);
+        assert!(!m.all_matched());
+        assert!(!m.follows_lane_rules());
+    }
+
+    #[test]
+    fn jumping_to_an_unconnected_lane_is_not_connected() {
+        let g = graph();
+        let l = road_lane(&g);
+        // A far lane that l cannot reach in three links.
+        let far = g
+            .lanes()
+            .iter()
+            .find(|o| !g.lanes_connected(l.id, o.id, 3) && o.length() > 10.0)
+            .unwrap();
+        let mut pts: Vec<Point2<f64>> = (1..=5).map(|t| l.point_at(2.0 + t as f64)).collect();
+        let fs = far.length() / 2.0;
+        let heading = (far.point_at(fs) - pts[4])
+            .y
+            .atan2((far.point_at(fs) - pts[4]).x);
+        let _ = heading;
+        pts.extend((0..5).map(|t| far.point_at(fs + t as f64 * 0.5)));
+        let m = g.match_trajectory(&pose_on(l, 2.0), &pts);
+        assert!(!m.all_connected(), "{:?}", m.steps);
+        assert!(!m.follows_lane_rules());
+    }
+
+    #[test]
+    fn changing_to_a_same_direction_neighbour_is_connected() {
+        let g = graph();
+        let l = g
+            .lanes()
+            .iter()
+            .find(|l| l.length() > 20.0 && g.lane_change_neighbors(l.id).1.is_some())
+            .unwrap();
+        let right = g.lane(g.lane_change_neighbors(l.id).1.unwrap()).unwrap();
+        let pose = pose_on(l, 2.0);
+        let mut pts: Vec<Point2<f64>> = (1..=5).map(|t| l.point_at(2.0 + t as f64)).collect();
+        let target =
+            crate::geometry::project_on_polyline(&right.centerline, &right.stations, &pts[4]);
+        pts.extend((1..=5).map(|t| right.point_at(target.station + t as f64)));
+        let m = g.match_trajectory(&pose, &pts);
+        assert!(m.follows_lane_rules(), "{:?}", m.steps);
+        assert!(m.lane_sequence().contains(&right.id));
+    }
+}

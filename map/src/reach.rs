@@ -447,3 +447,57 @@ impl LaneGraph {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::SyntheticMapConfig;
+    use nalgebra::Vector2;
+
+    #[test]
+    fn budget_limits_the_walk_and_stretches() {
+        let g = SyntheticMapConfig::default().generate(11).unwrap();
+        let l = g
+            .lanes()
+            .iter()
+            .find(|l| !l.is_intersection && l.length() > 10.0)
+            .unwrap();
+        let p = l.point_at(1.0);
+        let pose = Isometry2::new(Vector2::new(p.x, p.y), l.heading_at(1.0));
+        let small = g.reachable_lanes(&pose, 5.0);
+        assert!(small.contains(l.id));
+        let r = small.get(l.id).unwrap();
+        assert!(r.is_start);
+        assert!((r.from_station - 1.0).abs() < 1e-6 && (r.to_station - 6.0).abs() < 1e-6);
+        // A point on the lane beyond the budget is farther than one inside it.
+        assert!(small.distance_to(&l.point_at(3.0)) < 1e-6);
+        assert!(small.distance_to(&l.point_at(9.0)) > 2.0);
+        let big = g.reachable_lanes(&pose, 300.0);
+        assert!(big.len() > small.len());
+        for lane in small.lanes() {
+            assert!(big.contains(lane.lane_id));
+        }
+        // Reversed heading: no start lane among the forward lanes here.
+        let back = Isometry2::new(
+            Vector2::new(p.x, p.y),
+            l.heading_at(1.0) + std::f64::consts::PI,
+        );
+        assert!(!g.reachable_lanes(&back, 50.0).contains(l.id));
+    }
+
+    #[test]
+    fn routes_follow_successors_and_cover_the_length() {
+        let g = SyntheticMapConfig::default().generate(2).unwrap();
+        for l in g.lanes().iter().take(30) {
+            for r in g.lane_routes(l.id, 0.0, 80.0, 8) {
+                assert_eq!(r.lanes[0], l.id);
+                for w in r.lanes.windows(2) {
+                    assert!(g.successors_in_graph(w[0]).contains(&w[1]));
+                }
+                assert!(r.ends_at_map_edge || r.length >= 80.0);
+                let line = r.centerline(&g);
+                assert!((crate::geometry::polyline_length(&line) - r.length).abs() < 1.0);
+            }
+        }
+    }
+}

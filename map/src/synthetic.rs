@@ -229,6 +229,8 @@ impl SyntheticMapConfig {
     /// Generates the map for a seed: the same config and seed give the same map.
     /// The result is checked: one connected component, every lane with a successor
     /// or predecessor, every centerline point inside the drivable area.
+    // Road and lane indices are the keys of the connector plan, hence index loops.
+    #[allow(clippy::needless_range_loop)]
     pub fn generate(&self, seed: u64) -> Result<LaneGraph, SyntheticMapError> {
         self.check()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -497,65 +499,104 @@ impl SyntheticMapConfig {
             let mut hull_points: Vec<Point2<f64>> = Vec::new();
             let mut new_specs: Vec<LaneSegmentSpec> = Vec::new();
             let mut links: Vec<(LaneId, LaneId, LaneId)> = Vec::new();
-            for &(ri, inl) in &incoming {
-                for &(ro, outl) in &outgoing {
-                    if ri == ro {
+            let last_in = |i: usize, k: usize| {
+                let lanes: &Vec<RoadLane> = incoming[i].1;
+                &specs[*lanes[k].spec_index.last().unwrap_or(&0)]
+            };
+            let first_out = |o: usize, k: usize| {
+                let lanes: &Vec<RoadLane> = outgoing[o].1;
+                &specs[lanes[k].spec_index[0]]
+            };
+            // Turn angle (degrees) from incoming road i to outgoing road o.
+            let turn_deg = |i: usize, o: usize| {
+                let cin = last_in(i, 0).centerline.clone().unwrap_or_default();
+                let cout = first_out(o, 0).centerline.clone().unwrap_or_default();
+                let hin = end_heading(&cin, true);
+                let hout = end_heading(&cout, false);
+                wrap_angle(hout.y.atan2(hout.x) - hin.y.atan2(hin.x)).to_degrees()
+            };
+            // (incoming road, lane, outgoing road, lane).
+            let mut plan: Vec<(usize, usize, usize, usize)> = Vec::new();
+            for i in 0..incoming.len() {
+                for o in 0..outgoing.len() {
+                    if incoming[i].0 == outgoing[o].0 {
                         continue;
                     }
-                    let last_in = |k: usize| &specs[*inl[k].spec_index.last().unwrap_or(&0)];
-                    let first_out = |k: usize| &specs[outl[k].spec_index[0]];
-                    let cin = last_in(0).centerline.clone().unwrap_or_default();
-                    let cout = first_out(0).centerline.clone().unwrap_or_default();
-                    let hin = end_heading(&cin, true);
-                    let hout = end_heading(&cout, false);
-                    let turn = wrap_angle(hout.y.atan2(hout.x) - hin.y.atan2(hin.x));
-                    let (n_in, n_out) = (inl.len(), outl.len());
-                    let mut pairs: Vec<(usize, usize)> = Vec::new();
-                    let deg = turn.to_degrees();
+                    let (n_in, n_out) = (incoming[i].1.len(), outgoing[o].1.len());
+                    let deg = turn_deg(i, o);
                     if deg.abs() > 150.0 {
                         continue;
                     } else if deg.abs() <= 35.0 {
                         for k in 0..n_in.max(n_out) {
-                            pairs.push((k.min(n_in - 1), k.min(n_out - 1)));
+                            plan.push((i, k.min(n_in - 1), o, k.min(n_out - 1)));
                         }
                     } else if deg > 0.0 {
-                        pairs.push((0, 0));
+                        plan.push((i, 0, o, 0));
                     } else {
-                        pairs.push((n_in - 1, n_out - 1));
-                    }
-                    pairs.dedup();
-                    for (ki, ko) in pairs {
-                        let from = last_in(ki);
-                        let to = first_out(ko);
-                        let c0 = from.centerline.clone().unwrap_or_default();
-                        let c1 = to.centerline.clone().unwrap_or_default();
-                        let p0 = c0[c0.len() - 1];
-                        let p3 = c1[0];
-                        let d = (p3 - p0).norm();
-                        let t0 = end_heading(&c0, true);
-                        let t3 = end_heading(&c1, false);
-                        let center = bezier(p0, p0 + t0 * (0.4 * d), p3 - t3 * (0.4 * d), p3, 16);
-                        let left = offset_polyline(&center, 0.5 * w);
-                        let right = offset_polyline(&center, -0.5 * w);
-                        hull_points.extend(left.iter().chain(right.iter()).copied());
-                        let id = next_id;
-                        next_id += 1;
-                        links.push((from.id, id, to.id));
-                        new_specs.push(LaneSegmentSpec {
-                            id,
-                            lane_type: LaneType::Vehicle,
-                            is_intersection: true,
-                            left_boundary: left,
-                            right_boundary: right,
-                            left_mark_type: "NONE".into(),
-                            right_mark_type: "NONE".into(),
-                            centerline: Some(center),
-                            successors: vec![to.id],
-                            predecessors: vec![from.id],
-                            ..LaneSegmentSpec::default()
-                        });
+                        plan.push((i, n_in - 1, o, n_out - 1));
                     }
                 }
+            }
+            // Every lane into the node continues and every lane out of it is fed: a lane
+            // left out above takes the straightest way.
+            for i in 0..incoming.len() {
+                for k in 0..incoming[i].1.len() {
+                    if plan.iter().any(|p| p.0 == i && p.1 == k) {
+                        continue;
+                    }
+                    let best = (0..outgoing.len())
+                        .filter(|&o| outgoing[o].0 != incoming[i].0)
+                        .min_by(|&a, &b| turn_deg(i, a).abs().total_cmp(&turn_deg(i, b).abs()));
+                    if let Some(o) = best {
+                        plan.push((i, k, o, k.min(outgoing[o].1.len() - 1)));
+                    }
+                }
+            }
+            for o in 0..outgoing.len() {
+                for k in 0..outgoing[o].1.len() {
+                    if plan.iter().any(|p| p.2 == o && p.3 == k) {
+                        continue;
+                    }
+                    let best = (0..incoming.len())
+                        .filter(|&i| incoming[i].0 != outgoing[o].0)
+                        .min_by(|&a, &b| turn_deg(a, o).abs().total_cmp(&turn_deg(b, o).abs()));
+                    if let Some(i) = best {
+                        plan.push((i, k.min(incoming[i].1.len() - 1), o, k));
+                    }
+                }
+            }
+            plan.sort_unstable();
+            plan.dedup();
+            for (i, ki, o, ko) in plan {
+                let from = last_in(i, ki);
+                let to = first_out(o, ko);
+                let c0 = from.centerline.clone().unwrap_or_default();
+                let c1 = to.centerline.clone().unwrap_or_default();
+                let p0 = c0[c0.len() - 1];
+                let p3 = c1[0];
+                let d = (p3 - p0).norm();
+                let t0 = end_heading(&c0, true);
+                let t3 = end_heading(&c1, false);
+                let center = bezier(p0, p0 + t0 * (0.4 * d), p3 - t3 * (0.4 * d), p3, 16);
+                let left = offset_polyline(&center, 0.5 * w);
+                let right = offset_polyline(&center, -0.5 * w);
+                hull_points.extend(left.iter().chain(right.iter()).copied());
+                let id = next_id;
+                next_id += 1;
+                links.push((from.id, id, to.id));
+                new_specs.push(LaneSegmentSpec {
+                    id,
+                    lane_type: LaneType::Vehicle,
+                    is_intersection: true,
+                    left_boundary: left,
+                    right_boundary: right,
+                    left_mark_type: "NONE".into(),
+                    right_mark_type: "NONE".into(),
+                    centerline: Some(center),
+                    successors: vec![to.id],
+                    predecessors: vec![from.id],
+                    ..LaneSegmentSpec::default()
+                });
             }
             // Road ends at this node belong to the intersection area too.
             for (_, inl) in &incoming {
@@ -671,5 +712,132 @@ impl LaneGraph {
             Ok(g) => g,
             Err(_) => unreachable!("an empty graph has nothing to check"),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Isometry2;
+
+    #[test]
+    fn many_seeds_and_configs_give_valid_maps() {
+        let configs = [
+            SyntheticMapConfig::default(),
+            SyntheticMapConfig {
+                rows: 3,
+                cols: 3,
+                min_lanes: 2,
+                max_lanes: 3,
+                curve_probability: 1.0,
+                max_curve_bulge: 0.2,
+                ..SyntheticMapConfig::default()
+            },
+            SyntheticMapConfig {
+                rows: 1,
+                cols: 2,
+                edge_stubs: false,
+                drop_road_probability: 0.0,
+                ..SyntheticMapConfig::default()
+            },
+        ];
+        for c in &configs {
+            for seed in 0..8 {
+                let g = c.generate(seed).unwrap_or_else(|e| panic!("{e}"));
+                assert_eq!(g.connected_components(), 1);
+                assert!(g.centerline_share_in_drivable_area() == 1.0);
+                assert!(g.lanes().iter().any(|l| l.is_intersection) || c.rows * c.cols == 2);
+            }
+        }
+    }
+
+    #[test]
+    fn same_seed_same_map_other_seed_other_map() {
+        let c = SyntheticMapConfig::default();
+        let a = c.generate(3).unwrap().to_av2_json();
+        assert_eq!(a, c.generate(3).unwrap().to_av2_json());
+        assert_ne!(a, c.generate(4).unwrap().to_av2_json());
+    }
+
+    #[test]
+    fn intersections_have_left_straight_and_right_turns() {
+        let g = LaneGraph::default_map();
+        let (mut left, mut right, mut straight) = (0, 0, 0);
+        for l in g.lanes().iter().filter(|l| l.is_intersection) {
+            let turn = wrap_angle(l.heading_at(l.length()) - l.heading_at(0.0)).to_degrees();
+            if turn > 35.0 {
+                left += 1;
+            } else if turn < -35.0 {
+                right += 1;
+            } else {
+                straight += 1;
+            }
+        }
+        assert!(
+            left > 0 && right > 0 && straight > 0,
+            "{left} {right} {straight}"
+        );
+        // Some intersection has 3 roads (T) and some 4.
+        let mut degrees: Vec<usize> = Vec::new();
+        for l in g.lanes().iter().filter(|l| l.is_intersection) {
+            let pred = l.predecessors[0];
+            let n = g
+                .successors_in_graph(pred)
+                .iter()
+                .filter(|s| g.lane(**s).is_some_and(|x| x.is_intersection))
+                .count();
+            degrees.push(n);
+        }
+        assert!(degrees.iter().any(|&d| d >= 3));
+        // Multi-lane roads have same-direction neighbours.
+        let multi = SyntheticMapConfig {
+            min_lanes: 2,
+            ..SyntheticMapConfig::default()
+        }
+        .generate(1)
+        .unwrap();
+        assert!(multi.lanes().iter().any(|l| {
+            let (a, b) = multi.lane_change_neighbors(l.id);
+            a.is_some() || b.is_some()
+        }));
+    }
+
+    #[test]
+    fn toml_round_trip_and_range_checks() {
+        let c =
+            SyntheticMapConfig::from_toml_str("rows = 3\ncols = 4\nlane_width = 3.2\n").unwrap();
+        assert_eq!((c.rows, c.cols), (3, 4));
+        assert_eq!(c.block_length, SyntheticMapConfig::default().block_length);
+        let text = toml::to_string(&c).unwrap();
+        assert_eq!(SyntheticMapConfig::from_toml_str(&text).unwrap(), c);
+        assert!(SyntheticMapConfig::from_toml_str("lane_width = 9.0").is_err());
+        assert!(SyntheticMapConfig::from_toml_str("rows = 1\ncols = 1").is_err());
+        assert!(SyntheticMapConfig::from_toml_str("colour = 1").is_err());
+    }
+
+    #[test]
+    fn writer_output_loads_back_the_same_graph() {
+        let g = LaneGraph::default_map();
+        let back = LaneGraph::from_av2_json_str(&g.to_av2_json()).unwrap();
+        assert_eq!(back.lanes().len(), g.lanes().len());
+        assert_eq!(back.drivable_areas().len(), g.drivable_areas().len());
+        assert_eq!(
+            back.pedestrian_crossings().len(),
+            g.pedestrian_crossings().len()
+        );
+        for (a, b) in g.lanes().iter().zip(back.lanes()) {
+            assert_eq!(a.id, b.id);
+            assert_eq!(a.successors, b.successors);
+            assert_eq!(a.predecessors, b.predecessors);
+            assert_eq!(a.right_neighbor, b.right_neighbor);
+            assert!((a.length() - b.length()).abs() < 1e-9);
+        }
+        let l = &g.lanes()[0];
+        let p = l.point_at(1.0);
+        let pose = Isometry2::new(nalgebra::Vector2::new(p.x, p.y), l.heading_at(1.0));
+        assert_eq!(
+            back.reachable_lanes(&pose, 80.0).len(),
+            g.reachable_lanes(&pose, 80.0).len()
+        );
     }
 }
