@@ -37,6 +37,7 @@
 pub mod accuracy;
 pub mod aggregate;
 pub mod diversity;
+pub mod feasibility;
 pub mod forecast;
 
 pub use accuracy::{Accuracy, MISS_THRESHOLD_M, accuracy};
@@ -47,6 +48,7 @@ pub use aggregate::{
 pub use diversity::{
     Diversity, diversity, diversity_within_feasible, mean_pairwise_endpoint_distance,
 };
+pub use feasibility::{REACHABLE_MARGIN_M, feasibility, pose_of};
 pub use forecast::{
     GroundTruth, MetricsError, Modes, PROB_SUM_TOLERANCE, Trajectory, check_modes, normalised_probs,
 };
