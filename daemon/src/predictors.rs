@@ -10,6 +10,10 @@
 use std::sync::Arc;
 
 use anyhow::bail;
+use lamp_map::LaneGraph;
+use lamp_model::LampPredictor;
+use lamp_model::config::ModelConfig;
+use lamp_model::predictor::ScenePredictor;
 use lamp_predict::kinematic::KinematicPredictor;
 use lamp_predict::{PredictError, Predictor};
 use lamp_shared::{AgentPrediction, AgentStatus, MODES, Scene};
@@ -17,7 +21,7 @@ use lamp_shared::{AgentPrediction, AgentStatus, MODES, Scene};
 use crate::config::ServeConfig;
 
 /// The predictor names [`build_predictor`] knows.
-pub const NAMES: &[&str] = &["kinematic", "noop"];
+pub const NAMES: &[&str] = &["kinematic", "noop", "lamp", "mtr"];
 
 /// Builds the predictor called `name`.
 pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<dyn Predictor>> {
@@ -25,11 +29,29 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
     match name {
         "kinematic" => Ok(Box::new(KinematicPredictor::new())),
         "noop" => Ok(Box::new(NoopPredictor)),
+        // The learned model: lamp-s with the checkpoint built into lampd, and the MTR-style
+        // baseline at the same size (fixed-seed initialisation until one is trained).
+        "lamp" => Ok(Box::new(LampPredictor::new(
+            ScenePredictor::default_flex()?,
+            lane_graph(config)?,
+        ))),
+        "mtr" => Ok(Box::new(LampPredictor::new(
+            ScenePredictor::fresh(&ModelConfig::mtr_s(), 2026)?,
+            lane_graph(config)?,
+        ))),
         other => bail!(
             "unknown predictor {other:?} in [predictor] name; known: {}",
             NAMES.join(", ")
         ),
     }
+}
+
+/// The lane graph of `[map] file` (AV2 map JSON), or the built-in synthetic map when "".
+fn lane_graph(config: &ServeConfig) -> anyhow::Result<Arc<LaneGraph>> {
+    if config.map.file.is_empty() {
+        return Ok(Arc::new(LaneGraph::default_map()));
+    }
+    Ok(Arc::new(LaneGraph::load_av2(&config.map.file)?))
 }
 
 /// Makes one predictor per call (one per worker thread), all of the same kind.

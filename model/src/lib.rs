@@ -10,6 +10,9 @@
 //!   selector, refining decoder with a GMM head.
 //! - [`loss`]: the stage-1 and stage-2 losses and the lane prior; [`nms`]: the one NMS.
 //! - [`checkpoint`]: burnpack checkpoints, the built-in default, the model id.
+//! - [`predictor::ScenePredictor`]: all targets of a scene in one forward pass, NMS, world
+//!   frame; [`LampPredictor`]: it as lampd's `Predictor` on a lamp-map lane graph, with
+//!   the kinematic fallback for agents it cannot featurise.
 //!
 //! ```
 //! use burn::prelude::*;
@@ -42,6 +45,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod features;
 pub mod frame;
+pub mod lane_graph;
 pub mod loss;
 pub mod model;
 pub mod nms;
@@ -53,4 +57,5 @@ pub mod synthetic;
 pub use checkpoint::{CheckpointError, default_model, model_id};
 pub use config::{IntentionKind, ModelConfig, QuantizerKind};
 pub use frame::AgentFrame;
+pub use lane_graph::LampPredictor;
 pub use model::LampModel;

@@ -64,6 +64,16 @@ impl ScenePredictor {
         ))
     }
 
+    /// A freshly initialised model of `config` on the flex CPU backend (weights drawn with
+    /// `seed`), its id from the bytes of its record: for configs with no trained
+    /// checkpoint yet (the MTR-style baseline).
+    pub fn fresh(config: &ModelConfig, seed: u64) -> Result<ScenePredictor, CheckpointError> {
+        let device = Device::flex();
+        device.seed(seed);
+        let bytes = checkpoint::to_bytes(LampModel::new(config, &device))?;
+        ScenePredictor::from_checkpoint_bytes(config, &bytes, device)
+    }
+
     /// The built-in lamp-s checkpoint on the flex CPU backend.
     pub fn default_flex() -> Result<ScenePredictor, CheckpointError> {
         let device = Device::flex();

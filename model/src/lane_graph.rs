@@ -1,0 +1,244 @@
+//! The glue to lamp-map: the lane graph as a [`MapContext`], the lane-prior distances from
+//! its reachable-lane sets, and [`LampPredictor`], the model behind lampd's
+//! [`lamp_predict::Predictor`] trait.
+
+use std::sync::Arc;
+
+use lamp_map::{Isometry2, LaneGraph, Point2, Vector2};
+use lamp_predict::{PredictError, Predictor};
+use lamp_shared::{AgentPrediction, AgentStatus, Scene};
+
+use crate::features::{MapContext, MapPolyline, PolylineKind};
+use crate::frame::AgentFrame;
+use crate::loss::endpoint_distances;
+use crate::predictor::{ScenePredictor, TargetOutcome};
+
+/// Largest lane-prior distance, metres: endpoints farther (or an empty reachable set)
+/// count as this far, which keeps P_lane finite.
+pub const MAX_LANE_DISTANCE_M: f32 = 100.0;
+
+/// The world pose of an agent frame in lamp-map's f64 types.
+pub fn frame_pose(frame: &AgentFrame) -> Isometry2<f64> {
+    let o = frame.origin();
+    Isometry2::new(
+        Vector2::new(o[0] as f64, o[1] as f64),
+        frame.heading() as f64,
+    )
+}
+
+impl MapContext for LaneGraph {
+    fn polylines_near(
+        &self,
+        frame: &AgentFrame,
+        radius: f32,
+        max_polylines: usize,
+        points_per_polyline: usize,
+        spacing: f32,
+    ) -> Vec<MapPolyline> {
+        LaneGraph::polylines_near(
+            self,
+            &frame_pose(frame),
+            radius as f64,
+            max_polylines,
+            points_per_polyline,
+            spacing as f64,
+        )
+        .into_iter()
+        .map(|p| MapPolyline {
+            points: p.points.iter().map(|q| [q.x as f32, q.y as f32]).collect(),
+            kind: PolylineKind::LaneCenterline,
+        })
+        .collect()
+    }
+}
+
+/// The lane-prior distances d_k (metres, at most [`MAX_LANE_DISTANCE_M`]) from each
+/// intention endpoint (agent frame, metres) to the lanes reachable from the frame's pose
+/// within `budget_m` metres along the lanes.
+pub fn reachable_lane_distances(
+    graph: &LaneGraph,
+    frame: &AgentFrame,
+    endpoints: &[[f32; 2]],
+    budget_m: f64,
+) -> Vec<f32> {
+    let reachable = graph.reachable_lanes(&frame_pose(frame), budget_m);
+    endpoint_distances(frame, endpoints, |p| {
+        let d = reachable.distance_to(&Point2::new(p[0] as f64, p[1] as f64)) as f32;
+        if d.is_finite() {
+            d.min(MAX_LANE_DISTANCE_M)
+        } else {
+            MAX_LANE_DISTANCE_M
+        }
+    })
+}
+
+/// The learned model as a lampd predictor, on one lane graph. Targets it cannot
+/// featurise (off the map, no map polyline near) get the kinematic prediction with
+/// [`AgentStatus::FallbackKinematic`].
+pub struct LampPredictor {
+    inner: ScenePredictor,
+    map: Arc<LaneGraph>,
+}
+
+impl std::fmt::Debug for LampPredictor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LampPredictor")
+            .field("model_id", &self.inner.model_id())
+            .field("map", &self.map.stats())
+            .finish()
+    }
+}
+
+impl LampPredictor {
+    /// The predictor of a loaded model on `map`.
+    pub fn new(inner: ScenePredictor, map: Arc<LaneGraph>) -> LampPredictor {
+        LampPredictor { inner, map }
+    }
+
+    /// The model it serves.
+    pub fn scene_predictor(&self) -> &ScenePredictor {
+        &self.inner
+    }
+
+    /// The prediction of an agent the model could not featurise.
+    fn fallback(scene: &Scene, index: usize) -> AgentPrediction {
+        let agent = &scene.agents[index];
+        match lamp_predict::kinematic::predict_agent(agent) {
+            Some(mut p) => {
+                p.status = AgentStatus::FallbackKinematic;
+                p
+            }
+            None => AgentPrediction::empty(agent.track_id, AgentStatus::NoValidHistory),
+        }
+    }
+}
+
+impl Predictor for LampPredictor {
+    fn model_id(&self) -> &str {
+        self.inner.model_id()
+    }
+
+    fn predict(
+        &mut self,
+        scene: &Scene,
+        out: &mut Vec<AgentPrediction>,
+    ) -> Result<(), PredictError> {
+        let outcomes = self
+            .inner
+            .predict_targets(scene, self.map.as_ref())
+            .map_err(|e| PredictError::Model {
+                predictor: self.inner.model_id().to_string(),
+                reason: e.to_string(),
+            })?;
+        for outcome in outcomes {
+            match outcome {
+                TargetOutcome::Predicted(p) => out.push(*p),
+                TargetOutcome::NotFeaturised { index, .. } => {
+                    out.push(Self::fallback(scene, index))
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::checkpoint;
+    use crate::config::ModelConfig;
+    use crate::features::featurise_target;
+    use crate::model::LampModel;
+    use burn::prelude::Device;
+    use lamp_shared::limits::HISTORY_STEPS;
+    use lamp_shared::{Agent, AgentState, AgentType};
+
+    fn agent_on_lane(graph: &LaneGraph, lane: usize, track_id: u64) -> Agent {
+        let l = &graph.lanes()[lane];
+        let history = (0..HISTORY_STEPS)
+            .map(|t| {
+                let s = 1.0 + t as f64 * 0.2;
+                let p = l.point_at(s.min(l.length()));
+                let h = l.heading_at(s.min(l.length())) as f32;
+                AgentState {
+                    x: p.x as f32,
+                    y: p.y as f32,
+                    heading: h,
+                    vx: 2.0 * h.cos(),
+                    vy: 2.0 * h.sin(),
+                    valid: true,
+                }
+            })
+            .collect();
+        Agent {
+            track_id,
+            agent_type: AgentType::Vehicle,
+            predict: true,
+            history,
+        }
+    }
+
+    #[test]
+    fn lane_graph_polylines_feed_the_features() {
+        let graph = LaneGraph::default_map();
+        let config = ModelConfig::lamp_s();
+        let scene = Scene {
+            agents: vec![agent_on_lane(&graph, 0, 1), agent_on_lane(&graph, 3, 2)],
+            ..Scene::default()
+        };
+        let f = featurise_target(&config, &scene, 0, &graph).unwrap();
+        let polylines = f.map_valid.iter().filter(|v| **v).count();
+        assert!(polylines > 0);
+        // The target drives along its lane: a polyline point lies near the origin.
+        let near_origin = f
+            .map
+            .chunks(crate::config::MAP_POINT_FEATURES)
+            .zip(&f.map_point_valid)
+            .filter(|(_, v)| **v)
+            .any(|(p, _)| p[0].abs() < 0.2 && p[1].abs() < 0.2);
+        assert!(near_origin);
+    }
+
+    #[test]
+    fn lane_distances_are_small_on_the_lane_and_large_off_it() {
+        let graph = LaneGraph::default_map();
+        let agent = agent_on_lane(&graph, 0, 1);
+        let (_, last) = agent.last_valid().unwrap();
+        let frame = AgentFrame::of_state(last);
+        let d = reachable_lane_distances(&graph, &frame, &[[0.0, 0.0], [0.0, 500.0]], 100.0);
+        assert!(d[0] < 0.5, "{d:?}");
+        assert!(d[1] > 10.0 && d[1] <= MAX_LANE_DISTANCE_M, "{d:?}");
+    }
+
+    #[test]
+    fn off_map_agents_get_the_kinematic_fallback_and_on_map_ones_the_model() {
+        let graph = Arc::new(LaneGraph::default_map());
+        let device = Device::flex();
+        let config = ModelConfig::lamp_s();
+        let bytes = checkpoint::to_bytes(LampModel::new(&config, &device)).unwrap();
+        let inner = ScenePredictor::from_checkpoint_bytes(&config, &bytes, device).unwrap();
+        let mut predictor = LampPredictor::new(inner, graph.clone());
+        let mut far = agent_on_lane(&graph, 0, 9);
+        for s in &mut far.history {
+            s.x += 50_000.0;
+        }
+        let mut ignored = agent_on_lane(&graph, 2, 5);
+        ignored.predict = false;
+        let scene = Scene {
+            agents: vec![agent_on_lane(&graph, 0, 1), far, ignored],
+            ..Scene::default()
+        };
+        let mut out = Vec::new();
+        predictor.predict(&scene, &mut out).unwrap();
+        assert_eq!(out.len(), 2);
+        assert_eq!((out[0].track_id, out[0].status), (1, AgentStatus::Ok));
+        assert_eq!(
+            (out[1].track_id, out[1].status),
+            (9, AgentStatus::FallbackKinematic)
+        );
+        for p in &out {
+            assert!((p.probs.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+        }
+        assert_eq!(predictor.model_id(), checkpoint::model_id(&config, &bytes));
+    }
+}
