@@ -4,6 +4,8 @@
 //! (Doc comment to be completed: kinematic multimodal baseline, lane following.)
 #![warn(missing_docs)]
 
+pub mod lane_following;
+
 use lamp_shared::{AgentPrediction, Scene};
 
 /// Why a predictor could not answer a scene at all.
@@ -32,5 +34,9 @@ pub trait Predictor: Send {
     /// Predicts every agent of `scene` whose `predict` flag is set, in scene order,
     /// appending one [`AgentPrediction`] per target to `out` (which the caller clears).
     /// Modes are in the world frame; the probabilities of a prediction sum to 1.
-    fn predict(&mut self, scene: &Scene, out: &mut Vec<AgentPrediction>) -> Result<(), PredictError>;
+    fn predict(
+        &mut self,
+        scene: &Scene,
+        out: &mut Vec<AgentPrediction>,
+    ) -> Result<(), PredictError>;
 }

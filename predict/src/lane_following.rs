@@ -1,0 +1,435 @@
+//! Lane following: the lane graph alone predicts where an agent goes.
+//!
+//! The agent's current lanes are matched by distance and heading; every route along
+//! successor links (and, with a lower weight, from a same-direction neighbour: a lane
+//! change) gives one mode, driven with the agent's speed profile (its current speed with
+//! its recent acceleration fading out) while its lateral offset from the centerline
+//! decays. A route's weight is its start lane's match quality times one over the number
+//! of choices at each fork. Routes that end within a metre of each other merge; when
+//! fewer than [`MODES`] remain, slower and faster variants of the likeliest routes pad
+//! the set. Probabilities sum to 1. Everything is in the world frame.
+
+use crate::{PredictError, Predictor};
+use lamp_map::{Isometry2, LaneGraph, LaneMatch, LaneType, Point2, ReachableConfig, Vector2};
+use lamp_shared::limits::{FUTURE_STEPS, MODES, STEP_SECONDS};
+use lamp_shared::{Agent, AgentPrediction, AgentStatus, AgentType, Scene};
+use std::sync::Arc;
+
+/// Model id of the lane-following predictor.
+pub const LANE_FOLLOWING_MODEL_ID: &str = "lane-following-v1";
+
+/// Time constant of the decay of the lateral offset from the centerline, seconds.
+const OFFSET_DECAY_S: f64 = 1.5;
+/// Time constant of the fading of the observed acceleration, seconds.
+const ACCEL_FADE_S: f64 = 2.0;
+/// Highest speed a mode reaches, m/s.
+const MAX_SPEED: f64 = 40.0;
+/// Routes whose end points are closer than this (metres) are one mode.
+const MERGE_DISTANCE: f64 = 1.0;
+/// Weight factor of a route that starts with a lane change.
+const LANE_CHANGE_WEIGHT: f64 = 0.2;
+/// Speed factors of the padding variants and their weight factors.
+const SPEED_VARIANTS: [(f64, f64); 4] = [(0.75, 0.3), (1.25, 0.3), (0.5, 0.15), (1.5, 0.15)];
+
+/// The lane-following predictor over a shared lane graph.
+#[derive(Debug, Clone)]
+pub struct LaneFollowingPredictor {
+    graph: Arc<LaneGraph>,
+}
+
+impl LaneFollowingPredictor {
+    /// A predictor on this graph.
+    pub fn new(graph: Arc<LaneGraph>) -> LaneFollowingPredictor {
+        LaneFollowingPredictor { graph }
+    }
+
+    /// The graph it predicts on.
+    pub fn graph(&self) -> &Arc<LaneGraph> {
+        &self.graph
+    }
+}
+
+impl Predictor for LaneFollowingPredictor {
+    fn model_id(&self) -> &str {
+        LANE_FOLLOWING_MODEL_ID
+    }
+
+    /// Agents with a lane near get a lane-following prediction (status `Ok`); others a
+    /// constant-velocity straight line (status `FallbackKinematic`).
+    fn predict(
+        &mut self,
+        scene: &Scene,
+        out: &mut Vec<AgentPrediction>,
+    ) -> Result<(), PredictError> {
+        for agent in scene.agents.iter().filter(|a| a.predict) {
+            let p = match predict_agent(&self.graph, agent) {
+                Some(p) => p,
+                None => match straight_line(agent) {
+                    Some(mut p) => {
+                        p.status = AgentStatus::FallbackKinematic;
+                        p
+                    }
+                    None => AgentPrediction::empty(agent.track_id, AgentStatus::NoValidHistory),
+                },
+            };
+            out.push(p);
+        }
+        Ok(())
+    }
+}
+
+/// The agent's current pose, speed (m/s) and acceleration (m/s^2) from its history.
+fn motion(agent: &Agent) -> Option<(Isometry2<f64>, f64, f64)> {
+    let (idx, s) = agent.last_valid()?;
+    let speed = (s.vx as f64).hypot(s.vy as f64);
+    let pose = Isometry2::new(Vector2::new(s.x as f64, s.y as f64), s.heading as f64);
+    if !(speed.is_finite() && pose.translation.vector.iter().all(|v| v.is_finite())) {
+        return None;
+    }
+    // Acceleration over the last second (or what of it is observed).
+    let mut accel = 0.0;
+    for back in (3..=10).rev() {
+        if idx >= back
+            && let Some(e) = agent.history.get(idx - back).filter(|e| e.valid)
+        {
+            let v0 = (e.vx as f64).hypot(e.vy as f64);
+            accel = (speed - v0) / (back as f64 * STEP_SECONDS as f64);
+            break;
+        }
+    }
+    let accel = if accel.is_finite() {
+        accel.clamp(-4.0, 3.0)
+    } else {
+        0.0
+    };
+    Some((pose, speed, accel))
+}
+
+/// Distance travelled by time `t` with speed `v0`, acceleration `a` fading with
+/// [`ACCEL_FADE_S`], speed kept in `[0, MAX_SPEED]` (integrated per step).
+fn travel_profile(v0: f64, a: f64, factor: f64) -> [f64; FUTURE_STEPS] {
+    let dt = STEP_SECONDS as f64;
+    let mut out = [0.0; FUTURE_STEPS];
+    let mut s = 0.0;
+    for (k, o) in out.iter_mut().enumerate() {
+        let t = (k + 1) as f64 * dt;
+        let v = ((v0 + a * ACCEL_FADE_S * (1.0 - (-t / ACCEL_FADE_S).exp())) * factor)
+            .clamp(0.0, MAX_SPEED);
+        s += v * dt;
+        *o = s;
+    }
+    out
+}
+
+/// Points along `line` (cumulative `stations`) at the travelled distances, with a
+/// lateral offset decaying from `offset0`; past the line's end, straight on.
+fn along(
+    line: &[Point2<f64>],
+    stations: &[f64],
+    travel: &[f64; FUTURE_STEPS],
+    offset0: f64,
+) -> [[f32; 2]; FUTURE_STEPS] {
+    let mut out = [[0.0f32; 2]; FUTURE_STEPS];
+    let total = stations.last().copied().unwrap_or(0.0);
+    let n = line.len();
+    for (k, o) in out.iter_mut().enumerate() {
+        let t = (k + 1) as f64 * STEP_SECONDS as f64;
+        let s = travel[k];
+        let (base, seg) = lamp_map::geometry::point_at_station(line, stations, s.min(total));
+        let seg = seg.min(n.saturating_sub(2));
+        let dir = lamp_map::geometry::direction(&line[seg], &line[seg + 1], Vector2::x());
+        let normal = Vector2::new(-dir.y, dir.x);
+        let p =
+            base + dir * (s - total).max(0.0) + normal * (offset0 * (-t / OFFSET_DECAY_S).exp());
+        *o = [p.x as f32, p.y as f32];
+    }
+    out
+}
+
+/// A route's centerline, its stations, the agent's lateral offset and the route weight.
+type RouteLine = (Vec<Point2<f64>>, Vec<f64>, f64, f64);
+
+/// A mode candidate: its points and weight.
+struct Mode {
+    points: [[f32; 2]; FUTURE_STEPS],
+    weight: f64,
+}
+
+/// The lane-following prediction of one agent, or `None` when it has no valid state,
+/// is not a road vehicle or cyclist, or no lane matches its pose. Status is `Ok`; a
+/// caller using it as a fallback sets its own status.
+pub fn predict_agent(graph: &LaneGraph, agent: &Agent) -> Option<AgentPrediction> {
+    if !(agent.agent_type.is_vehicle_like() || agent.agent_type == AgentType::Cyclist) {
+        return None;
+    }
+    let (pose, speed, accel) = motion(agent)?;
+    let mut starts: Vec<LaneMatch> = graph.match_pose(&pose, &ReachableConfig::default());
+    let fits = |m: &LaneMatch| {
+        let t = graph.lane(m.lane_id).map(|l| l.lane_type);
+        match agent.agent_type {
+            AgentType::Cyclist => true,
+            AgentType::Bus => t != Some(LaneType::Bike),
+            _ => t == Some(LaneType::Vehicle) || t == Some(LaneType::Bus),
+        }
+    };
+    if starts.iter().any(fits) {
+        starts.retain(fits);
+    }
+    if starts.is_empty() {
+        return None;
+    }
+    let travel = travel_profile(speed, accel, 1.0);
+    let needed = travel[FUTURE_STEPS - 1] * SPEED_VARIANTS[3].0 + 5.0;
+    let position = Point2::from(pose.translation.vector);
+
+    // Start points: each matched lane, and its same-direction neighbours (lane changes).
+    let mut origins: Vec<(lamp_map::LaneId, f64, f64, f64)> = Vec::new(); // lane, station, offset, weight
+    for m in &starts {
+        let w = (-0.5 * (m.distance / 1.5).powi(2)).exp()
+            * (-0.5 * (m.heading_difference / 0.5).powi(2)).exp();
+        origins.push((m.lane_id, m.station, m.offset, w.max(1e-6)));
+    }
+    for m in starts.clone() {
+        let (left, right) = graph.lane_change_neighbors(m.lane_id);
+        for n in [left, right].into_iter().flatten() {
+            if origins.iter().any(|o| o.0 == n) {
+                continue;
+            }
+            let Some(l) = graph.lane(n) else { continue };
+            let pr = lamp_map::geometry::project_on_polyline(&l.centerline, &l.stations, &position);
+            origins.push((n, pr.station, pr.offset, LANE_CHANGE_WEIGHT * 0.5));
+        }
+    }
+
+    let mut modes: Vec<Mode> = Vec::new();
+    let mut route_lines: Vec<RouteLine> = Vec::new();
+    for (lane, station, offset, w) in origins {
+        let routes = graph.lane_routes(lane, station, needed, 8);
+        for r in routes {
+            // One over the number of choices at each fork.
+            let mut prior = 1.0;
+            for id in &r.lanes[..r.lanes.len().saturating_sub(1)] {
+                prior /= graph.successors_in_graph(*id).len().max(1) as f64;
+            }
+            let line = r.centerline(graph);
+            if line.len() < 2 {
+                continue;
+            }
+            let st = lamp_map::geometry::cumulative_lengths(&line);
+            let points = along(&line, &st, &travel, offset);
+            let weight = w * prior;
+            route_lines.push((line, st, offset, weight));
+            push_merged(&mut modes, points, weight);
+        }
+    }
+    if modes.is_empty() {
+        return None;
+    }
+    modes.sort_by(|a, b| b.weight.total_cmp(&a.weight));
+    modes.truncate(MODES);
+    // Pad with speed variants of the likeliest routes.
+    route_lines.sort_by(|a, b| b.3.total_cmp(&a.3));
+    'pad: for &(factor, wf) in &SPEED_VARIANTS {
+        for (line, st, offset, weight) in &route_lines {
+            if modes.len() >= MODES {
+                break 'pad;
+            }
+            let points = along(line, st, &travel_profile(speed, accel, factor), *offset);
+            let before = modes.len();
+            push_merged(&mut modes, points, weight * wf);
+            if modes.len() > before {
+                break;
+            }
+        }
+    }
+    // Still short (a standing agent: every variant is the same point): repeat the best.
+    while modes.len() < MODES {
+        let points = modes[0].points;
+        modes.push(Mode {
+            points,
+            weight: 0.0,
+        });
+    }
+    let total: f64 = modes.iter().map(|m| m.weight).sum();
+    let mut pred = AgentPrediction::empty(agent.track_id, AgentStatus::Ok);
+    for (k, m) in modes.iter().enumerate() {
+        pred.modes[k] = m.points;
+        pred.probs[k] = if total > 0.0 {
+            (m.weight / total) as f32
+        } else {
+            1.0 / MODES as f32
+        };
+    }
+    let sum: f32 = pred.probs.iter().sum();
+    if sum > 0.0 {
+        for p in pred.probs.iter_mut() {
+            *p /= sum;
+        }
+    }
+    Some(pred)
+}
+
+/// Adds a mode, or merges its weight into an existing one that ends within
+/// [`MERGE_DISTANCE`] and stays close all along.
+fn push_merged(modes: &mut Vec<Mode>, points: [[f32; 2]; FUTURE_STEPS], weight: f64) {
+    let dist = |a: &[f32; 2], b: &[f32; 2]| ((a[0] - b[0]).hypot(a[1] - b[1])) as f64;
+    let last = FUTURE_STEPS - 1;
+    for m in modes.iter_mut() {
+        if dist(&m.points[last], &points[last]) < MERGE_DISTANCE
+            && dist(&m.points[last / 2], &points[last / 2]) < MERGE_DISTANCE
+        {
+            m.weight += weight;
+            return;
+        }
+    }
+    modes.push(Mode { points, weight });
+}
+
+/// A constant-velocity straight line in all modes (equal probabilities), for agents
+/// with no lane near; `None` without a valid state.
+fn straight_line(agent: &Agent) -> Option<AgentPrediction> {
+    let (_, s) = agent.last_valid()?;
+    let mut pred = AgentPrediction::empty(agent.track_id, AgentStatus::FallbackKinematic);
+    let mut line = [[0.0f32; 2]; FUTURE_STEPS];
+    for (k, p) in line.iter_mut().enumerate() {
+        let t = (k + 1) as f32 * STEP_SECONDS;
+        *p = [s.x + s.vx * t, s.y + s.vy * t];
+    }
+    pred.modes = [line; MODES];
+    pred.probs = [1.0 / MODES as f32; MODES];
+    Some(pred)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lamp_map::SyntheticMapConfig;
+    use lamp_shared::AgentState;
+    use lamp_shared::limits::HISTORY_STEPS;
+
+    /// An agent driving along `lane` at `speed`, arriving at `station` now.
+    fn agent_on(graph: &LaneGraph, lane: lamp_map::LaneId, station: f64, speed: f64) -> Agent {
+        let l = graph.lane(lane).unwrap();
+        let history = (0..HISTORY_STEPS)
+            .map(|k| {
+                let back = (HISTORY_STEPS - 1 - k) as f64 * STEP_SECONDS as f64 * speed;
+                let s = (station - back).max(0.0);
+                let p = l.point_at(s);
+                let h = l.heading_at(s);
+                AgentState {
+                    x: p.x as f32,
+                    y: p.y as f32,
+                    heading: h as f32,
+                    vx: (speed * h.cos()) as f32,
+                    vy: (speed * h.sin()) as f32,
+                    valid: true,
+                }
+            })
+            .collect();
+        Agent {
+            track_id: 7,
+            agent_type: AgentType::Vehicle,
+            predict: true,
+            history,
+        }
+    }
+
+    fn graph() -> LaneGraph {
+        SyntheticMapConfig::default().generate(3).unwrap()
+    }
+
+    #[test]
+    fn modes_follow_lanes_and_probabilities_sum_to_one() {
+        let g = graph();
+        // A road lane leading into an intersection with several ways out.
+        let lane = g
+            .lanes()
+            .iter()
+            .find(|l| {
+                !l.is_intersection && l.length() > 15.0 && g.successors_in_graph(l.id).len() >= 2
+            })
+            .unwrap();
+        let agent = agent_on(&g, lane.id, lane.length() - 10.0, 8.0);
+        let p = predict_agent(&g, &agent).unwrap();
+        assert_eq!(p.status, AgentStatus::Ok);
+        let sum: f32 = p.probs.iter().sum();
+        assert!((sum - 1.0).abs() < 1e-5);
+        // Several distinct routes: end points spread apart.
+        let ends: Vec<[f32; 2]> = p.modes.iter().map(|m| m[FUTURE_STEPS - 1]).collect();
+        let spread = ends
+            .iter()
+            .flat_map(|a| ends.iter().map(move |b| (a[0] - b[0]).hypot(a[1] - b[1])))
+            .fold(0.0f32, f32::max);
+        assert!(spread > 10.0, "modes do not spread: {ends:?}");
+        // The likeliest modes stay on lanes: every point in the drivable area and
+        // matched to lanes by the graph's own lane rules.
+        let start = agent.last_valid().unwrap().1;
+        let pose = Isometry2::new(
+            Vector2::new(start.x as f64, start.y as f64),
+            start.heading as f64,
+        );
+        for k in 0..MODES {
+            if p.probs[k] < 0.05 {
+                continue;
+            }
+            let pts: Vec<Point2<f64>> = p.modes[k]
+                .iter()
+                .map(|q| Point2::new(q[0] as f64, q[1] as f64))
+                .collect();
+            assert!(
+                pts.iter().all(|q| g.in_drivable_area(q)),
+                "mode {k} leaves the road"
+            );
+            let m = g.match_trajectory(&pose, &pts);
+            assert!(m.follows_lane_rules(), "mode {k}: {:?}", m.steps);
+        }
+        // Travelled distance is near speed times horizon for the base modes.
+        let d = ((ends[0][0] - start.x).hypot(ends[0][1] - start.y)) as f64;
+        assert!(d > 0.5 * 8.0 * 6.0 && d < 1.5 * 8.0 * 6.0, "travelled {d}");
+    }
+
+    #[test]
+    fn standing_agent_stays_put() {
+        let g = graph();
+        let lane = g.lanes().iter().find(|l| l.length() > 10.0).unwrap();
+        let agent = agent_on(&g, lane.id, 5.0, 0.0);
+        let p = predict_agent(&g, &agent).unwrap();
+        let s = agent.last_valid().unwrap().1;
+        for m in &p.modes {
+            let e = m[FUTURE_STEPS - 1];
+            assert!((e[0] - s.x).hypot(e[1] - s.y) < 1.0);
+        }
+        assert!((p.probs.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn off_map_agents_fall_back_to_a_straight_line() {
+        let g = Arc::new(graph());
+        let mut agent = agent_on(&g, g.lanes()[0].id, 5.0, 5.0);
+        for s in agent.history.iter_mut() {
+            s.x += 10_000.0;
+        }
+        assert!(predict_agent(&g, &agent).is_none());
+        let mut pedestrian = agent_on(&g, g.lanes()[0].id, 5.0, 1.0);
+        pedestrian.agent_type = AgentType::Pedestrian;
+        pedestrian.track_id = 8;
+        assert!(predict_agent(&g, &pedestrian).is_none());
+        let scene = Scene {
+            agents: vec![agent.clone(), pedestrian],
+            ..Scene::default()
+        };
+        let mut predictor = LaneFollowingPredictor::new(g);
+        let mut out = Vec::new();
+        predictor.predict(&scene, &mut out).unwrap();
+        assert_eq!(out.len(), 2);
+        assert!(
+            out.iter()
+                .all(|p| p.status == AgentStatus::FallbackKinematic)
+        );
+        let s = agent.last_valid().unwrap().1;
+        let e = out[0].modes[0][FUTURE_STEPS - 1];
+        assert!((e[0] - (s.x + s.vx * 6.0)).abs() < 0.1);
+        assert!((out[0].probs.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        assert_eq!(predictor.model_id(), LANE_FOLLOWING_MODEL_ID);
+    }
+}
