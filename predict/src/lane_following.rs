@@ -7,7 +7,8 @@
 //! decays. A route's weight is its start lane's match quality times one over the number
 //! of choices at each fork. Routes that end within a metre of each other merge; when
 //! fewer than [`MODES`] remain, slower and faster variants of the likeliest routes pad
-//! the set. Probabilities sum to 1. Everything is in the world frame.
+//! the set. Probabilities sum to 1. Everything is in the world frame. Agents with no
+//! lane near get the kinematic prediction instead.
 
 use crate::{PredictError, Predictor};
 use lamp_map::{Isometry2, LaneGraph, LaneMatch, LaneType, Point2, ReachableConfig, Vector2};
@@ -54,8 +55,9 @@ impl Predictor for LaneFollowingPredictor {
         LANE_FOLLOWING_MODEL_ID
     }
 
-    /// Agents with a lane near get a lane-following prediction (status `Ok`); others a
-    /// constant-velocity straight line (status `FallbackKinematic`).
+    /// Agents with a lane near get a lane-following prediction (status `Ok`); others the
+    /// kinematic prediction of [`crate::kinematic::predict_agent`] (status
+    /// `FallbackKinematic`).
     fn predict(
         &mut self,
         scene: &Scene,
@@ -64,7 +66,7 @@ impl Predictor for LaneFollowingPredictor {
         for agent in scene.agents.iter().filter(|a| a.predict) {
             let p = match predict_agent(&self.graph, agent) {
                 Some(p) => p,
-                None => match straight_line(agent) {
+                None => match crate::kinematic::predict_agent(agent) {
                     Some(mut p) => {
                         p.status = AgentStatus::FallbackKinematic;
                         p
@@ -285,21 +287,6 @@ fn push_merged(modes: &mut Vec<Mode>, points: [[f32; 2]; FUTURE_STEPS], weight: 
     modes.push(Mode { points, weight });
 }
 
-/// A constant-velocity straight line in all modes (equal probabilities), for agents
-/// with no lane near; `None` without a valid state.
-fn straight_line(agent: &Agent) -> Option<AgentPrediction> {
-    let (_, s) = agent.last_valid()?;
-    let mut pred = AgentPrediction::empty(agent.track_id, AgentStatus::FallbackKinematic);
-    let mut line = [[0.0f32; 2]; FUTURE_STEPS];
-    for (k, p) in line.iter_mut().enumerate() {
-        let t = (k + 1) as f32 * STEP_SECONDS;
-        *p = [s.x + s.vx * t, s.y + s.vy * t];
-    }
-    pred.modes = [line; MODES];
-    pred.probs = [1.0 / MODES as f32; MODES];
-    Some(pred)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -403,7 +390,7 @@ mod tests {
     }
 
     #[test]
-    fn off_map_agents_fall_back_to_a_straight_line() {
+    fn off_map_agents_fall_back_to_the_kinematic_prediction() {
         let g = Arc::new(graph());
         let mut agent = agent_on(&g, g.lanes()[0].id, 5.0, 5.0);
         for s in agent.history.iter_mut() {
@@ -426,9 +413,8 @@ mod tests {
             out.iter()
                 .all(|p| p.status == AgentStatus::FallbackKinematic)
         );
-        let s = agent.last_valid().unwrap().1;
-        let e = out[0].modes[0][FUTURE_STEPS - 1];
-        assert!((e[0] - (s.x + s.vx * 6.0)).abs() < 0.1);
+        let kinematic = crate::kinematic::predict_agent(&agent).unwrap();
+        assert_eq!(out[0].modes, kinematic.modes);
         assert!((out[0].probs.iter().sum::<f32>() - 1.0).abs() < 1e-5);
         assert_eq!(predictor.model_id(), LANE_FOLLOWING_MODEL_ID);
     }

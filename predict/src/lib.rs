@@ -4,6 +4,7 @@
 //! (Doc comment to be completed: kinematic multimodal baseline, lane following.)
 #![warn(missing_docs)]
 
+pub mod kinematic;
 pub mod lane_following;
 
 use lamp_shared::{AgentPrediction, Scene};
