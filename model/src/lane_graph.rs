@@ -73,8 +73,8 @@ pub fn reachable_lane_distances(
 }
 
 /// The learned model as a lampd predictor, on one lane graph. Targets it cannot
-/// featurise (off the map, no map polyline near) get the kinematic prediction with
-/// [`AgentStatus::FallbackKinematic`].
+/// featurise get the lane-following prediction ([`AgentStatus::FallbackLane`]) where a
+/// lane matches their pose, else the kinematic one ([`AgentStatus::FallbackKinematic`]).
 pub struct LampPredictor {
     inner: ScenePredictor,
     map: Arc<LaneGraph>,
@@ -100,9 +100,14 @@ impl LampPredictor {
         &self.inner
     }
 
-    /// The prediction of an agent the model could not featurise.
-    fn fallback(scene: &Scene, index: usize) -> AgentPrediction {
+    /// The prediction of an agent the model could not featurise: lane following where a
+    /// lane matches its pose, else kinematic.
+    fn fallback(&self, scene: &Scene, index: usize) -> AgentPrediction {
         let agent = &scene.agents[index];
+        if let Some(mut p) = lamp_predict::lane_following::predict_agent(&self.map, agent) {
+            p.status = AgentStatus::FallbackLane;
+            return p;
+        }
         match lamp_predict::kinematic::predict_agent(agent) {
             Some(mut p) => {
                 p.status = AgentStatus::FallbackKinematic;
@@ -133,9 +138,7 @@ impl Predictor for LampPredictor {
         for outcome in outcomes {
             match outcome {
                 TargetOutcome::Predicted(p) => out.push(*p),
-                TargetOutcome::NotFeaturised { index, .. } => {
-                    out.push(Self::fallback(scene, index))
-                }
+                TargetOutcome::NotFeaturised { index, .. } => out.push(self.fallback(scene, index)),
             }
         }
         Ok(())
@@ -240,5 +243,31 @@ mod tests {
             assert!((p.probs.iter().sum::<f32>() - 1.0).abs() < 1e-4);
         }
         assert_eq!(predictor.model_id(), checkpoint::model_id(&config, &bytes));
+    }
+
+    #[test]
+    fn the_default_checkpoint_predicts_the_same_twice_and_after_a_fresh_load() {
+        let graph = Arc::new(LaneGraph::default_map());
+        let scene = Scene {
+            agents: (0..6)
+                .map(|i| agent_on_lane(&graph, i * 3, i as u64))
+                .collect(),
+            ..Scene::default()
+        };
+        let mut served = LampPredictor::new(ScenePredictor::default_flex().unwrap(), graph.clone());
+        let (mut first, mut second, mut reloaded) = (Vec::new(), Vec::new(), Vec::new());
+        served.predict(&scene, &mut first).unwrap();
+        served.predict(&scene, &mut second).unwrap();
+        let bytes = checkpoint::default_checkpoint_bytes().to_vec();
+        let fresh =
+            ScenePredictor::from_checkpoint_bytes(&ModelConfig::lamp_s(), &bytes, Device::flex());
+        let mut fresh = LampPredictor::new(fresh.unwrap(), graph);
+        fresh.predict(&scene, &mut reloaded).unwrap();
+        assert_eq!(first.len(), 6);
+        assert!(first.iter().all(|p| p.status == AgentStatus::Ok));
+        assert_eq!(first, second);
+        assert_eq!(first, reloaded);
+        assert_eq!(served.model_id(), fresh.model_id());
+        assert!(served.model_id().starts_with("lamp-s@"));
     }
 }

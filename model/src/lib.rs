@@ -12,7 +12,7 @@
 //! - [`checkpoint`]: burnpack checkpoints, the built-in default, the model id.
 //! - [`predictor::ScenePredictor`]: all targets of a scene in one forward pass, NMS, world
 //!   frame; [`LampPredictor`]: it as lampd's `Predictor` on a lamp-map lane graph, with
-//!   the kinematic fallback for agents it cannot featurise.
+//!   the lane-following or kinematic fallback for agents it cannot featurise.
 //!
 //! ```
 //! use burn::prelude::*;
