@@ -10,6 +10,8 @@
 //! - [`traffic`]: traffic on a lane graph (IDM car following, curve speeds, stops and
 //!   yields, random routes at forks, lane changes, buses, cyclists, pedestrians).
 //! - [`generate`]: scenarios cut from simulated logs, observed through a tracker model.
+//! - [`replay`]: the scene stream of `lamp-sim publish` with its faults, and what
+//!   `lamp-sim plan` expects of each answer.
 //!
 //! ```no_run
 //! use std::path::Path;
@@ -26,6 +28,7 @@
 pub mod av2_parquet;
 pub mod dataset;
 pub mod generate;
+pub mod replay;
 pub mod scenario;
 pub mod synth_dataset;
 pub mod traffic;
@@ -37,6 +40,7 @@ pub use dataset::{
     Dataset, DatasetEntry, DatasetError, LoadedScenario, MANIFEST_FILE, Manifest, Split,
 };
 pub use generate::{LogInfo, ObservationConfig, ScenarioGenerator};
+pub use replay::{Expected, FaultPlan, Replay, ReplayConfig, ReplayError, ReplaySource, ScenePlan};
 pub use scenario::{
     GroundTruth, NOW_STEP, OBSERVED_STEPS, ObjectState, ObjectType, SCENARIO_STEPS, Scenario,
     SceneConversionError, Track, TrackCategory, track_id_to_u64,

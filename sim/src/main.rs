@@ -5,6 +5,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+
+mod cmd;
 use lamp_sim::{DatasetSpec, MapSource, ObservationConfig, Split, TrafficConfig};
 
 /// Synthetic traffic, data sets, and synthetic perception and planner processes.
@@ -19,6 +21,11 @@ struct Cli {
 enum Command {
     /// Write a synthetic data set in the AV2 scenario layout (shared maps + manifest).
     Dataset(DatasetArgs),
+    /// Synthetic perception: replay scenarios into `<ns>/scene` at a rate, with faults.
+    Publish(cmd::publish::PublishArgs),
+    /// Synthetic planner: read predictions, check them against the scenes, report
+    /// latency percentiles.
+    Plan(cmd::plan::PlanArgs),
     /// Print a summary of a scenario parquet file or a data set.
     Inspect {
         /// A scenario parquet file or a data-set folder (either layout).
@@ -145,5 +152,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Dataset(args) => dataset(args),
         Command::Inspect { path } => inspect(path),
+        Command::Publish(args) => cmd::publish::run(args),
+        Command::Plan(args) => cmd::plan::run(args),
     }
 }
