@@ -278,6 +278,8 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         });
         match got {
             Ok(_) | Err(lamp_client::WaitError::Timeout { .. }) => {}
+            // A signal interrupts the wait: the loop sees the stop flag.
+            Err(_) if stop_requested() => {}
             Err(e) => return Err(e.into()),
         }
         if checker.count > before {
