@@ -1,10 +1,420 @@
-//! `lampd` subcommand module `eval` (being written).
+//! `lampd eval`: the paper's table (accuracy, feasibility, diversity) for one or more
+//! predictors on a data set in the Argoverse 2 layout.
+//!
+//! For every scenario of the data set ([`lamp_sim::Dataset`]: the real AV2 layout or a
+//! synthetic set of `lamp-sim dataset`), the scene observed up to the current step
+//! ([`lamp_sim::NOW_STEP`]) goes to each predictor, and the prediction of every scored
+//! agent is scored against its ground-truth future with [`lamp_metrics`] (DAC and FR
+//! against the scenario's own map). The means over scored agents, for vehicles and for
+//! all types, are printed as a markdown table and, with `--json`, written as JSON
+//! ([`lamp_metrics::EvalReport`]).
+//!
+//! Scored agents without a usable prediction (a status without trajectories, or
+//! trajectories that are not finite) are not averaged: they are counted and reported
+//! under the table, so a predictor cannot improve its figures by declining agents
+//! without it showing.
 
-/// Arguments of this subcommand.
-#[derive(Debug, clap::Args)]
-pub struct EvalArgs {}
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
-/// Runs the subcommand.
-pub fn run(_args: EvalArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`eval` is not built yet")
+use anyhow::Context;
+use lamp_map::LaneGraph;
+use lamp_metrics::{
+    AgentMetrics, Aggregator, EvalReport, GroundTruth, MetricsError, agent_metrics, feasibility,
+    normalised_probs, pose_of,
+};
+use lamp_predict::Predictor;
+use lamp_shared::{AgentPrediction, FUTURE_STEPS, HISTORY_STEPS, Scene};
+use lamp_sim::{Dataset, LoadedScenario, NOW_STEP};
+use serde::Serialize;
+
+use crate::config::ServeConfig;
+use crate::predictors::build_predictor;
+
+/// Arguments of `lampd eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// Data set: a folder in the Argoverse 2 layout (or a split or scenario folder of
+    /// one, or a LAMP synthetic set).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Predictor to evaluate (`kinematic`, `lane`, ...); repeat for a row each.
+    #[arg(long = "predictor", required = true)]
+    pub predictors: Vec<String>,
+    /// Checkpoint for a learned predictor (instead of its default one).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Also write the table as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write every scored prediction, with its ground truth, as JSON to this file.
+    #[arg(long)]
+    pub dump_predictions: Option<PathBuf>,
+    /// Evaluate only the first N scenarios.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Evaluate only one split (`train`, `val` or `test`) of a data set that has splits.
+    #[arg(long)]
+    pub split: Option<String>,
+    /// No progress bar.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+/// Counts of scored agents that were not averaged, per predictor.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Unscored {
+    /// The predictor returned no prediction for the agent (no entry, or a status
+    /// without trajectories).
+    pub no_prediction: u64,
+    /// The prediction was not usable (non-finite points or bad probabilities).
+    pub invalid_prediction: u64,
+    /// The agent's ground truth had no valid future step.
+    pub no_ground_truth: u64,
+}
+
+/// Time spent per predictor.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PredictorTiming {
+    /// Inside `Predictor::predict`.
+    pub predict: Duration,
+    /// Computing the metrics (accuracy, diversity, DAC, FR) of its predictions.
+    pub metrics: Duration,
+}
+
+/// What an evaluation produced.
+#[derive(Debug, Clone)]
+pub struct EvalOutcome {
+    /// The table.
+    pub report: EvalReport,
+    /// Scenarios evaluated.
+    pub scenarios: usize,
+    /// Per predictor (in argument order): scored agents not averaged.
+    pub unscored: Vec<Unscored>,
+    /// Per predictor (in argument order): time spent.
+    pub timing: Vec<PredictorTiming>,
+    /// Time spent reading scenarios and maps.
+    pub load_time: Duration,
+}
+
+impl EvalOutcome {
+    /// Scenarios per second of the metrics alone (all predictors' metrics time).
+    pub fn metrics_scenarios_per_second(&self) -> f64 {
+        let t: f64 = self.timing.iter().map(|t| t.metrics.as_secs_f64()).sum();
+        if t > 0.0 {
+            (self.scenarios * self.timing.len()) as f64 / t
+        } else {
+            f64::INFINITY
+        }
+    }
+}
+
+/// One scored prediction in the `--dump-predictions` file.
+#[derive(Debug, Clone, Serialize)]
+struct DumpedPrediction<'a> {
+    scenario_id: &'a str,
+    track_id: &'a str,
+    predictor: &'a str,
+    /// `MODES` x `FUTURE_STEPS` x [x, y], world frame.
+    modes: Vec<Vec<[f32; 2]>>,
+    /// The probabilities as scored (normalised).
+    probs: Vec<f64>,
+    /// `FUTURE_STEPS` x [x, y]; `null` where the ground truth has a gap.
+    gt: Vec<Option<[f32; 2]>>,
+}
+
+/// Streams `{"scenarios": [...]}` to a file, one entry at a time.
+struct PredictionDump {
+    out: BufWriter<File>,
+    path: PathBuf,
+    first: bool,
+}
+
+impl PredictionDump {
+    fn create(path: &Path) -> anyhow::Result<PredictionDump> {
+        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut out = BufWriter::new(file);
+        out.write_all(b"{\"scenarios\": [\n")?;
+        Ok(PredictionDump {
+            out,
+            path: path.to_path_buf(),
+            first: true,
+        })
+    }
+
+    fn push(&mut self, entry: &DumpedPrediction<'_>) -> anyhow::Result<()> {
+        if !self.first {
+            self.out.write_all(b",\n")?;
+        }
+        self.first = false;
+        serde_json::to_writer(&mut self.out, entry)
+            .with_context(|| format!("writing {}", self.path.display()))?;
+        Ok(())
+    }
+
+    fn finish(mut self) -> anyhow::Result<()> {
+        self.out.write_all(b"\n]}\n")?;
+        self.out
+            .flush()
+            .with_context(|| format!("writing {}", self.path.display()))
+    }
+}
+
+/// One predictor under evaluation: its instances (one per map, since map-aware
+/// predictors are built for a map), its sums and counts.
+struct Evaluated {
+    name: String,
+    instances: HashMap<PathBuf, Box<dyn Predictor>>,
+    aggregator: Aggregator,
+    unscored: Unscored,
+    timing: PredictorTiming,
+    out: Vec<AgentPrediction>,
+}
+
+/// The daemon's predictor `name` for the map in `map_file`, through
+/// [`build_predictor`] with the built-in config pointed at that map.
+pub(crate) fn predictor_for_map(
+    name: &str,
+    map_file: &Path,
+    model: Option<&Path>,
+) -> anyhow::Result<Box<dyn Predictor>> {
+    let mut config = ServeConfig::builtin();
+    config.predictor.name = name.to_string();
+    config.map.file = map_file.to_string_lossy().into_owned();
+    if let Some(model) = model {
+        anyhow::bail!(
+            "--model {}: no predictor of this build takes a checkpoint",
+            model.display()
+        );
+    }
+    build_predictor(name, &config)
+}
+
+/// Scores the predictions `preds` of one predictor on one scenario.
+#[allow(clippy::too_many_arguments)]
+fn score(
+    loaded: &LoadedScenario,
+    scene: &Scene,
+    futures: &[lamp_sim::GroundTruth],
+    preds: &[AgentPrediction],
+    predictor: &str,
+    aggregator: &mut Aggregator,
+    unscored: &mut Unscored,
+    dump: Option<&mut PredictionDump>,
+) -> anyhow::Result<()> {
+    let graph: &LaneGraph = &loaded.map;
+    let mut dump = dump;
+    for future in futures {
+        let Some(pred) = preds
+            .iter()
+            .find(|p| p.track_id == future.track_id && p.status.has_prediction())
+        else {
+            unscored.no_prediction += 1;
+            continue;
+        };
+        // Scored agents have a state at the current step (lamp-sim's ground_truth).
+        let Some(current) = scene
+            .agents
+            .iter()
+            .find(|a| a.track_id == future.track_id)
+            .map(|a| a.history[HISTORY_STEPS - 1])
+            .filter(|s| s.valid)
+        else {
+            unscored.no_prediction += 1;
+            continue;
+        };
+        let gt = GroundTruth {
+            points: future.points,
+            valid: future.valid,
+        };
+        let feas = lamp_metrics::check_modes(&pred.modes)
+            .ok()
+            .map(|()| feasibility(graph, &pose_of(&current), &pred.modes));
+        let metrics: AgentMetrics = match agent_metrics(&pred.modes, &pred.probs, &gt, feas) {
+            Ok(m) => m,
+            Err(MetricsError::NoValidGroundTruth) => {
+                unscored.no_ground_truth += 1;
+                continue;
+            }
+            Err(_) => {
+                unscored.invalid_prediction += 1;
+                continue;
+            }
+        };
+        aggregator.add(future.agent_type, &metrics);
+        if let Some(d) = dump.as_deref_mut() {
+            d.push(&DumpedPrediction {
+                scenario_id: &loaded.scenario.scenario_id,
+                track_id: &future.track_id_str,
+                predictor,
+                modes: pred.modes.iter().map(|m| m.to_vec()).collect(),
+                probs: normalised_probs(&pred.probs)?.to_vec(),
+                gt: (0..FUTURE_STEPS)
+                    .map(|t| future.valid[t].then_some(future.points[t]))
+                    .collect(),
+            })?;
+        }
+    }
+    Ok(())
+}
+
+/// Runs the evaluation that `args` describe and returns its figures (the table is not
+/// printed; [`run`] does that).
+pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
+    let mut dataset = Dataset::open(&args.data)
+        .with_context(|| format!("opening the data set {}", args.data.display()))?;
+    if let Some(split) = &args.split {
+        let split = lamp_sim::Split::parse(split)
+            .with_context(|| format!("--split {split}: expected train, val or test"))?;
+        dataset = dataset.with_split(split);
+    }
+    if let Some(n) = args.limit {
+        dataset = dataset.truncated(n);
+    }
+    anyhow::ensure!(
+        !dataset.is_empty(),
+        "the data set {} has no scenario to evaluate",
+        args.data.display()
+    );
+    let mut evaluated: Vec<Evaluated> = args
+        .predictors
+        .iter()
+        .map(|name| Evaluated {
+            name: name.clone(),
+            instances: HashMap::new(),
+            aggregator: Aggregator::new(),
+            unscored: Unscored::default(),
+            timing: PredictorTiming::default(),
+            out: Vec::new(),
+        })
+        .collect();
+    let mut dump = args
+        .dump_predictions
+        .as_deref()
+        .map(PredictionDump::create)
+        .transpose()?;
+    let progress = if args.no_progress {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let bar = indicatif::ProgressBar::new(dataset.len() as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix} [{bar:40}] {pos}/{len} scenarios, {per_sec}, eta {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        bar.set_prefix("eval");
+        bar
+    };
+    let mut scenarios = 0usize;
+    let mut load_time = Duration::ZERO;
+    let mut loading = Instant::now();
+    for item in dataset.iter() {
+        let loaded = item.context("reading a scenario of the data set")?;
+        let scene = loaded
+            .scenario
+            .to_scene(NOW_STEP, loaded.entry.map_id)
+            .with_context(|| format!("scenario {}", loaded.entry.scenario_id))?;
+        let futures = loaded.scenario.ground_truth(NOW_STEP);
+        load_time += loading.elapsed();
+        for e in &mut evaluated {
+            let map_file = loaded.entry.map_path.clone();
+            if !e.instances.contains_key(&map_file) {
+                let p = predictor_for_map(&e.name, &map_file, args.model.as_deref())
+                    .with_context(|| format!("building predictor {}", e.name))?;
+                e.instances.insert(map_file.clone(), p);
+            }
+            let Some(predictor) = e.instances.get_mut(&map_file) else {
+                anyhow::bail!("predictor {} for {} vanished", e.name, map_file.display());
+            };
+            e.out.clear();
+            let t0 = Instant::now();
+            predictor
+                .predict(&scene, &mut e.out)
+                .with_context(|| format!("predictor {} on {}", e.name, loaded.entry.scenario_id))?;
+            let t1 = Instant::now();
+            score(
+                &loaded,
+                &scene,
+                &futures,
+                &e.out,
+                &e.name,
+                &mut e.aggregator,
+                &mut e.unscored,
+                dump.as_mut(),
+            )?;
+            e.timing.predict += t1 - t0;
+            e.timing.metrics += t1.elapsed();
+        }
+        scenarios += 1;
+        progress.inc(1);
+        loading = Instant::now();
+    }
+    progress.finish_and_clear();
+    if let Some(d) = dump {
+        d.finish()?;
+    }
+    let report = EvalReport {
+        dataset: args.data.display().to_string(),
+        rows: evaluated
+            .iter()
+            .flat_map(|e| e.aggregator.rows(&e.name))
+            .collect(),
+    };
+    Ok(EvalOutcome {
+        report,
+        scenarios,
+        unscored: evaluated.iter().map(|e| e.unscored).collect(),
+        timing: evaluated.iter().map(|e| e.timing).collect(),
+        load_time,
+    })
+}
+
+/// Runs `lampd eval`: prints the table as markdown, then what was not scored and the
+/// time spent; writes the JSON when asked.
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let outcome = evaluate(&args)?;
+    println!(
+        "{} scenarios of {}\n",
+        outcome.scenarios, outcome.report.dataset
+    );
+    print!("{}", outcome.report.to_markdown());
+    println!();
+    for ((name, u), t) in args
+        .predictors
+        .iter()
+        .zip(&outcome.unscored)
+        .zip(&outcome.timing)
+    {
+        if *u != Unscored::default() {
+            println!(
+                "{name}: scored agents not averaged: {} without prediction, {} with an invalid prediction, {} without ground truth",
+                u.no_prediction, u.invalid_prediction, u.no_ground_truth
+            );
+        }
+        let n = outcome.scenarios as f64;
+        println!(
+            "{name}: predict {:.1} scenarios/s, metrics {:.1} scenarios/s",
+            n / t.predict.as_secs_f64().max(1e-9),
+            n / t.metrics.as_secs_f64().max(1e-9),
+        );
+    }
+    println!(
+        "loading: {:.1} scenarios/s; metrics alone, all predictors: {:.1} scenarios/s",
+        outcome.scenarios as f64 / outcome.load_time.as_secs_f64().max(1e-9),
+        outcome.metrics_scenarios_per_second()
+    );
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&outcome.report)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    if let Some(path) = &args.dump_predictions {
+        println!("wrote {}", path.display());
+    }
+    Ok(())
 }

@@ -15,13 +15,14 @@ use lamp_model::LampPredictor;
 use lamp_model::config::ModelConfig;
 use lamp_model::predictor::ScenePredictor;
 use lamp_predict::kinematic::KinematicPredictor;
+use lamp_predict::lane_following::LaneFollowingPredictor;
 use lamp_predict::{PredictError, Predictor};
 use lamp_shared::{AgentPrediction, AgentStatus, MODES, Scene};
 
 use crate::config::ServeConfig;
 
 /// The predictor names [`build_predictor`] knows.
-pub const NAMES: &[&str] = &["kinematic", "noop", "lamp", "mtr"];
+pub const NAMES: &[&str] = &["kinematic", "noop", "lamp", "mtr", "lane"];
 
 /// Builds the predictor called `name`.
 pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<dyn Predictor>> {
@@ -29,6 +30,8 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
     match name {
         "kinematic" => Ok(Box::new(KinematicPredictor::new())),
         "noop" => Ok(Box::new(NoopPredictor)),
+        // Lane following on the lane graph of `[map] file` (or the built-in map).
+        "lane" => Ok(Box::new(LaneFollowingPredictor::new(lane_graph(config)?))),
         // The learned model: lamp-s with the checkpoint built into lampd, and the MTR-style
         // baseline at the same size (fixed-seed initialisation until one is trained).
         "lamp" => Ok(Box::new(LampPredictor::new(

@@ -1,0 +1,132 @@
+//! End to end: `lampd eval` on the real Argoverse 2 sample (one scenario with its map),
+//! through the binary, checking the JSON of the table and of the dumped predictions.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+/// The real AV2 forecasting sample, or `None` (with a message) when it is missing.
+fn av2_sample() -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/av2/forecasting");
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!(
+            "skipping: the real Argoverse 2 sample is not at {}",
+            dir.display()
+        );
+        None
+    }
+}
+
+fn number(row: &serde_json::Value, key: &str) -> f64 {
+    row[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{key} is not a number in {row}"))
+}
+
+#[test]
+fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
+    let Some(data) = av2_sample() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("table.json");
+    let dump = dir.path().join("predictions.json");
+    let predictors = ["kinematic", "lane"];
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_lampd"));
+    cmd.arg("eval")
+        .arg("--data")
+        .arg(&data)
+        .arg("--no-progress");
+    for p in predictors {
+        cmd.arg("--predictor").arg(p);
+    }
+    cmd.arg("--json")
+        .arg(&json)
+        .arg("--dump-predictions")
+        .arg(&dump);
+    let out = cmd.output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "lampd eval failed: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The markdown table has the paper's columns and a row per predictor and subset.
+    assert!(stdout.contains(
+        "| predictor | subset | count | b-minADE6 | b-minFDE6 | minADE6 | minFDE6 | DAC | FR | APD6 | FPD6 | DwF | MR |"
+    ));
+    for p in predictors {
+        assert!(stdout.contains(&format!("| {p} | vehicles |")), "{stdout}");
+        assert!(stdout.contains(&format!("| {p} | all |")), "{stdout}");
+    }
+
+    let table: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(table["dataset"].is_string());
+    let rows = table["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2 * predictors.len());
+    let mut all_count = None;
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(row["predictor"], predictors[i / 2]);
+        assert_eq!(row["subset"], if i % 2 == 0 { "vehicles" } else { "all" });
+        let count = row["count"].as_u64().unwrap();
+        assert!(count >= 1, "no scored agent in {row}");
+        if i % 2 == 1 {
+            // Every predictor scores the same agents.
+            assert_eq!(*all_count.get_or_insert(count), count);
+        }
+        for key in [
+            "b_minADE6",
+            "b_minFDE6",
+            "minADE6",
+            "minFDE6",
+            "APD6",
+            "FPD6",
+            "DwF",
+        ] {
+            let v = number(row, key);
+            assert!(v.is_finite() && v >= 0.0, "{key} = {v}");
+        }
+        for key in ["MR", "DAC", "FR"] {
+            let v = number(row, key);
+            assert!((0.0..=1.0).contains(&v), "{key} = {v}");
+        }
+        // Definitions: brier adds (1 - p)^2 in [0, 1]; FR implies DAC; ADE <= FDE is not
+        // guaranteed, but minADE6 is below the largest FDE seen (100 m on 6 s is plenty).
+        let gap = number(row, "b_minFDE6") - number(row, "minFDE6");
+        assert!((0.0..=1.0 + 1e-9).contains(&gap), "brier term {gap}");
+        assert!(number(row, "FR") <= number(row, "DAC") + 1e-12);
+        assert!(number(row, "minADE6") < 100.0);
+    }
+
+    // The dump: one entry per predictor and scored agent, world frame.
+    let dumped: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&dump).unwrap()).unwrap();
+    let entries = dumped["scenarios"].as_array().unwrap();
+    assert_eq!(
+        entries.len() as u64,
+        all_count.unwrap() * predictors.len() as u64
+    );
+    for e in entries {
+        assert_eq!(
+            e["scenario_id"].as_str().unwrap(),
+            "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+        );
+        assert!(e["track_id"].is_string());
+        let modes = e["modes"].as_array().unwrap();
+        assert_eq!(modes.len(), 6);
+        for m in modes {
+            let m = m.as_array().unwrap();
+            assert_eq!(m.len(), 60);
+            assert_eq!(m[0].as_array().unwrap().len(), 2);
+        }
+        let probs: Vec<f64> = e["probs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p.as_f64().unwrap())
+            .collect();
+        assert_eq!(probs.len(), 6);
+        assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-4);
+        assert_eq!(e["gt"].as_array().unwrap().len(), 60);
+    }
+}
