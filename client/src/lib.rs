@@ -982,9 +982,12 @@ mod tests {
             Err(AttachError::DaemonNotRunning { .. })
         ));
         drop(lamp);
-        let _ = std::fs::remove_file(format!(
-            "/dev/shm/{}iceoryx2_global_mgmt",
-            settings.iceoryx_prefix.unwrap()
-        ));
+        // iceoryx2 leaves files named with the prefix in /dev/shm.
+        let prefix = settings.iceoryx_prefix.unwrap();
+        for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
     }
 }

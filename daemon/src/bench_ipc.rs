@@ -1,10 +1,439 @@
-//! `lampd` subcommand module `bench_ipc` (being written).
+//! `lampd bench ipc`: what the serving path costs, against serde + bincode over a Unix
+//! domain socket, in one run.
+//!
+//! What is measured, for scenes of `--agents` agents (every one a target), with the
+//! daemon's serve loop on a thread of this process and a client (publisher and planner)
+//! on the main thread, each with its own iceoryx2 node, over real shared memory:
+//! - one way: the scene's publish time to the daemon taking it (`received_time_ns` of
+//!   the answer);
+//! - round trip: the scene's publish time to the client holding the answering
+//!   prediction set in place: wake-up, the daemon's validation of the whole snapshot,
+//!   the answer written into a loaned sample, send, the reader's wake-up.
+//!
+//! The predictor is `noop` unless `--predictor` says otherwise: it computes nothing,
+//! and its answer (track id, status, uniform probabilities per target) is written
+//! straight into shared memory without trajectory points, so the figures are the
+//! transport's. `--workers 0` (the default) predicts on the IPC thread; `--workers 1`
+//! adds the hand-over to a worker thread. Both modes are run: event (WaitSet and
+//! listener wake-ups) and busy-poll (daemon and client spin).
+//!
+//! Baseline: the same payloads (a scene of the same agents with full histories, and a
+//! prediction set with six modes of sixty points per target) as serde structs, encoded
+//! with bincode, sent over a Unix stream socket to a server thread that decodes, answers
+//! and encodes, and decoded by the client. It does no validation.
 
-/// Arguments of this subcommand.
+use std::io::{Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, anyhow};
+use hdrhistogram::Histogram;
+use lamp_client::{Attachment, synthetic};
+use lamp_shared::{
+    FUTURE_STEPS, HISTORY_STEPS, MAX_AGENTS, MODES, SceneSnapshot, WireAgent, WireState,
+    monotonic_ns, zeroed_box,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{LoopMode, ServeConfig};
+use crate::inproc::InProcessDaemon;
+use crate::serve::init_logging;
+
+/// Arguments of `lampd bench ipc`.
 #[derive(Debug, clap::Args)]
-pub struct BenchIpcArgs {}
+pub struct BenchIpcArgs {
+    /// Print the figures as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    /// Measured round trips per mode.
+    #[arg(long, default_value_t = 20_000)]
+    pub iterations: usize,
+    /// Round trips before measuring.
+    #[arg(long, default_value_t = 1_000)]
+    pub warmup: usize,
+    /// Agents per scene (every one a target).
+    #[arg(long, default_value_t = 128)]
+    pub agents: usize,
+    /// Inference workers of the daemon (0: the IPC thread predicts inline).
+    #[arg(long, default_value_t = 0)]
+    pub workers: usize,
+    /// Predictor.
+    #[arg(long, default_value = "noop")]
+    pub predictor: String,
+}
 
-/// Runs the subcommand.
-pub fn run(_args: BenchIpcArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`bench_ipc` is not built yet")
+/// Percentiles of one histogram, microseconds.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Percentiles {
+    /// Median.
+    pub p50_us: f64,
+    /// 99th percentile.
+    pub p99_us: f64,
+    /// 99.9th percentile.
+    pub p999_us: f64,
+    /// Largest.
+    pub max_us: f64,
+    /// Samples.
+    pub count: u64,
+}
+
+impl Percentiles {
+    fn of(h: &Histogram<u64>) -> Percentiles {
+        let us = |v: u64| v as f64 / 1000.0;
+        Percentiles {
+            p50_us: us(h.value_at_quantile(0.5)),
+            p99_us: us(h.value_at_quantile(0.99)),
+            p999_us: us(h.value_at_quantile(0.999)),
+            max_us: us(h.max()),
+            count: h.len(),
+        }
+    }
+}
+
+fn histogram() -> anyhow::Result<Histogram<u64>> {
+    Histogram::new_with_bounds(1, 60_000_000_000, 3).context("histogram")
+}
+
+/// One mode's figures.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ModeFigures {
+    /// Publish to the daemon taking the scene.
+    pub one_way: Percentiles,
+    /// Publish to the client holding the answer.
+    pub round_trip: Percentiles,
+}
+
+/// A scene of `agents` synthetic agents, every one a target, on the heap.
+fn template(agents: usize) -> Box<SceneSnapshot> {
+    let mut snap = zeroed_box::<SceneSnapshot>();
+    for (i, a) in snap.agents[..agents].iter_mut().enumerate() {
+        a.track_id = synthetic::track_id(i);
+        a.agent_type = synthetic::agent_type(i).code();
+        a.predict = 1;
+        synthetic::fill_history(i, 10.0, &mut a.history);
+    }
+    snap.header.agent_count = agents as u32;
+    snap
+}
+
+fn run_mode(
+    args: &BenchIpcArgs,
+    mode: LoopMode,
+    scene: &SceneSnapshot,
+) -> anyhow::Result<ModeFigures> {
+    let mut config = ServeConfig::builtin();
+    config.predictor.name = args.predictor.clone();
+    config.serve.workers = args.workers;
+    config.serve.mode = mode;
+    config.serve.heartbeat_ms = 1000;
+    let tag = match mode {
+        LoopMode::Event => "benchev",
+        LoopMode::BusyPoll => "benchbp",
+    };
+    let mut daemon = InProcessDaemon::start(config, tag)?;
+    let lamp = Attachment::attach_named(daemon.settings(), "lampd-bench-client")?;
+    let publisher = lamp.scene_publisher()?;
+    let reader = lamp.prediction_reader()?;
+    let mut one_way = histogram()?;
+    let mut round_trip = histogram()?;
+    let agents = &scene.agents[..args.agents];
+    for i in 0..(args.warmup + args.iterations) {
+        let mut w = publisher.loan()?;
+        w.set_header(i as u64 + 1, monotonic_ns(), 0);
+        for a in agents {
+            *w.push_raw()? = *a;
+        }
+        let seq = w.publish()?;
+        let set = match mode {
+            LoopMode::Event => reader.wait_for(seq, Duration::from_secs(5))?,
+            LoopMode::BusyPoll => {
+                let start = Instant::now();
+                loop {
+                    if let Some(set) = reader.try_newest()?
+                        && set.header.sequence == seq
+                    {
+                        break set;
+                    }
+                    if start.elapsed() > Duration::from_secs(5) {
+                        return Err(anyhow!("no answer to scene {seq} in busy-poll mode"));
+                    }
+                    std::hint::spin_loop();
+                }
+            }
+        };
+        if set.predictions().len() != args.agents {
+            return Err(anyhow!(
+                "scene {seq}: {} predictions for {} targets",
+                set.predictions().len(),
+                args.agents
+            ));
+        }
+        if i >= args.warmup {
+            let published = set.header.scene_publish_time_ns;
+            one_way.saturating_record(set.header.received_time_ns.saturating_sub(published).max(1));
+            round_trip.saturating_record(set.received_ns().saturating_sub(published).max(1));
+        }
+    }
+    drop((publisher, reader, lamp));
+    daemon.stop()?;
+    Ok(ModeFigures {
+        one_way: Percentiles::of(&one_way),
+        round_trip: Percentiles::of(&round_trip),
+    })
+}
+
+/// The baseline's scene: the same content as a snapshot, as serde values.
+#[derive(Debug, Serialize, Deserialize)]
+struct SerdeScene {
+    sequence: u64,
+    capture_time_ns: u64,
+    map_id: u32,
+    agents: Vec<SerdeAgent>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct SerdeAgent {
+    track_id: u64,
+    agent_type: u8,
+    predict: bool,
+    history: Vec<SerdeState>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct SerdeState {
+    x: f32,
+    y: f32,
+    heading: f32,
+    vx: f32,
+    vy: f32,
+    valid: bool,
+}
+
+/// The baseline's answer: the same content as a prediction set.
+#[derive(Debug, Serialize, Deserialize)]
+struct SerdeSet {
+    sequence: u64,
+    capture_time_ns: u64,
+    received_time_ns: u64,
+    finished_time_ns: u64,
+    model_id: String,
+    scene_status: u32,
+    agents: Vec<SerdePrediction>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct SerdePrediction {
+    track_id: u64,
+    status: u8,
+    probs: [f32; MODES],
+    modes: Vec<Vec<[f32; 2]>>,
+}
+
+fn serde_scene(agents: &[WireAgent]) -> SerdeScene {
+    let state = |s: &WireState| SerdeState {
+        x: s.x,
+        y: s.y,
+        heading: s.heading,
+        vx: s.vx,
+        vy: s.vy,
+        valid: s.valid != 0,
+    };
+    SerdeScene {
+        sequence: 0,
+        capture_time_ns: 0,
+        map_id: 0,
+        agents: agents
+            .iter()
+            .map(|a| SerdeAgent {
+                track_id: a.track_id,
+                agent_type: a.agent_type,
+                predict: a.predict != 0,
+                history: a.history.iter().map(state).collect(),
+            })
+            .collect(),
+    }
+}
+
+fn write_frame(stream: &mut UnixStream, bytes: &[u8]) -> std::io::Result<()> {
+    stream.write_all(&(bytes.len() as u32).to_le_bytes())?;
+    stream.write_all(bytes)
+}
+
+fn read_frame(stream: &mut UnixStream, buf: &mut Vec<u8>) -> std::io::Result<()> {
+    let mut len = [0u8; 4];
+    stream.read_exact(&mut len)?;
+    buf.resize(u32::from_le_bytes(len) as usize, 0);
+    stream.read_exact(buf)
+}
+
+fn baseline_server(mut stream: UnixStream) -> anyhow::Result<()> {
+    let config = bincode::config::standard();
+    let mut buf = Vec::new();
+    loop {
+        if read_frame(&mut stream, &mut buf).is_err() {
+            return Ok(()); // the client hung up
+        }
+        let received = monotonic_ns();
+        let (scene, _): (SerdeScene, usize) = bincode::serde::decode_from_slice(&buf, config)?;
+        let answer = SerdeSet {
+            sequence: scene.sequence,
+            capture_time_ns: scene.capture_time_ns,
+            received_time_ns: received,
+            finished_time_ns: monotonic_ns(),
+            model_id: "noop".into(),
+            scene_status: 0,
+            agents: scene
+                .agents
+                .iter()
+                .filter(|a| a.predict)
+                .map(|a| SerdePrediction {
+                    track_id: a.track_id,
+                    status: 0,
+                    probs: [1.0 / MODES as f32; MODES],
+                    modes: vec![vec![[0.0; 2]; FUTURE_STEPS]; MODES],
+                })
+                .collect(),
+        };
+        let bytes = bincode::serde::encode_to_vec(&answer, config)?;
+        write_frame(&mut stream, &bytes)?;
+    }
+}
+
+fn run_baseline(
+    args: &BenchIpcArgs,
+    scene: &SceneSnapshot,
+) -> anyhow::Result<(Percentiles, usize, usize)> {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("bench.sock");
+    let listener = UnixListener::bind(&path).context("binding the baseline socket")?;
+    let server = std::thread::spawn(move || -> anyhow::Result<()> {
+        let (stream, _) = listener.accept()?;
+        baseline_server(stream)
+    });
+    let mut stream = UnixStream::connect(&path)?;
+    let config = bincode::config::standard();
+    let mut scene_value = serde_scene(&scene.agents[..args.agents]);
+    let mut h = histogram()?;
+    let mut buf = Vec::new();
+    let (mut scene_bytes, mut set_bytes) = (0, 0);
+    for i in 0..(args.warmup + args.iterations) {
+        scene_value.sequence = i as u64 + 1;
+        let start = monotonic_ns();
+        scene_value.capture_time_ns = start;
+        let bytes = bincode::serde::encode_to_vec(&scene_value, config)?;
+        write_frame(&mut stream, &bytes)?;
+        read_frame(&mut stream, &mut buf)?;
+        let (set, _): (SerdeSet, usize) = bincode::serde::decode_from_slice(&buf, config)?;
+        let end = monotonic_ns();
+        if set.sequence != scene_value.sequence || set.agents.len() != args.agents {
+            return Err(anyhow!("baseline answer mismatch"));
+        }
+        scene_bytes = bytes.len();
+        set_bytes = buf.len();
+        if i >= args.warmup {
+            h.saturating_record(end.saturating_sub(start).max(1));
+        }
+    }
+    drop(stream);
+    server
+        .join()
+        .map_err(|_| anyhow!("the baseline server panicked"))??;
+    Ok((Percentiles::of(&h), scene_bytes, set_bytes))
+}
+
+/// Everything `--json` prints.
+#[derive(Debug, Serialize)]
+struct Report {
+    /// Round trip, event mode (the headline figures).
+    p50_us: f64,
+    p99_us: f64,
+    p999_us: f64,
+    max_us: f64,
+    /// Baseline round trip.
+    baseline_p50_us: f64,
+    baseline_p99_us: f64,
+    /// Baseline p50 over ours (event mode).
+    ratio_p50: f64,
+    event: ModeFigures,
+    busy_poll: ModeFigures,
+    baseline: Percentiles,
+    agents: usize,
+    iterations: usize,
+    predictor: String,
+    workers: usize,
+    scene_bytes: usize,
+    prediction_set_bytes: usize,
+    baseline_scene_bytes: usize,
+    baseline_set_bytes: usize,
+}
+
+/// Runs the benchmark.
+pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
+    init_logging();
+    if args.agents == 0 || args.agents > MAX_AGENTS {
+        return Err(anyhow!("--agents must be 1 to {MAX_AGENTS}"));
+    }
+    if args.iterations == 0 {
+        return Err(anyhow!("--iterations must be at least 1"));
+    }
+    let scene = template(args.agents);
+    let event = run_mode(&args, LoopMode::Event, &scene).context("event mode")?;
+    let busy_poll = run_mode(&args, LoopMode::BusyPoll, &scene).context("busy-poll mode")?;
+    let (baseline, baseline_scene_bytes, baseline_set_bytes) =
+        run_baseline(&args, &scene).context("socket baseline")?;
+    let report = Report {
+        p50_us: event.round_trip.p50_us,
+        p99_us: event.round_trip.p99_us,
+        p999_us: event.round_trip.p999_us,
+        max_us: event.round_trip.max_us,
+        baseline_p50_us: baseline.p50_us,
+        baseline_p99_us: baseline.p99_us,
+        ratio_p50: baseline.p50_us / event.round_trip.p50_us.max(1e-9),
+        event,
+        busy_poll,
+        baseline,
+        agents: args.agents,
+        iterations: args.iterations,
+        predictor: args.predictor.clone(),
+        workers: args.workers,
+        scene_bytes: size_of::<SceneSnapshot>(),
+        prediction_set_bytes: size_of::<lamp_shared::PredictionSet>(),
+        baseline_scene_bytes,
+        baseline_set_bytes,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
+    let row = |name: &str, p: &Percentiles| {
+        println!(
+            "{name:<34} {:>9.2} {:>9.2} {:>9.2} {:>10.2}",
+            p.p50_us, p.p99_us, p.p999_us, p.max_us
+        )
+    };
+    println!(
+        "lampd bench ipc: {} agents x {} history steps, predictor {}, {} worker(s), {} round trips per mode",
+        args.agents, HISTORY_STEPS, args.predictor, args.workers, args.iterations
+    );
+    println!(
+        "{:<34} {:>9} {:>9} {:>9} {:>10}",
+        "microseconds", "p50", "p99", "p99.9", "max"
+    );
+    row("iceoryx2 event: one way", &report.event.one_way);
+    row("iceoryx2 event: round trip", &report.event.round_trip);
+    row("iceoryx2 busy-poll: one way", &report.busy_poll.one_way);
+    row(
+        "iceoryx2 busy-poll: round trip",
+        &report.busy_poll.round_trip,
+    );
+    row("serde+bincode over UDS: round trip", &report.baseline);
+    println!(
+        "baseline / iceoryx2 event at p50: {:.1}x  (payloads: shm {} + {} bytes in place; bincode {} + {} bytes)",
+        report.ratio_p50,
+        report.scene_bytes,
+        report.prediction_set_bytes,
+        baseline_scene_bytes,
+        baseline_set_bytes
+    );
+    Ok(())
 }

@@ -262,63 +262,80 @@ pub fn validate(snapshot: &SceneSnapshot) -> Result<Validated, SceneError> {
     Ok(out)
 }
 
-/// Whether an f32 bit pattern is finite (exponent not all ones).
-#[inline(always)]
-fn finite_bits(v: f32) -> bool {
-    v.to_bits() & 0x7f80_0000 != 0x7f80_0000
-}
-
-/// Checks one agent's history and copies it into `history` (cleared first).
+/// Checks one agent's history and copies it into `history` (made [`HISTORY_STEPS`]
+/// long). Written branch-light: this loop runs for every step of every agent of every
+/// scene, so it is most of the daemon's cost per scene.
 fn check_history(
     wire: &WireAgent,
     history: &mut Vec<AgentState>,
     limits: &ValidationLimits,
 ) -> AgentStatus {
-    history.clear();
+    if history.len() != HISTORY_STEPS {
+        history.clear();
+        history.resize(HISTORY_STEPS, AgentState::default());
+    }
     let max_c = limits.max_coordinate_m;
     let max_v2 = limits.max_speed_mps * limits.max_speed_mps;
-    let mut non_finite = false;
-    let mut too_fast = false;
-    let mut last: Option<(usize, f32, f32)> = None;
-    for (step, w) in wire.history.iter().enumerate() {
+    let step_d2 = max_v2 * STEP_SECONDS * STEP_SECONDS;
+    // Pass 1: every step on its own (finiteness, range, reported speed) and the copy.
+    let mut any_bad = false;
+    let mut any_fast = false;
+    let mut observed = 0u32;
+    for (dst, src) in history.iter_mut().zip(wire.history.iter()) {
         // One copy of the step: it lives in memory another process writes.
-        let w = *w;
-        if w.valid == 0 {
-            history.push(AgentState::default());
-            continue;
-        }
-        let finite = finite_bits(w.x)
-            & finite_bits(w.y)
-            & finite_bits(w.heading)
-            & finite_bits(w.vx)
-            & finite_bits(w.vy);
-        if !finite || w.x.abs() > max_c || w.y.abs() > max_c {
-            non_finite = true;
-            history.push(AgentState::default());
-            continue;
-        }
-        too_fast |= w.vx * w.vx + w.vy * w.vy > max_v2;
-        if let Some((prev_step, px, py)) = last {
-            let dt = (step - prev_step) as f32 * STEP_SECONDS;
-            let (dx, dy) = (w.x - px, w.y - py);
-            too_fast |= dx * dx + dy * dy > max_v2 * dt * dt;
-        }
-        last = Some((step, w.x, w.y));
-        history.push(AgentState {
-            x: w.x,
-            y: w.y,
-            heading: w.heading,
-            vx: w.vx,
-            vy: w.vy,
-            valid: true,
-        });
+        let w = *src;
+        let valid = w.valid != 0;
+        // A comparison with NaN is false and infinities are out of range, so these
+        // five comparisons check finiteness and range at once.
+        let sound = (w.x.abs() <= max_c)
+            & (w.y.abs() <= max_c)
+            & (w.heading.abs() < f32::INFINITY)
+            & (w.vx.abs() < f32::INFINITY)
+            & (w.vy.abs() < f32::INFINITY);
+        let ok = valid & sound;
+        any_bad |= valid & !sound;
+        any_fast |= ok & (w.vx * w.vx + w.vy * w.vy > max_v2);
+        observed += u32::from(ok);
+        *dst = if ok {
+            AgentState {
+                x: w.x,
+                y: w.y,
+                heading: w.heading,
+                vx: w.vx,
+                vy: w.vy,
+                valid: true,
+            }
+        } else {
+            AgentState::default()
+        };
     }
-    if non_finite {
-        AgentStatus::NonFinite
-    } else if too_fast {
+    if any_bad {
+        return AgentStatus::NonFinite;
+    }
+    if observed == 0 {
+        return AgentStatus::NoValidHistory;
+    }
+    // Pass 2: the displacement between observed steps, over the checked copy.
+    let too_fast = if observed as usize == HISTORY_STEPS {
+        history.windows(2).fold(false, |fast, p| {
+            let (dx, dy) = (p[1].x - p[0].x, p[1].y - p[0].y);
+            fast | (dx * dx + dy * dy > step_d2)
+        })
+    } else {
+        let mut fast = false;
+        let mut last: Option<(usize, f32, f32)> = None;
+        for (step, s) in history.iter().enumerate().filter(|(_, s)| s.valid) {
+            if let Some((prev, px, py)) = last {
+                let gap = (step - prev) as f32;
+                let (dx, dy) = (s.x - px, s.y - py);
+                fast |= dx * dx + dy * dy > step_d2 * gap * gap;
+            }
+            last = Some((step, s.x, s.y));
+        }
+        fast
+    };
+    if any_fast | too_fast {
         AgentStatus::AbsurdSpeed
-    } else if last.is_none() {
-        AgentStatus::NoValidHistory
     } else {
         AgentStatus::Ok
     }
