@@ -280,6 +280,8 @@ pub struct LaneGraph {
     pub(crate) segment_tree: RTree<CenterlineSegment>,
     pub(crate) area_tree: RTree<AreaBox>,
     pub(crate) stats: MapStats,
+    /// Widest mean lane width, metres.
+    pub(crate) max_width: f64,
 }
 
 /// Points per metre of a derived centerline (one every `DERIVED_SPACING` metres).
@@ -510,6 +512,7 @@ impl LaneGraph {
                 })
             })
             .collect();
+        let max_width = lanes.iter().map(|l| l.width).fold(0.0, f64::max);
         Ok(LaneGraph {
             lanes,
             index,
@@ -523,6 +526,7 @@ impl LaneGraph {
             segment_tree: RTree::bulk_load(segments),
             area_tree: RTree::bulk_load(boxes),
             stats,
+            max_width,
         })
     }
 

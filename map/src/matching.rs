@@ -206,7 +206,9 @@ impl ReachableSet<'_> {
             .iter()
             .zip(&headings)
             .map(|(p, &h)| {
-                g.nearest_projections(p, config.max_candidates, search)
+                let mut within = g.projections_within(p, search);
+                within.truncate(config.max_candidates);
+                within
                     .into_iter()
                     .filter(|(i, pr)| {
                         let w = g.lanes[*i as usize].width_at(pr.station);

@@ -162,6 +162,18 @@ impl LaneGraph {
     /// Every lane whose centerline passes within `radius` metres of a point, nearest
     /// first, with where the point projects onto it.
     pub fn lanes_within(&self, p: &Point2<f64>, radius: f64) -> Vec<LaneProjection> {
+        self.projections_within(p, radius)
+            .into_iter()
+            .map(|(_, pr)| pr)
+            .collect()
+    }
+
+    /// [`LaneGraph::lanes_within`] with lane indices.
+    pub(crate) fn projections_within(
+        &self,
+        p: &Point2<f64>,
+        radius: f64,
+    ) -> Vec<(u32, LaneProjection)> {
         let mut out: Vec<(u32, LaneProjection)> = Vec::new();
         for seg in self
             .segment_tree
@@ -178,7 +190,7 @@ impl LaneGraph {
             }
         }
         out.sort_by(|a, b| a.1.distance.total_cmp(&b.1.distance));
-        out.into_iter().map(|(_, pr)| pr).collect()
+        out
     }
 
     /// Whether a point lies in a drivable-area polygon.

@@ -220,7 +220,7 @@ impl LaneGraph {
 
     /// Widest mean lane width of the graph (metres), 0 when empty.
     pub(crate) fn max_lane_width(&self) -> f64 {
-        self.lanes.iter().map(|l| l.width).fold(0.0, f64::max)
+        self.max_width
     }
 
     /// The lanes reachable from a pose within `budget_m` metres along the lanes, with
