@@ -133,16 +133,26 @@ fn roll_out(
 ) {
     const SUBSTEPS: usize = 2;
     let dt = STEP_SECONDS / SUBSTEPS as f32;
-    let (mut x, mut y, mut th, mut v) = (m.x, m.y, m.heading, m.speed);
+    // The heading is carried as a unit vector and turned by fixed rotations: no
+    // trigonometry inside the loop.
+    let (half_s, half_c) = (0.5 * yaw_rate * dt).sin_cos();
+    let (full_s, full_c) = (yaw_rate * dt).sin_cos();
+    let (mut hs, mut hc) = m.heading.sin_cos();
+    let (mut x, mut y, mut v) = (m.x, m.y, m.speed);
     let total = m.steps_since_observed + FUTURE_STEPS;
     for step in 0..total {
         for _ in 0..SUBSTEPS {
             let v_next = (v + accel * dt).clamp(min_speed, MAX_SPEED_MPS);
             let v_mid = 0.5 * (v + v_next);
-            let th_mid = th + 0.5 * yaw_rate * dt;
-            x += v_mid * th_mid.cos() * dt;
-            y += v_mid * th_mid.sin() * dt;
-            th += yaw_rate * dt;
+            // Direction at mid-substep.
+            let (mc, ms) = (hc * half_c - hs * half_s, hs * half_c + hc * half_s);
+            x += v_mid * mc * dt;
+            y += v_mid * ms * dt;
+            let (nc, ns) = (hc * full_c - hs * full_s, hs * full_c + hc * full_s);
+            // Renormalise against drift.
+            let norm = (nc * nc + ns * ns).sqrt();
+            hc = nc / norm;
+            hs = ns / norm;
             v = v_next;
         }
         if let Some(k) = step.checked_sub(m.steps_since_observed) {
