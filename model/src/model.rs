@@ -300,6 +300,88 @@ impl LampModel {
     }
 }
 
+/// k-means (k-means++ seeding, then `iterations` Lloyd steps) of ground-truth endpoints
+/// (agent frame, metres): the intentions of the MTR-style baseline. Returns `k` centres
+/// (repeating points when there are fewer distinct endpoints than `k`).
+pub fn kmeans_endpoints(
+    endpoints: &[[f32; 2]],
+    k: usize,
+    iterations: usize,
+    seed: u64,
+) -> Vec<[f32; 2]> {
+    use rand::{Rng, SeedableRng};
+    if endpoints.is_empty() || k == 0 {
+        return Vec::new();
+    }
+    let d2 = |a: [f32; 2], b: [f32; 2]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut centres = vec![endpoints[rng.random_range(0..endpoints.len())]];
+    let mut nearest: Vec<f32> = endpoints.iter().map(|&p| d2(p, centres[0])).collect();
+    while centres.len() < k {
+        let total: f32 = nearest.iter().sum();
+        let next = if total > 0.0 {
+            let mut pick = rng.random_range(0.0..total);
+            nearest
+                .iter()
+                .position(|&w| {
+                    pick -= w;
+                    pick <= 0.0
+                })
+                .unwrap_or(endpoints.len() - 1)
+        } else {
+            rng.random_range(0..endpoints.len())
+        };
+        let c = endpoints[next];
+        centres.push(c);
+        for (n, &p) in nearest.iter_mut().zip(endpoints) {
+            *n = n.min(d2(p, c));
+        }
+    }
+    for _ in 0..iterations {
+        let mut sums = vec![[0.0f64; 3]; k];
+        for &p in endpoints {
+            let (best, _) = centres
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| (i, d2(p, c)))
+                .fold((0, f32::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
+            sums[best][0] += p[0] as f64;
+            sums[best][1] += p[1] as f64;
+            sums[best][2] += 1.0;
+        }
+        for (c, s) in centres.iter_mut().zip(&sums) {
+            if s[2] > 0.0 {
+                *c = [(s[0] / s[2]) as f32, (s[1] / s[2]) as f32];
+            }
+        }
+    }
+    centres
+}
+
+impl LampModel {
+    /// Sets the MTR-style intentions to `anchors` (agent frame, metres; `k` of them), e.g.
+    /// from [`kmeans_endpoints`]. Returns the model unchanged and `false` for a LAMP model
+    /// or a wrong count.
+    pub fn with_anchors(mut self, anchors: &[[f32; 2]]) -> (LampModel, bool) {
+        let k = self.config.k;
+        let Some(param) = self.anchors.take() else {
+            return (self, false);
+        };
+        if anchors.len() != k {
+            self.anchors = Some(param);
+            return (self, false);
+        }
+        let values: Vec<f32> = anchors
+            .iter()
+            .flat_map(|a| [a[0] * POSITION_SCALE, a[1] * POSITION_SCALE])
+            .collect();
+        let device = param.val().device();
+        let tensor = Tensor::<2>::from_data(TensorData::new(values, [k, 2]), &device);
+        self.anchors = Some(param.map(|_| tensor));
+        (self, true)
+    }
+}
+
 /// The modes of one target read back from a forward pass: agent frame, metres.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TargetModes {
@@ -485,5 +567,44 @@ mod tests {
         unique.sort();
         unique.dedup();
         assert_eq!(unique.len(), config.l);
+    }
+
+    #[test]
+    fn kmeans_finds_endpoint_clusters_and_sets_mtr_anchors() {
+        let mut endpoints = Vec::new();
+        for i in 0..90 {
+            let jitter = (i % 9) as f32 * 0.1;
+            let centre = [[40.0, 0.0], [20.0, 20.0], [5.0, -15.0]][i % 3];
+            endpoints.push([centre[0] + jitter, centre[1] - jitter]);
+        }
+        let mut centres = kmeans_endpoints(&endpoints, 3, 10, 1);
+        centres.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        // The cluster means, computed from the points: clusters 2, 1, 0 by x.
+        let mean = |c: usize| {
+            let pts: Vec<_> = endpoints.iter().skip(c).step_by(3).collect();
+            let n = pts.len() as f32;
+            [
+                pts.iter().map(|p| p[0]).sum::<f32>() / n,
+                pts.iter().map(|p| p[1]).sum::<f32>() / n,
+            ]
+        };
+        for (c, e) in centres.iter().zip([mean(2), mean(1), mean(0)]) {
+            assert!(
+                (c[0] - e[0]).abs() < 1e-3 && (c[1] - e[1]).abs() < 1e-3,
+                "{c:?} vs {e:?}"
+            );
+        }
+        let config = ModelConfig::mtr_s();
+        let anchors = kmeans_endpoints(&endpoints, config.k, 5, 2);
+        assert_eq!(anchors.len(), config.k);
+        let model = LampModel::new(&config, &Device::flex());
+        let (model, set) = model.with_anchors(&anchors);
+        assert!(set);
+        let (_, paths) = model.intention_queries();
+        let end = paths.narrow(1, FUTURE_STEPS - 1, 1).reshape([config.k * 2]);
+        let end = end.into_data().iter::<f32>().collect::<Vec<f32>>();
+        assert!((end[0] / POSITION_SCALE - anchors[0][0]).abs() < 1e-3);
+        let lamp = LampModel::new(&ModelConfig::lamp_s(), &Device::flex());
+        assert!(!lamp.with_anchors(&anchors).1);
     }
 }
