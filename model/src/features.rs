@@ -185,6 +185,8 @@ pub struct TargetFeatures {
     pub agent_valid: Vec<bool>,
     /// `[A, 2]`: each agent's last observed position (scaled, agent frame).
     pub agent_pos: Vec<f32>,
+    /// Scene index of the agent in each filled slot (slot 0 is the target).
+    pub agent_indices: Vec<usize>,
     /// `[P, N, MAP_POINT_FEATURES]`, P = `n_polylines`, N = `n_points`.
     pub map: Vec<f32>,
     /// `[P, N]`: which points are real.
@@ -256,6 +258,7 @@ pub fn featurise_target(
         agent_step_valid: vec![false; a_slots * steps],
         agent_valid: vec![false; a_slots],
         agent_pos: vec![0.0; a_slots * 2],
+        agent_indices: Vec::with_capacity(a_slots),
         map: vec![0.0; config.n_polylines * config.n_points * MAP_POINT_FEATURES],
         map_point_valid: vec![false; config.n_polylines * config.n_points],
         map_valid: vec![false; config.n_polylines],
@@ -264,6 +267,7 @@ pub fn featurise_target(
     let slots = std::iter::once(index).chain(neighbours.iter().map(|(_, j)| *j));
     for (slot, j) in slots.enumerate() {
         let agent = &scene.agents[j];
+        f.agent_indices.push(j);
         let type_code = agent.agent_type.code() as usize;
         for j in 0..steps {
             // Step j of the model is history step t; the last model step is "now".

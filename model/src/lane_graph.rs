@@ -8,9 +8,16 @@ use lamp_map::{Isometry2, LaneGraph, Point2, Vector2};
 use lamp_predict::{PredictError, Predictor};
 use lamp_shared::{AgentPrediction, AgentStatus, Scene};
 
-use crate::features::{MapContext, MapPolyline, PolylineKind};
+use burn::prelude::*;
+use lamp_shared::limits::FUTURE_STEPS;
+
+use crate::features::{
+    BatchTensors, FeatureError, MapContext, MapPolyline, PolylineKind, batch_tensors,
+    featurise_target,
+};
 use crate::frame::AgentFrame;
-use crate::loss::endpoint_distances;
+use crate::loss::{TrainingTargets, endpoint_distances, intention_endpoints};
+use crate::model::LampModel;
 use crate::predictor::{ScenePredictor, TargetOutcome};
 
 /// Largest lane-prior distance, metres: endpoints farther (or an empty reachable set)
@@ -70,6 +77,90 @@ pub fn reachable_lane_distances(
             MAX_LANE_DISTANCE_M
         }
     })
+}
+
+/// The observed future of one agent of a scene (ground truth), world frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AgentFuture {
+    /// Track id of the agent.
+    pub track_id: u64,
+    /// `FUTURE_STEPS` points, world frame, metres; the first 0.1 s after "now".
+    pub points: [[f32; 2]; FUTURE_STEPS],
+    /// Which points are observed.
+    pub valid: [bool; FUTURE_STEPS],
+}
+
+/// A stage-2 training batch of the targets `targets` (scene indices) of `scene`: the
+/// features (the same code as serving), each target's ground-truth future in its frame,
+/// the lane-prior distances of the model's intention endpoints to its reachable lanes
+/// (within `budget_m`), and every context agent's future for the dense loss. Agents
+/// without an entry in `futures` count as unobserved.
+pub fn training_batch(
+    model: &LampModel,
+    graph: &LaneGraph,
+    scene: &Scene,
+    futures: &[AgentFuture],
+    targets: &[usize],
+    budget_m: f64,
+    device: &Device,
+) -> Result<(BatchTensors, TrainingTargets), FeatureError> {
+    let config = &model.config;
+    let endpoints = intention_endpoints(model);
+    let a = config.n_agents_ctx;
+    let future_of = |index: usize| {
+        let id = scene.agents[index].track_id;
+        futures.iter().find(|f| f.track_id == id)
+    };
+    let local =
+        |frame: &AgentFrame, fut: Option<&AgentFuture>, xy: &mut Vec<f32>, valid: &mut Vec<f32>| {
+            for t in 0..FUTURE_STEPS {
+                match fut {
+                    Some(f) if f.valid[t] => {
+                        let p = frame.to_local(f.points[t]);
+                        xy.extend_from_slice(&p);
+                        valid.push(1.0);
+                    }
+                    _ => {
+                        xy.extend_from_slice(&[0.0, 0.0]);
+                        valid.push(0.0);
+                    }
+                }
+            }
+        };
+    let mut features = Vec::with_capacity(targets.len());
+    let (mut future, mut future_valid) = (Vec::new(), Vec::new());
+    let (mut agent_future, mut agent_valid) = (Vec::new(), Vec::new());
+    let mut distances = Vec::new();
+    for &index in targets {
+        let f = featurise_target(config, scene, index, graph)?;
+        local(&f.frame, future_of(index), &mut future, &mut future_valid);
+        for slot in 0..a {
+            let fut = f.agent_indices.get(slot).and_then(|&j| future_of(j));
+            local(&f.frame, fut, &mut agent_future, &mut agent_valid);
+        }
+        distances.extend(reachable_lane_distances(
+            graph, &f.frame, &endpoints, budget_m,
+        ));
+        features.push(f);
+    }
+    let b = features.len();
+    let k = endpoints.len();
+    let batch = batch_tensors(config, &features, device);
+    let targets = TrainingTargets {
+        future: Tensor::from_data(TensorData::new(future, [b, FUTURE_STEPS, 2]), device),
+        future_valid: Tensor::from_data(TensorData::new(future_valid, [b, FUTURE_STEPS]), device),
+        lane_distances: (k == config.k)
+            .then(|| Tensor::from_data(TensorData::new(distances, [b, k]), device)),
+        agent_futures: Tensor::from_data(
+            TensorData::new(agent_future, [b, a, FUTURE_STEPS, 2]),
+            device,
+        ),
+        agent_futures_valid: Tensor::from_data(
+            TensorData::new(agent_valid, [b, a, FUTURE_STEPS]),
+            device,
+        ),
+    };
+    Ok((batch, targets))
 }
 
 /// The learned model as a lampd predictor, on one lane graph. Targets it cannot
@@ -269,5 +360,64 @@ mod tests {
         assert_eq!(first, reloaded);
         assert_eq!(served.model_id(), fresh.model_id());
         assert!(served.model_id().starts_with("lamp-s@"));
+    }
+
+    #[test]
+    fn a_training_batch_from_the_lane_graph_trains_one_step() {
+        let graph = LaneGraph::default_map();
+        let device = Device::flex().autodiff();
+        let config = ModelConfig::lamp_s();
+        let model = LampModel::new(&config, &device);
+        let agents: Vec<Agent> = (0..3)
+            .map(|i| agent_on_lane(&graph, i * 2, i as u64))
+            .collect();
+        // Ground truth: each agent continues 2 m/s along its heading.
+        let futures: Vec<AgentFuture> = agents
+            .iter()
+            .map(|a| {
+                let (_, s) = a.last_valid().unwrap();
+                let mut points = [[0.0; 2]; FUTURE_STEPS];
+                for (t, p) in points.iter_mut().enumerate() {
+                    let d = 0.2 * (t + 1) as f32;
+                    *p = [s.x + d * s.heading.cos(), s.y + d * s.heading.sin()];
+                }
+                AgentFuture {
+                    track_id: a.track_id,
+                    points,
+                    valid: [true; FUTURE_STEPS],
+                }
+            })
+            .collect();
+        let scene = Scene {
+            agents,
+            ..Scene::default()
+        };
+        let (batch, targets) =
+            training_batch(&model, &graph, &scene, &futures, &[0, 2], 80.0, &device).unwrap();
+        assert_eq!(targets.future.dims(), [2, FUTURE_STEPS, 2]);
+        assert_eq!(
+            targets.lane_distances.as_ref().map(|d| d.dims()),
+            Some([2, config.k])
+        );
+        assert_eq!(
+            targets.agent_futures.dims(),
+            [2, config.n_agents_ctx, FUTURE_STEPS, 2]
+        );
+        // The target's own future in its frame runs along +x.
+        let gt = targets
+            .future
+            .clone()
+            .into_data()
+            .iter::<f32>()
+            .collect::<Vec<f32>>();
+        assert!(
+            (gt[2 * 59] - 12.0).abs() < 1e-2 && gt[2 * 59 + 1].abs() < 1e-2,
+            "{}",
+            gt[118]
+        );
+        let loss = crate::loss::stage2_loss(&model, &batch, &targets);
+        assert!(loss.total.clone().into_scalar::<f32>().is_finite());
+        let grads = loss.total.backward();
+        assert!(model.query_proj.weight.val().grad(&grads).is_some());
     }
 }
