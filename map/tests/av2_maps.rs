@@ -324,3 +324,68 @@ fn a_pose_near_the_map_centre_reaches_further_lanes() {
     assert!(r.contains(near.lane_id));
     assert!(r.len() >= 2);
 }
+
+/// Headings (degrees, relative to the pose) at the far end of every reachable stretch.
+fn end_turns(g: &LaneGraph, r: &lamp_map::ReachableSet<'_>, heading: f64) -> Vec<f64> {
+    r.lanes()
+        .iter()
+        .map(|rl| {
+            let l = g.lane(rl.lane_id).unwrap();
+            lamp_map::geometry::wrap_angle(l.heading_at(rl.to_station) - heading).to_degrees()
+        })
+        .collect()
+}
+
+/// The two poses whose reachable sets were checked by eye on `lampd plot map` output
+/// (see the lane-graph note): approaching an intersection, the set holds the current
+/// lane, then left turn, straight on and right turn (at PIT the right turn onto a
+/// multi-lane road fans out by lane changes), and nothing behind the pose.
+#[test]
+fn reachable_sets_checked_on_the_plots() {
+    let Some(dir) = data_dir() else { return };
+    let cases = [
+        (
+            "maps/PIT_city_71109.json",
+            5176.365,
+            2461.585,
+            -2.1928,
+            60.0,
+            56234586u64,
+        ),
+        (
+            "maps/MIA_city_47894.json",
+            710.64,
+            2251.32,
+            0.0583,
+            100.0,
+            37987410u64,
+        ),
+    ];
+    for (file, x, y, h, budget, start) in cases {
+        let g = LaneGraph::load_av2(dir.join(file)).unwrap();
+        let pose = Isometry2::new(Vector2::new(x, y), h);
+        let r = g.reachable_lanes(&pose, budget);
+        assert_eq!(r.start_lanes()[0].lane_id, start, "{file}");
+        let turns = end_turns(&g, &r, h);
+        println!("{file}: {} lanes, end headings {turns:.0?}", r.len());
+        assert!(
+            turns.iter().any(|t| (50.0..130.0).contains(t)),
+            "{file}: no left turn"
+        );
+        assert!(
+            turns.iter().any(|t| t.abs() < 20.0),
+            "{file}: no straight on"
+        );
+        assert!(
+            turns.iter().any(|t| (-130.0..-50.0).contains(t)),
+            "{file}: no right turn"
+        );
+        assert!(
+            turns.iter().all(|t| t.abs() < 150.0),
+            "{file}: a lane runs back"
+        );
+        // Nothing starts behind the pose on the current lane.
+        let cur = r.get(start).unwrap();
+        assert!((cur.from_station - r.start_lanes()[0].station).abs() < 1e-9);
+    }
+}
