@@ -213,6 +213,7 @@ mod tests {
     use crate::config::ModelConfig;
     use crate::features::tests::straight_road_scene;
     use crate::features::{batch_tensors, featurise_target};
+    use lamp_shared::limits::FUTURE_STEPS;
 
     #[test]
     fn lane_prior_puts_more_mass_near_reachable_lanes() {
@@ -292,5 +293,43 @@ mod tests {
         );
         assert!(s1.total.into_scalar::<f32>().is_finite());
         assert_eq!(s1.indices.dims(), [2]);
+    }
+
+    #[test]
+    fn stage1_training_with_adamw_lowers_the_reconstruction_error() {
+        use burn::optim::{AdamWConfig, GradientsParams};
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        let config = ModelConfig::lamp_s();
+        let mut ae = PrimitiveAutoencoder::new(&config, &device);
+        // Futures: arcs of different speeds and curvatures, agent frame, metres.
+        let futures: Vec<f32> = (0..64)
+            .flat_map(|i| {
+                let speed = 2.0 + (i % 8) as f32 * 2.0;
+                let curvature = ((i / 8) as f32 - 3.5) * 0.01;
+                (1..=FUTURE_STEPS).flat_map(move |t| {
+                    let s = speed * t as f32 * 0.1;
+                    let h = curvature * s;
+                    if curvature.abs() < 1e-6 {
+                        [s, 0.0]
+                    } else {
+                        [h.sin() / curvature, (1.0 - h.cos()) / curvature]
+                    }
+                })
+            })
+            .collect();
+        let batch =
+            Tensor::<3>::from_data(TensorData::new(futures, [64, FUTURE_STEPS, 2]), &device);
+        let mut optim = AdamWConfig::new().init();
+        let first = stage1_loss(&ae, batch.clone())
+            .reconstruction
+            .into_scalar::<f32>();
+        for _ in 0..150 {
+            let loss = stage1_loss(&ae, batch.clone());
+            let grads = GradientsParams::from_grads(loss.total.backward(), &ae);
+            ae = optim.step(3e-3, ae, grads);
+        }
+        let last = stage1_loss(&ae, batch).reconstruction.into_scalar::<f32>();
+        assert!(last < 0.5 * first, "reconstruction {first} -> {last}");
     }
 }
