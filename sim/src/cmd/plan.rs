@@ -77,6 +77,10 @@ impl Checker {
 
     fn check(&mut self, set: &PredictionSet, received_ns: u64) {
         let h = set.header;
+        if h.sequence < self.replay.start_sequence() {
+            // A set of an earlier stream (the newest one is kept for late subscribers).
+            return;
+        }
         self.count += 1;
         let latency_ns = received_ns.saturating_sub(h.scene_publish_time_ns);
         let _ = self.histogram.record((latency_ns / 1000).max(1));

@@ -27,6 +27,10 @@ pub struct PublishArgs {
     /// How long to wait for the daemon to come up, seconds.
     #[arg(long, default_value_t = 30.0)]
     wait_s: f64,
+    /// Capture times start this many seconds after now (to follow a stream that ran
+    /// ahead of the clock, with gaps say).
+    #[arg(long, default_value_t = 0.0)]
+    time_offset_s: f64,
     /// Print `published <seq>` after each scene.
     #[arg(long)]
     verbose: bool,
@@ -51,7 +55,7 @@ pub fn run(args: PublishArgs) -> anyhow::Result<()> {
         Ok((lamp, publisher))
     })?;
     let period = (args.rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / args.rate_hz));
-    let time_base = monotonic_ns();
+    let time_base = monotonic_ns() + (args.time_offset_s.max(0.0) * 1e9) as u64;
     let start = Instant::now();
     let mut next_tick = Duration::ZERO;
     let (mut published, mut non_finite, mut over_capacity, mut burst, mut first, mut last) =
