@@ -49,6 +49,7 @@ pub mod nn;
 pub mod predictor;
 pub mod primitives;
 pub mod synthetic;
+pub mod train;
 
 pub use checkpoint::{CheckpointError, default_model, model_id};
 pub use config::{IntentionKind, ModelConfig, QuantizerKind};
