@@ -5,26 +5,24 @@
 //! A [`SceneSample`] holds one scene (history up to "now"), the world-frame future of each
 //! of its agents where known, and its lane graph. [`collate`] featurises a list of
 //! [`TargetRef`]s, puts every future in its target's agent frame, and (LAMP) computes the
-//! lane-prior distances d_k of the intention endpoints to the target's reachable lanes.
+//! lane-prior distances d_k of the intention endpoints to the target's reachable lanes
+//! ([`crate::lane_graph`]).
 
 use std::sync::Arc;
 
 use burn::prelude::*;
-use lamp_map::{Isometry2, LaneGraph, Point2, Vector2};
+use lamp_map::LaneGraph;
 use lamp_shared::Scene;
 use lamp_shared::limits::FUTURE_STEPS;
 use rand::Rng;
 
 use crate::config::ModelConfig;
 use crate::features::{
-    BatchTensors, FeatureError, MapContext, MapPolyline, POSITION_SCALE, PolylineKind,
-    TargetFeatures, batch_tensors, featurise_target,
+    BatchTensors, FeatureError, POSITION_SCALE, TargetFeatures, batch_tensors, featurise_target,
 };
 use crate::frame::AgentFrame;
-use crate::loss::{TrainingTargets, endpoint_distances};
-
-/// Largest lane-prior distance, metres (an empty reachable set counts as this far).
-pub const MAX_LANE_DISTANCE_M: f32 = 100.0;
+use crate::lane_graph::reachable_lane_distances;
+use crate::loss::TrainingTargets;
 
 /// Horizon of the reachable-lane search, seconds: budget = speed x horizon, plus a margin.
 pub const REACH_HORIZON_S: f64 = 6.0;
@@ -91,65 +89,6 @@ pub enum CollateError {
     /// The batch is empty.
     #[error("empty batch")]
     Empty,
-}
-
-/// The lane graph as the model's map context (lane centerlines near the pose).
-#[derive(Debug, Clone, Copy)]
-pub struct LaneGraphContext<'a>(pub &'a LaneGraph);
-
-/// The world pose of an agent frame in lamp-map's f64 types.
-pub fn frame_pose(frame: &AgentFrame) -> Isometry2<f64> {
-    let o = frame.origin();
-    Isometry2::new(
-        Vector2::new(o[0] as f64, o[1] as f64),
-        frame.heading() as f64,
-    )
-}
-
-impl MapContext for LaneGraphContext<'_> {
-    fn polylines_near(
-        &self,
-        frame: &AgentFrame,
-        radius: f32,
-        max_polylines: usize,
-        points_per_polyline: usize,
-        spacing: f32,
-    ) -> Vec<MapPolyline> {
-        self.0
-            .polylines_near(
-                &frame_pose(frame),
-                radius as f64,
-                max_polylines,
-                points_per_polyline,
-                spacing as f64,
-            )
-            .into_iter()
-            .map(|p| MapPolyline {
-                points: p.points.iter().map(|q| [q.x as f32, q.y as f32]).collect(),
-                kind: PolylineKind::LaneCenterline,
-            })
-            .collect()
-    }
-}
-
-/// The lane-prior distances d_k (metres, at most [`MAX_LANE_DISTANCE_M`]) from each
-/// intention endpoint (agent frame, metres) to the lanes reachable from the frame's pose
-/// within `budget_m` metres along the lanes.
-pub fn reachable_lane_distances(
-    graph: &LaneGraph,
-    frame: &AgentFrame,
-    endpoints: &[[f32; 2]],
-    budget_m: f64,
-) -> Vec<f32> {
-    let reachable = graph.reachable_lanes(&frame_pose(frame), budget_m);
-    endpoint_distances(frame, endpoints, |p| {
-        let d = reachable.distance_to(&Point2::new(p[0] as f64, p[1] as f64)) as f32;
-        if d.is_finite() {
-            d.min(MAX_LANE_DISTANCE_M)
-        } else {
-            MAX_LANE_DISTANCE_M
-        }
-    })
 }
 
 impl SceneSample {
@@ -233,7 +172,7 @@ pub fn collate(
             agent: r.agent,
         };
         let sample = scenes.get(r.scene).ok_or(missing)?;
-        let f = featurise_target(config, &sample.scene, r.agent, &LaneGraphContext(&sample.map))
+        let f = featurise_target(config, &sample.scene, r.agent, sample.map.as_ref())
             .map_err(|source| CollateError::Feature {
                 scene: r.scene,
                 source,
