@@ -1,10 +1,912 @@
-//! `lampd` subcommand module `train` (being written).
+//! `lampd train --config FILE`: trains a LAMP (or MTR-style) model on a data set in the
+//! Argoverse 2 or LAMP synthetic layout, in two stages:
+//!
+//! 1. the primitive autoencoder over the ground-truth futures of the training set (LAMP
+//!    only; dead codes replaced after each epoch; codes in use and perplexity logged);
+//!    the MTR-style model instead takes K k-means endpoint intentions of those futures;
+//! 2. backbone, selector and decoder end to end with [`stage2_loss`], codebook and
+//!    primitive decoder frozen.
+//!
+//! Each epoch: validation loss and minADE6 / minFDE6 (lamp-metrics) on the validation
+//! split, a checkpoint (`model.bpk`, the optimizer record, `state.json`). `--resume`
+//! carries on from the last checkpoint (mid-epoch checkpoints too: the shuffled order of an
+//! epoch depends on the seed and the epoch only). Curves go to `curves.jsonl`.
 
-/// Arguments of this subcommand.
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::module::Param;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use lamp_metrics::{GroundTruth, Modes, accuracy};
+use lamp_model::checkpoint;
+use lamp_model::config::{IntentionKind, ModelConfig};
+use lamp_model::features::POSITION_SCALE;
+use lamp_model::loss::{intention_endpoints, stage1_loss, stage2_loss};
+use lamp_model::model::LampModel;
+use lamp_model::nms::nms_endpoints;
+use lamp_model::primitives::{PrimitiveAutoencoder, code_usage};
+use lamp_model::train::{
+    AgentFuture, SceneSample, TargetRef, codebook_health, collate, complete_local_futures,
+    futures_tensor, kmeans,
+};
+use lamp_shared::limits::{FUTURE_STEPS, MODES};
+use lamp_sim::{Dataset, NOW_STEP, Scenario, Split, track_id_to_u64};
+
+/// Arguments of `lampd train`.
 #[derive(Debug, clap::Args)]
-pub struct TrainArgs {}
+pub struct TrainArgs {
+    /// Training config (TOML; see configs/train.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Carry on from the checkpoint in the output folder.
+    #[arg(long)]
+    pub resume: bool,
+    /// Override the config's data set root.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Override the config's output folder.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
 
-/// Runs the subcommand.
-pub fn run(_args: TrainArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`train` is not built yet")
+/// Settings of one stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageConfig {
+    /// Passes over the training set.
+    pub epochs: usize,
+    /// Targets (stage 2) or futures (stage 1) per step.
+    pub batch_size: usize,
+    /// AdamW learning rate.
+    pub lr: f64,
+    /// At most this many steps per epoch (0: the whole training set).
+    #[serde(default)]
+    pub steps_per_epoch: usize,
+    /// Gradient norm clipping (0: none).
+    #[serde(default)]
+    pub grad_clip: f32,
+    /// Stop the stage after this many minutes of wall time (0: no limit). Breaks exact
+    /// reproducibility when it triggers; the log says where it stopped.
+    #[serde(default)]
+    pub time_limit_minutes: f64,
+}
+
+/// A training config (`configs/train.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Model config file (relative to the current directory), e.g. `configs/lamp-s.toml`.
+    pub model: PathBuf,
+    /// Data set root (lamp-sim dataset output, or the Argoverse 2 layout).
+    pub data: PathBuf,
+    /// Output folder: checkpoints, state, curves.
+    pub out: PathBuf,
+    /// Seed of initialisation, shuffling, noise.
+    pub seed: u64,
+    /// At most this many training scenarios (0: all).
+    #[serde(default)]
+    pub max_train_scenarios: usize,
+    /// At most this many validation scenarios (0: all).
+    #[serde(default)]
+    pub max_val_scenarios: usize,
+    /// Save a mid-epoch checkpoint every this many steps (0: only at epoch ends).
+    #[serde(default)]
+    pub checkpoint_every_steps: usize,
+    /// Stage 1: the primitive autoencoder (LAMP).
+    pub stage1: StageConfig,
+    /// Stage 2: end to end.
+    pub stage2: StageConfig,
+}
+
+impl TrainConfig {
+    /// Reads and checks a config file.
+    pub fn from_file(path: &Path) -> anyhow::Result<TrainConfig> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let config: TrainConfig =
+            toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        for (name, s) in [("stage1", &config.stage1), ("stage2", &config.stage2)] {
+            if s.batch_size == 0 || !(s.lr.is_finite() && s.lr > 0.0) {
+                bail!(
+                    "{}: [{name}] needs batch_size > 0 and lr > 0",
+                    path.display()
+                );
+            }
+        }
+        Ok(config)
+    }
+}
+
+/// Where training stands (`state.json`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// 1 or 2: the stage in progress (3: done).
+    pub stage: u32,
+    /// Completed epochs of that stage.
+    pub epoch: usize,
+    /// Steps done within the current epoch (a mid-epoch checkpoint).
+    pub step_in_epoch: usize,
+    /// Optimizer steps of that stage so far.
+    pub step: u64,
+    /// Wall seconds spent training so far, all stages.
+    pub elapsed_s: f64,
+}
+
+/// One line of `curves.jsonl`.
+#[derive(Debug, Clone, Default, Serialize)]
+struct CurvePoint {
+    stage: u32,
+    epoch: usize,
+    step: u64,
+    kind: &'static str,
+    loss: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    val_loss: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reconstruction_ade_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    codes_in_use: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    perplexity: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    min_ade6: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    min_fde6: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    nll: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    selector_kl: Option<f64>,
+    elapsed_s: f64,
+}
+
+/// The files of a run folder.
+struct RunFiles {
+    dir: PathBuf,
+}
+
+impl RunFiles {
+    fn model(&self) -> PathBuf {
+        self.dir.join("model.bpk")
+    }
+    fn optimizer(&self, stage: u32) -> PathBuf {
+        self.dir.join(format!("optimizer-stage{stage}.bpk"))
+    }
+    fn state(&self) -> PathBuf {
+        self.dir.join("state.json")
+    }
+    fn curves(&self) -> PathBuf {
+        self.dir.join("curves.jsonl")
+    }
+}
+
+/// A scenario as a training scene: the scene at [`NOW_STEP`] and each agent's future.
+pub fn scene_sample(
+    scenario: &Scenario,
+    map_id: u32,
+    map: Arc<lamp_map::LaneGraph>,
+) -> anyhow::Result<SceneSample> {
+    let scene = scenario
+        .to_scene(NOW_STEP, map_id)
+        .with_context(|| format!("scenario {}", scenario.scenario_id))?;
+    let futures = scene
+        .agents
+        .iter()
+        .map(|agent| {
+            let track = scenario
+                .tracks
+                .iter()
+                .find(|t| track_id_to_u64(&t.track_id) == agent.track_id)?;
+            let mut f = AgentFuture {
+                points: [[0.0; 2]; FUTURE_STEPS],
+                valid: [false; FUTURE_STEPS],
+            };
+            for s in &track.object_states {
+                if s.timestep > NOW_STEP && s.timestep <= NOW_STEP + FUTURE_STEPS {
+                    let t = s.timestep - NOW_STEP - 1;
+                    let p = [s.position[0] as f32, s.position[1] as f32];
+                    if p[0].is_finite() && p[1].is_finite() {
+                        f.points[t] = p;
+                        f.valid[t] = true;
+                    }
+                }
+            }
+            f.valid.iter().any(|&v| v).then_some(f)
+        })
+        .collect();
+    Ok(SceneSample {
+        scene,
+        futures,
+        map,
+    })
+}
+
+/// Loads the scenarios of `dataset` (at most `max`, 0: all) as training scenes; scenarios
+/// that fail to load are skipped with a warning.
+pub fn load_scenes(dataset: &Dataset, max: usize) -> Vec<SceneSample> {
+    let mut out = Vec::new();
+    for item in dataset.iter() {
+        if max > 0 && out.len() >= max {
+            break;
+        }
+        match item
+            .map_err(anyhow::Error::from)
+            .and_then(|l| scene_sample(&l.scenario, l.entry.map_id, l.map.clone()))
+        {
+            Ok(s) => out.push(s),
+            Err(e) => eprintln!("warning: skipping a scenario: {e:#}"),
+        }
+    }
+    out
+}
+
+/// Targets of a scene list that featurise (the rest are dropped).
+fn target_refs(config: &ModelConfig, scenes: &[SceneSample]) -> Vec<TargetRef> {
+    let device = Device::flex();
+    let mut refs = Vec::new();
+    for (i, s) in scenes.iter().enumerate() {
+        for agent in s.targets() {
+            let r = TargetRef { scene: i, agent };
+            if collate(config, scenes, &[r], None, &device).is_ok() {
+                refs.push(r);
+            }
+        }
+    }
+    refs
+}
+
+fn progress(len: u64, prefix: String) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} {per_sec} ETA {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(prefix);
+    bar
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    t.into_scalar::<f32>() as f64
+}
+
+fn append_curve(path: &Path, point: &CurvePoint) -> anyhow::Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    writeln!(f, "{}", serde_json::to_string(point)?)?;
+    Ok(())
+}
+
+fn save_state(files: &RunFiles, state: &TrainState) -> anyhow::Result<()> {
+    let tmp = files.dir.join("state.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(state)?)?;
+    std::fs::rename(&tmp, files.state())?;
+    Ok(())
+}
+
+fn save_checkpoint(
+    files: &RunFiles,
+    model: &LampModel,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+) -> anyhow::Result<()> {
+    checkpoint::save_file(model.clone(), &files.model())?;
+    optim
+        .save(files.optimizer(state.stage))
+        .map_err(|e| anyhow::anyhow!("saving the optimizer record: {e:?}"))?;
+    save_state(files, state)
+}
+
+fn new_optimizer(stage: &StageConfig) -> ModuleOptimizer {
+    let mut c = AdamWConfig::new().with_weight_decay(1e-4);
+    if stage.grad_clip > 0.0 {
+        c = c.with_grad_clipping(Some(burn::grad_clipping::GradientClippingConfig::Norm(
+            stage.grad_clip,
+        )));
+    }
+    c.init()
+}
+
+/// Validation of stage 2: mean loss and minADE6 / minFDE6 (metres) over `refs`.
+fn validate_stage2(
+    model: &LampModel,
+    scenes: &[SceneSample],
+    refs: &[TargetRef],
+    endpoints: Option<&[[f32; 2]]>,
+    batch_size: usize,
+) -> anyhow::Result<(f64, f64, f64)> {
+    let device = Device::flex();
+    let model = model.valid();
+    let (mut loss, mut batches) = (0.0, 0usize);
+    let (mut ade, mut fde, mut n) = (0.0, 0.0, 0usize);
+    for chunk in refs.chunks(batch_size.max(1)) {
+        let batch = collate(&model.config, scenes, chunk, endpoints, &device)?;
+        loss += scalar(stage2_loss(&model, &batch.inputs, &batch.targets).total);
+        batches += 1;
+        let modes = model.forward(&batch.inputs).final_modes()?;
+        for (m, (points, valid)) in modes.iter().zip(&batch.futures) {
+            let ends: Vec<[f32; 2]> = m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
+            let (chosen, probs) = nms_endpoints(&ends, &m.probs, model.config.nms_threshold, MODES);
+            let Some(&first) = chosen.first() else {
+                continue;
+            };
+            let mut out: Modes = [m.paths[first]; MODES];
+            let mut p = [0.0f32; MODES];
+            for (slot, (&i, &pi)) in chosen.iter().zip(&probs).enumerate() {
+                out[slot] = m.paths[i];
+                p[slot] = pi;
+            }
+            let gt = GroundTruth {
+                points: *points,
+                valid: *valid,
+            };
+            if let Ok(a) = accuracy(&out, &p, &gt) {
+                ade += a.min_ade;
+                fde += a.min_fde;
+                n += 1;
+            }
+        }
+    }
+    let n = n.max(1) as f64;
+    Ok((loss / batches.max(1) as f64, ade / n, fde / n))
+}
+
+/// Validation of stage 1: reconstruction loss (scaled units), mean reconstruction ADE
+/// (metres, hard nearest code), and the code usage over `futures`.
+fn validate_stage1(
+    ae: &PrimitiveAutoencoder,
+    futures: &[[[f32; 2]; FUTURE_STEPS]],
+    k: usize,
+) -> (f64, f64, Vec<u64>) {
+    let device = Device::flex();
+    let ae = ae.valid();
+    let mut usage = vec![0u64; k];
+    let (mut mse, mut ade, mut n) = (0.0, 0.0, 0usize);
+    for chunk in futures.chunks(1024) {
+        let x = futures_tensor(chunk, &device).mul_scalar(POSITION_SCALE);
+        let out = ae.forward(x.clone(), false);
+        let diff = out.reconstruction - x;
+        mse += scalar(diff.clone().powi_scalar(2).mean()) * chunk.len() as f64;
+        let d = diff
+            .powi_scalar(2)
+            .sum_dim(2)
+            .sqrt()
+            .mean()
+            .div_scalar(POSITION_SCALE);
+        ade += scalar(d) * chunk.len() as f64;
+        n += chunk.len();
+        for (u, v) in usage.iter_mut().zip(code_usage(out.quantized.indices, k)) {
+            *u += v;
+        }
+    }
+    let n = n.max(1) as f64;
+    (mse / n, ade / n, usage)
+}
+
+fn elapsed(state: &TrainState, start: Instant) -> f64 {
+    state.elapsed_s + start.elapsed().as_secs_f64()
+}
+
+/// Runs `lampd train`.
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let mut config = TrainConfig::from_file(&args.config)?;
+    if let Some(d) = args.data {
+        config.data = d;
+    }
+    if let Some(o) = args.out {
+        config.out = o;
+    }
+    train(&config, args.resume).map(|_| ())
+}
+
+/// Trains as `config` says; `resume` carries on from the run folder's checkpoint.
+pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
+    let model_config = ModelConfig::from_file(&config.model)?;
+    let files = RunFiles {
+        dir: config.out.clone(),
+    };
+    std::fs::create_dir_all(&files.dir)
+        .with_context(|| format!("creating {}", files.dir.display()))?;
+    let device = Device::flex().autodiff();
+    device.seed(config.seed);
+
+    let dataset = Dataset::open(&config.data)
+        .with_context(|| format!("opening the data set {}", config.data.display()))?;
+    let val = dataset.clone().with_split(Split::Val);
+    let (train_set, val_set) = if !val.is_empty() {
+        (dataset.with_split(Split::Train), val)
+    } else {
+        eprintln!(
+            "warning: {} has no val split: training and validating on all its scenarios",
+            config.data.display()
+        );
+        (dataset.clone(), dataset)
+    };
+    let t0 = Instant::now();
+    let train_scenes = load_scenes(&train_set, config.max_train_scenarios);
+    let val_scenes = load_scenes(&val_set, config.max_val_scenarios);
+    let train_refs = target_refs(&model_config, &train_scenes);
+    let val_refs = target_refs(&model_config, &val_scenes);
+    let train_futures = complete_local_futures(&train_scenes);
+    let val_futures = complete_local_futures(&val_scenes);
+    println!(
+        "data: {} train scenarios ({} targets, {} complete futures), {} val scenarios ({} targets), loaded in {:.1} s",
+        train_scenes.len(),
+        train_refs.len(),
+        train_futures.len(),
+        val_scenes.len(),
+        val_refs.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    if train_refs.is_empty() || train_futures.is_empty() {
+        bail!("no training targets in {}", config.data.display());
+    }
+    if val_refs.is_empty() {
+        bail!("no validation targets in {}", config.data.display());
+    }
+
+    let mut state = TrainState {
+        stage: 1,
+        ..TrainState::default()
+    };
+    let mut model = LampModel::new(&model_config, &device);
+    if resume && files.state().is_file() {
+        state = serde_json::from_str(&std::fs::read_to_string(files.state())?)
+            .with_context(|| format!("reading {}", files.state().display()))?;
+        let (m, _) = checkpoint::load_file(&model_config, &files.model(), &device)?;
+        model = m;
+        println!(
+            "resuming: stage {} after epoch {} (step {} in the epoch, {} steps)",
+            state.stage, state.epoch, state.step_in_epoch, state.step
+        );
+    } else if !resume {
+        let _ = std::fs::remove_file(files.curves());
+    }
+    let lamp = model_config.intention == IntentionKind::Lamp;
+
+    if state.stage == 1 {
+        if lamp {
+            model = stage1(
+                config,
+                &files,
+                model,
+                &mut state,
+                &train_futures,
+                &val_futures,
+            )?;
+        } else {
+            // MTR-style: K k-means endpoint intentions of the training futures.
+            let ends: Vec<[f32; 2]> = train_futures.iter().map(|f| f[FUTURE_STEPS - 1]).collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+            let centres = kmeans(&ends, model_config.k, 25, &mut rng);
+            let flat: Vec<f32> = centres
+                .iter()
+                .flat_map(|c| [c[0] * POSITION_SCALE, c[1] * POSITION_SCALE])
+                .collect();
+            let anchors =
+                Tensor::<2>::from_data(TensorData::new(flat, [model_config.k, 2]), &device);
+            model.anchors = model
+                .anchors
+                .map(|p| p.map(|_| anchors.clone()))
+                .or_else(|| Some(Param::from_tensor(anchors)));
+            println!(
+                "stage 1 (mtr): {} k-means endpoint intentions",
+                centres.len()
+            );
+        }
+        state.stage = 2;
+        state.epoch = 0;
+        state.step = 0;
+        state.step_in_epoch = 0;
+        checkpoint::save_file(model.clone(), &files.model())?;
+        save_state(&files, &state)?;
+    }
+    if state.stage == 2 {
+        model = stage2(
+            config,
+            &files,
+            model,
+            &mut state,
+            &train_scenes,
+            &train_refs,
+            &val_scenes,
+            &val_refs,
+        )?;
+        state.stage = 3;
+        save_state(&files, &state)?;
+    }
+    let final_path = files.dir.join(format!("{}.bpk", model_config.name));
+    checkpoint::save_file(model.valid(), &final_path)?;
+    println!(
+        "done in {:.1} min: {}",
+        state.elapsed_s / 60.0,
+        final_path.display()
+    );
+    Ok(state)
+}
+
+fn stage1(
+    config: &TrainConfig,
+    files: &RunFiles,
+    mut model: LampModel,
+    state: &mut TrainState,
+    train: &[[[f32; 2]; FUTURE_STEPS]],
+    val: &[[[f32; 2]; FUTURE_STEPS]],
+) -> anyhow::Result<LampModel> {
+    let s = &config.stage1;
+    let k = model.config.k;
+    let device = Device::flex().autodiff();
+    let mut optim = new_optimizer(s);
+    if state.step > 0 && files.optimizer(1).is_file() {
+        optim = optim
+            .load(files.optimizer(1))
+            .map_err(|e| anyhow::anyhow!("loading the stage-1 optimizer record: {e:?}"))?;
+    }
+    let start = Instant::now();
+    let mut ae = model.primitives;
+    let full = train.len().div_ceil(s.batch_size);
+    let steps = if s.steps_per_epoch > 0 {
+        full.min(s.steps_per_epoch)
+    } else {
+        full
+    };
+    while state.epoch < s.epochs {
+        let epoch = state.epoch;
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
+            config.seed ^ (1 << 40) ^ epoch as u64,
+        ));
+        let bar = progress(
+            steps as u64,
+            format!("stage 1 epoch {}/{}", epoch + 1, s.epochs),
+        );
+        bar.set_position(state.step_in_epoch as u64);
+        let mut usage = vec![0u64; k];
+        let (mut sum, mut count) = (0.0, 0usize);
+        for step in state.step_in_epoch..steps {
+            let idx = &order[step * s.batch_size..((step + 1) * s.batch_size).min(order.len())];
+            let batch: Vec<_> = idx.iter().map(|&i| train[i]).collect();
+            let loss = stage1_loss(&ae, futures_tensor(&batch, &device));
+            for (u, v) in usage.iter_mut().zip(code_usage(loss.indices.clone(), k)) {
+                *u += v;
+            }
+            let grads = GradientsParams::from_grads(loss.total.backward(), &ae);
+            let value = scalar(loss.reconstruction);
+            ae = optim.step(s.lr, ae, grads);
+            state.step += 1;
+            sum += value;
+            count += 1;
+            bar.set_message(format!("loss {:.5}", sum / count as f64));
+            bar.inc(1);
+            if config.checkpoint_every_steps > 0
+                && state.step % config.checkpoint_every_steps as u64 == 0
+            {
+                state.step_in_epoch = step + 1;
+                model.primitives = ae.clone();
+                let st = TrainState {
+                    elapsed_s: elapsed(state, start),
+                    ..state.clone()
+                };
+                save_checkpoint(files, &model, &optim, &st)?;
+            }
+        }
+        bar.finish_and_clear();
+        // Dead codes: replaced by jittered copies of used ones.
+        let (q, replaced) = ae.quantizer.replace_dead_codes(
+            &usage,
+            &mut ChaCha8Rng::seed_from_u64(config.seed + epoch as u64),
+            0.1,
+        );
+        ae.quantizer = q;
+        let (val_loss, rec_ade, val_usage) = validate_stage1(&ae, val, k);
+        let (in_use, perplexity) = codebook_health(&val_usage);
+        state.epoch += 1;
+        state.step_in_epoch = 0;
+        let point = CurvePoint {
+            stage: 1,
+            epoch: state.epoch,
+            step: state.step,
+            kind: "epoch",
+            loss: sum / count.max(1) as f64,
+            val_loss: Some(val_loss),
+            reconstruction_ade_m: Some(rec_ade),
+            codes_in_use: Some(in_use),
+            perplexity: Some(perplexity),
+            elapsed_s: elapsed(state, start),
+            ..CurvePoint::default()
+        };
+        append_curve(&files.curves(), &point)?;
+        println!(
+            "stage 1 epoch {}: loss {:.5} val {:.5} reconstruction ADE {:.2} m, codes in use {in_use}/{k}, perplexity {perplexity:.1}, {replaced} dead codes replaced, {:.0} s",
+            state.epoch, point.loss, val_loss, rec_ade, point.elapsed_s
+        );
+        model.primitives = ae.clone();
+        let st = TrainState {
+            elapsed_s: elapsed(state, start),
+            ..state.clone()
+        };
+        save_checkpoint(files, &model, &optim, &st)?;
+        if s.time_limit_minutes > 0.0 && start.elapsed().as_secs_f64() > s.time_limit_minutes * 60.0
+        {
+            println!(
+                "stage 1: time limit of {} min reached after epoch {}",
+                s.time_limit_minutes, state.epoch
+            );
+            break;
+        }
+    }
+    state.elapsed_s = elapsed(state, start);
+    model.primitives = ae;
+    Ok(model)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn stage2(
+    config: &TrainConfig,
+    files: &RunFiles,
+    mut model: LampModel,
+    state: &mut TrainState,
+    train_scenes: &[SceneSample],
+    train_refs: &[TargetRef],
+    val_scenes: &[SceneSample],
+    val_refs: &[TargetRef],
+) -> anyhow::Result<LampModel> {
+    let s = &config.stage2;
+    let device = Device::flex().autodiff();
+    let mut optim = new_optimizer(s);
+    if state.step > 0 && files.optimizer(2).is_file() {
+        optim = optim
+            .load(files.optimizer(2))
+            .map_err(|e| anyhow::anyhow!("loading the stage-2 optimizer record: {e:?}"))?;
+    }
+    let lamp = model.config.intention == IntentionKind::Lamp;
+    let endpoints = lamp.then(|| intention_endpoints(&model));
+    let ends = endpoints.as_deref();
+    let start = Instant::now();
+    let full = train_refs.len().div_ceil(s.batch_size);
+    let steps = if s.steps_per_epoch > 0 {
+        full.min(s.steps_per_epoch)
+    } else {
+        full
+    };
+    while state.epoch < s.epochs {
+        let epoch = state.epoch;
+        let mut order: Vec<TargetRef> = train_refs.to_vec();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
+            config.seed ^ (2 << 40) ^ epoch as u64,
+        ));
+        let bar = progress(
+            steps as u64,
+            format!("stage 2 epoch {}/{}", epoch + 1, s.epochs),
+        );
+        bar.set_position(state.step_in_epoch as u64);
+        let (mut sum, mut nll, mut kl, mut count) = (0.0, 0.0, 0.0, 0usize);
+        let mut stopped = false;
+        for step in state.step_in_epoch..steps {
+            let chunk = &order[step * s.batch_size..((step + 1) * s.batch_size).min(order.len())];
+            let batch = collate(&model.config, train_scenes, chunk, ends, &device)?;
+            let loss = stage2_loss(&model, &batch.inputs, &batch.targets);
+            let total = scalar(loss.total.clone());
+            if !total.is_finite() {
+                bail!("stage 2: non-finite loss at step {}", state.step);
+            }
+            nll += scalar(loss.nll.clone());
+            kl += scalar(loss.selector_kl.clone());
+            let grads = GradientsParams::from_grads(loss.total.backward(), &model);
+            model = optim.step(s.lr, model, grads);
+            state.step += 1;
+            sum += total;
+            count += 1;
+            bar.set_message(format!("loss {:.3}", sum / count as f64));
+            bar.inc(1);
+            if state.step % 50 == 0 {
+                append_curve(
+                    &files.curves(),
+                    &CurvePoint {
+                        stage: 2,
+                        epoch,
+                        step: state.step,
+                        kind: "train",
+                        loss: sum / count as f64,
+                        nll: Some(nll / count as f64),
+                        selector_kl: lamp.then_some(kl / count as f64),
+                        elapsed_s: elapsed(state, start),
+                        ..CurvePoint::default()
+                    },
+                )?;
+            }
+            if config.checkpoint_every_steps > 0
+                && state.step % config.checkpoint_every_steps as u64 == 0
+            {
+                state.step_in_epoch = step + 1;
+                let st = TrainState {
+                    elapsed_s: elapsed(state, start),
+                    ..state.clone()
+                };
+                save_checkpoint(files, &model, &optim, &st)?;
+            }
+            if s.time_limit_minutes > 0.0
+                && start.elapsed().as_secs_f64() > s.time_limit_minutes * 60.0
+            {
+                stopped = true;
+                break;
+            }
+        }
+        bar.finish_and_clear();
+        let (val_loss, ade, fde) =
+            validate_stage2(&model, val_scenes, val_refs, ends, s.batch_size)?;
+        state.epoch += 1;
+        state.step_in_epoch = 0;
+        let point = CurvePoint {
+            stage: 2,
+            epoch: state.epoch,
+            step: state.step,
+            kind: "epoch",
+            loss: sum / count.max(1) as f64,
+            val_loss: Some(val_loss),
+            min_ade6: Some(ade),
+            min_fde6: Some(fde),
+            nll: Some(nll / count.max(1) as f64),
+            selector_kl: lamp.then_some(kl / count.max(1) as f64),
+            elapsed_s: elapsed(state, start),
+            ..CurvePoint::default()
+        };
+        append_curve(&files.curves(), &point)?;
+        println!(
+            "stage 2 epoch {}: loss {:.3} val {:.3} minADE6 {:.2} m minFDE6 {:.2} m, {} steps, {:.0} s",
+            state.epoch, point.loss, val_loss, ade, fde, state.step, point.elapsed_s
+        );
+        let st = TrainState {
+            elapsed_s: elapsed(state, start),
+            ..state.clone()
+        };
+        save_checkpoint(files, &model, &optim, &st)?;
+        if stopped {
+            println!(
+                "stage 2: time limit of {} min reached in epoch {}",
+                s.time_limit_minutes, state.epoch
+            );
+            break;
+        }
+    }
+    state.elapsed_s = elapsed(state, start);
+    Ok(model)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample_dir() -> Option<PathBuf> {
+        let dir =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/av2/forecasting");
+        if dir.is_dir() {
+            Some(dir)
+        } else {
+            eprintln!(
+                "skipping: the real Argoverse 2 sample is not at {}",
+                dir.display()
+            );
+            None
+        }
+    }
+
+    fn tiny_config(data: PathBuf, out: PathBuf, model: &str, epochs: usize) -> TrainConfig {
+        let stage = |epochs, lr| StageConfig {
+            epochs,
+            batch_size: 8,
+            lr,
+            steps_per_epoch: 3,
+            grad_clip: 1.0,
+            time_limit_minutes: 0.0,
+        };
+        TrainConfig {
+            model: PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("..")
+                .join(model),
+            data,
+            out,
+            seed: 5,
+            max_train_scenarios: 0,
+            max_val_scenarios: 0,
+            checkpoint_every_steps: 0,
+            stage1: stage(epochs, 1e-3),
+            stage2: stage(epochs, 1e-3),
+        }
+    }
+
+    fn curve(out: &Path, stage: u64) -> Vec<f64> {
+        std::fs::read_to_string(out.join("curves.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["stage"].as_u64() == Some(stage) && v["kind"] == "epoch")
+            .map(|v| v["loss"].as_f64().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn config_files_parse() {
+        for f in ["configs/train.toml", "configs/train-mtr.toml"] {
+            let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(f);
+            let c = TrainConfig::from_file(&path).unwrap();
+            let m = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("..")
+                .join(&c.model);
+            ModelConfig::from_file(&m).unwrap();
+        }
+    }
+
+    /// A few steps on the real sample (under a second): the losses of both stages go down, and a resumed
+    /// run carries on from the saved step count.
+    #[test]
+    fn losses_decrease_and_resume_restores_the_step() {
+        let Some(data) = sample_dir() else { return };
+        let out = tempfile::tempdir().unwrap();
+        let config = tiny_config(
+            data.clone(),
+            out.path().to_path_buf(),
+            "configs/lamp-s.toml",
+            4,
+        );
+        let state = train(&config, false).unwrap();
+        assert_eq!(state.stage, 3);
+        for stage in [1, 2] {
+            let c = curve(out.path(), stage);
+            assert_eq!(c.len(), 4, "{c:?}");
+            assert!(c[3] < c[0], "stage {stage} loss did not decrease: {c:?}");
+        }
+        // Resume: one more stage-2 epoch from the finished state's checkpoint.
+        let mut st: TrainState =
+            serde_json::from_str(&std::fs::read_to_string(out.path().join("state.json")).unwrap())
+                .unwrap();
+        assert_eq!(st.stage, 3);
+        st.stage = 2;
+        save_state(
+            &RunFiles {
+                dir: out.path().to_path_buf(),
+            },
+            &st,
+        )
+        .unwrap();
+        let steps_before = st.step;
+        let mut more = config.clone();
+        more.stage2.epochs = 5;
+        let resumed = train(&more, true).unwrap();
+        assert_eq!(resumed.epoch, 5);
+        assert_eq!(resumed.step - steps_before, steps_before / 4);
+    }
+
+    /// The MTR-style config: k-means intentions, stage 2 only; the loss goes down.
+    #[test]
+    fn mtr_trains_on_the_sample() {
+        let Some(data) = sample_dir() else { return };
+        let out = tempfile::tempdir().unwrap();
+        let config = tiny_config(data, out.path().to_path_buf(), "configs/mtr-s.toml", 4);
+        train(&config, false).unwrap();
+        let c = curve(out.path(), 2);
+        assert!(c[3] < c[0], "{c:?}");
+        let (m, _) = checkpoint::load_file(
+            &ModelConfig::mtr_s(),
+            &out.path().join("mtr-s.bpk"),
+            &Device::flex(),
+        )
+        .unwrap();
+        let anchors = m.anchors.unwrap().val();
+        let spread =
+            anchors.clone().max().into_scalar::<f32>() - anchors.min().into_scalar::<f32>();
+        assert!(spread > 0.0);
+    }
 }
