@@ -93,7 +93,10 @@ pub enum CollateError {
 
 impl SceneSample {
     /// The future of agent `agent` in that agent's frame at its last observed step.
-    pub fn local_future(&self, agent: usize) -> Option<([[f32; 2]; FUTURE_STEPS], [bool; FUTURE_STEPS])> {
+    pub fn local_future(
+        &self,
+        agent: usize,
+    ) -> Option<([[f32; 2]; FUTURE_STEPS], [bool; FUTURE_STEPS])> {
         let a = self.scene.agents.get(agent)?;
         let (_, last) = a.last_valid()?;
         let future = self.futures.get(agent)?.as_ref()?;
@@ -130,7 +133,10 @@ pub fn complete_local_futures(scenes: &[SceneSample]) -> Vec<[[f32; 2]; FUTURE_S
 /// Futures `[N, 60, 2]` as a tensor.
 pub fn futures_tensor(futures: &[[[f32; 2]; FUTURE_STEPS]], device: &Device) -> Tensor<3> {
     let data: Vec<f32> = futures.iter().flatten().flatten().copied().collect();
-    Tensor::from_data(TensorData::new(data, [futures.len(), FUTURE_STEPS, 2]), device)
+    Tensor::from_data(
+        TensorData::new(data, [futures.len(), FUTURE_STEPS, 2]),
+        device,
+    )
 }
 
 /// A batch: the features (for reading modes back) and the tensors.
@@ -172,11 +178,12 @@ pub fn collate(
             agent: r.agent,
         };
         let sample = scenes.get(r.scene).ok_or(missing)?;
-        let f = featurise_target(config, &sample.scene, r.agent, sample.map.as_ref())
-            .map_err(|source| CollateError::Feature {
+        let f = featurise_target(config, &sample.scene, r.agent, sample.map.as_ref()).map_err(
+            |source| CollateError::Feature {
                 scene: r.scene,
                 source,
-            })?;
+            },
+        )?;
         let (points, valid) = sample.local_future(r.agent).ok_or(CollateError::NoFuture {
             scene: r.scene,
             track_id: f.track_id,
@@ -215,16 +222,20 @@ pub fn collate(
                 .map(|(_, s)| s.vx.hypot(s.vy) as f64)
                 .unwrap_or(0.0);
             let budget = speed * REACH_HORIZON_S + REACH_MARGIN_M;
-            distances.extend(reachable_lane_distances(&sample.map, &f.frame, ends, budget));
+            distances.extend(reachable_lane_distances(
+                &sample.map,
+                &f.frame,
+                ends,
+                budget,
+            ));
         }
         futures.push((points, valid));
         features.push(f);
     }
     let n = refs.len();
     let inputs = batch_tensors(config, &features, device);
-    let lane_distances = intention_endpoints.map(|ends| {
-        Tensor::from_data(TensorData::new(distances, [n, ends.len()]), device)
-    });
+    let lane_distances = intention_endpoints
+        .map(|ends| Tensor::from_data(TensorData::new(distances, [n, ends.len()]), device));
     let targets = TrainingTargets {
         future: Tensor::from_data(TensorData::new(future, [n, FUTURE_STEPS, 2]), device),
         future_valid: Tensor::from_data(TensorData::new(future_valid, [n, FUTURE_STEPS]), device),
@@ -248,7 +259,12 @@ pub fn collate(
 
 /// K-means (Lloyd, `iterations` rounds, k-means++ seeding from `rng`) of 2-D points;
 /// returns `k` centres (fewer distinct points: repeats). Empty input gives no centres.
-pub fn kmeans(points: &[[f32; 2]], k: usize, iterations: usize, rng: &mut impl Rng) -> Vec<[f32; 2]> {
+pub fn kmeans(
+    points: &[[f32; 2]],
+    k: usize,
+    iterations: usize,
+    rng: &mut impl Rng,
+) -> Vec<[f32; 2]> {
     if points.is_empty() || k == 0 {
         return Vec::new();
     }
@@ -334,8 +350,14 @@ mod tests {
         }
         let mut c = kmeans(&points, 2, 10, &mut rng);
         c.sort_by(|a, b| a[0].total_cmp(&b[0]));
-        assert!((c[0][0] - 0.2).abs() < 1e-3 && c[0][1].abs() < 1e-3, "{c:?}");
-        assert!((c[1][0] - 40.2).abs() < 1e-3 && (c[1][1] - 10.0).abs() < 1e-3, "{c:?}");
+        assert!(
+            (c[0][0] - 0.2).abs() < 1e-3 && c[0][1].abs() < 1e-3,
+            "{c:?}"
+        );
+        assert!(
+            (c[1][0] - 40.2).abs() < 1e-3 && (c[1][1] - 10.0).abs() < 1e-3,
+            "{c:?}"
+        );
     }
 
     #[test]
@@ -406,8 +428,17 @@ mod tests {
             &device,
         )
         .expect("collates");
-        let f = batch.targets.future.into_data().try_to_vec::<f32>().unwrap();
-        assert!((f[118] - 30.0).abs() < 1e-3 && f[119].abs() < 1e-3, "{:?}", &f[118..]);
+        let f = batch
+            .targets
+            .future
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!(
+            (f[118] - 30.0).abs() < 1e-3 && f[119].abs() < 1e-3,
+            "{:?}",
+            &f[118..]
+        );
         let d = batch
             .targets
             .lane_distances
@@ -419,6 +450,15 @@ mod tests {
         let av = batch.targets.agent_futures_valid.sum().into_scalar::<f32>();
         assert_eq!(av, 60.0, "the target's own future in slot 0");
         assert!(collate(&config, &scenes, &[], None, &device).is_err());
-        assert!(collate(&config, &scenes, &[TargetRef { scene: 1, agent: 0 }], None, &device).is_err());
+        assert!(
+            collate(
+                &config,
+                &scenes,
+                &[TargetRef { scene: 1, agent: 0 }],
+                None,
+                &device
+            )
+            .is_err()
+        );
     }
 }
