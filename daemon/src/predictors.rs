@@ -29,14 +29,18 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
     match name {
         "kinematic" => Ok(Box::new(KinematicPredictor::new())),
         "noop" => Ok(Box::new(NoopPredictor)),
-        // The learned model: lamp-s with the checkpoint built into lampd, and the MTR-style
-        // baseline at the same size (fixed-seed initialisation until one is trained).
+        // The learned models: lamp-s and the MTR-style baseline at the same size, both
+        // with the trained checkpoints built into lampd.
         "lamp" => Ok(Box::new(LampPredictor::new(
             ScenePredictor::default_flex()?,
             lane_graph(config)?,
         ))),
         "mtr" => Ok(Box::new(LampPredictor::new(
-            ScenePredictor::fresh(&ModelConfig::mtr_s(), 2026)?,
+            ScenePredictor::from_checkpoint_bytes(
+                &ModelConfig::mtr_s(),
+                lamp_model::checkpoint::mtr_checkpoint_bytes(),
+                lamp_model::predictor::Device::flex(),
+            )?,
             lane_graph(config)?,
         ))),
         other => bail!(

@@ -41,6 +41,14 @@ pub fn default_checkpoint_bytes() -> &'static [u8] {
     &DEFAULT_CHECKPOINT.0
 }
 
+static MTR_CHECKPOINT: &Aligned<[u8]> = &Aligned(*include_bytes!("../checkpoints/mtr-s.bpk"));
+
+/// The bytes of the trained MTR-style baseline checkpoint built into the crate (an mtr-s,
+/// see [`ModelConfig::mtr_s`]).
+pub fn mtr_checkpoint_bytes() -> &'static [u8] {
+    &MTR_CHECKPOINT.0
+}
+
 /// The model id of a checkpoint: `<config name>@<first 8 hex digits of its FNV-1a hash>`,
 /// at most 25 ASCII bytes.
 pub fn model_id(config: &ModelConfig, bytes: &[u8]) -> String {

@@ -82,7 +82,7 @@ impl ScenePredictor {
     }
 
     /// Loads a model on the flex CPU backend: `config` (TOML) or lamp-s, and `checkpoint`
-    /// (`.bpk`) or, without one, the built-in checkpoint for lamp-s and a fresh
+    /// (`.bpk`) or, without one, the built-in checkpoint for lamp-s and mtr-s and a fresh
     /// initialisation (id `<name>@fresh`) for other configs.
     pub fn load(
         config: Option<&std::path::Path>,
@@ -103,6 +103,11 @@ impl ScenePredictor {
                 ))
             }
             None if config == ModelConfig::lamp_s() => Ok(ScenePredictor::default_flex()?),
+            None if config == ModelConfig::mtr_s() => Ok(ScenePredictor::from_checkpoint_bytes(
+                &config,
+                checkpoint::mtr_checkpoint_bytes(),
+                device,
+            )?),
             None => {
                 let id = format!("{}@fresh", config.name);
                 Ok(ScenePredictor::new(
