@@ -591,7 +591,9 @@ fn stage1(
             bar.set_message(format!("loss {:.5}", sum / count as f64));
             bar.inc(1);
             if config.checkpoint_every_steps > 0
-                && state.step % config.checkpoint_every_steps as u64 == 0
+                && state
+                    .step
+                    .is_multiple_of(config.checkpoint_every_steps as u64)
             {
                 state.step_in_epoch = step + 1;
                 model.primitives = ae.clone();
@@ -711,7 +713,7 @@ fn stage2(
             count += 1;
             bar.set_message(format!("loss {:.3}", sum / count as f64));
             bar.inc(1);
-            if state.step % 50 == 0 {
+            if state.step.is_multiple_of(50) {
                 append_curve(
                     &files.curves(),
                     &CurvePoint {
@@ -728,7 +730,9 @@ fn stage2(
                 )?;
             }
             if config.checkpoint_every_steps > 0
-                && state.step % config.checkpoint_every_steps as u64 == 0
+                && state
+                    .step
+                    .is_multiple_of(config.checkpoint_every_steps as u64)
             {
                 state.step_in_epoch = step + 1;
                 let st = TrainState {
