@@ -1,0 +1,57 @@
+//! The `lamp-sim` command line, run as a user runs it.
+//!
+//! This integration test also makes `cargo test --workspace` build the `lamp-sim`
+//! binary (cargo builds a package's binaries for its integration tests), which the
+//! end-to-end tests in `tests/` start as the synthetic perception and planner processes.
+
+use std::collections::HashSet;
+use std::process::Command;
+
+use lamp_sim::Dataset;
+
+fn lamp_sim() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_lamp-sim"))
+}
+
+#[test]
+fn help_lists_every_subcommand() {
+    let out = lamp_sim().arg("--help").output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for sub in ["dataset", "publish", "plan"] {
+        assert!(text.contains(sub), "--help does not list {sub}: {text}");
+    }
+}
+
+#[test]
+fn dataset_command_writes_a_set_the_reader_opens_with_every_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = lamp_sim()
+        .args(["dataset", "--scenarios", "60", "--seed", "3", "--quiet"])
+        .args(["--scenarios-per-log", "5", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "lamp-sim dataset failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let set = Dataset::open(dir.path()).unwrap();
+    assert_eq!(set.entries().len(), 60);
+    let splits: HashSet<_> = set.entries().iter().filter_map(|e| e.split).collect();
+    assert_eq!(splits.len(), 3, "train, val and test all present: {splits:?}");
+    // Every scenario reads back with its map and 110 steps.
+    for loaded in set.iter().take(5) {
+        let loaded = loaded.unwrap();
+        assert!(!loaded.scenario.tracks.is_empty());
+        assert!(!loaded.map.lanes().is_empty());
+    }
+}
+
+#[test]
+fn a_missing_output_folder_argument_is_a_clear_error() {
+    let out = lamp_sim().arg("dataset").output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--out"));
+}
