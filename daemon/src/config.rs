@@ -236,7 +236,7 @@ mod tests {
         let c = ServeConfig::builtin();
         assert_eq!(c.ipc.namespace, "lamp");
         assert_eq!(c.serve.mode, LoopMode::Event);
-        assert_eq!(c.predictor.name, "kinematic");
+        assert_eq!(c.predictor.name, "lamp");
         assert_eq!(c.map.file, "");
         assert_eq!(c.ipc_settings().iceoryx_prefix, None);
     }

@@ -31,7 +31,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 1)]
     pub target_every: usize,
     /// Predictor name.
-    #[arg(long, default_value = "kinematic")]
+    #[arg(long, default_value = "lamp")]
     pub predictor: String,
     /// Inference workers (0: inline).
     #[arg(long, default_value_t = 1)]
