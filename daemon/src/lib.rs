@@ -3,7 +3,22 @@
 //! Each subcommand of `lampd` lives in its own module with its `clap` arguments and a
 //! `run(args) -> anyhow::Result<()>` entry point.
 //!
-//! (Doc comment to be completed: serve loop, config, predictors, benches, eval, plots.)
+//! - [`serve`]: the serve loop (iceoryx2 services, WaitSet or busy-poll IPC thread,
+//!   crossbeam workers each publishing into shared memory, heartbeat, signals), driven
+//!   by [`config::ServeConfig`] (`configs/default.toml` compiled in).
+//! - [`predictors`]: the one factory from a predictor name (`lamp`, `mtr`, `lane`,
+//!   `kinematic`, `noop`) to a [`lamp_predict::Predictor`], used by serve, eval and demo.
+//! - [`demo`], [`inproc`]: the whole path in one process for a few seconds.
+//! - [`bench_ipc`], [`bench_infer`], [`soak`]: benchmarks that print percentiles.
+//! - [`eval`], [`train`]: the paper's table over a data set; training stage 1 and 2.
+//! - [`plot_map`], [`plot_scene`], [`plot_primitives`]: PNG figures with plotters.
+//!
+//! ```no_run
+//! // What `lampd serve` does with the built-in defaults: the embedded lamp-s model.
+//! let config = lamp_daemon::config::ServeConfig::builtin();
+//! let predictor = lamp_daemon::predictors::build_predictor(&config.predictor.name, &config);
+//! assert!(predictor.is_ok());
+//! ```
 
 pub mod bench_infer;
 pub mod bench_ipc;

@@ -1,7 +1,28 @@
 //! lamp-predict: the [`Predictor`] trait that `lampd` serves, and the predictors that
 //! need no learned weights.
 //!
-//! (Doc comment to be completed: kinematic multimodal baseline, lane following.)
+//! - [`kinematic::KinematicPredictor`]: six physically plausible modes per agent
+//!   (constant turn rate, constant velocity, acceleration, braking, left and right turn).
+//! - [`lane_following::LaneFollowingPredictor`]: the lane graph alone, one mode per
+//!   reachable route, with speed variants.
+//!
+//! Both also offer a per-agent `predict_agent` that the learned model uses as its
+//! fallback for agents it cannot featurise.
+//!
+//! ```
+//! use lamp_predict::{Predictor, kinematic::KinematicPredictor};
+//! use lamp_shared::{Agent, AgentState, AgentType, HISTORY_STEPS, Scene};
+//!
+//! let history = (0..HISTORY_STEPS)
+//!     .map(|i| AgentState { x: i as f32, vx: 10.0, valid: true, ..Default::default() })
+//!     .collect();
+//! let agent = Agent { track_id: 7, agent_type: AgentType::Vehicle, predict: true, history };
+//! let scene = Scene { agents: vec![agent], ..Default::default() };
+//! let mut out = Vec::new();
+//! KinematicPredictor::new().predict(&scene, &mut out).unwrap();
+//! assert_eq!(out.len(), 1);
+//! assert!((out[0].probs.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+//! ```
 #![warn(missing_docs)]
 
 pub mod kinematic;
