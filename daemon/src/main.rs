@@ -2,8 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use lamp_daemon::{
-    bench_infer, bench_ipc, demo, eval, plot_map, plot_primitives, plot_scene, serve, soak,
-    train,
+    bench_infer, bench_ipc, demo, eval, plot_map, plot_primitives, plot_scene, serve, soak, train,
 };
 
 /// LAMP prediction daemon: serves multimodal trajectory predictions over shared memory.

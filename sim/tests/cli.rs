@@ -40,7 +40,11 @@ fn dataset_command_writes_a_set_the_reader_opens_with_every_split() {
     let set = Dataset::open(dir.path()).unwrap();
     assert_eq!(set.entries().len(), 60);
     let splits: HashSet<_> = set.entries().iter().filter_map(|e| e.split).collect();
-    assert_eq!(splits.len(), 3, "train, val and test all present: {splits:?}");
+    assert_eq!(
+        splits.len(),
+        3,
+        "train, val and test all present: {splits:?}"
+    );
     // Every scenario reads back with its map and 110 steps.
     for loaded in set.iter().take(5) {
         let loaded = loaded.unwrap();
