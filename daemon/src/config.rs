@@ -102,6 +102,8 @@ pub struct LoopConfig {
 pub struct PredictorConfig {
     /// Predictor name, see `predictors::build_predictor`.
     pub name: String,
+    /// Checkpoint (`.bpk`) for a learned predictor; "" serves the one built into lampd.
+    pub model: String,
 }
 
 /// `[validation]`.

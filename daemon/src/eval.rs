@@ -185,10 +185,13 @@ pub(crate) fn predictor_for_map(
     config.predictor.name = name.to_string();
     config.map.file = map_file.to_string_lossy().into_owned();
     if let Some(model) = model {
-        anyhow::bail!(
-            "--model {}: no predictor of this build takes a checkpoint",
-            model.display()
-        );
+        if name != "lamp" && name != "mtr" {
+            anyhow::bail!(
+                "--model {}: predictor {name} takes no checkpoint (only lamp and mtr do)",
+                model.display()
+            );
+        }
+        config.predictor.model = model.to_string_lossy().into_owned();
     }
     build_predictor(name, &config)
 }

@@ -26,7 +26,6 @@ pub const NAMES: &[&str] = &["kinematic", "noop", "lamp", "mtr", "lane"];
 
 /// Builds the predictor called `name`.
 pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<dyn Predictor>> {
-    let _ = config;
     match name {
         "kinematic" => Ok(Box::new(KinematicPredictor::new())),
         "noop" => Ok(Box::new(NoopPredictor)),
@@ -34,16 +33,14 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
         "lane" => Ok(Box::new(LaneFollowingPredictor::new(lane_graph(config)?))),
         // The learned models: lamp-s and the MTR-style baseline at the same size, both
         // with the trained checkpoints built into lampd.
+        // The learned models: lamp-s and the MTR-style baseline at the same size, with
+        // the trained checkpoints built into lampd, or `[predictor] model` when set.
         "lamp" => Ok(Box::new(LampPredictor::new(
-            ScenePredictor::default_flex()?,
+            learned(ModelConfig::lamp_s(), config)?,
             lane_graph(config)?,
         ))),
         "mtr" => Ok(Box::new(LampPredictor::new(
-            ScenePredictor::from_checkpoint_bytes(
-                &ModelConfig::mtr_s(),
-                lamp_model::checkpoint::mtr_checkpoint_bytes(),
-                lamp_model::predictor::Device::flex(),
-            )?,
+            learned(ModelConfig::mtr_s(), config)?,
             lane_graph(config)?,
         ))),
         other => bail!(
@@ -51,6 +48,28 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
             NAMES.join(", ")
         ),
     }
+}
+
+/// A learned model of `model_config`: the checkpoint of `[predictor] model`, or the one
+/// built into lampd when that is "".
+fn learned(model_config: ModelConfig, config: &ServeConfig) -> anyhow::Result<ScenePredictor> {
+    let device = lamp_model::predictor::Device::flex();
+    if config.predictor.model.is_empty() {
+        let bytes = if model_config == ModelConfig::mtr_s() {
+            lamp_model::checkpoint::mtr_checkpoint_bytes()
+        } else {
+            return Ok(ScenePredictor::default_flex()?);
+        };
+        return Ok(ScenePredictor::from_checkpoint_bytes(
+            &model_config,
+            bytes,
+            device,
+        )?);
+    }
+    let path = std::path::Path::new(&config.predictor.model);
+    let (model, bytes) = lamp_model::checkpoint::load_file(&model_config, path, &device)?;
+    let id = lamp_model::checkpoint::model_id(&model_config, &bytes);
+    Ok(ScenePredictor::new(model, id, device))
 }
 
 /// The lane graph of `[map] file` (AV2 map JSON), or the built-in synthetic map when "".
@@ -133,6 +152,30 @@ mod tests {
         assert_eq!(f().unwrap().model_id(), "noop");
         config.predictor.name = "nope".into();
         assert!(predictor_factory(&config).is_err());
+    }
+
+    #[test]
+    fn a_checkpoint_file_replaces_the_built_in_one_and_a_bad_one_is_refused() {
+        let mut config = ServeConfig::builtin();
+        let built_in = build_predictor("lamp", &config)
+            .unwrap()
+            .model_id()
+            .to_string();
+        // The committed file is the built-in checkpoint: same bytes, same id.
+        config.predictor.model = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../model/checkpoints/lamp-s.bpk"
+        )
+        .into();
+        assert_eq!(
+            build_predictor("lamp", &config).unwrap().model_id(),
+            built_in
+        );
+        // A lamp-s checkpoint does not fit the mtr-s model.
+        assert!(build_predictor("mtr", &config).is_err());
+        config.predictor.model = "no-such-checkpoint.bpk".into();
+        let e = build_predictor("lamp", &config).err().unwrap();
+        assert!(format!("{e:#}").contains("no-such-checkpoint.bpk"), "{e:#}");
     }
 
     #[test]
