@@ -28,6 +28,7 @@
 pub mod av2_parquet;
 pub mod dataset;
 pub mod generate;
+mod ipc_args;
 pub mod replay;
 pub mod scenario;
 pub mod synth_dataset;
@@ -40,6 +41,7 @@ pub use dataset::{
     Dataset, DatasetEntry, DatasetError, LoadedScenario, MANIFEST_FILE, Manifest, Split,
 };
 pub use generate::{LogInfo, ObservationConfig, ScenarioGenerator};
+pub use ipc_args::IpcArgs;
 pub use replay::{Expected, FaultPlan, Replay, ReplayConfig, ReplayError, ReplaySource, ScenePlan};
 pub use scenario::{
     GroundTruth, NOW_STEP, OBSERVED_STEPS, ObjectState, ObjectType, SCENARIO_STEPS, Scenario,

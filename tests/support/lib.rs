@@ -28,31 +28,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use lamp_client::{AttachError, Attachment, IpcSettings};
 
-/// The common command-line flags of lampd and the helper binaries that pick the
-/// namespace and the iceoryx2 isolation.
-#[derive(Debug, Clone, clap::Args)]
-pub struct IpcArgs {
-    /// LAMP namespace.
-    #[arg(long, default_value = lamp_shared::DEFAULT_NAMESPACE)]
-    pub namespace: String,
-    /// iceoryx2 file prefix.
-    #[arg(long)]
-    pub iceoryx_prefix: Option<String>,
-    /// iceoryx2 root folder.
-    #[arg(long)]
-    pub iceoryx_root: Option<String>,
-}
-
-impl IpcArgs {
-    /// The client settings.
-    pub fn settings(&self) -> IpcSettings {
-        IpcSettings {
-            namespace: self.namespace.clone(),
-            iceoryx_prefix: self.iceoryx_prefix.clone(),
-            iceoryx_root: self.iceoryx_root.clone(),
-        }
-    }
-}
+/// The common flags of the helper binaries (the same as `lamp-sim publish` and `plan`).
+pub use lamp_sim::IpcArgs;
 
 /// An isolated namespace for one test.
 #[derive(Debug)]

@@ -6,33 +6,9 @@ pub mod publish;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use lamp_client::IpcSettings;
 use lamp_sim::{FaultPlan, ReplayConfig, ReplaySource};
 
-/// Where to attach.
-#[derive(Debug, Clone, clap::Args)]
-pub struct IpcArgs {
-    /// LAMP namespace.
-    #[arg(long, default_value = lamp_shared::DEFAULT_NAMESPACE)]
-    pub namespace: String,
-    /// iceoryx2 file prefix.
-    #[arg(long)]
-    pub iceoryx_prefix: Option<String>,
-    /// iceoryx2 root folder.
-    #[arg(long)]
-    pub iceoryx_root: Option<String>,
-}
-
-impl IpcArgs {
-    /// The client settings.
-    pub fn settings(&self) -> IpcSettings {
-        IpcSettings {
-            namespace: self.namespace.clone(),
-            iceoryx_prefix: self.iceoryx_prefix.clone(),
-            iceoryx_root: self.iceoryx_root.clone(),
-        }
-    }
-}
+pub use lamp_sim::IpcArgs;
 
 /// The scene stream: the publisher and the planner must be given the same values.
 #[derive(Debug, Clone, clap::Args)]
