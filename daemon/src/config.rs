@@ -104,6 +104,9 @@ pub struct PredictorConfig {
     pub name: String,
     /// Checkpoint (`.bpk`) for a learned predictor; "" serves the one built into lampd.
     pub model: String,
+    /// Model config (TOML) of that checkpoint; "" for lamp-s (`lamp`) or mtr-s (`mtr`).
+    #[serde(default)]
+    pub model_config: String,
 }
 
 /// `[validation]`.

@@ -47,6 +47,9 @@ pub struct EvalArgs {
     /// Checkpoint for a learned predictor (instead of its default one).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Model config (TOML) of that checkpoint, when it is not lamp-s or mtr-s.
+    #[arg(long, requires = "model")]
+    pub model_config: Option<PathBuf>,
     /// Also write the table as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -180,6 +183,7 @@ pub(crate) fn predictor_for_map(
     name: &str,
     map_file: &Path,
     model: Option<&Path>,
+    model_config: Option<&Path>,
 ) -> anyhow::Result<Box<dyn Predictor>> {
     let mut config = ServeConfig::builtin();
     config.predictor.name = name.to_string();
@@ -192,6 +196,9 @@ pub(crate) fn predictor_for_map(
             );
         }
         config.predictor.model = model.to_string_lossy().into_owned();
+    }
+    if let Some(model_config) = model_config {
+        config.predictor.model_config = model_config.to_string_lossy().into_owned();
     }
     build_predictor(name, &config)
 }
@@ -327,8 +334,13 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
         for e in &mut evaluated {
             let map_file = loaded.entry.map_path.clone();
             if !e.instances.contains_key(&map_file) {
-                let p = predictor_for_map(&e.name, &map_file, args.model.as_deref())
-                    .with_context(|| format!("building predictor {}", e.name))?;
+                let p = predictor_for_map(
+                    &e.name,
+                    &map_file,
+                    args.model.as_deref(),
+                    args.model_config.as_deref(),
+                )
+                .with_context(|| format!("building predictor {}", e.name))?;
                 e.instances.insert(map_file.clone(), p);
             }
             let Some(predictor) = e.instances.get_mut(&map_file) else {

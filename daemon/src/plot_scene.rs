@@ -34,6 +34,9 @@ pub struct PlotSceneArgs {
     /// Checkpoint for a learned predictor.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Model config (TOML) of that checkpoint, when it is not lamp-s or mtr-s.
+    #[arg(long, requires = "model")]
+    pub model_config: Option<PathBuf>,
     /// Output PNG file.
     #[arg(long)]
     pub out: PathBuf,
@@ -433,8 +436,13 @@ pub fn plot(args: &PlotSceneArgs) -> anyhow::Result<()> {
     let mut predictions: Vec<(usize, &str, Vec<AgentPrediction>)> = Vec::new();
     for (i, s) in scenarios.iter().enumerate() {
         for name in &args.predictors {
-            let mut predictor = predictor_for_map(name, &s.entry.map_path, args.model.as_deref())
-                .with_context(|| format!("building predictor {name}"))?;
+            let mut predictor = predictor_for_map(
+                name,
+                &s.entry.map_path,
+                args.model.as_deref(),
+                args.model_config.as_deref(),
+            )
+            .with_context(|| format!("building predictor {name}"))?;
             let mut out = Vec::new();
             predictor
                 .predict(&scenes[i], &mut out)

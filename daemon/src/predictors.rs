@@ -12,7 +12,7 @@ use std::sync::Arc;
 use anyhow::bail;
 use lamp_map::LaneGraph;
 use lamp_model::LampPredictor;
-use lamp_model::config::ModelConfig;
+use lamp_model::config::{IntentionKind, ModelConfig};
 use lamp_model::predictor::ScenePredictor;
 use lamp_predict::kinematic::KinematicPredictor;
 use lamp_predict::lane_following::LaneFollowingPredictor;
@@ -31,16 +31,14 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
         "noop" => Ok(Box::new(NoopPredictor)),
         // Lane following on the lane graph of `[map] file` (or the built-in map).
         "lane" => Ok(Box::new(LaneFollowingPredictor::new(lane_graph(config)?))),
-        // The learned models: lamp-s and the MTR-style baseline at the same size, both
-        // with the trained checkpoints built into lampd.
         // The learned models: lamp-s and the MTR-style baseline at the same size, with
         // the trained checkpoints built into lampd, or `[predictor] model` when set.
         "lamp" => Ok(Box::new(LampPredictor::new(
-            learned(ModelConfig::lamp_s(), config)?,
+            learned(ModelConfig::lamp_s(), IntentionKind::Lamp, config)?,
             lane_graph(config)?,
         ))),
         "mtr" => Ok(Box::new(LampPredictor::new(
-            learned(ModelConfig::mtr_s(), config)?,
+            learned(ModelConfig::mtr_s(), IntentionKind::Mtr, config)?,
             lane_graph(config)?,
         ))),
         other => bail!(
@@ -50,15 +48,40 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
     }
 }
 
-/// A learned model of `model_config`: the checkpoint of `[predictor] model`, or the one
-/// built into lampd when that is "".
-fn learned(model_config: ModelConfig, config: &ServeConfig) -> anyhow::Result<ScenePredictor> {
+/// A learned model: of `[predictor] model_config` (which must have intentions of
+/// `kind`), or of `default_config` when that is ""; with the checkpoint of
+/// `[predictor] model`, or the one built into lampd when that is "".
+fn learned(
+    default_config: ModelConfig,
+    kind: IntentionKind,
+    config: &ServeConfig,
+) -> anyhow::Result<ScenePredictor> {
     let device = lamp_model::predictor::Device::flex();
+    let model_config = if config.predictor.model_config.is_empty() {
+        default_config
+    } else {
+        let path = std::path::Path::new(&config.predictor.model_config);
+        let c = ModelConfig::from_file(path)?;
+        if c.intention != kind {
+            bail!(
+                "model config {}: its intentions are {:?}, predictor {} needs {kind:?}",
+                path.display(),
+                c.intention,
+                config.predictor.name
+            );
+        }
+        c
+    };
     if config.predictor.model.is_empty() {
         let bytes = if model_config == ModelConfig::mtr_s() {
             lamp_model::checkpoint::mtr_checkpoint_bytes()
-        } else {
+        } else if model_config == ModelConfig::lamp_s() {
             return Ok(ScenePredictor::default_flex()?);
+        } else {
+            bail!(
+                "model config {} has no checkpoint built into lampd: set [predictor] model",
+                config.predictor.model_config
+            );
         };
         return Ok(ScenePredictor::from_checkpoint_bytes(
             &model_config,

@@ -57,6 +57,9 @@ pub struct TrainArgs {
     /// Override the config's output folder.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Override the config's model config (e.g. one of `configs/ablations/`).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
 }
 
 /// Settings of one stage.
@@ -79,6 +82,36 @@ pub struct StageConfig {
     /// reproducibility when it triggers; the log says where it stopped.
     #[serde(default)]
     pub time_limit_minutes: f64,
+    /// How the learning rate changes over the stage's steps.
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
+}
+
+/// Learning-rate schedule of a stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `lr` at every step.
+    #[default]
+    Constant,
+    /// Half a cosine from `lr` down to 5 % of it at the stage's last step.
+    Cosine,
+}
+
+impl StageConfig {
+    /// The learning rate of step `step` (0-based) of a stage of `total` steps.
+    pub fn lr_at(&self, step: u64, total: u64) -> f64 {
+        match self.lr_schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Cosine => {
+                let progress = (step as f64 / total.max(1) as f64).clamp(0.0, 1.0);
+                let floor = 0.05;
+                self.lr
+                    * (floor
+                        + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+            }
+        }
+    }
 }
 
 /// A training config (`configs/train.toml`).
@@ -408,6 +441,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(o) = args.out {
         config.out = o;
     }
+    if let Some(m) = args.model {
+        config.model = m;
+    }
     train(&config, args.resume).map(|_| ())
 }
 
@@ -584,7 +620,7 @@ fn stage1(
             }
             let grads = GradientsParams::from_grads(loss.total.backward(), &ae);
             let value = scalar(loss.reconstruction);
-            ae = optim.step(s.lr, ae, grads);
+            ae = optim.step(s.lr_at(state.step, (s.epochs * steps) as u64), ae, grads);
             state.step += 1;
             sum += value;
             count += 1;
@@ -707,7 +743,7 @@ fn stage2(
             nll += scalar(loss.nll.clone());
             kl += scalar(loss.selector_kl.clone());
             let grads = GradientsParams::from_grads(loss.total.backward(), &model);
-            model = optim.step(s.lr, model, grads);
+            model = optim.step(s.lr_at(state.step, (s.epochs * steps) as u64), model, grads);
             state.step += 1;
             sum += total;
             count += 1;
@@ -793,6 +829,26 @@ fn stage2(
 mod tests {
     use super::*;
 
+    #[test]
+    fn cosine_schedule_falls_from_lr_to_its_floor() {
+        let mut s = StageConfig {
+            epochs: 1,
+            batch_size: 1,
+            lr: 0.01,
+            steps_per_epoch: 0,
+            grad_clip: 0.0,
+            time_limit_minutes: 0.0,
+            lr_schedule: LrSchedule::Constant,
+        };
+        assert_eq!(s.lr_at(50, 100), 0.01);
+        s.lr_schedule = LrSchedule::Cosine;
+        assert!((s.lr_at(0, 100) - 0.01).abs() < 1e-12);
+        assert!((s.lr_at(50, 100) - 0.01 * 0.525).abs() < 1e-9);
+        assert!((s.lr_at(100, 100) - 0.0005).abs() < 1e-9);
+        let lrs: Vec<f64> = (0..=100).map(|t| s.lr_at(t, 100)).collect();
+        assert!(lrs.windows(2).all(|w| w[1] <= w[0]));
+    }
+
     fn sample_dir() -> Option<PathBuf> {
         let dir =
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/av2/forecasting");
@@ -815,6 +871,7 @@ mod tests {
             steps_per_epoch: 3,
             grad_clip: 1.0,
             time_limit_minutes: 0.0,
+            lr_schedule: LrSchedule::Cosine,
         };
         TrainConfig {
             model: PathBuf::from(env!("CARGO_MANIFEST_DIR"))

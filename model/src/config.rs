@@ -93,6 +93,11 @@ pub struct ModelConfig {
     pub vq_beta: f32,
     /// Endpoint distance under which NMS suppresses a mode, metres.
     pub nms_threshold: f32,
+    /// Degree of the Bernstein basis that decoded paths (primitives and the residual of
+    /// every mode) are built from (see [`crate::basis`]); 0 regresses the 60 points of a
+    /// path independently.
+    #[serde(default)]
+    pub path_basis: usize,
 }
 
 fn default_vq_beta() -> f32 {
@@ -197,6 +202,12 @@ impl ModelConfig {
                 return invalid(field, "must be at least 1".to_string());
             }
         }
+        if self.path_basis > 24 {
+            return invalid(
+                "path_basis",
+                format!("{} must be at most 24 (0: no basis)", self.path_basis),
+            );
+        }
         if self.n_points < 2 {
             return invalid("n_points", format!("{} must be at least 2", self.n_points));
         }
@@ -269,6 +280,22 @@ impl ModelConfig {
         self.n_agents_ctx + self.n_polylines
     }
 
+    /// Width of the output that describes one path's points: `2 * path_basis`
+    /// coefficients, or 60 x 2 coordinates without a basis.
+    pub fn path_output_dim(&self) -> usize {
+        if self.path_basis > 0 {
+            2 * self.path_basis
+        } else {
+            2 * FUTURE_STEPS
+        }
+    }
+
+    /// Width of a decoder layer's head: the path output, then log sigma (60 x 2) and rho
+    /// (60) of the GMM, then the mode score.
+    pub fn head_output_dim(&self) -> usize {
+        self.path_output_dim() + (GMM_PARAMS - 2) * FUTURE_STEPS + 1
+    }
+
     /// Width of one intention query before its projection to `d_model`:
     /// the code e_k (D_e) concatenated with the embedded endpoint (d_model).
     pub fn query_input_dim(&self) -> usize {
@@ -302,6 +329,8 @@ impl ModelConfig {
             mm(n, d, 3 * d) + mm(n, d, d) + 2 * mm(n, d, n) + mm(n, d, ffn) + mm(n, ffn, d);
         let encoder = self.encoder_layers as u64 * enc_layer;
         let dense = mm(a, d, 2 * f);
+        // Paths from basis coefficients: 2 x degree by degree x 60 per mode.
+        let basis = mm(2 * l, self.path_basis as u64, f);
         // Selector: the context against K projected queries.
         let selector = match self.intention {
             IntentionKind::Lamp => mm(1, d, k),
@@ -320,7 +349,8 @@ impl ModelConfig {
             + mm(l, ffn, d)
             + mm(l, 2, d)
             + mm(l, d, d)
-            + mm(l, d, GMM_PARAMS as u64 * f + 1);
+            + mm(l, d, self.head_output_dim() as u64)
+            + basis;
         let decoder = self.decoder_layers as u64 * dec_layer;
         agents + map + pos + encoder + dense + selector + decoder
     }

@@ -41,6 +41,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod basis;
 pub mod checkpoint;
 pub mod config;
 pub mod features;

@@ -144,7 +144,7 @@ impl LampModel {
                 .collect(),
             query_pos: Mlp::new(4 * PE_BANDS, d, d, device),
             heads: (0..config.decoder_layers)
-                .map(|_| LinearConfig::new(d, GMM_PARAMS * FUTURE_STEPS + 1).init(device))
+                .map(|_| LinearConfig::new(d, config.head_output_dim()).init(device))
                 .collect(),
             config: config.clone(),
         }
@@ -271,15 +271,28 @@ impl LampModel {
                 .forward(sine_encoding(endpoint, PE_BANDS, PE_MAX_WAVELENGTH));
             x = layer.forward(x, qpos, memory.clone(), invalid.clone());
             let out = linear_rows(head, x.clone());
-            let gmm = out
+            let path_dim = config.path_output_dim();
+            let residual = out.clone().narrow(2, 0, path_dim);
+            let residual = if config.path_basis > 0 {
+                crate::basis::paths_from_coefficients(
+                    residual.reshape([b * l, path_dim]),
+                    config.path_basis,
+                )
+                .reshape([b, l, FUTURE_STEPS, 2])
+            } else {
+                residual.reshape([b, l, FUTURE_STEPS, 2])
+            };
+            let spread = out
                 .clone()
-                .narrow(2, 0, GMM_PARAMS * FUTURE_STEPS)
-                .reshape([b, l, FUTURE_STEPS, GMM_PARAMS]);
-            let scores = out.narrow(2, GMM_PARAMS * FUTURE_STEPS, 1).reshape([b, l]);
-            let mu = path + gmm.clone().narrow(3, 0, 2);
-            let log_sigma = gmm.clone().narrow(3, 2, 2).clamp(-6.0, 3.0);
-            let rho = gmm
-                .narrow(3, 4, 1)
+                .narrow(2, path_dim, (GMM_PARAMS - 2) * FUTURE_STEPS)
+                .reshape([b, l, FUTURE_STEPS, GMM_PARAMS - 2]);
+            let scores = out
+                .narrow(2, path_dim + (GMM_PARAMS - 2) * FUTURE_STEPS, 1)
+                .reshape([b, l]);
+            let mu = path + residual;
+            let log_sigma = spread.clone().narrow(3, 0, 2).clamp(-6.0, 3.0);
+            let rho = spread
+                .narrow(3, 2, 1)
                 .reshape([b, l, FUTURE_STEPS])
                 .tanh()
                 .mul_scalar(0.95);
@@ -532,6 +545,102 @@ mod tests {
     #[test]
     fn shapes_through_every_block_mtr_s() {
         check_shapes(&ModelConfig::mtr_s(), 2);
+    }
+
+    /// Largest distance (scaled units) of a 60-point sequence from the span of the
+    /// Bernstein basis of `degree`: least squares by the normal equations, in f64.
+    fn distance_from_basis_span(y: &[f64], degree: usize) -> f64 {
+        let b: Vec<f64> = crate::basis::bernstein_values(degree)
+            .into_iter()
+            .map(f64::from)
+            .collect();
+        let row = |j: usize| &b[j * FUTURE_STEPS..(j + 1) * FUTURE_STEPS];
+        let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, c)| a * c).sum::<f64>();
+        // Augmented normal equations [B B^T | B y], Gauss-Jordan with partial pivoting.
+        let mut m: Vec<Vec<f64>> = (0..degree)
+            .map(|i| {
+                let mut r: Vec<f64> = (0..degree).map(|j| dot(row(i), row(j))).collect();
+                r.push(dot(row(i), y));
+                r
+            })
+            .collect();
+        for c in 0..degree {
+            let p = (c..degree)
+                .max_by(|&a, &b| m[a][c].abs().total_cmp(&m[b][c].abs()))
+                .unwrap();
+            m.swap(c, p);
+            for r in 0..degree {
+                if r != c {
+                    let f = m[r][c] / m[c][c];
+                    for k in c..=degree {
+                        m[r][k] -= f * m[c][k];
+                    }
+                }
+            }
+        }
+        let coef: Vec<f64> = (0..degree).map(|i| m[i][degree] / m[i][i]).collect();
+        (0..FUTURE_STEPS)
+            .map(|s| {
+                let fit: f64 = (0..degree).map(|j| coef[j] * row(j)[s]).sum();
+                (y[s] - fit).abs()
+            })
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn every_decoded_path_lies_in_the_span_of_the_path_basis() {
+        for config in [ModelConfig::lamp_s(), ModelConfig::mtr_s()] {
+            let degree = config.path_basis;
+            assert!(degree > 0, "{} has a path basis", config.name);
+            let device = Device::flex();
+            let model = LampModel::new(&config, &device);
+            let (scene, map) = straight_road_scene(3);
+            let feats: Vec<_> = (0..2)
+                .map(|i| featurise_target(&config, &scene, i, &map).unwrap())
+                .collect();
+            let out = model.forward(&batch_tensors(&config, &feats, &device));
+            let (_, paths) = model.intention_queries();
+            let mut sequences = vec![paths.into_data().try_to_vec::<f32>().unwrap()];
+            for layer in &out.layers {
+                sequences.push(layer.mu.clone().into_data().try_to_vec::<f32>().unwrap());
+            }
+            let mut scale = 0.0f64;
+            let mut worst = 0.0f64;
+            for values in &sequences {
+                for path in values.chunks(FUTURE_STEPS * 2) {
+                    for c in 0..2 {
+                        let y: Vec<f64> =
+                            path.iter().skip(c).step_by(2).map(|&v| v as f64).collect();
+                        scale = y.iter().fold(scale, |a, v| a.max(v.abs()));
+                        worst = worst.max(distance_from_basis_span(&y, degree));
+                    }
+                }
+            }
+            assert!(scale > 1e-3, "{}: paths are not all zero", config.name);
+            assert!(
+                worst < 1e-3 * scale.max(1.0),
+                "{}: a path is {worst} off the span (scale {scale})",
+                config.name
+            );
+            // Without the basis the same check fails: per-step outputs are not smooth.
+            let mut per_step = config.clone();
+            per_step.path_basis = 0;
+            let model = LampModel::new(&per_step, &device);
+            let out = model.forward(&batch_tensors(&per_step, &feats, &device));
+            let mu = out.layers[0]
+                .mu
+                .clone()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let y: Vec<f64> = mu
+                .iter()
+                .step_by(2)
+                .take(FUTURE_STEPS)
+                .map(|&v| v as f64)
+                .collect();
+            assert!(distance_from_basis_span(&y, degree) > 1e-3);
+        }
     }
 
     #[test]

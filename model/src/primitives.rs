@@ -308,6 +308,9 @@ pub struct PrimitiveAutoencoder {
     pub decoder: Mlp,
     /// Commitment weight of the VQ-VAE.
     pub vq_beta: f32,
+    /// Degree of the Bernstein basis the decoder's output weights (0: the decoder gives
+    /// the 60 points directly).
+    pub path_basis: usize,
 }
 
 /// What the primitive autoencoder gives for a batch of trajectories.
@@ -328,8 +331,14 @@ impl PrimitiveAutoencoder {
         PrimitiveAutoencoder {
             encoder: Mlp::new(flat, config.primitive_hidden, config.d_e, device),
             quantizer: Quantizer::new(config, device),
-            decoder: Mlp::new(config.d_e, config.primitive_hidden, flat, device),
+            decoder: Mlp::new(
+                config.d_e,
+                config.primitive_hidden,
+                config.path_output_dim(),
+                device,
+            ),
             vq_beta: config.vq_beta,
+            path_basis: config.path_basis,
         }
     }
 
@@ -343,7 +352,12 @@ impl PrimitiveAutoencoder {
     /// Trajectories `[N, 60, 2]` of latents `[N, D_e]`.
     pub fn decode(&self, z: Tensor<2>) -> Tensor<3> {
         let n = z.dims()[0];
-        self.decoder.forward(z).reshape([n, FUTURE_STEPS, 2])
+        let out = self.decoder.forward(z);
+        if self.path_basis > 0 {
+            crate::basis::paths_from_coefficients(out, self.path_basis)
+        } else {
+            out.reshape([n, FUTURE_STEPS, 2])
+        }
     }
 
     /// Encode, quantize (`train`: with noise substitution or straight-through), decode.
