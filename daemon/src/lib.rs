@@ -20,6 +20,7 @@
 //! assert!(predictor.is_ok());
 //! ```
 
+pub mod allocator;
 pub mod bench_infer;
 pub mod bench_ipc;
 pub mod config;

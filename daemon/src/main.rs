@@ -53,6 +53,8 @@ enum PlotCommand {
 }
 
 fn main() -> anyhow::Result<()> {
+    // Before any thread starts: keep the model's tensor buffers in the heap.
+    lamp_daemon::allocator::tune_for_tensors();
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(args) => serve::run(args),
