@@ -7,17 +7,32 @@
 //! a lane matcher reads as driving against the lane. A basis of degree n has n
 //! coefficients per coordinate (the constant term is dropped, so every path starts at
 //! the agent's position "now" and moves away smoothly).
+//!
+//! [`kinematic_paths`] goes one step further for the decoder's modes: a speed profile
+//! (never negative) and a heading profile (starting along the agent's heading, which is
+//! the agent frame's x axis), both Bernstein polynomials, integrated step by step. A path
+//! built that way cannot jump sideways or reverse: what a lane matcher reads as driving
+//! against the lane can only come from a real turn of the heading.
 
 use burn::prelude::*;
 
 use lamp_shared::limits::FUTURE_STEPS;
 
+/// Speed (scaled units per step) that a speed output of softplus value 1 stands for:
+/// 1 m per 0.1 s step, 10 m/s.
+pub const SPEED_UNIT: f32 = crate::features::POSITION_SCALE;
+
 /// The values `B_{j,n}(t_s)` for j = 1..=n at the future steps t_s = s / 60, s = 1..=60:
 /// `[n, 60]` row-major. Each row is one basis function over the future.
 pub fn bernstein_values(degree: usize) -> Vec<f32> {
+    bernstein_rows(degree, 1)
+}
+
+/// Rows j = `first..=degree` of the Bernstein basis of `degree` at the future steps.
+fn bernstein_rows(degree: usize, first: usize) -> Vec<f32> {
     let n = degree as i32;
-    let mut out = Vec::with_capacity(degree * FUTURE_STEPS);
-    for j in 1..=degree as i32 {
+    let mut out = Vec::with_capacity((degree + 1 - first.min(degree + 1)) * FUTURE_STEPS);
+    for j in first as i32..=degree as i32 {
         let binom = binomial(n, j);
         for s in 1..=FUTURE_STEPS {
             let t = s as f64 / FUTURE_STEPS as f64;
@@ -48,6 +63,37 @@ pub fn paths_from_coefficients(coefficients: Tensor<2>, degree: usize) -> Tensor
         .swap_dims(1, 2)
 }
 
+/// Coefficients per mode of [`kinematic_paths`]: `degree + 1` for the speed (the
+/// constant term included: the speed "now" is not zero), `degree` for the heading.
+pub fn kinematic_coefficients(degree: usize) -> usize {
+    2 * degree + 1
+}
+
+/// Paths `[rows, 60, 2]` (scaled agent frame) from kinematic coefficients
+/// `[rows, 2 * degree + 1]`: the first `degree + 1` weight the full Bernstein basis into a
+/// speed logit per step, speed = softplus(logit) x [`SPEED_UNIT`]; the other `degree`
+/// weight B_1..B_n into the heading (radians from the agent's heading, 0 at "now"). Step
+/// s moves by speed_s (cos heading_s, sin heading_s); the path is the running sum.
+pub fn kinematic_paths(coefficients: Tensor<2>, degree: usize) -> Tensor<3> {
+    let [rows, width] = coefficients.dims();
+    debug_assert_eq!(width, kinematic_coefficients(degree));
+    let device = coefficients.device();
+    let full = Tensor::<2>::from_data(
+        TensorData::new(bernstein_rows(degree, 0), [degree + 1, FUTURE_STEPS]),
+        &device,
+    );
+    let tail = Tensor::<2>::from_data(
+        TensorData::new(bernstein_rows(degree, 1), [degree, FUTURE_STEPS]),
+        &device,
+    );
+    let speed_logit = coefficients.clone().narrow(1, 0, degree + 1).matmul(full);
+    let heading = coefficients.narrow(1, degree + 1, degree).matmul(tail);
+    let speed = burn::tensor::activation::softplus(speed_logit, 1.0).mul_scalar(SPEED_UNIT);
+    let dx = speed.clone() * heading.clone().cos();
+    let dy = speed * heading.sin();
+    Tensor::stack::<3>(vec![dx.cumsum(1), dy.cumsum(1)], 2).reshape([rows, FUTURE_STEPS, 2])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -62,6 +108,47 @@ mod tests {
             let sum: f64 = (0..degree).map(|j| v[j * FUTURE_STEPS + s] as f64).sum();
             assert!((sum + (1.0 - t).powi(degree as i32) - 1.0).abs() < 1e-5);
         }
+    }
+
+    #[test]
+    fn kinematic_paths_integrate_speed_along_heading_and_never_reverse() {
+        let degree = 5;
+        let device = Device::flex();
+        // Speed logits all ln(e - 1): softplus 1, one SPEED_UNIT per step. Heading: all
+        // control points at pi/2, so the heading turns from 0 to pi/2.
+        let mut c = vec![(std::f32::consts::E - 1.0).ln(); degree + 1];
+        c.extend(vec![std::f32::consts::FRAC_PI_2; degree]);
+        // A second row with strongly negative speed logits: standing still.
+        let mut still = vec![-30.0f32; degree + 1];
+        still.extend(vec![3.0f32; degree]);
+        c.extend(still);
+        let c = Tensor::<2>::from_data(
+            TensorData::new(c, [2, kinematic_coefficients(degree)]),
+            &device,
+        );
+        let p = kinematic_paths(c, degree)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let (mut prev, mut length) = ([0.0f32; 2], 0.0f32);
+        for s in 0..FUTURE_STEPS {
+            let q = [p[2 * s], p[2 * s + 1]];
+            let step = [q[0] - prev[0], q[1] - prev[1]];
+            length += step[0].hypot(step[1]);
+            // Never backwards along x, never down in y: the heading stays in [0, pi/2].
+            assert!(step[0] >= -1e-6 && step[1] >= -1e-6, "step {s}: {step:?}");
+            prev = q;
+        }
+        assert!(
+            (length - SPEED_UNIT * FUTURE_STEPS as f32).abs() < 1e-3,
+            "{length}"
+        );
+        // First step along the agent's heading, last one nearly perpendicular to it.
+        assert!(p[1].abs() < 0.15 * p[0]);
+        let last = [p[118] - p[116], p[119] - p[117]];
+        assert!(last[0].abs() < 0.05 * last[1]);
+        let still = &p[120..];
+        assert!(still.iter().all(|v| v.abs() < 1e-6), "standing still");
     }
 
     #[test]

@@ -24,6 +24,19 @@ pub enum QuantizerKind {
     Fsq,
 }
 
+/// How the decoder's head turns into the paths of the modes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PathForm {
+    /// Each layer adds a residual (Bernstein positions, or 60 free points without a
+    /// basis) to the intention's path or the previous layer's.
+    #[default]
+    Residual,
+    /// Each layer predicts a non-negative speed profile and a heading profile
+    /// (Bernstein polynomials, [`crate::basis::kinematic_paths`]), integrated from "now".
+    Kinematic,
+}
+
 /// Where the intention queries come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -98,6 +111,9 @@ pub struct ModelConfig {
     /// path independently.
     #[serde(default)]
     pub path_basis: usize,
+    /// How decoder layers form the modes' paths (`kinematic` needs `path_basis` >= 1).
+    #[serde(default)]
+    pub path_form: PathForm,
 }
 
 fn default_vq_beta() -> f32 {
@@ -208,6 +224,12 @@ impl ModelConfig {
                 format!("{} must be at most 24 (0: no basis)", self.path_basis),
             );
         }
+        if self.path_form == PathForm::Kinematic && self.path_basis == 0 {
+            return invalid(
+                "path_basis",
+                "path_form \"kinematic\" needs a basis degree of at least 1".into(),
+            );
+        }
         if self.n_points < 2 {
             return invalid("n_points", format!("{} must be at least 2", self.n_points));
         }
@@ -280,9 +302,9 @@ impl ModelConfig {
         self.n_agents_ctx + self.n_polylines
     }
 
-    /// Width of the output that describes one path's points: `2 * path_basis`
+    /// Width of the primitive decoder's output: `2 * path_basis` Bernstein
     /// coefficients, or 60 x 2 coordinates without a basis.
-    pub fn path_output_dim(&self) -> usize {
+    pub fn primitive_output_dim(&self) -> usize {
         if self.path_basis > 0 {
             2 * self.path_basis
         } else {
@@ -290,10 +312,20 @@ impl ModelConfig {
         }
     }
 
-    /// Width of a decoder layer's head: the path output, then log sigma (60 x 2) and rho
+    /// Width of the part of a decoder layer's head that gives a mode's path: as the
+    /// primitives for [`PathForm::Residual`], speed and heading coefficients for
+    /// [`PathForm::Kinematic`].
+    pub fn head_path_dim(&self) -> usize {
+        match self.path_form {
+            PathForm::Residual => self.primitive_output_dim(),
+            PathForm::Kinematic => crate::basis::kinematic_coefficients(self.path_basis),
+        }
+    }
+
+    /// Width of a decoder layer's head: the path part, then log sigma (60 x 2) and rho
     /// (60) of the GMM, then the mode score.
     pub fn head_output_dim(&self) -> usize {
-        self.path_output_dim() + (GMM_PARAMS - 2) * FUTURE_STEPS + 1
+        self.head_path_dim() + (GMM_PARAMS - 2) * FUTURE_STEPS + 1
     }
 
     /// Width of one intention query before its projection to `d_model`:

@@ -13,7 +13,7 @@ use burn::tensor::activation::relu;
 use lamp_shared::limits::FUTURE_STEPS;
 
 use crate::config::{
-    AGENT_STEP_FEATURES, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig,
+    AGENT_STEP_FEATURES, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig, PathForm,
 };
 use crate::features::{BatchTensors, POSITION_SCALE};
 use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
@@ -55,7 +55,8 @@ pub struct LampModel {
     pub decoder: Vec<DecoderLayer>,
     /// Embedding of the current path endpoint, the query position of the next layer.
     pub query_pos: Mlp,
-    /// GMM head of each decoder layer: 5 values per future step and a score.
+    /// GMM head of each decoder layer: the path (see [`PathForm`]), log sigma and rho per
+    /// future step, and a score.
     pub heads: Vec<Linear>,
     /// The configuration it was built with.
     #[module(skip)]
@@ -271,16 +272,23 @@ impl LampModel {
                 .forward(sine_encoding(endpoint, PE_BANDS, PE_MAX_WAVELENGTH));
             x = layer.forward(x, qpos, memory.clone(), invalid.clone());
             let out = linear_rows(head, x.clone());
-            let path_dim = config.path_output_dim();
-            let residual = out.clone().narrow(2, 0, path_dim);
-            let residual = if config.path_basis > 0 {
-                crate::basis::paths_from_coefficients(
-                    residual.reshape([b * l, path_dim]),
-                    config.path_basis,
-                )
-                .reshape([b, l, FUTURE_STEPS, 2])
-            } else {
-                residual.reshape([b, l, FUTURE_STEPS, 2])
+            let path_dim = config.head_path_dim();
+            let head_path = out
+                .clone()
+                .narrow(2, 0, path_dim)
+                .reshape([b * l, path_dim]);
+            let mu = match (config.path_form, config.path_basis) {
+                (PathForm::Kinematic, degree) => crate::basis::kinematic_paths(head_path, degree)
+                    .reshape([b, l, FUTURE_STEPS, 2]),
+                (PathForm::Residual, 0) => path + head_path.reshape([b, l, FUTURE_STEPS, 2]),
+                (PathForm::Residual, degree) => {
+                    path + crate::basis::paths_from_coefficients(head_path, degree).reshape([
+                        b,
+                        l,
+                        FUTURE_STEPS,
+                        2,
+                    ])
+                }
             };
             let spread = out
                 .clone()
@@ -289,7 +297,6 @@ impl LampModel {
             let scores = out
                 .narrow(2, path_dim + (GMM_PARAMS - 2) * FUTURE_STEPS, 1)
                 .reshape([b, l]);
-            let mu = path + residual;
             let log_sigma = spread.clone().narrow(3, 0, 2).clamp(-6.0, 3.0);
             let rho = spread
                 .narrow(3, 2, 1)
@@ -589,7 +596,8 @@ mod tests {
 
     #[test]
     fn every_decoded_path_lies_in_the_span_of_the_path_basis() {
-        for config in [ModelConfig::lamp_s(), ModelConfig::mtr_s()] {
+        for mut config in [ModelConfig::lamp_s(), ModelConfig::mtr_s()] {
+            config.path_form = PathForm::Residual;
             let degree = config.path_basis;
             assert!(degree > 0, "{} has a path basis", config.name);
             let device = Device::flex();
@@ -640,6 +648,40 @@ mod tests {
                 .map(|&v| v as f64)
                 .collect();
             assert!(distance_from_basis_span(&y, degree) > 1e-3);
+        }
+    }
+
+    #[test]
+    fn kinematic_modes_never_turn_back_from_one_step_to_the_next() {
+        for config in [ModelConfig::lamp_s(), ModelConfig::mtr_s()] {
+            assert_eq!(config.path_form, PathForm::Kinematic, "{}", config.name);
+            let device = Device::flex();
+            let model = LampModel::new(&config, &device);
+            let (scene, map) = straight_road_scene(3);
+            let feats: Vec<_> = (0..3)
+                .map(|i| featurise_target(&config, &scene, i, &map).unwrap())
+                .collect();
+            let out = model.forward(&batch_tensors(&config, &feats, &device));
+            for layer in &out.layers {
+                let mu = layer.mu.clone().into_data().try_to_vec::<f32>().unwrap();
+                for path in mu.chunks(FUTURE_STEPS * 2) {
+                    let mut prev = [0.0f32; 2];
+                    let mut prev_step: Option<[f32; 2]> = None;
+                    for p in path.chunks(2) {
+                        let step = [p[0] - prev[0], p[1] - prev[1]];
+                        if let Some(q) = prev_step {
+                            assert!(
+                                step[0] * q[0] + step[1] * q[1] >= 0.0,
+                                "{q:?} then {step:?}"
+                            );
+                        }
+                        prev_step = Some(step);
+                        prev = [p[0], p[1]];
+                    }
+                    // The first step goes along the agent's heading (+x), never back.
+                    assert!(path[0] >= 0.0 && path[1].abs() <= path[0].abs() * 0.5 + 1e-6);
+                }
+            }
         }
     }
 

@@ -334,7 +334,7 @@ impl PrimitiveAutoencoder {
             decoder: Mlp::new(
                 config.d_e,
                 config.primitive_hidden,
-                config.path_output_dim(),
+                config.primitive_output_dim(),
                 device,
             ),
             vq_beta: config.vq_beta,
