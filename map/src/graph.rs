@@ -282,6 +282,16 @@ pub struct LaneGraph {
     pub(crate) stats: MapStats,
     /// Widest mean lane width, metres.
     pub(crate) max_width: f64,
+    /// Every lane's centerline resampled at one spacing, built by the first
+    /// [`LaneGraph::polylines_near`] (the model asks for the same spacing every time).
+    pub(crate) resampled: std::sync::OnceLock<ResampledCenterlines>,
+}
+
+/// Every lane's centerline resampled at `spacing` metres, lane by lane index.
+#[derive(Debug, Clone)]
+pub(crate) struct ResampledCenterlines {
+    pub(crate) spacing: f64,
+    pub(crate) lanes: Vec<Vec<Point2<f64>>>,
 }
 
 /// Points per metre of a derived centerline (one every `DERIVED_SPACING` metres).
@@ -527,6 +537,7 @@ impl LaneGraph {
             area_tree: RTree::bulk_load(boxes),
             stats,
             max_width,
+            resampled: std::sync::OnceLock::new(),
         })
     }
 

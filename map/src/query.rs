@@ -5,7 +5,7 @@ use crate::geometry::{
     heading_difference, point_in_polygon, project_on_polyline_segment, resample_spacing,
     segment_heading,
 };
-use crate::graph::{LaneGraph, LaneId, LaneType};
+use crate::graph::{LaneGraph, LaneId, LaneType, ResampledCenterlines};
 use nalgebra::{Isometry2, Point2, Vector2};
 use rstar::AABB;
 
@@ -220,11 +220,23 @@ impl LaneGraph {
         }
         let origin = Point2::from(frame.translation.vector);
         let step = points_per_polyline - 1;
-        for pr in self.lanes_within(&origin, radius) {
-            let Some(lane) = self.lane(pr.lane_id) else {
-                continue;
+        let cache = self.resampled.get_or_init(|| ResampledCenterlines {
+            spacing,
+            lanes: self
+                .lanes
+                .iter()
+                .map(|l| resample_spacing(&l.centerline, spacing))
+                .collect(),
+        });
+        for (index, _) in self.projections_within(&origin, radius) {
+            let lane = &self.lanes[index as usize];
+            let fresh;
+            let pts: &[Point2<f64>] = if cache.spacing == spacing {
+                &cache.lanes[index as usize]
+            } else {
+                fresh = resample_spacing(&lane.centerline, spacing);
+                &fresh
             };
-            let pts = resample_spacing(&lane.centerline, spacing);
             if pts.len() < 2 {
                 continue;
             }
@@ -274,5 +286,44 @@ impl LaneGraph {
         });
         out.truncate(max_polylines);
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn polylines_near_gives_the_same_pieces_cached_or_not() {
+        let map = LaneGraph::default_map();
+        let lane = &map.lanes[map.lanes.len() / 2];
+        let p = lane.centerline[0];
+        let frame = Isometry2::new(p.coords, 0.3);
+        let first = map.clone();
+        let at_1 = first.polylines_near(&frame, 60.0, 24, 10, 1.0); // builds the cache at 1 m
+        let at_2_uncached = first.polylines_near(&frame, 60.0, 24, 10, 2.0);
+        let second = map.clone();
+        let at_2 = second.polylines_near(&frame, 60.0, 24, 10, 2.0); // builds it at 2 m
+        let at_1_uncached = second.polylines_near(&frame, 60.0, 24, 10, 1.0);
+        assert!(!at_1.is_empty() && !at_2.is_empty());
+        assert_eq!(at_2, at_2_uncached);
+        assert_eq!(at_1, at_1_uncached);
+        for piece in &at_2 {
+            assert!(piece.points.len() >= 2 && piece.points.len() <= 10);
+            for w in piece
+                .points
+                .windows(2)
+                .take(piece.points.len().saturating_sub(2))
+            {
+                assert!(((w[1] - w[0]).norm() - 2.0).abs() < 0.2, "spacing");
+            }
+            let nearest = piece
+                .points
+                .iter()
+                .map(|q| q.coords.norm())
+                .fold(f64::MAX, f64::min);
+            assert!((nearest - piece.distance).abs() < 1e-9 && piece.distance <= 60.0);
+        }
+        assert!(at_2.windows(2).all(|w| w[0].distance <= w[1].distance));
     }
 }
