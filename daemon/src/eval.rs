@@ -166,8 +166,12 @@ impl PredictionDump {
     }
 }
 
+/// Most predictor instances (one per map) kept per evaluated predictor: a data set in the
+/// Argoverse 2 layout has a map per scenario, and an instance holds the model weights.
+const MAX_MAP_INSTANCES: usize = 8;
+
 /// One predictor under evaluation: its instances (one per map, since map-aware
-/// predictors are built for a map), its sums and counts.
+/// predictors are built for a map, at most [`MAX_MAP_INSTANCES`]), its sums and counts.
 struct Evaluated {
     name: String,
     instances: HashMap<PathBuf, Box<dyn Predictor>>,
@@ -341,6 +345,9 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
                     args.model_config.as_deref(),
                 )
                 .with_context(|| format!("building predictor {}", e.name))?;
+                if e.instances.len() >= MAX_MAP_INSTANCES {
+                    e.instances.clear();
+                }
                 e.instances.insert(map_file.clone(), p);
             }
             let Some(predictor) = e.instances.get_mut(&map_file) else {
