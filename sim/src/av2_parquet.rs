@@ -20,15 +20,18 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
+use arrow_array::types::Int32Type;
 use arrow_array::{
-    Array, ArrayRef, BooleanArray, Float64Array, Int64Array, LargeStringArray, RecordBatch,
-    StringArray, UInt64Array,
+    Array, ArrayRef, BooleanArray, DictionaryArray, Float64Array, Int32Array, Int64Array,
+    LargeStringArray, RecordBatch, StringArray, UInt64Array,
 };
-use arrow_schema::{DataType, Field, Schema, SchemaRef};
-use parquet::arrow::ArrowWriter;
+use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_writer::ArrowWriterOptions;
+use parquet::arrow::{ArrowSchemaConverter, ArrowWriter, add_encoded_arrow_schema_to_metadata};
 use parquet::basic::Compression;
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::SchemaDescriptor;
 
 use crate::scenario::{ObjectState, ObjectType, Scenario, Track, TrackCategory};
 
@@ -526,18 +529,89 @@ pub fn read_scenario(path: &Path) -> Result<Scenario, ReadScenarioError> {
     Ok(scenario)
 }
 
-/// The rows of a scenario as an arrow batch with [`scenario_schema`].
-pub fn scenario_to_batch(scenario: &Scenario) -> Result<RecordBatch, WriteScenarioError> {
+/// The schema of the batches written: [`scenario_schema`] with the string columns as
+/// arrow dictionaries (each distinct string is then hashed once per file, not once per
+/// row). The file still has the physical schema and the arrow schema hint of
+/// [`scenario_schema`], so it reads back with plain UTF-8 columns.
+fn write_schema() -> SchemaRef {
+    static SCHEMA: OnceLock<SchemaRef> = OnceLock::new();
+    SCHEMA
+        .get_or_init(|| {
+            let fields: Vec<Field> = scenario_schema()
+                .fields()
+                .iter()
+                .map(|f| match f.data_type() {
+                    DataType::Utf8 => Field::new(
+                        f.name(),
+                        DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)),
+                        f.is_nullable(),
+                    ),
+                    _ => f.as_ref().clone(),
+                })
+                .collect();
+            Arc::new(Schema::new(fields))
+        })
+        .clone()
+}
+
+/// Writer settings: snappy, one row group, no statistics (no reader of scenarios uses
+/// them); the string columns dictionary encoded (a scenario has a handful of distinct
+/// strings: track ids, object types and per-file constants), the numbers plain.
+fn writer_options() -> Result<ArrowWriterOptions, parquet::errors::ParquetError> {
+    static SETTINGS: OnceLock<Result<(WriterProperties, SchemaDescriptor), String>> =
+        OnceLock::new();
+    let settings = SETTINGS.get_or_init(|| {
+        let schema = scenario_schema();
+        let mut builder = WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .set_dictionary_enabled(false)
+            .set_statistics_enabled(EnabledStatistics::None);
+        for f in schema.fields() {
+            if f.data_type() == &DataType::Utf8 {
+                builder = builder.set_column_dictionary_enabled(f.name().as_str().into(), true);
+            }
+        }
+        let mut props = builder.build();
+        add_encoded_arrow_schema_to_metadata(&schema, &mut props);
+        let parquet_schema = ArrowSchemaConverter::new()
+            .convert(&schema)
+            .map_err(|e| e.to_string())?;
+        Ok((props, parquet_schema))
+    });
+    let (props, parquet_schema) = settings
+        .as_ref()
+        .map_err(|e| parquet::errors::ParquetError::General(e.clone()))?;
+    Ok(ArrowWriterOptions::new()
+        .with_properties(props.clone())
+        .with_parquet_schema(parquet_schema.clone())
+        .with_skip_arrow_metadata(true))
+}
+
+/// A string column of `rows` rows: the dictionary `values` indexed by `keys`.
+fn dictionary_column(keys: &Int32Array, values: StringArray) -> Result<ArrayRef, ArrowError> {
+    Ok(Arc::new(DictionaryArray::<Int32Type>::try_new(
+        keys.clone(),
+        Arc::new(values),
+    )?))
+}
+
+/// The rows of a scenario as an arrow batch with the string columns as dictionaries (see
+/// [`write_schema`]).
+fn scenario_batch(scenario: &Scenario) -> Result<RecordBatch, WriteScenarioError> {
     let overflow = |what| WriteScenarioError::Overflow {
         scenario_id: scenario.scenario_id.clone(),
         what,
     };
+    let arrow_error = |source| WriteScenarioError::Arrow {
+        scenario_id: scenario.scenario_id.clone(),
+        source,
+    };
     let rows: usize = scenario.tracks.iter().map(|t| t.object_states.len()).sum();
     let num_timestamps =
         i64::try_from(scenario.num_timestamps).map_err(|_| overflow("num_timestamps"))?;
+    let tracks = i32::try_from(scenario.tracks.len()).map_err(|_| overflow("track count"))?;
     let mut observed = Vec::with_capacity(rows);
-    let mut track_id = Vec::with_capacity(rows);
-    let mut object_type = Vec::with_capacity(rows);
+    let mut track = Vec::with_capacity(rows);
     let mut object_category = Vec::with_capacity(rows);
     let mut timestep = Vec::with_capacity(rows);
     let mut position_x = Vec::with_capacity(rows);
@@ -545,12 +619,12 @@ pub fn scenario_to_batch(scenario: &Scenario) -> Result<RecordBatch, WriteScenar
     let mut heading = Vec::with_capacity(rows);
     let mut velocity_x = Vec::with_capacity(rows);
     let mut velocity_y = Vec::with_capacity(rows);
-    for track in &scenario.tracks {
-        for state in &track.object_states {
+    for (k, t) in (0..tracks).zip(&scenario.tracks) {
+        let category = t.category.code();
+        for state in &t.object_states {
             observed.push(state.observed);
-            track_id.push(track.track_id.as_str());
-            object_type.push(track.object_type.as_str());
-            object_category.push(track.category.code());
+            track.push(k);
+            object_category.push(category);
             timestep.push(i64::try_from(state.timestep).map_err(|_| overflow("timestep"))?);
             position_x.push(state.position[0]);
             position_y.push(state.position[1]);
@@ -559,10 +633,14 @@ pub fn scenario_to_batch(scenario: &Scenario) -> Result<RecordBatch, WriteScenar
             velocity_y.push(state.velocity[1]);
         }
     }
-    let repeat_str = |value: &str| -> ArrayRef {
-        Arc::new(StringArray::from_iter_values(std::iter::repeat_n(
-            value, rows,
-        )))
+    let track = Int32Array::from(track);
+    let zeros = Int32Array::from(vec![0; rows]);
+    let constant_str = |value: Option<&str>| -> Result<ArrayRef, WriteScenarioError> {
+        match value {
+            Some(v) => dictionary_column(&zeros, StringArray::from(vec![v])).map_err(arrow_error),
+            None => dictionary_column(&Int32Array::new_null(rows), StringArray::from(vec![""]))
+                .map_err(arrow_error),
+        }
     };
     let repeat_int = |value: i64| -> ArrayRef {
         Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(
@@ -574,10 +652,17 @@ pub fn scenario_to_batch(scenario: &Scenario) -> Result<RecordBatch, WriteScenar
             value, rows,
         )))
     };
+    let map_id: ArrayRef = match scenario.map_id {
+        Some(v) => Arc::new(UInt64Array::from_iter_values(std::iter::repeat_n(v, rows))),
+        None => Arc::new(UInt64Array::new_null(rows)),
+    };
+    let track_ids = StringArray::from_iter_values(scenario.tracks.iter().map(|t| &t.track_id));
+    let object_types =
+        StringArray::from_iter_values(scenario.tracks.iter().map(|t| t.object_type.as_str()));
     let columns: Vec<ArrayRef> = vec![
         Arc::new(BooleanArray::from(observed)),
-        Arc::new(StringArray::from_iter_values(track_id)),
-        Arc::new(StringArray::from_iter_values(object_type)),
+        dictionary_column(&track, track_ids).map_err(arrow_error)?,
+        dictionary_column(&track, object_types).map_err(arrow_error)?,
         Arc::new(Int64Array::from(object_category)),
         Arc::new(Int64Array::from(timestep)),
         Arc::new(Float64Array::from(position_x)),
@@ -585,51 +670,82 @@ pub fn scenario_to_batch(scenario: &Scenario) -> Result<RecordBatch, WriteScenar
         Arc::new(Float64Array::from(heading)),
         Arc::new(Float64Array::from(velocity_x)),
         Arc::new(Float64Array::from(velocity_y)),
-        repeat_str(&scenario.scenario_id),
+        constant_str(Some(&scenario.scenario_id))?,
         repeat_float(scenario.start_timestamp as f64),
         repeat_float(scenario.end_timestamp as f64),
         repeat_int(num_timestamps),
-        repeat_str(&scenario.focal_track_id),
-        repeat_str(&scenario.city),
-        Arc::new(UInt64Array::from(vec![scenario.map_id; rows])),
-        Arc::new(StringArray::from(vec![scenario.slice_id.as_deref(); rows])),
+        constant_str(Some(&scenario.focal_track_id))?,
+        constant_str(Some(&scenario.city))?,
+        map_id,
+        constant_str(scenario.slice_id.as_deref())?,
     ];
-    RecordBatch::try_new(scenario_schema(), columns).map_err(|source| WriteScenarioError::Arrow {
-        scenario_id: scenario.scenario_id.clone(),
-        source,
-    })
+    RecordBatch::try_new(write_schema(), columns).map_err(arrow_error)
+}
+
+/// Writes scenario parquet files, keeping its file buffer from one file to the next
+/// (what `lamp-sim dataset` uses; [`write_scenario`] makes one per call).
+#[derive(Debug, Default)]
+pub struct ScenarioWriter {
+    file: Vec<u8>,
+}
+
+impl ScenarioWriter {
+    /// A writer with empty buffers.
+    pub fn new() -> ScenarioWriter {
+        ScenarioWriter::default()
+    }
+
+    /// Encodes a scenario as AV2 scenario parquet into the writer's buffer and returns it.
+    pub fn encode(
+        &mut self,
+        scenario: &Scenario,
+        path_for_errors: &Path,
+    ) -> Result<&[u8], WriteScenarioError> {
+        let batch = scenario_batch(scenario)?;
+        let parquet_error = |source| WriteScenarioError::Parquet {
+            path: path_for_errors.to_path_buf(),
+            source,
+        };
+        self.file.clear();
+        let options = writer_options().map_err(parquet_error)?;
+        let mut writer = ArrowWriter::try_new_with_options(&mut self.file, write_schema(), options)
+            .map_err(parquet_error)?;
+        writer.write(&batch).map_err(parquet_error)?;
+        writer.close().map_err(parquet_error)?;
+        Ok(&self.file)
+    }
+
+    /// Writes a scenario as an AV2 scenario parquet file (it reads back identical with
+    /// [`read_scenario`]).
+    pub fn write(&mut self, scenario: &Scenario, path: &Path) -> Result<(), WriteScenarioError> {
+        let bytes = self.encode(scenario, path)?;
+        std::fs::write(path, bytes).map_err(|source| WriteScenarioError::Create {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
 }
 
 /// Writes a scenario as AV2 scenario parquet to any writer.
-pub fn write_scenario_to<W: Write + Send>(
+pub fn write_scenario_to<W: Write>(
     scenario: &Scenario,
-    sink: W,
+    mut sink: W,
     path_for_errors: &Path,
 ) -> Result<W, WriteScenarioError> {
-    let batch = scenario_to_batch(scenario)?;
-    let parquet_error = |source| WriteScenarioError::Parquet {
-        path: path_for_errors.to_path_buf(),
-        source,
-    };
-    // As the real files: snappy, plain encoding (no dictionary), one row group.
-    let props = WriterProperties::builder()
-        .set_compression(Compression::SNAPPY)
-        .set_dictionary_enabled(false)
-        .build();
-    let mut writer =
-        ArrowWriter::try_new(sink, scenario_schema(), Some(props)).map_err(parquet_error)?;
-    writer.write(&batch).map_err(parquet_error)?;
-    writer.into_inner().map_err(parquet_error)
+    let mut writer = ScenarioWriter::new();
+    let bytes = writer.encode(scenario, path_for_errors)?;
+    sink.write_all(bytes)
+        .map_err(|source| WriteScenarioError::Create {
+            path: path_for_errors.to_path_buf(),
+            source,
+        })?;
+    Ok(sink)
 }
 
 /// Writes a scenario as an AV2 scenario parquet file (it reads back identical with
 /// [`read_scenario`]).
 pub fn write_scenario(scenario: &Scenario, path: &Path) -> Result<(), WriteScenarioError> {
-    let bytes = write_scenario_to(scenario, Vec::with_capacity(256 * 1024), path)?;
-    std::fs::write(path, bytes).map_err(|source| WriteScenarioError::Create {
-        path: path.to_path_buf(),
-        source,
-    })
+    ScenarioWriter::new().write(scenario, path)
 }
 
 #[cfg(test)]

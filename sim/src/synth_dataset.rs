@@ -15,7 +15,7 @@ use lamp_map::{LaneGraph, MapError, SyntheticMapConfig, SyntheticMapError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::av2_parquet::{WriteScenarioError, write_scenario};
+use crate::av2_parquet::{ScenarioWriter, WriteScenarioError};
 use crate::dataset::{
     MANIFEST_FILE, MANIFEST_FORMAT, Manifest, ManifestMap, ManifestScenario, Split,
 };
@@ -223,6 +223,7 @@ pub fn write_dataset(
             tmap,
         ));
     }
+    let mut writer = ScenarioWriter::new();
     let mut seeds = ChaCha8Rng::seed_from_u64(spec.seed);
     let mut scenarios = Vec::with_capacity(spec.scenarios);
     let mut log = 0usize;
@@ -261,7 +262,7 @@ pub fn write_dataset(
             if let Some(dir) = path.parent() {
                 std::fs::create_dir_all(dir).map_err(io(dir))?;
             }
-            write_scenario(&scenario, &path)?;
+            writer.write(&scenario, &path)?;
             scenarios.push(ManifestScenario {
                 scenario_id: scenario.scenario_id.clone(),
                 file: rel,
