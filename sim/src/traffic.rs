@@ -426,13 +426,20 @@ pub struct Traffic {
     rng: ChaCha8Rng,
     next_id: u64,
     steps: u64,
-    /// Scratch: per lane, (station, agent index), sorted by station.
+    /// Per lane, (station, agent index), sorted by station (ties in agent order). Like
+    /// `busy` and `kin`, it describes the agents as they are between steps: rebuilt
+    /// after the moves of a step and kept up to date by spawns.
     occupancy: Vec<Vec<(f64, u32)>>,
-    /// Scratch: per lane, agents on or reserving it (intersection lanes).
+    /// Per lane, agents on or reserving it (intersection lanes).
     busy: Vec<u16>,
+    /// Lanes whose `occupancy` or `busy` may be non-empty, each once (the lanes a
+    /// rebuild has to clear).
+    touched: Vec<u32>,
+    /// Per lane, whether it is in `touched`.
+    is_touched: Vec<bool>,
     /// The ego agent: its routes avoid map-edge exits.
     ego: Option<u64>,
-    /// Scratch: per agent, (speed, body length) at the start of the step.
+    /// Per agent, (speed, body length) at the start of the step.
     kin: Vec<(f64, f64)>,
 }
 
@@ -477,6 +484,8 @@ impl Traffic {
             steps: 0,
             occupancy: vec![Vec::new(); n],
             busy: vec![0; n],
+            touched: Vec::new(),
+            is_touched: vec![false; n],
             ego: None,
             kin: Vec::new(),
         };
@@ -647,6 +656,8 @@ impl Traffic {
         let state = self.lane_pose(id, agent_type, &motion, 0.0);
         self.occupancy[lane as usize].push((station, self.agents.len() as u32));
         self.occupancy[lane as usize].sort_by(|a, b| a.0.total_cmp(&b.0));
+        self.touch(lane);
+        self.kin.push((motion.speed, motion.idm.length));
         self.agents.push(SimAgent {
             id,
             agent_type,
@@ -705,6 +716,7 @@ impl Traffic {
             },
             motion: Motion::Walk(walk),
         });
+        self.kin.push((0.0, 0.0));
     }
 
     fn lane_pose(
@@ -742,33 +754,46 @@ impl Traffic {
         }
     }
 
+    /// Marks a lane as holding occupancy or a busy count.
+    fn touch(&mut self, lane: u32) {
+        if !self.is_touched[lane as usize] {
+            self.is_touched[lane as usize] = true;
+            self.touched.push(lane);
+        }
+    }
+
+    /// Recomputes `occupancy`, `busy` and `kin` from the agents.
     fn rebuild_occupancy(&mut self) {
-        for o in &mut self.occupancy {
-            o.clear();
+        for &l in &self.touched {
+            self.occupancy[l as usize].clear();
+            self.busy[l as usize] = 0;
+            self.is_touched[l as usize] = false;
         }
-        for b in &mut self.busy {
-            *b = 0;
-        }
+        self.touched.clear();
         self.kin.clear();
         self.kin.extend(self.agents.iter().map(|a| match &a.motion {
             Motion::Lane(m) => (m.speed, m.idm.length),
             Motion::Walk(_) => (0.0, 0.0),
         }));
-        for (i, a) in self.agents.iter().enumerate() {
-            if let Motion::Lane(m) = &a.motion {
-                self.occupancy[m.lane as usize].push((m.station, i as u32));
-                if self.map.lanes[m.lane as usize].is_intersection {
-                    self.busy[m.lane as usize] += 1;
-                }
-                if let Some(r) = m.reserved
-                    && r != m.lane
-                {
-                    self.busy[r as usize] += 1;
-                }
+        for i in 0..self.agents.len() {
+            let Motion::Lane(m) = &self.agents[i].motion else {
+                continue;
+            };
+            let (lane, station, reserved) = (m.lane, m.station, m.reserved);
+            self.occupancy[lane as usize].push((station, i as u32));
+            self.touch(lane);
+            if self.map.lanes[lane as usize].is_intersection {
+                self.busy[lane as usize] += 1;
+            }
+            if let Some(r) = reserved
+                && r != lane
+            {
+                self.busy[r as usize] += 1;
+                self.touch(r);
             }
         }
-        for o in &mut self.occupancy {
-            o.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for &l in &self.touched {
+            self.occupancy[l as usize].sort_by(|a, b| a.0.total_cmp(&b.0));
         }
     }
 
@@ -863,7 +888,7 @@ impl Traffic {
 
     /// Advances the simulation by one step of [`DT`].
     pub fn step(&mut self) {
-        self.rebuild_occupancy();
+        // `occupancy`, `busy` and `kin` already describe the agents (see their docs).
         let mut remove = Vec::new();
         let mut agents = std::mem::take(&mut self.agents);
         let map = self.map.clone();
@@ -963,6 +988,7 @@ impl Traffic {
                 m.cleared = true;
                 m.reserved = Some(n);
                 self.busy[n as usize] += 1;
+                self.touch(n);
             } else {
                 // A virtual stopped obstacle at the line.
                 let stop = Self::idm_accel(&m.idm, v, v0, Some(((to_line - 1.0).max(0.0), 0.0)));
