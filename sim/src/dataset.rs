@@ -159,7 +159,8 @@ pub struct DatasetEntry {
     pub scenario_path: PathBuf,
     /// Its map JSON file.
     pub map_path: PathBuf,
-    /// Its split, when the layout says (manifest, or a `train`/`val`/`test` folder).
+    /// Its split, when the layout says: the manifest, or the nearest `train`/`val`/`test`
+    /// folder above the file, at or below the folder opened (see [`Dataset::open`]).
     pub split: Option<Split>,
     /// The map id for scenes (from the manifest; 0 when not known).
     pub map_id: u32,
@@ -280,10 +281,15 @@ fn map_beside(scenario: &Path, scenario_id: &str) -> Option<PathBuf> {
     maps.into_iter().next()
 }
 
-/// The split named by the nearest `train`/`val`/`test` folder above a file.
-fn split_in_path(path: &Path) -> Option<Split> {
-    path.ancestors()
+/// The split of a scenario file from the layout under the folder `root` that was opened
+/// (Argoverse 2: `<split>/<id>/scenario_<id>.parquet`): the nearest `train`, `val` or
+/// `test` folder above the file that is `root` itself or inside it. Folders above `root`
+/// never count, so a data set that lives somewhere below a folder named `train` is not
+/// labelled by it.
+fn split_in_layout(root: &Path, file: &Path) -> Option<Split> {
+    file.ancestors()
         .skip(1)
+        .take_while(|a| a.starts_with(root))
         .filter_map(|a| a.file_name().and_then(|n| n.to_str()))
         .find_map(Split::parse)
 }
@@ -291,6 +297,13 @@ fn split_in_path(path: &Path) -> Option<Split> {
 impl Dataset {
     /// Opens a data set at a root, split folder, scenario folder or scenario file, in
     /// either layout (see the module docs).
+    ///
+    /// Splits come from the manifest when one lists the scenario, otherwise from the
+    /// layout at or below `path` only: the nearest `train`/`val`/`test` folder above the
+    /// file that is `path` or inside it (`<path>/<split>/<id>/scenario_<id>.parquet`, or
+    /// `<path>/<id>/scenario_<id>.parquet` when `path` is itself a split folder). Folders
+    /// above `path` never name a split, so a scenario folder or file opened on its own
+    /// has none unless a manifest says.
     pub fn open(path: &Path) -> Result<Dataset, DatasetError> {
         let (dir, files) = if path.is_file() {
             let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
@@ -328,7 +341,7 @@ impl Dataset {
                 DatasetEntry {
                     split: in_manifest
                         .map(|s| s.split)
-                        .or_else(|| split_in_path(&file)),
+                        .or_else(|| split_in_layout(&dir, &file)),
                     map_id: 0,
                     log_id: in_manifest.map(|s| s.log_id.clone()),
                     scenario_id,
@@ -531,6 +544,86 @@ mod tests {
         assert_eq!(ds.clone().with_split(Split::Val).len(), 1);
         let val = Dataset::open(&tmp.path().join("val")).unwrap();
         assert_eq!(val.len(), 1);
+    }
+
+    /// A scenario folder in the Argoverse 2 layout: a small scenario and a map beside it.
+    fn put_scenario(folder: &Path, id: &str) {
+        use crate::scenario::{ObjectState, ObjectType, Track, TrackCategory};
+        std::fs::create_dir_all(folder).unwrap();
+        let scenario = Scenario {
+            scenario_id: id.into(),
+            city: "synthetic".into(),
+            focal_track_id: "1".into(),
+            start_timestamp: 0,
+            end_timestamp: 109 * 100_000_000,
+            num_timestamps: 110,
+            map_id: None,
+            slice_id: None,
+            tracks: vec![Track {
+                track_id: "1".into(),
+                object_type: ObjectType::Vehicle,
+                category: TrackCategory::FocalTrack,
+                object_states: (0..110)
+                    .map(|t| ObjectState {
+                        observed: t < 50,
+                        timestep: t,
+                        position: [t as f64, 0.0],
+                        heading: 0.0,
+                        velocity: [10.0, 0.0],
+                    })
+                    .collect(),
+            }],
+        };
+        crate::av2_parquet::write_scenario(
+            &scenario,
+            &folder.join(format!("scenario_{id}.parquet")),
+        )
+        .unwrap();
+        std::fs::write(
+            folder.join(format!("log_map_archive_{id}.json")),
+            LaneGraph::default_map().to_av2_json(),
+        )
+        .unwrap();
+    }
+
+    fn splits(ds: &Dataset) -> Vec<(String, Option<Split>)> {
+        ds.entries()
+            .iter()
+            .map(|e| (e.scenario_id.clone(), e.split))
+            .collect()
+    }
+
+    #[test]
+    fn splits_come_from_the_layout_below_the_opened_folder_only() {
+        let tmp = tempfile::tempdir().unwrap();
+        // A data root that itself lives under a folder named `train`.
+        let root = tmp.path().join("train").join("checkout").join("data");
+        put_scenario(&root.join("val").join("a"), "a");
+        put_scenario(&root.join("b"), "b");
+        let ds = Dataset::open(&root).unwrap();
+        assert_eq!(
+            splits(&ds),
+            // Sorted by path: `b/` before `val/`.
+            [("b".to_string(), None), ("a".to_string(), Some(Split::Val))]
+        );
+        assert!(ds.clone().with_split(Split::Train).is_empty());
+        assert_eq!(ds.with_split(Split::Val).len(), 1);
+        // A split folder opened on its own names its scenarios' split.
+        let val = Dataset::open(&root.join("val")).unwrap();
+        assert_eq!(splits(&val), [("a".to_string(), Some(Split::Val))]);
+        // A scenario folder or file opened on its own has no split: `val` is above it.
+        let folder = Dataset::open(&root.join("val").join("a")).unwrap();
+        assert_eq!(splits(&folder), [("a".to_string(), None)]);
+        let file = Dataset::open(&root.join("val").join("a").join("scenario_a.parquet")).unwrap();
+        assert_eq!(splits(&file), [("a".to_string(), None)]);
+        // The scenarios still read with their maps.
+        let loaded: Vec<_> = Dataset::open(&root)
+            .unwrap()
+            .iter()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(loaded.len(), 2);
+        assert!(loaded.iter().all(|l| l.scenario.tracks.len() == 1));
     }
 
     #[test]
