@@ -29,6 +29,9 @@ pub struct BenchInferArgs {
     /// initialisation (other configs) when absent.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// Most targets per forward pass (larger scenes run in several passes).
+    #[arg(long, default_value_t = lamp_model::predictor::DEFAULT_MAX_BATCH)]
+    pub max_batch: usize,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -64,7 +67,8 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 /// Runs the subcommand.
 pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
     let predictor = ScenePredictor::load(args.config.as_deref(), args.checkpoint.as_deref())
-        .context("loading the model")?;
+        .context("loading the model")?
+        .with_max_batch(args.max_batch);
     let config = predictor.config().clone();
     let flops_per_target = config.flops_per_target() as f64;
     let matmul = matmul_gflops(&Device::flex(), 512, 20);

@@ -18,12 +18,18 @@ use crate::frame::AgentFrame;
 use crate::model::{LampModel, OutputError};
 use crate::nms::nms_endpoints;
 
+/// Targets per forward pass by default: larger scenes run in several passes of this
+/// size, so the working set of a pass stays in the CPU caches and the cost of a scene
+/// grows linearly with its targets (`lampd bench infer --max-batch` measures others).
+pub const DEFAULT_MAX_BATCH: usize = 16;
+
 /// A loaded model ready to predict scenes on the CPU.
 #[derive(Debug)]
 pub struct ScenePredictor {
     model: LampModel,
     device: Device,
     model_id: String,
+    max_batch: usize,
 }
 
 /// The model's answer for one target of a scene.
@@ -47,7 +53,19 @@ impl ScenePredictor {
             model: model.valid(),
             device,
             model_id,
+            max_batch: DEFAULT_MAX_BATCH,
         }
+    }
+
+    /// Sets the most targets per forward pass (at least 1).
+    pub fn with_max_batch(mut self, max_batch: usize) -> ScenePredictor {
+        self.max_batch = max_batch.max(1);
+        self
+    }
+
+    /// The most targets per forward pass.
+    pub fn max_batch(&self) -> usize {
+        self.max_batch
     }
 
     /// The model of `config` from burnpack `bytes`, with its id from the bytes.
@@ -135,7 +153,9 @@ impl ScenePredictor {
     }
 
     /// Predicts every agent of `scene` with its `predict` flag set, in scene order, with
-    /// map polylines from `map`: one forward pass for all targets that featurise.
+    /// map polylines from `map`: the targets that featurise go through the model in
+    /// passes of at most [`ScenePredictor::max_batch`] (a target's prediction does not
+    /// depend on the others in its pass).
     pub fn predict_targets(
         &self,
         scene: &Scene,
@@ -158,9 +178,12 @@ impl ScenePredictor {
                 Err(reason) => outcomes.push(Some(TargetOutcome::NotFeaturised { index, reason })),
             }
         }
-        if !features.is_empty() {
-            let batch = batch_tensors(config, &features, &self.device);
-            let modes = self.model.forward(&batch).final_modes()?;
+        let mut modes = Vec::with_capacity(features.len());
+        for chunk in features.chunks(self.max_batch) {
+            let batch = batch_tensors(config, chunk, &self.device);
+            modes.extend(self.model.forward(&batch).final_modes()?);
+        }
+        {
             for ((slot, f), m) in slots.iter().zip(&features).zip(modes) {
                 let endpoints: Vec<[f32; 2]> =
                     m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
