@@ -29,7 +29,7 @@ use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::arrow_writer::ArrowWriterOptions;
 use parquet::arrow::{ArrowSchemaConverter, ArrowWriter, add_encoded_arrow_schema_to_metadata};
-use parquet::basic::Compression;
+use parquet::basic::{Compression, Encoding};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::SchemaDescriptor;
 
@@ -567,9 +567,21 @@ fn writer_options() -> Result<ArrowWriterOptions, parquet::errors::ParquetError>
             .set_dictionary_enabled(false)
             .set_statistics_enabled(EnabledStatistics::None);
         for f in schema.fields() {
-            if f.data_type() == &DataType::Utf8 {
-                builder = builder.set_column_dictionary_enabled(f.name().as_str().into(), true);
-            }
+            let column = || f.name().as_str().into();
+            builder = match f.name().as_str() {
+                // Noisy doubles: snappy finds nothing to compress.
+                "position_x" | "position_y" | "heading" | "velocity_x" | "velocity_y" => {
+                    builder.set_column_compression(column(), Compression::UNCOMPRESSED)
+                }
+                _ if f.data_type() == &DataType::Utf8 => {
+                    builder.set_column_dictionary_enabled(column(), true)
+                }
+                // Steps count up, the others are constant along a track or a file.
+                _ if matches!(f.data_type(), DataType::Int64 | DataType::UInt64) => {
+                    builder.set_column_encoding(column(), Encoding::DELTA_BINARY_PACKED)
+                }
+                _ => builder,
+            };
         }
         let mut props = builder.build();
         add_encoded_arrow_schema_to_metadata(&schema, &mut props);

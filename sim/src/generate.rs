@@ -11,8 +11,6 @@
 //! one) is the focal track; tracks seen at the last observed step with enough history
 //! are unscored; the rest are fragments; the ego track is unscored.
 
-use std::collections::HashMap;
-use std::hash::{BuildHasherDefault, Hasher};
 use std::sync::Arc;
 
 use lamp_shared::AgentType;
@@ -27,22 +25,57 @@ use crate::scenario::{
 };
 use crate::traffic::{Traffic, TrafficConfig, TrafficError, TrafficMap, TrueState};
 
-/// A cheap hasher for agent ids (multiplicative, ids are not adversarial).
-#[derive(Default)]
-struct IdHasher(u64);
+/// The true states of one agent over a scenario window, from the first step it exists
+/// (`None` at steps it is missing after that).
+#[derive(Debug, Clone, Default)]
+struct Window {
+    first: usize,
+    states: Vec<Option<TrueState>>,
+}
 
-impl Hasher for IdHasher {
-    fn finish(&self) -> u64 {
-        self.0
+impl Window {
+    /// Empties the window, keeping its storage.
+    fn clear(&mut self) {
+        self.first = 0;
+        self.states.clear();
     }
-    fn write(&mut self, bytes: &[u8]) {
-        for b in bytes {
-            self.0 = (self.0 ^ u64::from(*b)).wrapping_mul(0x100_0000_01b3);
+
+    /// Records the state at step `t` (steps only grow).
+    fn push(&mut self, t: usize, state: TrueState) {
+        if self.states.is_empty() {
+            self.first = t;
         }
+        let k = t - self.first;
+        if self.states.len() < k {
+            self.states.resize(k, None);
+        }
+        self.states.push(Some(state));
     }
-    fn write_u64(&mut self, v: u64) {
-        self.0 = (v ^ (v >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+
+    /// The state at step `t`.
+    fn at(&self, t: usize) -> Option<TrueState> {
+        t.checked_sub(self.first)
+            .and_then(|k| self.states.get(k).copied().flatten())
     }
+}
+
+/// One agent seen during a scenario window.
+#[derive(Debug, Clone, Default)]
+struct AgentTruth {
+    id: u64,
+    agent_type: AgentType,
+    window: Window,
+}
+
+/// The index of agent `id` in `truth`, searched from `cursor` on, then before it (the
+/// agents come in the same order at every step, so the search is short).
+fn find_agent(truth: &[AgentTruth], cursor: usize, id: u64) -> Option<usize> {
+    let cursor = cursor.min(truth.len());
+    truth[cursor..]
+        .iter()
+        .position(|a| a.id == id)
+        .map(|i| cursor + i)
+        .or_else(|| truth[..cursor].iter().position(|a| a.id == id))
 }
 
 /// Nanoseconds per step (10 Hz).
@@ -110,6 +143,8 @@ pub struct ScenarioGenerator {
     rng: ChaCha8Rng,
     log: LogInfo,
     produced: usize,
+    /// Storage of the true states of a window, kept from one scenario to the next.
+    truth: Vec<AgentTruth>,
 }
 
 /// AR(1) noise with a given standard deviation and correlation per step.
@@ -173,6 +208,7 @@ impl ScenarioGenerator {
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x0b5e_7fed),
             log,
             produced: 0,
+            truth: Vec::new(),
         })
     }
 
@@ -205,24 +241,36 @@ impl ScenarioGenerator {
     pub fn next_scenario(&mut self) -> Scenario {
         let ego = self.choose_ego();
         self.traffic.set_ego(ego);
-        // True states per agent per step.
-        let mut index: HashMap<u64, usize, BuildHasherDefault<IdHasher>> = HashMap::default();
-        let mut truth: Vec<(u64, AgentType, Vec<Option<TrueState>>)> = Vec::new();
-        let mut ego_states: Vec<Option<TrueState>> = vec![None; SCENARIO_STEPS];
-        for (t, ego_slot) in ego_states.iter_mut().enumerate() {
+        // True states per agent per step, agents in order of first appearance.
+        let mut truth = std::mem::take(&mut self.truth);
+        let mut seen = 0;
+        let mut ego_states = Window::default();
+        for t in 0..SCENARIO_STEPS {
             if t > 0 {
                 self.traffic.step();
             }
+            let mut cursor = 0;
             for s in self.traffic.states() {
                 if Some(s.id) == ego {
-                    *ego_slot = Some(*s);
+                    ego_states.push(t, *s);
                     continue;
                 }
-                let i = *index.entry(s.id).or_insert_with(|| {
-                    truth.push((s.id, s.agent_type, vec![None; SCENARIO_STEPS]));
-                    truth.len() - 1
-                });
-                truth[i].2[t] = Some(*s);
+                let i = match find_agent(&truth[..seen], cursor, s.id) {
+                    Some(i) => i,
+                    None => {
+                        if seen == truth.len() {
+                            truth.push(AgentTruth::default());
+                        }
+                        let a = &mut truth[seen];
+                        a.id = s.id;
+                        a.agent_type = s.agent_type;
+                        a.window.clear();
+                        seen += 1;
+                        seen - 1
+                    }
+                };
+                truth[i].window.push(t, *s);
+                cursor = i + 1;
             }
         }
         let start =
@@ -233,18 +281,23 @@ impl ScenarioGenerator {
         // The ego track: localisation, small noise.
         let ego_track =
             self.observe_track("AV".to_string(), AgentType::Vehicle, &ego_states, None, 0.3);
-        let ego_at_now = ego_states[NOW_STEP];
+        let ego_at_now = ego_states.at(NOW_STEP);
         let mut focal_candidates = Vec::new();
-        for (id, agent_type, states) in &truth {
-            let Some(track) =
-                self.observe_track(id.to_string(), *agent_type, states, Some(&ego_states), 1.0)
-            else {
+        for agent in &truth[..seen] {
+            let states = &agent.window;
+            let Some(track) = self.observe_track(
+                agent.id.to_string(),
+                agent.agent_type,
+                states,
+                Some(&ego_states),
+                1.0,
+            ) else {
                 continue;
             };
             let n = track.object_states.len();
             let seen_now = track.state_at(NOW_STEP).is_some();
             let observed = track.object_states.iter().filter(|s| s.observed).count();
-            let near_now = match (ego_at_now, states[NOW_STEP]) {
+            let near_now = match (ego_at_now, states.at(NOW_STEP)) {
                 (Some(e), Some(s)) => (e.x - s.x).hypot(e.y - s.y) <= self.obs.scored_radius,
                 _ => false,
             };
@@ -264,6 +317,7 @@ impl ScenarioGenerator {
             }
             tracks.push(Track { category, ..track });
         }
+        self.truth = truth;
         // The focal track: a moving vehicle if any, else a moving scored agent, else any
         // scored agent, else the longest track.
         let pick = |c: &[(usize, bool, bool)], f: fn(&(usize, bool, bool)) -> bool| -> Vec<usize> {
@@ -311,8 +365,8 @@ impl ScenarioGenerator {
         &mut self,
         track_id: String,
         agent_type: AgentType,
-        states: &[Option<TrueState>],
-        ego: Option<&[Option<TrueState>]>,
+        states: &Window,
+        ego: Option<&Window>,
         noise_scale: f64,
     ) -> Option<Track> {
         let range = if agent_type == AgentType::Pedestrian {
@@ -333,11 +387,12 @@ impl ScenarioGenerator {
             Ar1::default(),
         );
         let mut dropout = 0usize;
-        let mut object_states = Vec::with_capacity(states.len());
-        for (t, s) in states.iter().enumerate() {
+        let mut object_states = Vec::with_capacity(states.states.len());
+        // Steps before `states.first` have no state: nothing to observe, no noise drawn.
+        for (t, s) in (states.first..).zip(&states.states) {
             let Some(s) = s else { continue };
             if let Some(ego) = ego {
-                let Some(e) = ego[t] else { continue };
+                let Some(e) = ego.at(t) else { continue };
                 let (dx, dy) = (e.x - s.x, e.y - s.y);
                 if dx * dx + dy * dy > range * range {
                     continue;
