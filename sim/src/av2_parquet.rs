@@ -11,8 +11,10 @@
 //!
 //! [`read_scenario`] reads a file into a [`Scenario`] as the AV2 API's
 //! `load_argoverse_scenario_parquet` does (tracks in order of first appearance, type and
-//! category from each track's first row); [`write_scenario`] writes one so that it reads
-//! back identical.
+//! category from each track's first row); [`write_scenario`] (or a [`ScenarioWriter`],
+//! which keeps its buffers from one file to the next) writes one so that it reads back
+//! identical. The encodings are chosen for writing speed (dictionary strings,
+//! delta-packed integers, no statistics); any parquet reader reads them.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -554,9 +556,11 @@ fn write_schema() -> SchemaRef {
         .clone()
 }
 
-/// Writer settings: snappy, one row group, no statistics (no reader of scenarios uses
-/// them); the string columns dictionary encoded (a scenario has a handful of distinct
-/// strings: track ids, object types and per-file constants), the numbers plain.
+/// Writer settings, chosen for speed (the values read back the same whatever the
+/// encoding): one row group, no statistics (no reader of scenarios uses them); the string
+/// columns dictionary encoded (a scenario has a handful of distinct strings: track ids,
+/// object types and per-file constants), the integers delta packed, the doubles plain;
+/// snappy, except on the noisy state doubles where it finds nothing to compress.
 fn writer_options() -> Result<ArrowWriterOptions, parquet::errors::ParquetError> {
     static SETTINGS: OnceLock<Result<(WriterProperties, SchemaDescriptor), String>> =
         OnceLock::new();

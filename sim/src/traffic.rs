@@ -719,6 +719,9 @@ impl Traffic {
         self.kin.push((0.0, 0.0));
     }
 
+    /// The true state of a lane agent from its lane motion (inlined: it runs for every
+    /// lane agent at every step).
+    #[inline(always)]
     fn lane_pose(
         &self,
         id: u64,
