@@ -60,6 +60,10 @@ pub struct BenchIpcArgs {
     /// Predictor.
     #[arg(long, default_value = "noop")]
     pub predictor: String,
+    /// Run only this loop mode ("event" or "busy-poll"; both when not given), e.g. to
+    /// profile one. The socket baseline always runs.
+    #[arg(long)]
+    pub mode: Option<LoopMode>,
 }
 
 /// Percentiles of one histogram, microseconds.
@@ -97,8 +101,14 @@ fn histogram() -> anyhow::Result<Histogram<u64>> {
 /// One mode's figures.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct ModeFigures {
-    /// Publish to the daemon taking the scene.
+    /// Publish to the daemon taking the scene (wake-up and receive).
     pub one_way: Percentiles,
+    /// The daemon taking the scene to finishing its set (validation and the answer
+    /// written in place).
+    pub daemon: Percentiles,
+    /// The daemon finishing the set to the client holding it (send, notify, wake-up,
+    /// receive).
+    pub back: Percentiles,
     /// Publish to the client holding the answer.
     pub round_trip: Percentiles,
 }
@@ -135,6 +145,8 @@ fn run_mode(
     let publisher = lamp.scene_publisher()?;
     let reader = lamp.prediction_reader()?;
     let mut one_way = histogram()?;
+    let mut daemon_time = histogram()?;
+    let mut back = histogram()?;
     let mut round_trip = histogram()?;
     let agents = &scene.agents[..args.agents];
     for i in 0..(args.warmup + args.iterations) {
@@ -169,15 +181,22 @@ fn run_mode(
             ));
         }
         if i >= args.warmup {
-            let published = set.header.scene_publish_time_ns;
-            one_way.saturating_record(set.header.received_time_ns.saturating_sub(published).max(1));
-            round_trip.saturating_record(set.received_ns().saturating_sub(published).max(1));
+            let h = &set.header;
+            let published = h.scene_publish_time_ns;
+            let received = set.received_ns();
+            one_way.saturating_record(h.received_time_ns.saturating_sub(published).max(1));
+            daemon_time
+                .saturating_record(h.finished_time_ns.saturating_sub(h.received_time_ns).max(1));
+            back.saturating_record(received.saturating_sub(h.finished_time_ns).max(1));
+            round_trip.saturating_record(received.saturating_sub(published).max(1));
         }
     }
     drop((publisher, reader, lamp));
     daemon.stop()?;
     Ok(ModeFigures {
         one_way: Percentiles::of(&one_way),
+        daemon: Percentiles::of(&daemon_time),
+        back: Percentiles::of(&back),
         round_trip: Percentiles::of(&round_trip),
     })
 }
@@ -344,18 +363,20 @@ fn run_baseline(
 /// Everything `--json` prints.
 #[derive(Debug, Serialize)]
 struct Report {
-    /// Round trip, event mode (the headline figures).
+    /// Round trip of the headline mode (event mode unless `--mode busy-poll`).
     p50_us: f64,
     p99_us: f64,
     p999_us: f64,
     max_us: f64,
+    /// "event" or "busy-poll": the mode of the headline figures.
+    headline_mode: &'static str,
     /// Baseline round trip.
     baseline_p50_us: f64,
     baseline_p99_us: f64,
-    /// Baseline p50 over ours (event mode).
+    /// Baseline p50 over ours (headline mode).
     ratio_p50: f64,
-    event: ModeFigures,
-    busy_poll: ModeFigures,
+    event: Option<ModeFigures>,
+    busy_poll: Option<ModeFigures>,
     baseline: Percentiles,
     agents: usize,
     iterations: usize,
@@ -377,18 +398,33 @@ pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
         return Err(anyhow!("--iterations must be at least 1"));
     }
     let scene = template(args.agents);
-    let event = run_mode(&args, LoopMode::Event, &scene).context("event mode")?;
-    let busy_poll = run_mode(&args, LoopMode::BusyPoll, &scene).context("busy-poll mode")?;
+    let wanted = |m: LoopMode| args.mode.is_none_or(|only| only == m);
+    let event = if wanted(LoopMode::Event) {
+        Some(run_mode(&args, LoopMode::Event, &scene).context("event mode")?)
+    } else {
+        None
+    };
+    let busy_poll = if wanted(LoopMode::BusyPoll) {
+        Some(run_mode(&args, LoopMode::BusyPoll, &scene).context("busy-poll mode")?)
+    } else {
+        None
+    };
     let (baseline, baseline_scene_bytes, baseline_set_bytes) =
         run_baseline(&args, &scene).context("socket baseline")?;
+    let (headline_mode, headline) = match (&event, &busy_poll) {
+        (Some(e), _) => ("event", e.round_trip),
+        (None, Some(b)) => ("busy-poll", b.round_trip),
+        (None, None) => return Err(anyhow!("no mode was run")),
+    };
     let report = Report {
-        p50_us: event.round_trip.p50_us,
-        p99_us: event.round_trip.p99_us,
-        p999_us: event.round_trip.p999_us,
-        max_us: event.round_trip.max_us,
+        p50_us: headline.p50_us,
+        p99_us: headline.p99_us,
+        p999_us: headline.p999_us,
+        max_us: headline.max_us,
+        headline_mode,
         baseline_p50_us: baseline.p50_us,
         baseline_p99_us: baseline.p99_us,
-        ratio_p50: baseline.p50_us / event.round_trip.p50_us.max(1e-9),
+        ratio_p50: baseline.p50_us / headline.p50_us.max(1e-9),
         event,
         busy_poll,
         baseline,
@@ -407,7 +443,7 @@ pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
     }
     let row = |name: &str, p: &Percentiles| {
         println!(
-            "{name:<34} {:>9.2} {:>9.2} {:>9.2} {:>10.2}",
+            "{name:<38} {:>9.2} {:>9.2} {:>9.2} {:>10.2}",
             p.p50_us, p.p99_us, p.p999_us, p.max_us
         )
     };
@@ -416,19 +452,19 @@ pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
         args.agents, HISTORY_STEPS, args.predictor, args.workers, args.iterations
     );
     println!(
-        "{:<34} {:>9} {:>9} {:>9} {:>10}",
+        "{:<38} {:>9} {:>9} {:>9} {:>10}",
         "microseconds", "p50", "p99", "p99.9", "max"
     );
-    row("iceoryx2 event: one way", &report.event.one_way);
-    row("iceoryx2 event: round trip", &report.event.round_trip);
-    row("iceoryx2 busy-poll: one way", &report.busy_poll.one_way);
-    row(
-        "iceoryx2 busy-poll: round trip",
-        &report.busy_poll.round_trip,
-    );
+    for (name, figures) in [("event", &report.event), ("busy-poll", &report.busy_poll)] {
+        let Some(f) = figures else { continue };
+        row(&format!("iceoryx2 {name}: one way"), &f.one_way);
+        row("  daemon: validate + answer", &f.daemon);
+        row("  back: set sent to client holds it", &f.back);
+        row(&format!("iceoryx2 {name}: round trip"), &f.round_trip);
+    }
     row("serde+bincode over UDS: round trip", &report.baseline);
     println!(
-        "baseline / iceoryx2 event at p50: {:.1}x  (payloads: shm {} + {} bytes in place; bincode {} + {} bytes)",
+        "baseline / iceoryx2 {headline_mode} at p50: {:.1}x  (payloads: shm {} + {} bytes in place; bincode {} + {} bytes)",
         report.ratio_p50,
         report.scene_bytes,
         report.prediction_set_bytes,

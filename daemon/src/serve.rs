@@ -707,6 +707,7 @@ pub fn serve(
         job_tx,
         job_rx,
         recycle_rx,
+        spare_job: None,
         shared: shared.clone(),
         heartbeat: 0,
     };
@@ -740,6 +741,7 @@ struct IpcLoop<'c> {
     job_tx: Sender<Box<Job>>,
     job_rx: Receiver<Box<Job>>,
     recycle_rx: Receiver<Box<Job>>,
+    spare_job: Option<Box<Job>>,
     shared: Arc<Shared>,
     heartbeat: u64,
 }
@@ -841,7 +843,13 @@ impl IpcLoop<'_> {
         };
         let received_ns = monotonic_ns();
         let snapshot: &SceneSnapshot = sample.payload();
-        let mut job = self.recycle_rx.try_recv().unwrap_or_default();
+        // Reuse a job's buffers (the one kept from the last inline answer, or one a
+        // worker gave back), so a scene allocates nothing.
+        let mut job = self
+            .spare_job
+            .take()
+            .or_else(|| self.recycle_rx.try_recv().ok())
+            .unwrap_or_default();
         job.header = snapshot.header;
         job.received_ns = received_ns;
         let validation = self.stream.validate_into(snapshot, &mut job.validated);
@@ -862,6 +870,7 @@ impl IpcLoop<'_> {
                 self.publish_own(received_ns, header.sequence, |set| {
                     answer_rejected(set, &header, received_ns, &model_id, e.status())
                 });
+                self.spare_job = Some(job);
             }
             Ok(()) if self.config.serve.workers == 0 => {
                 let engine = &mut self.engine;
@@ -869,6 +878,7 @@ impl IpcLoop<'_> {
                     .own_publisher
                     .publish(|set| engine.answer(set, &job.header, received_ns, &job.validated));
                 self.count_published(result, received_ns, job.header.sequence);
+                self.spare_job = Some(job);
             }
             Ok(()) => self.hand_over(job),
         }
