@@ -35,9 +35,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use lamp_predict::Predictor;
 use lamp_shared::{
-    AgentPrediction, AgentStatus, DaemonStatus, LatencySummary, MODES, ModelId, PredictionHeader,
-    PredictionSet, SceneHeader, SceneSnapshot, SceneStatus, ServiceNames, Validated, Validator,
-    model_id_bytes, monotonic_ns,
+    AgentPrediction, AgentStatus, DaemonStatus, Histories, LatencySummary, MODES, ModelId,
+    PredictionHeader, PredictionSet, SceneHeader, SceneSnapshot, SceneStatus, ServiceNames,
+    Validated, Validator, model_id_bytes, monotonic_ns,
 };
 
 use crate::config::{LoopMode, ServeConfig};
@@ -255,6 +255,16 @@ impl Engine {
             predictor,
             header_only,
             out: Vec::with_capacity(lamp_shared::MAX_AGENTS),
+        }
+    }
+
+    /// What validation must copy for this predictor: the no-op predictor answers from
+    /// the targets alone, so its scenes are checked in place and not copied.
+    fn histories(&self) -> Histories {
+        if self.header_only {
+            Histories::Skip
+        } else {
+            Histories::Copy
         }
     }
 
@@ -852,7 +862,9 @@ impl IpcLoop<'_> {
             .unwrap_or_default();
         job.header = snapshot.header;
         job.received_ns = received_ns;
-        let validation = self.stream.validate_into(snapshot, &mut job.validated);
+        let validation =
+            self.stream
+                .validate_with(snapshot, &mut job.validated, self.engine.histories());
         drop(sample);
         self.shared
             .counters
@@ -938,9 +950,11 @@ impl IpcLoop<'_> {
             let received_ns = monotonic_ns();
             let snapshot: &SceneSnapshot = active.payload();
             let header = snapshot.header;
-            let validation = self
-                .requests
-                .validate_into(snapshot, &mut self.request_buffer);
+            let validation = self.requests.validate_with(
+                snapshot,
+                &mut self.request_buffer,
+                self.engine.histories(),
+            );
             let mut response = match active.loan_uninit() {
                 Ok(r) => r,
                 Err(e) => {

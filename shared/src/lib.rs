@@ -43,5 +43,7 @@ pub use limits::*;
 pub use plain::{Plain, bytes, bytes_mut, zeroed_box};
 pub use scene::*;
 pub use service::{DEFAULT_NAMESPACE, NamespaceError, ServiceNames, monotonic_ns};
-pub use validate::{SceneError, TargetSlot, Validated, ValidationLimits, Validator, validate};
+pub use validate::{
+    Histories, SceneError, TargetSlot, Validated, ValidationLimits, Validator, validate,
+};
 pub use wire::*;

@@ -78,6 +78,23 @@ pub fn bytes_mut<T: Plain>(value: &mut T) -> &mut [u8] {
     unsafe { core::slice::from_raw_parts_mut(value as *mut T as *mut u8, size_of::<T>()) }
 }
 
+/// The states of a history as plain 32-bit words, [`STATE_WORDS`] per state (x, y,
+/// heading, vx, vy as float bits, then the `valid` byte and padding), for checks that
+/// run over them in one vectorisable pass.
+pub(crate) fn state_words(
+    history: &[WireState; crate::HISTORY_STEPS],
+) -> &[u32; crate::HISTORY_STEPS * STATE_WORDS] {
+    // SAFETY: `WireState` is repr(C), 24 bytes of 4-byte-aligned fields with no implicit
+    // padding (asserted above), so the array is `HISTORY_STEPS * 6` initialised words at
+    // an address aligned for u32; every bit pattern is a valid u32.
+    unsafe { &*(history as *const [WireState; crate::HISTORY_STEPS]).cast() }
+}
+
+/// Words (4 bytes) per [`WireState`].
+const STATE_WORDS: usize = 6;
+const _: () = assert!(core::mem::size_of::<WireState>() == 4 * STATE_WORDS);
+const _: () = assert!(core::mem::align_of::<WireState>() == core::mem::align_of::<u32>());
+
 #[cfg(test)]
 mod tests {
     use super::*;

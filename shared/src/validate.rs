@@ -17,10 +17,17 @@
 //! A rejected agent is left out of the [`Scene`] the predictor sees; a rejected target
 //! agent still gets an entry, with its status, in the answer. Unobserved steps are read
 //! as [`AgentState::default`] whatever bytes they hold. No byte pattern panics.
+//!
+//! Speed: the checks of one history run in one branch-free pass over its states read as
+//! plain 32-bit words (finiteness and range as integer compares of the float bits), which
+//! the compiler vectorises; on x86-64 the same code is also compiled for AVX2 and
+//! AVX-512 and picked at run time. A caller whose predictor reads only the targets' ids
+//! ([`Histories::Skip`]) gets every check and status without the copy of the histories
+//! into the [`Scene`].
 
 use crate::limits::{HISTORY_STEPS, MAX_AGENTS, STEP_SECONDS};
 use crate::scene::{Agent, AgentState, AgentStatus, AgentType, Scene};
-use crate::wire::{SceneHeader, SceneSnapshot, SceneStatus, WireAgent};
+use crate::wire::{SceneHeader, SceneSnapshot, SceneStatus, WireAgent, WireState};
 
 /// Why a whole scene was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -99,10 +106,23 @@ pub struct TargetSlot {
     pub status: AgentStatus,
 }
 
+/// Whether validation copies the accepted agents' histories into [`Validated::scene`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Histories {
+    /// Copy them: the scene holds every accepted agent (what a predictor reads).
+    #[default]
+    Copy,
+    /// Check them only: every agent gets the same checks and status, and the scene's
+    /// header is filled, but `scene.agents` stays empty. For a predictor that answers
+    /// from the targets' ids alone (the no-op predictor of `lampd bench ipc`).
+    Skip,
+}
+
 /// What validation produces; reusable, so the serve loop allocates nothing per scene.
 #[derive(Debug, Clone, Default)]
 pub struct Validated {
-    /// The checked scene: every accepted agent, in snapshot order.
+    /// The checked scene: every accepted agent, in snapshot order (no agents when
+    /// validated with [`Histories::Skip`]).
     pub scene: Scene,
     /// Every target agent of the snapshot, accepted or not, in snapshot order. The
     /// accepted ones are, in order, the targets of `scene`.
@@ -114,7 +134,7 @@ pub struct Validated {
 /// A validator; a stream validator also checks that capture times never go backwards.
 #[derive(Debug, Clone)]
 pub struct Validator {
-    limits: ValidationLimits,
+    bounds: Bounds,
     check_time_order: bool,
     last_capture_time_ns: u64,
     ids: Vec<(u64, u16)>,
@@ -125,7 +145,7 @@ impl Validator {
     /// A validator for one stream of scenes (capture times must not decrease).
     pub fn stream(limits: ValidationLimits) -> Validator {
         Validator {
-            limits,
+            bounds: Bounds::new(&limits),
             check_time_order: true,
             last_capture_time_ns: 0,
             ids: Vec::with_capacity(MAX_AGENTS),
@@ -146,11 +166,24 @@ impl Validator {
         self.last_capture_time_ns = 0;
     }
 
-    /// Validates `snapshot` into `out` (overwritten, its buffers reused).
+    /// Validates `snapshot` into `out` (overwritten, its buffers reused), copying the
+    /// accepted agents' histories into `out.scene`.
     pub fn validate_into(
         &mut self,
         snapshot: &SceneSnapshot,
         out: &mut Validated,
+    ) -> Result<(), SceneError> {
+        self.validate_with(snapshot, out, Histories::Copy)
+    }
+
+    /// Validates `snapshot` into `out` (overwritten, its buffers reused); `histories`
+    /// says whether the accepted agents' histories are copied into `out.scene`. The
+    /// checks, statuses and targets are the same either way.
+    pub fn validate_with(
+        &mut self,
+        snapshot: &SceneSnapshot,
+        out: &mut Validated,
+        histories: Histories,
     ) -> Result<(), SceneError> {
         // Copy the header out before trusting anything in it.
         let header: SceneHeader = snapshot.header;
@@ -186,48 +219,7 @@ impl Validator {
         }
         let wire_agents = &snapshot.agents[..count];
         self.mark_duplicates(wire_agents);
-
-        let mut accepted = 0usize;
-        for (index, wire) in wire_agents.iter().enumerate() {
-            // Copy the small per-agent fields out once: another process may change them.
-            let track_id = wire.track_id;
-            let type_code = wire.agent_type;
-            let predict = wire.predict != 0;
-            let status = if self.duplicate[index] {
-                AgentStatus::DuplicateTrackId
-            } else if let Some(agent_type) = AgentType::from_code(type_code) {
-                if accepted == out.scene.agents.len() {
-                    out.scene.agents.push(Agent {
-                        track_id: 0,
-                        agent_type: AgentType::Unknown,
-                        predict: false,
-                        history: Vec::with_capacity(HISTORY_STEPS),
-                    });
-                }
-                let agent = &mut out.scene.agents[accepted];
-                let status = check_history(wire, &mut agent.history, &self.limits);
-                if status == AgentStatus::Ok {
-                    agent.track_id = track_id;
-                    agent.agent_type = agent_type;
-                    agent.predict = predict;
-                    accepted += 1;
-                }
-                status
-            } else {
-                AgentStatus::BadAgentType
-            };
-            if status != AgentStatus::Ok {
-                out.agents_rejected += 1;
-            }
-            if predict {
-                out.targets.push(TargetSlot {
-                    track_id,
-                    agent_index: index as u16,
-                    status,
-                });
-            }
-        }
-        out.scene.agents.truncate(accepted);
+        check_agents(wire_agents, &self.duplicate, &self.bounds, histories, out);
         if self.check_time_order {
             self.last_capture_time_ns = header.capture_time_ns;
         }
@@ -262,41 +254,263 @@ pub fn validate(snapshot: &SceneSnapshot) -> Result<Validated, SceneError> {
     Ok(out)
 }
 
-/// Checks one agent's history and copies it into `history` (made [`HISTORY_STEPS`]
-/// long). Written branch-light: this loop runs for every step of every agent of every
-/// scene, so it is most of the daemon's cost per scene.
-fn check_history(
-    wire: &WireAgent,
-    history: &mut Vec<AgentState>,
-    limits: &ValidationLimits,
-) -> AgentStatus {
+/// The limits of [`ValidationLimits`] in the form the per-step checks use.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Bounds {
+    /// Bits of the largest |coordinate| (compared with the bits of |x| and |y|); -1 when
+    /// no coordinate can pass (a NaN or negative limit).
+    max_coordinate_bits: i32,
+    /// Largest squared speed, (m/s)^2.
+    max_speed2: f32,
+    /// Largest squared displacement over one step, m^2.
+    max_step2: f32,
+}
+
+impl Bounds {
+    fn new(limits: &ValidationLimits) -> Bounds {
+        let max_c = limits.max_coordinate_m;
+        let max_v2 = limits.max_speed_mps * limits.max_speed_mps;
+        Bounds {
+            max_coordinate_bits: if max_c >= 0.0 {
+                max_c.to_bits() as i32
+            } else {
+                -1
+            },
+            max_speed2: max_v2,
+            max_step2: max_v2 * STEP_SECONDS * STEP_SECONDS,
+        }
+    }
+}
+
+/// Words (4 bytes) per [`WireState`]: x, y, heading, vx, vy, then valid and padding.
+const STATE_WORDS: usize = 6;
+/// Bits of a float without its sign.
+const ABS: u32 = 0x7fff_ffff;
+/// Bits of the largest finite float: |v| is finite when its bits are at most this.
+const MAX_FINITE: i32 = 0x7f7f_ffff;
+/// The `valid` byte within the last word of a state (first in memory, any byte order).
+const VALID_BYTE: u32 = u32::from_ne_bytes([0xff, 0, 0, 0]);
+
+/// What the per-step checks of one history found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct StepChecks {
+    /// An observed step held a non-finite number or an out-of-range position.
+    unsound: bool,
+    /// An observed step reported a speed over the limit.
+    fast: bool,
+    /// Observed steps.
+    observed: u32,
+}
+
+/// The per-step checks of one history, branch-free over its states read as words: for
+/// every observed step, finiteness and range (integer compares of the float bits: a NaN
+/// or an infinity has the largest bits), and the reported speed. One pass, no early exit,
+/// so the compiler vectorises it.
+#[inline(always)]
+fn check_steps(history: &[WireState; HISTORY_STEPS], b: &Bounds) -> StepChecks {
+    let w = crate::plain::state_words(history);
+    let mut unsound = 0u32;
+    let mut fast = 0u32;
+    let mut observed = 0u32;
+    for t in 0..HISTORY_STEPS {
+        let step = &w[t * STATE_WORDS..][..STATE_WORDS];
+        let valid = u32::from(step[5] & VALID_BYTE != 0);
+        let bad = u32::from(((step[0] & ABS) as i32) > b.max_coordinate_bits)
+            | u32::from(((step[1] & ABS) as i32) > b.max_coordinate_bits)
+            | u32::from(((step[2] & ABS) as i32) > MAX_FINITE)
+            | u32::from(((step[3] & ABS) as i32) > MAX_FINITE)
+            | u32::from(((step[4] & ABS) as i32) > MAX_FINITE);
+        let (vx, vy) = (f32::from_bits(step[3]), f32::from_bits(step[4]));
+        unsound |= valid & bad;
+        fast |= valid & u32::from(vx * vx + vy * vy > b.max_speed2);
+        observed = observed.wrapping_add(valid);
+    }
+    StepChecks {
+        unsound: unsound != 0,
+        fast: fast != 0,
+        observed,
+    }
+}
+
+/// Whether the displacement between two observed steps of a sound history is over the
+/// limit. Every step observed: one branch-free pass over neighbours; else from each
+/// observed step to the next, the limit scaled by the gap.
+#[inline(always)]
+fn too_far(history: &[WireState; HISTORY_STEPS], b: &Bounds, observed: u32) -> bool {
+    let w = crate::plain::state_words(history);
+    if observed as usize == HISTORY_STEPS {
+        let mut far = 0u32;
+        for t in 0..HISTORY_STEPS - 1 {
+            let pair = &w[t * STATE_WORDS..][..STATE_WORDS + 2];
+            let dx = f32::from_bits(pair[STATE_WORDS]) - f32::from_bits(pair[0]);
+            let dy = f32::from_bits(pair[STATE_WORDS + 1]) - f32::from_bits(pair[1]);
+            far |= u32::from(dx * dx + dy * dy > b.max_step2);
+        }
+        return far != 0;
+    }
+    let mut far = false;
+    let mut last: Option<(usize, f32, f32)> = None;
+    for (index, s) in history.iter().enumerate().filter(|(_, s)| s.valid != 0) {
+        if let Some((prev, px, py)) = last {
+            let gap = (index - prev) as f32;
+            let (dx, dy) = (s.x - px, s.y - py);
+            far |= dx * dx + dy * dy > b.max_step2 * gap * gap;
+        }
+        last = Some((index, s.x, s.y));
+    }
+    far
+}
+
+/// The status of one history (on a copy the caller owns, or read in place when nothing
+/// is copied out of it).
+#[inline(always)]
+fn history_status(history: &[WireState; HISTORY_STEPS], b: &Bounds) -> AgentStatus {
+    let checks = check_steps(history, b);
+    if checks.unsound {
+        return AgentStatus::NonFinite;
+    }
+    if checks.observed == 0 {
+        return AgentStatus::NoValidHistory;
+    }
+    if checks.fast || too_far(history, b, checks.observed) {
+        return AgentStatus::AbsurdSpeed;
+    }
+    AgentStatus::Ok
+}
+
+/// Checks every agent (the per-step checks compiled for the best instruction set this
+/// CPU has) and fills `out`'s agents, targets and rejection count.
+fn check_agents(
+    agents: &[WireAgent],
+    duplicate: &[bool],
+    b: &Bounds,
+    histories: Histories,
+    out: &mut Validated,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+            && std::arch::is_x86_feature_detected!("avx2")
+        {
+            // SAFETY: the CPU has every feature the function is compiled for (checked
+            // just above); the code is the same safe Rust as `check_agents_body`.
+            unsafe { check_agents_avx512(agents, duplicate, b, histories, out) };
+            return;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above, for AVX2.
+            unsafe { check_agents_avx2(agents, duplicate, b, histories, out) };
+            return;
+        }
+    }
+    check_agents_body(agents, duplicate, b, histories, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2")]
+fn check_agents_avx512(
+    agents: &[WireAgent],
+    duplicate: &[bool],
+    b: &Bounds,
+    histories: Histories,
+    out: &mut Validated,
+) {
+    check_agents_body(agents, duplicate, b, histories, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn check_agents_avx2(
+    agents: &[WireAgent],
+    duplicate: &[bool],
+    b: &Bounds,
+    histories: Histories,
+    out: &mut Validated,
+) {
+    check_agents_body(agents, duplicate, b, histories, out);
+}
+
+/// The loop of [`check_agents`], inlined into each instruction-set variant.
+#[inline(always)]
+fn check_agents_body(
+    agents: &[WireAgent],
+    duplicate: &[bool],
+    b: &Bounds,
+    histories: Histories,
+    out: &mut Validated,
+) {
+    if histories == Histories::Skip {
+        out.scene.agents.clear();
+    }
+    let mut accepted = 0usize;
+    for (index, wire) in agents.iter().enumerate() {
+        // Copy the small per-agent fields out once: another process may change them.
+        let track_id = wire.track_id;
+        let type_code = wire.agent_type;
+        let predict = wire.predict != 0;
+        let status = if duplicate.get(index).copied().unwrap_or(false) {
+            AgentStatus::DuplicateTrackId
+        } else if let Some(agent_type) = AgentType::from_code(type_code) {
+            match histories {
+                // Nothing is copied out of the history: check it in place.
+                Histories::Skip => history_status(&wire.history, b),
+                Histories::Copy => {
+                    // One copy of the history, checked and then converted: the values
+                    // the scene gets are the values checked, whatever another process
+                    // writes meanwhile.
+                    let local: [WireState; HISTORY_STEPS] = wire.history;
+                    let status = history_status(&local, b);
+                    if status == AgentStatus::Ok {
+                        if accepted == out.scene.agents.len() {
+                            out.scene.agents.push(Agent {
+                                track_id: 0,
+                                agent_type: AgentType::Unknown,
+                                predict: false,
+                                history: Vec::with_capacity(HISTORY_STEPS),
+                            });
+                        }
+                        let agent = &mut out.scene.agents[accepted];
+                        agent.track_id = track_id;
+                        agent.agent_type = agent_type;
+                        agent.predict = predict;
+                        copy_history(&local, &mut agent.history);
+                        accepted += 1;
+                    }
+                    status
+                }
+            }
+        } else {
+            AgentStatus::BadAgentType
+        };
+        if status != AgentStatus::Ok {
+            out.agents_rejected += 1;
+        }
+        if predict {
+            out.targets.push(TargetSlot {
+                track_id,
+                agent_index: index as u16,
+                status,
+            });
+        }
+    }
+    if histories == Histories::Copy {
+        out.scene.agents.truncate(accepted);
+    }
+}
+
+/// Copies a checked history into `history` (made [`HISTORY_STEPS`] long); unobserved
+/// steps become [`AgentState::default`].
+#[inline(always)]
+fn copy_history(local: &[WireState; HISTORY_STEPS], history: &mut Vec<AgentState>) {
     if history.len() != HISTORY_STEPS {
         history.clear();
         history.resize(HISTORY_STEPS, AgentState::default());
     }
-    let max_c = limits.max_coordinate_m;
-    let max_v2 = limits.max_speed_mps * limits.max_speed_mps;
-    let step_d2 = max_v2 * STEP_SECONDS * STEP_SECONDS;
-    // Pass 1: every step on its own (finiteness, range, reported speed) and the copy.
-    let mut any_bad = false;
-    let mut any_fast = false;
-    let mut observed = 0u32;
-    for (dst, src) in history.iter_mut().zip(wire.history.iter()) {
-        // One copy of the step: it lives in memory another process writes.
-        let w = *src;
-        let valid = w.valid != 0;
-        // A comparison with NaN is false and infinities are out of range, so these
-        // five comparisons check finiteness and range at once.
-        let sound = (w.x.abs() <= max_c)
-            & (w.y.abs() <= max_c)
-            & (w.heading.abs() < f32::INFINITY)
-            & (w.vx.abs() < f32::INFINITY)
-            & (w.vy.abs() < f32::INFINITY);
-        let ok = valid & sound;
-        any_bad |= valid & !sound;
-        any_fast |= ok & (w.vx * w.vx + w.vy * w.vy > max_v2);
-        observed += u32::from(ok);
-        *dst = if ok {
+    for (dst, w) in history.iter_mut().zip(local.iter()) {
+        *dst = if w.valid != 0 {
             AgentState {
                 x: w.x,
                 y: w.y,
@@ -308,36 +522,6 @@ fn check_history(
         } else {
             AgentState::default()
         };
-    }
-    if any_bad {
-        return AgentStatus::NonFinite;
-    }
-    if observed == 0 {
-        return AgentStatus::NoValidHistory;
-    }
-    // Pass 2: the displacement between observed steps, over the checked copy.
-    let too_fast = if observed as usize == HISTORY_STEPS {
-        history.windows(2).fold(false, |fast, p| {
-            let (dx, dy) = (p[1].x - p[0].x, p[1].y - p[0].y);
-            fast | (dx * dx + dy * dy > step_d2)
-        })
-    } else {
-        let mut fast = false;
-        let mut last: Option<(usize, f32, f32)> = None;
-        for (step, s) in history.iter().enumerate().filter(|(_, s)| s.valid) {
-            if let Some((prev, px, py)) = last {
-                let gap = (step - prev) as f32;
-                let (dx, dy) = (s.x - px, s.y - py);
-                fast |= dx * dx + dy * dy > step_d2 * gap * gap;
-            }
-            last = Some((step, s.x, s.y));
-        }
-        fast
-    };
-    if any_fast | too_fast {
-        AgentStatus::AbsurdSpeed
-    } else {
-        AgentStatus::Ok
     }
 }
 
@@ -499,8 +683,126 @@ mod tests {
         }
     }
 
+    /// The rules of the module doc for one history, written the plain way (step by
+    /// step, with floats), to hold the branch-free checks to.
+    fn reference_status(history: &[WireState; HISTORY_STEPS], l: &ValidationLimits) -> AgentStatus {
+        let max_v2 = l.max_speed_mps * l.max_speed_mps;
+        let step_d2 = max_v2 * STEP_SECONDS * STEP_SECONDS;
+        let observed: Vec<(usize, WireState)> = history
+            .iter()
+            .copied()
+            .enumerate()
+            .filter(|(_, s)| s.valid != 0)
+            .collect();
+        let sound = |s: &WireState| {
+            s.x.abs() <= l.max_coordinate_m
+                && s.y.abs() <= l.max_coordinate_m
+                && s.heading.is_finite()
+                && s.vx.is_finite()
+                && s.vy.is_finite()
+        };
+        if observed.iter().any(|(_, s)| !sound(s)) {
+            return AgentStatus::NonFinite;
+        }
+        if observed.is_empty() {
+            return AgentStatus::NoValidHistory;
+        }
+        let fast = observed
+            .iter()
+            .any(|(_, s)| s.vx * s.vx + s.vy * s.vy > max_v2);
+        let far = observed.windows(2).any(|p| {
+            let gap = (p[1].0 - p[0].0) as f32;
+            let (dx, dy) = (p[1].1.x - p[0].1.x, p[1].1.y - p[0].1.y);
+            dx * dx + dy * dy > step_d2 * gap * gap
+        });
+        if fast || far {
+            AgentStatus::AbsurdSpeed
+        } else {
+            AgentStatus::Ok
+        }
+    }
+
+    /// A value that tests the edges of the checks.
+    fn edge_value(code: u8, base: f32) -> f32 {
+        match code % 12 {
+            0 => f32::NAN,
+            1 => f32::INFINITY,
+            2 => f32::NEG_INFINITY,
+            3 => 1.0e7,
+            4 => -1.0e7 - 1.0,
+            5 => f32::MAX,
+            6 => f32::from_bits(0x7f80_0001), // a signalling NaN
+            7 => -0.0,
+            8 => base + 10.0,  // exactly the largest step at 100 m/s
+            9 => base + 10.01, // just over it
+            10 => 100.0,
+            _ => f32::MIN_POSITIVE / 2.0, // subnormal
+        }
+    }
+
+    #[test]
+    fn skipping_histories_keeps_every_check() {
+        let mut b = good(12);
+        b.agents[4].history[7].heading = f32::NAN;
+        b.agents[5].history[30].x += 80.0;
+        let mut val = Validator::independent(ValidationLimits::default());
+        let (mut copied, mut skipped) = (Validated::default(), Validated::default());
+        val.validate_with(&b, &mut copied, Histories::Copy).unwrap();
+        val.validate_with(&b, &mut skipped, Histories::Skip)
+            .unwrap();
+        assert_eq!(copied.targets, skipped.targets);
+        assert_eq!(copied.agents_rejected, 2);
+        assert_eq!(copied.agents_rejected, skipped.agents_rejected);
+        assert_eq!(copied.scene.agents.len(), 10);
+        assert!(skipped.scene.agents.is_empty());
+        assert_eq!(skipped.scene.sequence, 7);
+        // The buffers are reused: copying again after skipping fills the scene.
+        val.validate_with(&b, &mut skipped, Histories::Copy)
+            .unwrap();
+        assert_eq!(skipped.scene, copied.scene);
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// The branch-free checks give every agent the status the plain rules give it,
+        /// with histories copied or not, for edge values (NaN, infinities, limits,
+        /// subnormals, just-too-far steps) patched into good and gappy histories.
+        #[test]
+        fn checks_agree_with_the_plain_rules(
+            patches in prop::collection::vec(
+                (0usize..16, 0usize..HISTORY_STEPS, 0usize..6, any::<u8>()), 0..24),
+            gaps in prop::collection::vec((0usize..16, 0usize..HISTORY_STEPS), 0..40),
+        ) {
+            let mut b = good(16);
+            for (agent, step) in gaps {
+                b.agents[agent].history[step].valid = 0;
+            }
+            for (agent, step, field, code) in patches {
+                let st = &mut b.agents[agent].history[step];
+                match field {
+                    0 => st.x = edge_value(code, st.x),
+                    1 => st.y = edge_value(code, st.y),
+                    2 => st.heading = edge_value(code, st.heading),
+                    3 => st.vx = edge_value(code, st.vx),
+                    4 => st.vy = edge_value(code, st.vy),
+                    _ => st.valid = code,
+                }
+            }
+            for a in b.agents[..16].iter_mut() {
+                a.predict = 1;
+            }
+            let limits = ValidationLimits::default();
+            let mut val = Validator::independent(limits);
+            for histories in [Histories::Copy, Histories::Skip] {
+                let mut out = Validated::default();
+                val.validate_with(&b, &mut out, histories).unwrap();
+                for t in &out.targets {
+                    let expected = reference_status(&b.agents[t.agent_index as usize].history, &limits);
+                    prop_assert_eq!(t.status, expected, "agent {} ({:?})", t.agent_index, histories);
+                }
+            }
+        }
 
         /// Any byte pattern, viewed as a snapshot, validates without panicking; counts in
         /// range reach the per-agent checks, and every target gets one slot.
