@@ -766,10 +766,10 @@ impl IpcLoop<'_> {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| anyhow!("creating the WaitSet: {e:?}"))?;
-        let _scene_guard = waitset
+        let scene_guard = waitset
             .attach_notification(&listeners.scene)
             .map_err(|e| anyhow!("attaching the scene listener: {e:?}"))?;
-        let _request_guard = waitset
+        let request_guard = waitset
             .attach_notification(&listeners.request)
             .map_err(|e| anyhow!("attaching the request listener: {e:?}"))?;
         let _tick_guard = waitset
@@ -778,8 +778,13 @@ impl IpcLoop<'_> {
         let mut last_beat = Instant::now();
         self.publish_heartbeat();
         while !stop.load(Ordering::Relaxed) {
+            let (mut scene_ready, mut request_ready) = (false, false);
             let woke = waitset
-                .wait_and_process_once(|_| CallbackProgression::Continue)
+                .wait_and_process_once(|id| {
+                    scene_ready |= id.has_event_from(&scene_guard);
+                    request_ready |= id.has_event_from(&request_guard);
+                    CallbackProgression::Continue
+                })
                 .map_err(|e| anyhow!("waiting on the WaitSet: {e:?}"))?;
             if matches!(
                 woke,
@@ -787,12 +792,22 @@ impl IpcLoop<'_> {
             ) {
                 continue;
             }
-            // Consume the notifications first: a sample sent after this point comes
-            // with a notification of its own, so none is missed.
-            let _ = listeners.scene.try_wait(|_| {});
-            let _ = listeners.request.try_wait(|_| {});
-            self.take_scenes();
-            self.take_requests();
+            // A tick (or anything else) polls both services.
+            let tick = !scene_ready && !request_ready;
+            if scene_ready || tick {
+                // Answer what is there first, then consume the notifications, then look
+                // again: a sample sent after the notifications were consumed comes with
+                // a notification of its own, and one sent before is taken now, so none
+                // is missed and the answer does not wait for the consuming call.
+                self.take_scenes();
+                let _ = listeners.scene.try_wait(|_| {});
+                self.take_scenes();
+            }
+            if request_ready || tick {
+                self.take_requests();
+                let _ = listeners.request.try_wait(|_| {});
+                self.take_requests();
+            }
             if last_beat.elapsed() >= self.heartbeat_period() {
                 last_beat = Instant::now();
                 self.publish_heartbeat();
