@@ -6,9 +6,13 @@
 //! on the main thread, each with its own iceoryx2 node, over real shared memory:
 //! - one way: the scene's publish time to the daemon taking it (`received_time_ns` of
 //!   the answer);
-//! - round trip: the scene's publish time to the client holding the answering
+//! - round trip: the scene's publish time to the client having read the answering
 //!   prediction set in place: wake-up, the daemon's validation of the whole snapshot,
-//!   the answer written into a loaned sample, send, the reader's wake-up.
+//!   the answer written into a loaned sample, send, the reader's wake-up, and the reader
+//!   matching every entry to its agent (track id, status, probabilities);
+//! - the round trip's phases: one way, the daemon (validation and answer, from its
+//!   `received_time_ns` to its `finished_time_ns`), and back (the set sent to the client
+//!   holding it).
 //!
 //! The predictor is `noop` unless `--predictor` says otherwise: it computes nothing,
 //! and its answer (track id, status, uniform probabilities per target) is written
@@ -20,7 +24,10 @@
 //! Baseline: the same payloads (a scene of the same agents with full histories, and a
 //! prediction set with six modes of sixty points per target) as serde structs, encoded
 //! with bincode, sent over a Unix stream socket to a server thread that decodes, answers
-//! and encodes, and decoded by the client. It does no validation.
+//! and encodes, and decoded and read (the same matching) by the client. It does no
+//! validation. It is given the same care as ours: each message is one length-prefixed
+//! frame written with one call from a reused buffer, socket buffers hold a whole
+//! prediction set, and the server reuses its answer's buffers.
 
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -173,13 +180,10 @@ fn run_mode(
                 }
             }
         };
-        if set.predictions().len() != args.agents {
-            return Err(anyhow!(
-                "scene {seq}: {} predictions for {} targets",
-                set.predictions().len(),
-                args.agents
-            ));
-        }
+        // The planner reads the answer in place: every entry matched to its agent.
+        read_answer(set.predictions(), agents)
+            .with_context(|| format!("the answer to scene {seq}"))?;
+        let read = monotonic_ns();
         if i >= args.warmup {
             let h = &set.header;
             let published = h.scene_publish_time_ns;
@@ -188,7 +192,7 @@ fn run_mode(
             daemon_time
                 .saturating_record(h.finished_time_ns.saturating_sub(h.received_time_ns).max(1));
             back.saturating_record(received.saturating_sub(h.finished_time_ns).max(1));
-            round_trip.saturating_record(received.saturating_sub(published).max(1));
+            round_trip.saturating_record(read.saturating_sub(published).max(1));
         }
     }
     drop((publisher, reader, lamp));
@@ -199,6 +203,45 @@ fn run_mode(
         back: Percentiles::of(&back),
         round_trip: Percentiles::of(&round_trip),
     })
+}
+
+/// What a planner does with an answer, ours or the baseline's: every entry matched to
+/// its agent (same track, in scene order), with a usable status and probabilities that
+/// sum to 1.
+fn read_entries<'a>(
+    entries: impl ExactSizeIterator<Item = (u64, u8, &'a [f32; MODES])>,
+    agents: &[WireAgent],
+) -> anyhow::Result<()> {
+    if entries.len() != agents.len() {
+        return Err(anyhow!(
+            "{} predictions for {} targets",
+            entries.len(),
+            agents.len()
+        ));
+    }
+    for ((track_id, status, probs), agent) in entries.zip(agents) {
+        let sum: f32 = probs.iter().sum();
+        if track_id != agent.track_id
+            || status != lamp_shared::AgentStatus::Ok.code()
+            || (sum - 1.0).abs() > 1e-3
+        {
+            return Err(anyhow!(
+                "track {track_id} (status {status}, probabilities summing to {sum}) answers agent {}",
+                agent.track_id
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn read_answer(
+    predictions: &[lamp_shared::WireAgentPrediction],
+    agents: &[WireAgent],
+) -> anyhow::Result<()> {
+    read_entries(
+        predictions.iter().map(|p| (p.track_id, p.status, &p.probs)),
+        agents,
+    )
 }
 
 /// The baseline's scene: the same content as a snapshot, as serde values.
@@ -273,48 +316,110 @@ fn serde_scene(agents: &[WireAgent]) -> SerdeScene {
     }
 }
 
-fn write_frame(stream: &mut UnixStream, bytes: &[u8]) -> std::io::Result<()> {
-    stream.write_all(&(bytes.len() as u32).to_le_bytes())?;
-    stream.write_all(bytes)
+/// Bytes of the length prefix of a baseline frame.
+const FRAME_PREFIX: usize = 4;
+
+/// Encodes `value` into `frame` after a length prefix and returns the frame's length;
+/// `frame` is reused from call to call (grown when a value does not fit).
+fn encode_frame<T: Serialize>(value: &T, frame: &mut Vec<u8>) -> anyhow::Result<usize> {
+    if frame.len() < 1 << 16 {
+        frame.resize(1 << 16, 0);
+    }
+    loop {
+        match bincode::serde::encode_into_slice(
+            value,
+            &mut frame[FRAME_PREFIX..],
+            bincode::config::standard(),
+        ) {
+            Ok(len) => {
+                let prefix = u32::try_from(len).context("frame too long")?;
+                frame[..FRAME_PREFIX].copy_from_slice(&prefix.to_le_bytes());
+                return Ok(FRAME_PREFIX + len);
+            }
+            Err(bincode::error::EncodeError::UnexpectedEnd) => {
+                let grown = frame.len() * 2;
+                frame.resize(grown, 0);
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
 }
 
+/// Reads one frame's payload into `buf` (reused).
 fn read_frame(stream: &mut UnixStream, buf: &mut Vec<u8>) -> std::io::Result<()> {
-    let mut len = [0u8; 4];
+    let mut len = [0u8; FRAME_PREFIX];
     stream.read_exact(&mut len)?;
     buf.resize(u32::from_le_bytes(len) as usize, 0);
     stream.read_exact(buf)
 }
 
+/// Socket buffers big enough for a whole prediction set, so each frame goes in one
+/// write and, once there, comes out in one read.
+fn widen_buffers(stream: &UnixStream) -> anyhow::Result<()> {
+    use std::os::fd::AsRawFd;
+    let bytes: libc::c_int = 4 << 20;
+    for option in [libc::SO_SNDBUF, libc::SO_RCVBUF] {
+        // SAFETY: a valid socket descriptor and a pointer to a c_int of the given size.
+        let rc = unsafe {
+            libc::setsockopt(
+                stream.as_raw_fd(),
+                libc::SOL_SOCKET,
+                option,
+                (&bytes as *const libc::c_int).cast(),
+                size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        if rc != 0 {
+            return Err(anyhow!(
+                "setting the socket buffer size: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn baseline_server(mut stream: UnixStream) -> anyhow::Result<()> {
+    widen_buffers(&stream)?;
     let config = bincode::config::standard();
     let mut buf = Vec::new();
+    let mut frame = Vec::new();
+    // The answer's buffers are reused from scene to scene, as the daemon's are.
+    let mut answer = SerdeSet {
+        sequence: 0,
+        capture_time_ns: 0,
+        received_time_ns: 0,
+        finished_time_ns: 0,
+        model_id: "noop".into(),
+        scene_status: 0,
+        agents: Vec::new(),
+    };
     loop {
         if read_frame(&mut stream, &mut buf).is_err() {
             return Ok(()); // the client hung up
         }
         let received = monotonic_ns();
         let (scene, _): (SerdeScene, usize) = bincode::serde::decode_from_slice(&buf, config)?;
-        let answer = SerdeSet {
-            sequence: scene.sequence,
-            capture_time_ns: scene.capture_time_ns,
-            received_time_ns: received,
-            finished_time_ns: monotonic_ns(),
-            model_id: "noop".into(),
-            scene_status: 0,
-            agents: scene
-                .agents
-                .iter()
-                .filter(|a| a.predict)
-                .map(|a| SerdePrediction {
-                    track_id: a.track_id,
-                    status: 0,
-                    probs: [1.0 / MODES as f32; MODES],
-                    modes: vec![vec![[0.0; 2]; FUTURE_STEPS]; MODES],
-                })
-                .collect(),
-        };
-        let bytes = bincode::serde::encode_to_vec(&answer, config)?;
-        write_frame(&mut stream, &bytes)?;
+        answer.sequence = scene.sequence;
+        answer.capture_time_ns = scene.capture_time_ns;
+        answer.received_time_ns = received;
+        let targets = scene.agents.iter().filter(|a| a.predict);
+        answer
+            .agents
+            .resize_with(targets.clone().count(), || SerdePrediction {
+                track_id: 0,
+                status: 0,
+                probs: [0.0; MODES],
+                modes: vec![vec![[0.0; 2]; FUTURE_STEPS]; MODES],
+            });
+        for (slot, agent) in answer.agents.iter_mut().zip(targets) {
+            slot.track_id = agent.track_id;
+            slot.status = lamp_shared::AgentStatus::Ok.code();
+            slot.probs = [1.0 / MODES as f32; MODES];
+        }
+        answer.finished_time_ns = monotonic_ns();
+        let len = encode_frame(&answer, &mut frame)?;
+        stream.write_all(&frame[..len])?;
     }
 }
 
@@ -330,24 +435,32 @@ fn run_baseline(
         baseline_server(stream)
     });
     let mut stream = UnixStream::connect(&path)?;
+    widen_buffers(&stream)?;
     let config = bincode::config::standard();
-    let mut scene_value = serde_scene(&scene.agents[..args.agents]);
+    let agents = &scene.agents[..args.agents];
+    let mut scene_value = serde_scene(agents);
     let mut h = histogram()?;
     let mut buf = Vec::new();
+    let mut frame = Vec::new();
     let (mut scene_bytes, mut set_bytes) = (0, 0);
     for i in 0..(args.warmup + args.iterations) {
         scene_value.sequence = i as u64 + 1;
         let start = monotonic_ns();
         scene_value.capture_time_ns = start;
-        let bytes = bincode::serde::encode_to_vec(&scene_value, config)?;
-        write_frame(&mut stream, &bytes)?;
+        let len = encode_frame(&scene_value, &mut frame)?;
+        stream.write_all(&frame[..len])?;
         read_frame(&mut stream, &mut buf)?;
         let (set, _): (SerdeSet, usize) = bincode::serde::decode_from_slice(&buf, config)?;
-        let end = monotonic_ns();
-        if set.sequence != scene_value.sequence || set.agents.len() != args.agents {
+        if set.sequence != scene_value.sequence {
             return Err(anyhow!("baseline answer mismatch"));
         }
-        scene_bytes = bytes.len();
+        read_entries(
+            set.agents.iter().map(|p| (p.track_id, p.status, &p.probs)),
+            agents,
+        )
+        .context("the baseline's answer")?;
+        let end = monotonic_ns();
+        scene_bytes = len - FRAME_PREFIX;
         set_bytes = buf.len();
         if i >= args.warmup {
             h.saturating_record(end.saturating_sub(start).max(1));
