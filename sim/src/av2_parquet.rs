@@ -569,7 +569,10 @@ fn writer_options() -> Result<ArrowWriterOptions, parquet::errors::ParquetError>
         let mut builder = WriterProperties::builder()
             .set_compression(Compression::SNAPPY)
             .set_dictionary_enabled(false)
-            .set_statistics_enabled(EnabledStatistics::None);
+            .set_statistics_enabled(EnabledStatistics::None)
+            .set_offset_index_disabled(true)
+            // A scenario's rows in one batch per column (a few thousand rows).
+            .set_write_batch_size(1 << 16);
         for f in schema.fields() {
             let column = || f.name().as_str().into();
             builder = match f.name().as_str() {
