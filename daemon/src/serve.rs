@@ -35,9 +35,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use lamp_predict::Predictor;
 use lamp_shared::{
-    AgentPrediction, AgentStatus, DaemonStatus, LatencySummary, MODES, ModelId, PredictionHeader,
-    PredictionSet, SceneHeader, SceneSnapshot, SceneStatus, ServiceNames, Validated, Validator,
-    model_id_bytes, monotonic_ns,
+    AgentPrediction, AgentStatus, DaemonStatus, Histories, LatencySummary, MODES, ModelId,
+    PredictionHeader, PredictionSet, SceneHeader, SceneSnapshot, SceneStatus, ServiceNames,
+    Validated, Validator, model_id_bytes, monotonic_ns,
 };
 
 use crate::config::{LoopMode, ServeConfig};
@@ -255,6 +255,16 @@ impl Engine {
             predictor,
             header_only,
             out: Vec::with_capacity(lamp_shared::MAX_AGENTS),
+        }
+    }
+
+    /// What validation must copy for this predictor: the no-op predictor answers from
+    /// the targets alone, so its scenes are checked in place and not copied.
+    fn histories(&self) -> Histories {
+        if self.header_only {
+            Histories::Skip
+        } else {
+            Histories::Copy
         }
     }
 
@@ -707,6 +717,7 @@ pub fn serve(
         job_tx,
         job_rx,
         recycle_rx,
+        spare_job: None,
         shared: shared.clone(),
         heartbeat: 0,
     };
@@ -740,6 +751,7 @@ struct IpcLoop<'c> {
     job_tx: Sender<Box<Job>>,
     job_rx: Receiver<Box<Job>>,
     recycle_rx: Receiver<Box<Job>>,
+    spare_job: Option<Box<Job>>,
     shared: Arc<Shared>,
     heartbeat: u64,
 }
@@ -754,10 +766,10 @@ impl IpcLoop<'_> {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| anyhow!("creating the WaitSet: {e:?}"))?;
-        let _scene_guard = waitset
+        let scene_guard = waitset
             .attach_notification(&listeners.scene)
             .map_err(|e| anyhow!("attaching the scene listener: {e:?}"))?;
-        let _request_guard = waitset
+        let request_guard = waitset
             .attach_notification(&listeners.request)
             .map_err(|e| anyhow!("attaching the request listener: {e:?}"))?;
         let _tick_guard = waitset
@@ -766,8 +778,13 @@ impl IpcLoop<'_> {
         let mut last_beat = Instant::now();
         self.publish_heartbeat();
         while !stop.load(Ordering::Relaxed) {
+            let (mut scene_ready, mut request_ready) = (false, false);
             let woke = waitset
-                .wait_and_process_once(|_| CallbackProgression::Continue)
+                .wait_and_process_once(|id| {
+                    scene_ready |= id.has_event_from(&scene_guard);
+                    request_ready |= id.has_event_from(&request_guard);
+                    CallbackProgression::Continue
+                })
                 .map_err(|e| anyhow!("waiting on the WaitSet: {e:?}"))?;
             if matches!(
                 woke,
@@ -775,12 +792,22 @@ impl IpcLoop<'_> {
             ) {
                 continue;
             }
-            // Consume the notifications first: a sample sent after this point comes
-            // with a notification of its own, so none is missed.
-            let _ = listeners.scene.try_wait(|_| {});
-            let _ = listeners.request.try_wait(|_| {});
-            self.take_scenes();
-            self.take_requests();
+            // A tick (or anything else) polls both services.
+            let tick = !scene_ready && !request_ready;
+            if scene_ready || tick {
+                // Answer what is there first, then consume the notifications, then look
+                // again: a sample sent after the notifications were consumed comes with
+                // a notification of its own, and one sent before is taken now, so none
+                // is missed and the answer does not wait for the consuming call.
+                self.take_scenes();
+                let _ = listeners.scene.try_wait(|_| {});
+                self.take_scenes();
+            }
+            if request_ready || tick {
+                self.take_requests();
+                let _ = listeners.request.try_wait(|_| {});
+                self.take_requests();
+            }
             if last_beat.elapsed() >= self.heartbeat_period() {
                 last_beat = Instant::now();
                 self.publish_heartbeat();
@@ -841,10 +868,18 @@ impl IpcLoop<'_> {
         };
         let received_ns = monotonic_ns();
         let snapshot: &SceneSnapshot = sample.payload();
-        let mut job = self.recycle_rx.try_recv().unwrap_or_default();
+        // Reuse a job's buffers (the one kept from the last inline answer, or one a
+        // worker gave back), so a scene allocates nothing.
+        let mut job = self
+            .spare_job
+            .take()
+            .or_else(|| self.recycle_rx.try_recv().ok())
+            .unwrap_or_default();
         job.header = snapshot.header;
         job.received_ns = received_ns;
-        let validation = self.stream.validate_into(snapshot, &mut job.validated);
+        let validation =
+            self.stream
+                .validate_with(snapshot, &mut job.validated, self.engine.histories());
         drop(sample);
         self.shared
             .counters
@@ -862,6 +897,7 @@ impl IpcLoop<'_> {
                 self.publish_own(received_ns, header.sequence, |set| {
                     answer_rejected(set, &header, received_ns, &model_id, e.status())
                 });
+                self.spare_job = Some(job);
             }
             Ok(()) if self.config.serve.workers == 0 => {
                 let engine = &mut self.engine;
@@ -869,6 +905,7 @@ impl IpcLoop<'_> {
                     .own_publisher
                     .publish(|set| engine.answer(set, &job.header, received_ns, &job.validated));
                 self.count_published(result, received_ns, job.header.sequence);
+                self.spare_job = Some(job);
             }
             Ok(()) => self.hand_over(job),
         }
@@ -928,9 +965,11 @@ impl IpcLoop<'_> {
             let received_ns = monotonic_ns();
             let snapshot: &SceneSnapshot = active.payload();
             let header = snapshot.header;
-            let validation = self
-                .requests
-                .validate_into(snapshot, &mut self.request_buffer);
+            let validation = self.requests.validate_with(
+                snapshot,
+                &mut self.request_buffer,
+                self.engine.histories(),
+            );
             let mut response = match active.loan_uninit() {
                 Ok(r) => r,
                 Err(e) => {

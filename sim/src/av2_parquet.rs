@@ -11,8 +11,10 @@
 //!
 //! [`read_scenario`] reads a file into a [`Scenario`] as the AV2 API's
 //! `load_argoverse_scenario_parquet` does (tracks in order of first appearance, type and
-//! category from each track's first row); [`write_scenario`] writes one so that it reads
-//! back identical.
+//! category from each track's first row); [`write_scenario`] (or a [`ScenarioWriter`],
+//! which keeps its buffers from one file to the next) writes one so that it reads back
+//! identical. The encodings are chosen for writing speed (dictionary strings,
+//! delta-packed integers, no statistics); any parquet reader reads them.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -29,7 +31,7 @@ use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::arrow_writer::ArrowWriterOptions;
 use parquet::arrow::{ArrowSchemaConverter, ArrowWriter, add_encoded_arrow_schema_to_metadata};
-use parquet::basic::Compression;
+use parquet::basic::{Compression, Encoding};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::SchemaDescriptor;
 
@@ -554,9 +556,11 @@ fn write_schema() -> SchemaRef {
         .clone()
 }
 
-/// Writer settings: snappy, one row group, no statistics (no reader of scenarios uses
-/// them); the string columns dictionary encoded (a scenario has a handful of distinct
-/// strings: track ids, object types and per-file constants), the numbers plain.
+/// Writer settings, chosen for speed (the values read back the same whatever the
+/// encoding): one row group, no statistics (no reader of scenarios uses them); the string
+/// columns dictionary encoded (a scenario has a handful of distinct strings: track ids,
+/// object types and per-file constants), the integers delta packed, the doubles plain;
+/// snappy, except on the noisy state doubles where it finds nothing to compress.
 fn writer_options() -> Result<ArrowWriterOptions, parquet::errors::ParquetError> {
     static SETTINGS: OnceLock<Result<(WriterProperties, SchemaDescriptor), String>> =
         OnceLock::new();
@@ -565,11 +569,26 @@ fn writer_options() -> Result<ArrowWriterOptions, parquet::errors::ParquetError>
         let mut builder = WriterProperties::builder()
             .set_compression(Compression::SNAPPY)
             .set_dictionary_enabled(false)
-            .set_statistics_enabled(EnabledStatistics::None);
+            .set_statistics_enabled(EnabledStatistics::None)
+            .set_offset_index_disabled(true)
+            // A scenario's rows in one batch per column (a few thousand rows).
+            .set_write_batch_size(1 << 16);
         for f in schema.fields() {
-            if f.data_type() == &DataType::Utf8 {
-                builder = builder.set_column_dictionary_enabled(f.name().as_str().into(), true);
-            }
+            let column = || f.name().as_str().into();
+            builder = match f.name().as_str() {
+                // Noisy doubles: snappy finds nothing to compress.
+                "position_x" | "position_y" | "heading" | "velocity_x" | "velocity_y" => {
+                    builder.set_column_compression(column(), Compression::UNCOMPRESSED)
+                }
+                _ if f.data_type() == &DataType::Utf8 => {
+                    builder.set_column_dictionary_enabled(column(), true)
+                }
+                // Steps count up, the others are constant along a track or a file.
+                _ if matches!(f.data_type(), DataType::Int64 | DataType::UInt64) => {
+                    builder.set_column_encoding(column(), Encoding::DELTA_BINARY_PACKED)
+                }
+                _ => builder,
+            };
         }
         let mut props = builder.build();
         add_encoded_arrow_schema_to_metadata(&schema, &mut props);
