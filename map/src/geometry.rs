@@ -8,7 +8,13 @@ use std::f64::consts::PI;
 
 /// Wraps an angle into `(-pi, pi]`.
 pub fn wrap_angle(angle: f64) -> f64 {
-    let mut a = angle % (2.0 * PI);
+    // `%` (fmod) is exact and returns its argument unchanged when it is smaller than the
+    // divisor: skipping the call there gives the very same bits, much faster.
+    let mut a = if angle.abs() < 2.0 * PI {
+        angle
+    } else {
+        angle % (2.0 * PI)
+    };
     if a <= -PI {
         a += 2.0 * PI;
     } else if a > PI {
@@ -286,6 +292,34 @@ mod tests {
 
     fn p(x: f64, y: f64) -> Point2<f64> {
         Point2::new(x, y)
+    }
+
+    #[test]
+    fn wrap_angle_is_bit_identical_to_the_fmod_form() {
+        let reference = |angle: f64| {
+            let mut a = angle % (2.0 * PI);
+            if a <= -PI {
+                a += 2.0 * PI;
+            } else if a > PI {
+                a -= 2.0 * PI;
+            }
+            a
+        };
+        let mut values = vec![
+            0.0,
+            -0.0,
+            PI,
+            -PI,
+            2.0 * PI,
+            -2.0 * PI,
+            f64::NAN,
+            f64::INFINITY,
+        ];
+        values.extend((-2000..=2000).map(|k| k as f64 * 0.00731 * PI));
+        values.extend([2.0 * PI - 1e-15, -(2.0 * PI - 1e-15), 1e300, -1e-300]);
+        for v in values {
+            assert_eq!(wrap_angle(v).to_bits(), reference(v).to_bits(), "angle {v}");
+        }
     }
 
     #[test]
