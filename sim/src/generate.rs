@@ -25,12 +25,35 @@ use crate::scenario::{
 };
 use crate::traffic::{Traffic, TrafficConfig, TrafficError, TrafficMap, TrueState};
 
-/// The true states of one agent over a scenario window, from the first step it exists
+/// What the sensor model uses of a true state (smaller than [`TrueState`]: a window
+/// holds thousands of them).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Pose {
+    x: f64,
+    y: f64,
+    heading: f64,
+    vx: f64,
+    vy: f64,
+}
+
+impl From<&TrueState> for Pose {
+    fn from(s: &TrueState) -> Pose {
+        Pose {
+            x: s.x,
+            y: s.y,
+            heading: s.heading,
+            vx: s.vx,
+            vy: s.vy,
+        }
+    }
+}
+
+/// The true poses of one agent over a scenario window, from the first step it exists
 /// (`None` at steps it is missing after that).
 #[derive(Debug, Clone, Default)]
 struct Window {
     first: usize,
-    states: Vec<Option<TrueState>>,
+    states: Vec<Option<Pose>>,
 }
 
 impl Window {
@@ -41,7 +64,7 @@ impl Window {
     }
 
     /// Records the state at step `t` (steps only grow).
-    fn push(&mut self, t: usize, state: TrueState) {
+    fn push(&mut self, t: usize, state: Pose) {
         if self.states.is_empty() {
             self.first = t;
         }
@@ -53,7 +76,7 @@ impl Window {
     }
 
     /// The state at step `t`.
-    fn at(&self, t: usize) -> Option<TrueState> {
+    fn at(&self, t: usize) -> Option<Pose> {
         t.checked_sub(self.first)
             .and_then(|k| self.states.get(k).copied().flatten())
     }
@@ -252,7 +275,7 @@ impl ScenarioGenerator {
             let mut cursor = 0;
             for s in self.traffic.states() {
                 if Some(s.id) == ego {
-                    ego_states.push(t, *s);
+                    ego_states.push(t, s.into());
                     continue;
                 }
                 let i = match find_agent(&truth[..seen], cursor, s.id) {
@@ -269,7 +292,7 @@ impl ScenarioGenerator {
                         seen - 1
                     }
                 };
-                truth[i].window.push(t, *s);
+                truth[i].window.push(t, s.into());
                 cursor = i + 1;
             }
         }
