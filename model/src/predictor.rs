@@ -18,10 +18,11 @@ use crate::frame::AgentFrame;
 use crate::model::{LampModel, OutputError};
 use crate::nms::nms_endpoints;
 
-/// Targets per forward pass by default: larger scenes run in several passes of this
-/// size, so the working set of a pass stays in the CPU caches and the cost of a scene
-/// grows linearly with its targets (`lampd bench infer --max-batch` measures others).
-pub const DEFAULT_MAX_BATCH: usize = 16;
+/// Targets per forward pass by default: every target of a scene in one pass. Measured
+/// with `lampd bench infer --max-batch 8|16|32|128` on 2 CPU cores, one pass was the
+/// fastest at every target count (the cost per target stays about 0.9 ms up to 128);
+/// smaller passes keep the working set smaller for CPUs with small caches.
+pub const DEFAULT_MAX_BATCH: usize = lamp_shared::limits::MAX_AGENTS;
 
 /// A loaded model ready to predict scenes on the CPU.
 #[derive(Debug)]
