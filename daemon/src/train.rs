@@ -871,7 +871,7 @@ mod tests {
             steps_per_epoch: 3,
             grad_clip: 1.0,
             time_limit_minutes: 0.0,
-            lr_schedule: LrSchedule::Cosine,
+            lr_schedule: LrSchedule::Constant,
         };
         TrainConfig {
             model: PathBuf::from(env!("CARGO_MANIFEST_DIR"))
