@@ -360,6 +360,23 @@ mod tests {
         assert_eq!(first, reloaded);
         assert_eq!(served.model_id(), fresh.model_id());
         assert!(served.model_id().starts_with("lamp-s@"));
+        // Passes of at most 4 targets (6 here: 4 + 2) give the same predictions.
+        let chunked = ScenePredictor::default_flex().unwrap().with_max_batch(4);
+        let mut chunked = LampPredictor::new(chunked, Arc::new(LaneGraph::default_map()));
+        let mut in_passes = Vec::new();
+        chunked.predict(&scene, &mut in_passes).unwrap();
+        assert_eq!(in_passes.len(), first.len());
+        for (a, b) in first.iter().zip(&in_passes) {
+            assert_eq!((a.track_id, a.status), (b.track_id, b.status));
+            for (pa, pb) in a.probs.iter().zip(&b.probs) {
+                assert!((pa - pb).abs() < 1e-4, "{pa} vs {pb}");
+            }
+            for (ma, mb) in a.modes.iter().zip(&b.modes) {
+                for (qa, qb) in ma.iter().zip(mb) {
+                    assert!((qa[0] - qb[0]).abs() < 1e-3 && (qa[1] - qb[1]).abs() < 1e-3);
+                }
+            }
+        }
     }
 
     #[test]

@@ -184,19 +184,15 @@ impl ScenePredictor {
             let batch = batch_tensors(config, chunk, &self.device);
             modes.extend(self.model.forward(&batch).final_modes()?);
         }
-        {
-            for ((slot, f), m) in slots.iter().zip(&features).zip(modes) {
-                let endpoints: Vec<[f32; 2]> =
-                    m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
-                let (chosen, probs) =
-                    nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
-                let mut prediction = AgentPrediction::empty(f.track_id, AgentStatus::Ok);
-                for (mode, (&i, &p)) in chosen.iter().zip(&probs).enumerate() {
-                    prediction.modes[mode] = to_world_path(&f.frame, &m.paths[i]);
-                    prediction.probs[mode] = p;
-                }
-                outcomes[*slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
+        for ((slot, f), m) in slots.iter().zip(&features).zip(modes) {
+            let endpoints: Vec<[f32; 2]> = m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
+            let (chosen, probs) = nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
+            let mut prediction = AgentPrediction::empty(f.track_id, AgentStatus::Ok);
+            for (mode, (&i, &p)) in chosen.iter().zip(&probs).enumerate() {
+                prediction.modes[mode] = to_world_path(&f.frame, &m.paths[i]);
+                prediction.probs[mode] = p;
             }
+            outcomes[*slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
         }
         Ok(outcomes.into_iter().flatten().collect())
     }
