@@ -99,6 +99,17 @@ pub enum LrSchedule {
 }
 
 impl StageConfig {
+    /// Steps per epoch over `items` training items: all batches, or `steps_per_epoch`
+    /// when that is set and fewer.
+    pub fn epoch_steps(&self, items: usize) -> usize {
+        let full = items.div_ceil(self.batch_size);
+        if self.steps_per_epoch > 0 {
+            full.min(self.steps_per_epoch)
+        } else {
+            full
+        }
+    }
+
     /// The learning rate of step `step` (0-based) of a stage of `total` steps.
     pub fn lr_at(&self, step: u64, total: u64) -> f64 {
         match self.lr_schedule {
@@ -592,12 +603,8 @@ fn stage1(
     }
     let start = Instant::now();
     let mut ae = model.primitives;
-    let full = train.len().div_ceil(s.batch_size);
-    let steps = if s.steps_per_epoch > 0 {
-        full.min(s.steps_per_epoch)
-    } else {
-        full
-    };
+    let steps = s.epoch_steps(train.len());
+    let total_steps = (s.epochs * steps) as u64;
     while state.epoch < s.epochs {
         let epoch = state.epoch;
         let mut order: Vec<usize> = (0..train.len()).collect();
@@ -620,7 +627,7 @@ fn stage1(
             }
             let grads = GradientsParams::from_grads(loss.total.backward(), &ae);
             let value = scalar(loss.reconstruction);
-            ae = optim.step(s.lr_at(state.step, (s.epochs * steps) as u64), ae, grads);
+            ae = optim.step(s.lr_at(state.step, total_steps), ae, grads);
             state.step += 1;
             sum += value;
             count += 1;
@@ -713,12 +720,8 @@ fn stage2(
     let endpoints = lamp.then(|| intention_endpoints(&model));
     let ends = endpoints.as_deref();
     let start = Instant::now();
-    let full = train_refs.len().div_ceil(s.batch_size);
-    let steps = if s.steps_per_epoch > 0 {
-        full.min(s.steps_per_epoch)
-    } else {
-        full
-    };
+    let steps = s.epoch_steps(train_refs.len());
+    let total_steps = (s.epochs * steps) as u64;
     while state.epoch < s.epochs {
         let epoch = state.epoch;
         let mut order: Vec<TargetRef> = train_refs.to_vec();
@@ -743,7 +746,7 @@ fn stage2(
             nll += scalar(loss.nll.clone());
             kl += scalar(loss.selector_kl.clone());
             let grads = GradientsParams::from_grads(loss.total.backward(), &model);
-            model = optim.step(s.lr_at(state.step, (s.epochs * steps) as u64), model, grads);
+            model = optim.step(s.lr_at(state.step, total_steps), model, grads);
             state.step += 1;
             sum += total;
             count += 1;
