@@ -901,6 +901,16 @@ mod tests {
             .collect()
     }
 
+    /// `train` seeds and draws from the backend's one random generator (NSVQ noise,
+    /// initialisation): training tests in parallel would interleave their draws.
+    static ONE_TRAINING_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    fn training_lock() -> std::sync::MutexGuard<'static, ()> {
+        ONE_TRAINING_AT_A_TIME
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
     #[test]
     fn config_files_parse() {
         for f in ["configs/train.toml", "configs/train-mtr.toml"] {
@@ -917,6 +927,7 @@ mod tests {
     /// run carries on from the saved step count.
     #[test]
     fn losses_decrease_and_resume_restores_the_step() {
+        let _one = training_lock();
         let Some(data) = sample_dir() else { return };
         let out = tempfile::tempdir().unwrap();
         let config = tiny_config(
@@ -956,6 +967,7 @@ mod tests {
     /// The MTR-style config: k-means intentions, stage 2 only; the loss goes down.
     #[test]
     fn mtr_trains_on_the_sample() {
+        let _one = training_lock();
         let Some(data) = sample_dir() else { return };
         let out = tempfile::tempdir().unwrap();
         let config = tiny_config(data, out.path().to_path_buf(), "configs/mtr-s.toml", 4);
