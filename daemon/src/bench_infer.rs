@@ -45,6 +45,101 @@ struct TargetRow {
     p99_ms: f64,
     gflop_per_scene: f64,
     achieved_gflops: f64,
+    /// Where the slow scenes' time went: see [`SlowScenes`].
+    slow: SlowScenes,
+}
+
+/// The scenes that took over twice the median, against the median scene: whether they
+/// did more work (more CPU time) or waited (the same CPU time, more wall time, e.g. a
+/// vCPU the hypervisor did not run, which `/proc/stat` counts as steal).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+struct SlowScenes {
+    /// Scenes over twice the p50 wall time.
+    count: usize,
+    /// Their mean wall time, ms.
+    wall_ms: f64,
+    /// Their mean CPU time (user + system, every thread of the process), ms.
+    cpu_ms: f64,
+    /// Median CPU time of all timed scenes, ms.
+    median_cpu_ms: f64,
+    /// Their mean steal time (all CPUs of the machine, `/proc/stat`), ms.
+    steal_ms: f64,
+    /// Their mean involuntary context switches (the process's).
+    involuntary_switches: f64,
+}
+
+/// CPU time of the process, steal time of the machine and involuntary context switches,
+/// read before and after each scene.
+#[derive(Debug, Clone, Copy, Default)]
+struct Counters {
+    cpu_s: f64,
+    steal_s: f64,
+    involuntary_switches: i64,
+}
+
+impl Counters {
+    /// Reads the counters now (zeros where the platform does not give them).
+    fn now() -> Counters {
+        let mut counters = Counters::default();
+        #[cfg(target_os = "linux")]
+        {
+            // SAFETY: getrusage writes a plain struct that we own; sysconf takes a constant.
+            let (usage, ok, ticks) = unsafe {
+                let mut usage: libc::rusage = std::mem::zeroed();
+                let ok = libc::getrusage(libc::RUSAGE_SELF, &mut usage) == 0;
+                (usage, ok, libc::sysconf(libc::_SC_CLK_TCK))
+            };
+            if ok {
+                let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+                counters.cpu_s = seconds(usage.ru_utime) + seconds(usage.ru_stime);
+                counters.involuntary_switches = usage.ru_nivcsw;
+            }
+            // The aggregate line "cpu user nice system idle iowait irq softirq steal ...".
+            let steal = std::fs::read_to_string("/proc/stat").ok().and_then(|stat| {
+                stat.lines()
+                    .next()?
+                    .split_whitespace()
+                    .nth(8)?
+                    .parse::<f64>()
+                    .ok()
+            });
+            if let (Some(steal), true) = (steal, ticks > 0) {
+                counters.steal_s = steal / ticks as f64;
+            }
+        }
+        counters
+    }
+
+    fn since(self, start: Counters) -> Counters {
+        Counters {
+            cpu_s: self.cpu_s - start.cpu_s,
+            steal_s: self.steal_s - start.steal_s,
+            involuntary_switches: self.involuntary_switches - start.involuntary_switches,
+        }
+    }
+}
+
+impl SlowScenes {
+    /// Summarises the scenes of `timed` (wall seconds and counters) slower than twice
+    /// `p50` seconds.
+    fn of(timed: &[(f64, Counters)], p50: f64) -> SlowScenes {
+        let mut cpu: Vec<f64> = timed.iter().map(|(_, c)| c.cpu_s).collect();
+        cpu.sort_by(f64::total_cmp);
+        let slow: Vec<&(f64, Counters)> = timed.iter().filter(|(w, _)| *w > 2.0 * p50).collect();
+        let n = slow.len().max(1) as f64;
+        SlowScenes {
+            count: slow.len(),
+            wall_ms: slow.iter().map(|(w, _)| w).sum::<f64>() / n * 1e3,
+            cpu_ms: slow.iter().map(|(_, c)| c.cpu_s).sum::<f64>() / n * 1e3,
+            median_cpu_ms: percentile(&cpu, 0.5) * 1e3,
+            steal_ms: slow.iter().map(|(_, c)| c.steal_s).sum::<f64>() / n * 1e3,
+            involuntary_switches: slow
+                .iter()
+                .map(|(_, c)| c.involuntary_switches as f64)
+                .sum::<f64>()
+                / n,
+        }
+    }
 }
 
 /// The whole report (`--json`).
@@ -80,10 +175,13 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
         );
         let (scene, map) = straight_road_scene(n);
         let mut times = Vec::with_capacity(args.iterations);
+        let mut timed = Vec::with_capacity(args.iterations);
         for i in 0..args.warmup + args.iterations {
+            let counters = Counters::now();
             let start = Instant::now();
             let outcomes = predictor.predict_targets(&scene, &map)?;
             let elapsed = start.elapsed().as_secs_f64();
+            let counters = Counters::now().since(counters);
             anyhow::ensure!(
                 outcomes.len() == n,
                 "{} outcomes for {n} targets",
@@ -91,6 +189,7 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
             );
             if i >= args.warmup {
                 times.push(elapsed);
+                timed.push((elapsed, counters));
             }
         }
         times.sort_by(f64::total_cmp);
@@ -102,6 +201,7 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
             p99_ms: percentile(&times, 0.99) * 1e3,
             gflop_per_scene: gflop,
             achieved_gflops: gflop / p50,
+            slow: SlowScenes::of(&timed, p50),
         });
     }
     let report = Report {
@@ -129,6 +229,28 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
                 "{:>8} {:>10.2} {:>10.2} {:>14.4} {:>12.2}",
                 r.n, r.p50_ms, r.p99_ms, r.gflop_per_scene, r.achieved_gflops
             );
+        }
+        println!(
+            "scenes over twice the p50: mean wall and CPU time (every thread) against the \
+             median scene's CPU time, steal time of the machine and involuntary switches"
+        );
+        for r in &report.targets {
+            let s = &r.slow;
+            if s.count == 0 {
+                println!("{:>8}: none (median CPU {:.1} ms)", r.n, s.median_cpu_ms);
+            } else {
+                println!(
+                    "{:>8}: {} scenes, wall {:.1} ms, CPU {:.1} ms (median {:.1} ms), \
+                     steal {:.1} ms, {:.1} involuntary switches",
+                    r.n,
+                    s.count,
+                    s.wall_ms,
+                    s.cpu_ms,
+                    s.median_cpu_ms,
+                    s.steal_ms,
+                    s.involuntary_switches
+                );
+            }
         }
     }
     Ok(())
