@@ -37,6 +37,22 @@ pub enum PathForm {
     Kinematic,
 }
 
+/// Which mode of a target the stage-2 loss trains towards its ground truth (the
+/// positive mode: its GMM likelihood and the score cross-entropy).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PositiveMode {
+    /// In each decoder layer, the mode whose predicted path is nearest the ground truth
+    /// (mean distance over observed steps): winner takes all, so the other modes are
+    /// free to drift from their intentions.
+    #[default]
+    Predicted,
+    /// The mode whose intention (primitive or anchor) ends nearest the ground truth's
+    /// last observed point, the same in every layer, as MTR assigns it: each mode learns
+    /// the futures of its own intention, so the modes stay where the intentions are.
+    Intention,
+}
+
 /// Where the intention queries come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -114,6 +130,9 @@ pub struct ModelConfig {
     /// How decoder layers form the modes' paths (`kinematic` needs `path_basis` >= 1).
     #[serde(default)]
     pub path_form: PathForm,
+    /// Which mode the stage-2 loss trains towards the ground truth.
+    #[serde(default)]
+    pub positive_mode: PositiveMode,
 }
 
 fn default_vq_beta() -> f32 {

@@ -9,6 +9,7 @@ use burn::tensor::activation::{log_softmax, softmax};
 
 use lamp_shared::limits::FUTURE_STEPS;
 
+use crate::config::PositiveMode;
 use crate::features::{BatchTensors, POSITION_SCALE};
 use crate::frame::AgentFrame;
 use crate::model::{LampModel, LayerPrediction};
@@ -122,8 +123,58 @@ fn gmm_nll_of(layer: &LayerPrediction, best: Tensor<1, Int>, gt: Tensor<3>) -> T
     lsx + lsy + one_minus.clone().log().mul_scalar(0.5) + quad / one_minus.mul_scalar(2.0)
 }
 
-/// The stage-2 loss: for each decoder layer the GMM NLL of the mode nearest the ground
-/// truth (mean distance over observed steps) and the score cross-entropy towards it; the
+/// The positive mode of each target `[B]` under [`PositiveMode::Predicted`]: the mode of
+/// `layer` whose path is nearest the ground truth `gt [B, 60, 2]` (scaled), mean distance
+/// over the observed steps `valid [B, 60]` (`valid_count [B, 1]` of them).
+fn nearest_predicted(
+    layer: &LayerPrediction,
+    gt: Tensor<3>,
+    valid: Tensor<2>,
+    valid_count: Tensor<2>,
+) -> Tensor<1, Int> {
+    let [b, l, t, _] = layer.mu.dims();
+    let dist = (layer.mu.clone().detach() - gt.reshape([b, 1, t, 2]))
+        .powi_scalar(2)
+        .sum_dim(3)
+        .add_scalar(1e-9)
+        .sqrt()
+        .reshape([b, l, t]);
+    let ade = (dist * valid.reshape([b, 1, t])).sum_dim(2).reshape([b, l]) / valid_count;
+    ade.argmin(1).reshape([b])
+}
+
+/// The positive mode of each target `[B]` under [`PositiveMode::Intention`]: the
+/// decoded intention whose path (`intention_paths [B, L, 60, 2]`, as
+/// [`crate::model::ModelOutput::intention_paths`]), at the ground truth's last observed step, is nearest
+/// the ground truth there (`gt [B, 60, 2]`, the same units, `valid [B, 60]`; the first
+/// step when nothing is observed, which the loss masks anyway).
+pub fn intention_positive(
+    intention_paths: Tensor<4>,
+    gt: Tensor<3>,
+    valid: Tensor<2>,
+) -> Tensor<1, Int> {
+    let [b, l, t, _] = intention_paths.dims();
+    let device = gt.device();
+    let steps: Vec<f32> = (1..=t).map(|s| s as f32).collect();
+    let steps = Tensor::<2>::from_data(TensorData::new(steps, [1, t]), &device);
+    // The last observed step: the largest step number among the observed ones.
+    let last = (valid * steps).argmax(1); // [B, 1]
+    let gt_end = gt.gather(1, last.clone().reshape([b, 1, 1]).expand([b, 1, 2])); // [B, 1, 2]
+    let ends = intention_paths
+        .detach()
+        .gather(2, last.reshape([b, 1, 1, 1]).expand([b, l, 1, 2]))
+        .reshape([b, l, 2]);
+    (ends - gt_end)
+        .powi_scalar(2)
+        .sum_dim(2)
+        .reshape([b, l])
+        .argmin(1)
+        .reshape([b])
+}
+
+/// The stage-2 loss: for each decoder layer the GMM NLL of the positive mode
+/// ([`PositiveMode`]: the mode nearest the ground truth, or the mode of the intention
+/// nearest it) and the score cross-entropy towards it; the
 /// selector KL to the lane prior (weight `lambda_is`, LAMP only); the dense future loss
 /// (weight `lambda_dmp`). Call on the autodiff device.
 pub fn stage2_loss(
@@ -135,24 +186,24 @@ pub fn stage2_loss(
     let out = model.forward(batch);
     let device = targets.future.device();
     let gt = targets.future.clone().mul_scalar(POSITION_SCALE);
-    let [b, t, _] = gt.dims();
+    let b = gt.dims()[0];
     let valid = targets.future_valid.clone();
     let valid_count = valid.clone().sum_dim(1).clamp_min(1.0); // [B, 1]
     let mut nll = Tensor::<1>::zeros([1], &device);
     let mut score_ce = Tensor::<1>::zeros([1], &device);
+    let intention_best = match config.positive_mode {
+        PositiveMode::Intention => Some(intention_positive(
+            out.intention_paths.clone(),
+            gt.clone(),
+            valid.clone(),
+        )),
+        PositiveMode::Predicted => None,
+    };
     for layer in &out.layers {
-        let l = layer.mu.dims()[1];
-        let dist = (layer.mu.clone().detach() - gt.clone().reshape([b, 1, t, 2]))
-            .powi_scalar(2)
-            .sum_dim(3)
-            .add_scalar(1e-9)
-            .sqrt()
-            .reshape([b, l, t]);
-        let ade = (dist * valid.clone().reshape([b, 1, t]))
-            .sum_dim(2)
-            .reshape([b, l])
-            / valid_count.clone();
-        let best = ade.argmin(1).reshape([b]);
+        let best = match &intention_best {
+            Some(best) => best.clone(),
+            None => nearest_predicted(layer, gt.clone(), valid.clone(), valid_count.clone()),
+        };
         let step_nll = gmm_nll_of(layer, best.clone(), gt.clone());
         nll = nll + ((step_nll * valid.clone()).sum_dim(1) / valid_count.clone()).mean();
         let log_p = log_softmax(layer.scores.clone(), 1);
@@ -214,6 +265,50 @@ mod tests {
     use crate::features::tests::straight_road_scene;
     use crate::features::{batch_tensors, featurise_target};
     use lamp_shared::limits::FUTURE_STEPS;
+
+    #[test]
+    fn the_intention_positive_is_the_intention_nearest_the_last_observed_point() {
+        let device = Default::default();
+        let t = FUTURE_STEPS;
+        let ends = [[10.0f32, 0.0], [0.0, 10.0], [-10.0, 0.0]];
+        // Straight lines from the origin to each intention's endpoint, for 2 targets.
+        let mut paths = Vec::new();
+        for _ in 0..2 {
+            for end in ends {
+                for s in 1..=t {
+                    let f = s as f32 / t as f32;
+                    paths.extend([end[0] * f, end[1] * f]);
+                }
+            }
+        }
+        let paths = Tensor::<4>::from_data(TensorData::new(paths, [2, 3, t, 2]), &device);
+        // Target 0 heads for intention 1 and is observed for 30 steps; the unobserved
+        // rest lies on intention 0 and must not count. Target 1 heads for intention 2.
+        let mut gt = Vec::new();
+        let mut valid = Vec::new();
+        for s in 1..=t {
+            let f = s as f32 / t as f32;
+            if s <= 30 {
+                gt.extend([0.5 * f, 9.0 * f]);
+            } else {
+                gt.extend([10.0, 0.0]);
+            }
+            valid.push(if s <= 30 { 1.0f32 } else { 0.0 });
+        }
+        for s in 1..=t {
+            let f = s as f32 / t as f32;
+            gt.extend([-9.0 * f, 1.0 * f]);
+            valid.push(1.0);
+        }
+        let gt = Tensor::<3>::from_data(TensorData::new(gt, [2, t, 2]), &device);
+        let valid = Tensor::<2>::from_data(TensorData::new(valid, [2, t]), &device);
+        let best = intention_positive(paths, gt, valid)
+            .into_data()
+            .convert::<i64>()
+            .to_vec::<i64>()
+            .unwrap();
+        assert_eq!(best, vec![1, 2]);
+    }
 
     #[test]
     fn lane_prior_puts_more_mass_near_reachable_lanes() {

@@ -85,6 +85,9 @@ pub struct ModelOutput {
     pub selector_logits: Option<Tensor<2>>,
     /// Which intentions went to the decoder `[B, L]`.
     pub selected: Tensor<2, Int>,
+    /// The paths of those intentions `[B, L, 60, 2]` (scaled target frame): the
+    /// primitives (LAMP) or the straight lines to the anchors (MTR).
+    pub intention_paths: Tensor<4>,
     /// Dense future of every context agent `[B, A, 60, 2]`, scaled target frame.
     pub dense_future: Tensor<4>,
 }
@@ -259,7 +262,8 @@ impl LampModel {
         };
         let flat = selected.clone().reshape([b * l]);
         let mut x = queries.select(0, flat.clone()).reshape([b, l, d]);
-        let mut path = paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]);
+        let intention_paths = paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]);
+        let mut path = intention_paths.clone();
 
         let mut layers = Vec::with_capacity(self.decoder.len());
         for (layer, head) in self.decoder.iter().zip(&self.heads) {
@@ -315,6 +319,7 @@ impl LampModel {
             layers,
             selector_logits,
             selected,
+            intention_paths,
             dense_future,
         }
     }
