@@ -60,12 +60,18 @@ struct SlowScenes {
     wall_ms: f64,
     /// Their mean CPU time (user + system, every thread of the process), ms.
     cpu_ms: f64,
+    /// The system (kernel) part of it, ms.
+    system_ms: f64,
     /// Median CPU time of all timed scenes, ms.
     median_cpu_ms: f64,
     /// Their mean steal time (all CPUs of the machine, `/proc/stat`), ms.
     steal_ms: f64,
     /// Their mean involuntary context switches (the process's).
     involuntary_switches: f64,
+    /// Their mean minor page faults (the process's).
+    page_faults: f64,
+    /// Median minor page faults of all timed scenes.
+    median_page_faults: f64,
 }
 
 /// CPU time of the process, steal time of the machine and involuntary context switches,
@@ -73,6 +79,8 @@ struct SlowScenes {
 #[derive(Debug, Clone, Copy, Default)]
 struct Counters {
     cpu_s: f64,
+    system_s: f64,
+    page_faults: i64,
     steal_s: f64,
     involuntary_switches: i64,
 }
@@ -93,6 +101,8 @@ impl Counters {
                 let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
                 counters.cpu_s = seconds(usage.ru_utime) + seconds(usage.ru_stime);
                 counters.involuntary_switches = usage.ru_nivcsw;
+                counters.system_s = seconds(usage.ru_stime);
+                counters.page_faults = usage.ru_minflt;
             }
             // The aggregate line "cpu user nice system idle iowait irq softirq steal ...".
             let steal = std::fs::read_to_string("/proc/stat").ok().and_then(|stat| {
@@ -113,6 +123,8 @@ impl Counters {
     fn since(self, start: Counters) -> Counters {
         Counters {
             cpu_s: self.cpu_s - start.cpu_s,
+            system_s: self.system_s - start.system_s,
+            page_faults: self.page_faults - start.page_faults,
             steal_s: self.steal_s - start.steal_s,
             involuntary_switches: self.involuntary_switches - start.involuntary_switches,
         }
@@ -125,12 +137,15 @@ impl SlowScenes {
     fn of(timed: &[(f64, Counters)], p50: f64) -> SlowScenes {
         let mut cpu: Vec<f64> = timed.iter().map(|(_, c)| c.cpu_s).collect();
         cpu.sort_by(f64::total_cmp);
+        let mut faults: Vec<f64> = timed.iter().map(|(_, c)| c.page_faults as f64).collect();
+        faults.sort_by(f64::total_cmp);
         let slow: Vec<&(f64, Counters)> = timed.iter().filter(|(w, _)| *w > 2.0 * p50).collect();
         let n = slow.len().max(1) as f64;
         SlowScenes {
             count: slow.len(),
             wall_ms: slow.iter().map(|(w, _)| w).sum::<f64>() / n * 1e3,
             cpu_ms: slow.iter().map(|(_, c)| c.cpu_s).sum::<f64>() / n * 1e3,
+            system_ms: slow.iter().map(|(_, c)| c.system_s).sum::<f64>() / n * 1e3,
             median_cpu_ms: percentile(&cpu, 0.5) * 1e3,
             steal_ms: slow.iter().map(|(_, c)| c.steal_s).sum::<f64>() / n * 1e3,
             involuntary_switches: slow
@@ -138,6 +153,8 @@ impl SlowScenes {
                 .map(|(_, c)| c.involuntary_switches as f64)
                 .sum::<f64>()
                 / n,
+            page_faults: slow.iter().map(|(_, c)| c.page_faults as f64).sum::<f64>() / n,
+            median_page_faults: percentile(&faults, 0.5),
         }
     }
 }
@@ -240,15 +257,19 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
                 println!("{:>8}: none (median CPU {:.1} ms)", r.n, s.median_cpu_ms);
             } else {
                 println!(
-                    "{:>8}: {} scenes, wall {:.1} ms, CPU {:.1} ms (median {:.1} ms), \
-                     steal {:.1} ms, {:.1} involuntary switches",
+                    "{:>8}: {} scenes, wall {:.1} ms, CPU {:.1} ms of which system {:.1} \
+                     (median scene {:.1} ms), steal {:.1} ms, {:.1} involuntary switches, \
+                     {:.0} page faults (median scene {:.0})",
                     r.n,
                     s.count,
                     s.wall_ms,
                     s.cpu_ms,
+                    s.system_ms,
                     s.median_cpu_ms,
                     s.steal_ms,
-                    s.involuntary_switches
+                    s.involuntary_switches,
+                    s.page_faults,
+                    s.median_page_faults
                 );
             }
         }
