@@ -431,6 +431,26 @@ mod tests {
     }
 
     #[test]
+    fn every_ablation_config_parses_and_names_itself_after_its_file() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ablations");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let config = ModelConfig::from_file(&path).unwrap();
+            let stem = path.file_stem().and_then(|s| s.to_str()).unwrap();
+            assert_eq!(config.name, stem, "{}", path.display());
+            seen += 1;
+        }
+        assert!(seen >= 10, "{seen} ablation configs in {}", dir.display());
+        let intention = ModelConfig::from_file(&dir.join("lamp-s-intention.toml")).unwrap();
+        assert_eq!(intention.positive_mode, PositiveMode::Intention);
+        assert_eq!(ModelConfig::lamp_s().positive_mode, PositiveMode::Predicted);
+    }
+
+    #[test]
     fn invalid_values_are_refused_with_the_field() {
         let mut c = ModelConfig::lamp_s();
         c.heads = 3;
