@@ -305,7 +305,7 @@ mod tests {
         let best = intention_positive(paths, gt, valid)
             .into_data()
             .convert::<i64>()
-            .to_vec::<i64>()
+            .try_to_vec::<i64>()
             .unwrap();
         assert_eq!(best, vec![1, 2]);
     }
