@@ -373,6 +373,21 @@ mod tests {
         let total = loss.total.clone().into_scalar::<f32>();
         assert!(total.is_finite(), "{total}");
         assert!(loss.selector_kl.clone().into_scalar::<f32>() > 0.0);
+        // The same batch with MTR's assignment: finite, and gradients reach the head.
+        let mut by_intention = model.clone();
+        by_intention.config.positive_mode = PositiveMode::Intention;
+        let other = stage2_loss(&by_intention, &batch, &targets);
+        let other_total = other.total.clone().into_scalar::<f32>();
+        assert!(other_total.is_finite(), "{other_total}");
+        let other_grads = other.total.backward();
+        let head = by_intention.heads[0].weight.val().grad(&other_grads);
+        assert!(
+            head.expect("head gradient")
+                .abs()
+                .sum()
+                .into_scalar::<f32>()
+                > 0.0
+        );
         let grads = loss.total.backward();
         let g = model.encoder[0]
             .attn
