@@ -104,6 +104,8 @@ enum Control {
 /// Per-lane data precomputed from the lane graph.
 #[derive(Debug)]
 struct LaneInfo {
+    /// The lane segment's id in the graph.
+    id: u64,
     length: f64,
     width: f64,
     lane_type: LaneType,
@@ -119,10 +121,47 @@ struct LaneInfo {
     control: Control,
     /// Longest route length ahead, capped (small near map-edge exits).
     forward: f64,
-    /// Heading of each centerline segment, radians.
-    seg_heading: Vec<f64>,
-    /// Unit direction (cos, sin) of each centerline segment.
-    seg_dir: Vec<[f64; 2]>,
+    /// The centerline segments, in order (one, at the first point, when the centerline
+    /// has fewer than two points): all that placing an agent on the lane needs, side by
+    /// side in memory.
+    segments: Vec<Segment>,
+}
+
+/// One centerline segment of a lane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Segment {
+    /// Station of its first point, metres.
+    start: f64,
+    /// Its first point.
+    base: Point2<f64>,
+    /// Unit direction (cos, sin).
+    dir: [f64; 2],
+    /// Heading, radians.
+    heading: f64,
+}
+
+/// The segments of a centerline (see [`LaneInfo::segments`]).
+fn lane_segments(centerline: &[Point2<f64>], stations: &[f64]) -> Vec<Segment> {
+    let mut segments: Vec<Segment> = (0..centerline.len().saturating_sub(1))
+        .map(|k| {
+            let heading = lamp_map::geometry::segment_heading(centerline, k);
+            Segment {
+                start: stations.get(k).copied().unwrap_or(0.0),
+                base: centerline[k],
+                dir: [heading.cos(), heading.sin()],
+                heading,
+            }
+        })
+        .collect();
+    if segments.is_empty() {
+        segments.push(Segment {
+            start: stations.first().copied().unwrap_or(0.0),
+            base: centerline.first().copied().unwrap_or(Point2::origin()),
+            dir: [1.0, 0.0],
+            heading: 0.0,
+        });
+    }
+    segments
 }
 
 /// The lane graph prepared for traffic: shared by every [`Traffic`] on one map.
@@ -198,6 +237,7 @@ impl TrafficMap {
                     f64::INFINITY
                 };
                 LaneInfo {
+                    id: l.id,
                     length: l.length(),
                     width: l.width,
                     lane_type: l.lane_type,
@@ -214,15 +254,7 @@ impl TrafficMap {
                         Control::Yield
                     },
                     forward: 0.0,
-                    seg_heading: (0..n.saturating_sub(1))
-                        .map(|k| lamp_map::geometry::segment_heading(&l.centerline, k))
-                        .collect(),
-                    seg_dir: (0..n.saturating_sub(1))
-                        .map(|k| {
-                            let h = lamp_map::geometry::segment_heading(&l.centerline, k);
-                            [h.cos(), h.sin()]
-                        })
-                        .collect(),
+                    segments: lane_segments(&l.centerline, &l.stations),
                 }
             })
             .collect();
@@ -317,14 +349,14 @@ impl TrafficMap {
 
 /// The centerline segment holding `station`, searched forward from `hint` (stations
 /// only grow along a lane), or from the start when the hint is past it.
-fn segment_hint(stations: &[f64], station: f64, hint: usize) -> usize {
-    let last = stations.len().saturating_sub(2);
-    let mut k = if stations.get(hint).is_some_and(|&s| s <= station) {
-        hint.min(last)
+fn segment_hint(segments: &[Segment], station: f64, hint: usize) -> usize {
+    let last = segments.len().saturating_sub(1);
+    let mut k = if segments.get(hint).is_some_and(|s| s.start <= station) {
+        hint
     } else {
         0
     };
-    while k < last && stations[k + 1] <= station {
+    while k < last && segments[k + 1].start <= station {
         k += 1;
     }
     k
@@ -441,6 +473,8 @@ pub struct Traffic {
     ego: Option<u64>,
     /// Per agent, (speed, body length) at the start of the step.
     kin: Vec<(f64, f64)>,
+    /// Scratch: indices of the agents leaving the map this step.
+    leaving: Vec<usize>,
 }
 
 impl Traffic {
@@ -488,6 +522,7 @@ impl Traffic {
             is_touched: vec![false; n],
             ego: None,
             kin: Vec::new(),
+            leaving: Vec::new(),
         };
         t.next_id = 10_000 + t.rng.random_range(0..100_000u64);
         t.rebuild_occupancy();
@@ -652,7 +687,7 @@ impl Traffic {
             segment: 0,
         };
         let mut motion = motion;
-        motion.segment = segment_hint(&map.graph.lanes()[lane as usize].stations, station, 0);
+        motion.segment = segment_hint(&info.segments, station, 0);
         let state = self.lane_pose(id, agent_type, &motion, 0.0);
         self.occupancy[lane as usize].push((station, self.agents.len() as u32));
         self.occupancy[lane as usize].sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -729,13 +764,14 @@ impl Traffic {
         m: &LaneMotion,
         lateral_rate: f64,
     ) -> TrueState {
-        let seg = &self.map.graph.lanes()[m.lane as usize];
         let info = &self.map.lanes[m.lane as usize];
-        let k = m.segment.min(info.seg_dir.len().saturating_sub(1));
-        let h = info.seg_heading.get(k).copied().unwrap_or(0.0);
-        let [c, sn] = info.seg_dir.get(k).copied().unwrap_or([1.0, 0.0]);
-        let s0 = seg.stations.get(k).copied().unwrap_or(0.0);
-        let base = seg.centerline.get(k).copied().unwrap_or(Point2::origin());
+        // `segments` is never empty and `m.segment` within it (see `segment_hint`).
+        let Segment {
+            start: s0,
+            base,
+            dir: [c, sn],
+            heading: h,
+        } = info.segments[m.segment.min(info.segments.len() - 1)];
         let along = m.station - s0;
         let p = Point2::new(base.x + along * c, base.y + along * sn);
         let (x, y) = (p.x - m.lateral * sn, p.y + m.lateral * c);
@@ -753,7 +789,7 @@ impl Traffic {
             heading,
             vx: m.speed * dir[0],
             vy: m.speed * dir[1],
-            lane: Some(seg.id),
+            lane: Some(info.id),
         }
     }
 
@@ -892,25 +928,26 @@ impl Traffic {
     /// Advances the simulation by one step of [`DT`].
     pub fn step(&mut self) {
         // `occupancy`, `busy` and `kin` already describe the agents (see their docs).
-        let mut remove = Vec::new();
+        let mut leaving = std::mem::take(&mut self.leaving);
+        leaving.clear();
         let mut agents = std::mem::take(&mut self.agents);
         let map = self.map.clone();
         for (i, a) in agents.iter_mut().enumerate() {
             match &mut a.motion {
                 Motion::Lane(m) => {
-                    let (state, alive) = self.step_lane(&map, i, a.id, a.agent_type, m, &a.state);
-                    a.state = state;
-                    if !alive {
-                        remove.push(i);
+                    // The state is updated in place (a returned copy cost a stall here).
+                    if !self.step_lane(&map, i, a.id, a.agent_type, m, &mut a.state) {
+                        leaving.push(i);
                     }
                 }
-                Motion::Walk(w) => a.state = self.step_walk(a.id, w),
+                Motion::Walk(w) => self.step_walk(a.id, w, &mut a.state),
             }
         }
         self.agents = agents;
-        for &i in remove.iter().rev() {
+        for &i in leaving.iter().rev() {
             self.agents.remove(i);
         }
+        self.leaving = leaving;
         // Keep the population: enter at map-edge entry lanes (or anywhere if none).
         self.rebuild_occupancy();
         let missing = self
@@ -939,8 +976,8 @@ impl Traffic {
         id: u64,
         agent_type: AgentType,
         m: &mut LaneMotion,
-        prev: &TrueState,
-    ) -> (TrueState, bool) {
+        state: &mut TrueState,
+    ) -> bool {
         let decide = m.speed * self.config.decision_seconds + 8.0;
         let ego_like = self.ego == Some(id);
         self.extend_route(map, m, agent_type, decide, ego_like);
@@ -1017,7 +1054,7 @@ impl Traffic {
                     .collect();
                 if !sides.is_empty() {
                     let (target, sign) = sides[self.rng.random_range(0..sides.len())];
-                    self.try_lane_change(m, prev, target, sign);
+                    self.try_lane_change(m, state, target, sign);
                 }
             }
         }
@@ -1060,15 +1097,11 @@ impl Traffic {
             }
         }
         if !alive {
-            return (*prev, false);
+            return false;
         }
-        m.segment = segment_hint(
-            &self.map.graph.lanes()[m.lane as usize].stations,
-            m.station,
-            m.segment,
-        );
-        let state = self.lane_pose(id, agent_type, m, lateral_rate);
-        (state, true)
+        m.segment = segment_hint(&lanes[m.lane as usize].segments, m.station, m.segment);
+        *state = self.lane_pose(id, agent_type, m, lateral_rate);
+        true
     }
 
     fn try_lane_change(&mut self, m: &mut LaneMotion, here: &TrueState, target: u32, sign: f64) {
@@ -1105,7 +1138,7 @@ impl Traffic {
         m.stopped = false;
     }
 
-    fn step_walk(&mut self, id: u64, w: &mut Walk) -> TrueState {
+    fn step_walk(&mut self, id: u64, w: &mut Walk, state: &mut TrueState) {
         let mut speed = w.speed;
         if w.pause > 0.0 {
             w.pause -= DT;
@@ -1123,20 +1156,22 @@ impl Traffic {
                 let noise: f64 = self.rng.random_range(-0.05..0.05);
                 w.heading = lamp_map::geometry::wrap_angle(w.heading + 0.3 * err + noise);
                 let step = (w.speed * DT).min(d);
-                w.pos.x += step * w.heading.cos();
-                w.pos.y += step * w.heading.sin();
+                let (sin, cos) = w.heading.sin_cos();
+                w.pos.x += step * cos;
+                w.pos.y += step * sin;
             }
         }
-        TrueState {
+        let (sin, cos) = w.heading.sin_cos();
+        *state = TrueState {
             id,
             agent_type: AgentType::Pedestrian,
             x: w.pos.x,
             y: w.pos.y,
             heading: w.heading,
-            vx: speed * w.heading.cos(),
-            vy: speed * w.heading.sin(),
+            vx: speed * cos,
+            vy: speed * sin,
             lane: None,
-        }
+        };
     }
 }
 
