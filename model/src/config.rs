@@ -37,6 +37,22 @@ pub enum PathForm {
     Kinematic,
 }
 
+/// Which mode of a target the stage-2 loss trains towards its ground truth (the
+/// positive mode: its GMM likelihood and the score cross-entropy).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PositiveMode {
+    /// In each decoder layer, the mode whose predicted path is nearest the ground truth
+    /// (mean distance over observed steps): winner takes all, so the other modes are
+    /// free to drift from their intentions.
+    #[default]
+    Predicted,
+    /// The mode whose intention (primitive or anchor) ends nearest the ground truth's
+    /// last observed point, the same in every layer, as MTR assigns it: each mode learns
+    /// the futures of its own intention, so the modes stay where the intentions are.
+    Intention,
+}
+
 /// Where the intention queries come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -114,6 +130,9 @@ pub struct ModelConfig {
     /// How decoder layers form the modes' paths (`kinematic` needs `path_basis` >= 1).
     #[serde(default)]
     pub path_form: PathForm,
+    /// Which mode the stage-2 loss trains towards the ground truth.
+    #[serde(default)]
+    pub positive_mode: PositiveMode,
 }
 
 fn default_vq_beta() -> f32 {
@@ -409,6 +428,26 @@ mod tests {
         let p = ModelConfig::paper();
         assert_eq!((p.d_e, p.k, p.l, p.d_model), (512, 64, 16, 256));
         assert_eq!((p.encoder_layers, p.decoder_layers), (6, 6));
+    }
+
+    #[test]
+    fn every_ablation_config_parses_and_names_itself_after_its_file() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ablations");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let config = ModelConfig::from_file(&path).unwrap();
+            let stem = path.file_stem().and_then(|s| s.to_str()).unwrap();
+            assert_eq!(config.name, stem, "{}", path.display());
+            seen += 1;
+        }
+        assert!(seen >= 10, "{seen} ablation configs in {}", dir.display());
+        let intention = ModelConfig::from_file(&dir.join("lamp-s-intention.toml")).unwrap();
+        assert_eq!(intention.positive_mode, PositiveMode::Intention);
+        assert_eq!(ModelConfig::lamp_s().positive_mode, PositiveMode::Predicted);
     }
 
     #[test]
