@@ -13,8 +13,11 @@
 //! `load_argoverse_scenario_parquet` does (tracks in order of first appearance, type and
 //! category from each track's first row); [`write_scenario`] (or a [`ScenarioWriter`],
 //! which keeps its buffers from one file to the next) writes one so that it reads back
-//! identical. The encodings are chosen for writing speed (dictionary strings,
-//! delta-packed integers, no statistics); any parquet reader reads them.
+//! identical. The writer encodes the pages itself, for speed (the parquet crate
+//! writes the page headers and the footer): one row group, one data page per column,
+//! standard encodings only (dictionary pages with RLE runs, one per track, for the
+//! strings, integers and timestamps; bit-packed steps; plain doubles and booleans), no
+//! compression and no statistics, so any parquet reader reads them.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -22,18 +25,24 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
-use arrow_array::types::Int32Type;
 use arrow_array::{
-    Array, ArrayRef, BooleanArray, DictionaryArray, Float64Array, Int32Array, Int64Array,
-    LargeStringArray, RecordBatch, StringArray, UInt64Array,
+    Array, ArrayRef, BooleanArray, Float64Array, Int64Array, LargeStringArray, RecordBatch,
+    StringArray, UInt64Array,
 };
-use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use bytes::Bytes;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::arrow_writer::ArrowWriterOptions;
-use parquet::arrow::{ArrowSchemaConverter, ArrowWriter, add_encoded_arrow_schema_to_metadata};
+use parquet::arrow::{ArrowSchemaConverter, add_encoded_arrow_schema_to_metadata};
 use parquet::basic::{Compression, Encoding};
+use parquet::column::page::{CompressedPage, Page, PageWriter};
+use parquet::column::writer::ColumnCloseResult;
+use parquet::errors::ParquetError;
+use parquet::file::metadata::ColumnChunkMetaData;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
-use parquet::schema::types::SchemaDescriptor;
+use parquet::file::writer::{
+    SerializedFileWriter, SerializedPageWriter, SerializedRowGroupWriter, TrackedWrite,
+};
+use parquet::schema::types::{ColumnDescPtr, SchemaDescriptor};
 
 use crate::scenario::{ObjectState, ObjectType, Scenario, Track, TrackCategory};
 
@@ -185,14 +194,6 @@ pub enum WriteScenarioError {
         path: PathBuf,
         /// The cause.
         source: parquet::errors::ParquetError,
-    },
-    /// The rows did not form a valid batch.
-    #[error("cannot build the rows of scenario {scenario_id}: {source}")]
-    Arrow {
-        /// The scenario.
-        scenario_id: String,
-        /// The cause.
-        source: arrow_schema::ArrowError,
     },
     /// A number does not fit the schema's integer columns.
     #[error("scenario {scenario_id}: {what} does not fit an int64 column")]
@@ -531,174 +532,389 @@ pub fn read_scenario(path: &Path) -> Result<Scenario, ReadScenarioError> {
     Ok(scenario)
 }
 
-/// The schema of the batches written: [`scenario_schema`] with the string columns as
-/// arrow dictionaries (each distinct string is then hashed once per file, not once per
-/// row). The file still has the physical schema and the arrow schema hint of
-/// [`scenario_schema`], so it reads back with plain UTF-8 columns.
-fn write_schema() -> SchemaRef {
-    static SCHEMA: OnceLock<SchemaRef> = OnceLock::new();
-    SCHEMA
-        .get_or_init(|| {
-            let fields: Vec<Field> = scenario_schema()
-                .fields()
-                .iter()
-                .map(|f| match f.data_type() {
-                    DataType::Utf8 => Field::new(
-                        f.name(),
-                        DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)),
-                        f.is_nullable(),
-                    ),
-                    _ => f.as_ref().clone(),
-                })
-                .collect();
-            Arc::new(Schema::new(fields))
-        })
-        .clone()
-}
-
-/// Writer settings, chosen for speed (the values read back the same whatever the
-/// encoding): one row group, no statistics (no reader of scenarios uses them); the string
-/// columns dictionary encoded (a scenario has a handful of distinct strings: track ids,
-/// object types and per-file constants), the integers delta packed, the doubles plain;
-/// snappy, except on the noisy state doubles where it finds nothing to compress.
-fn writer_options() -> Result<ArrowWriterOptions, parquet::errors::ParquetError> {
-    static SETTINGS: OnceLock<Result<(WriterProperties, SchemaDescriptor), String>> =
+/// Writer settings: no statistics, no compression (the encodings below leave nothing
+/// for a codec to find but the noisy state doubles, where snappy finds nothing either),
+/// and the arrow schema of [`scenario_schema`] in the file metadata; with the parquet
+/// schema it converts to.
+fn writer_settings() -> Result<&'static (Arc<WriterProperties>, SchemaDescriptor), ParquetError> {
+    static SETTINGS: OnceLock<Result<(Arc<WriterProperties>, SchemaDescriptor), String>> =
         OnceLock::new();
-    let settings = SETTINGS.get_or_init(|| {
-        let schema = scenario_schema();
-        let mut builder = WriterProperties::builder()
-            .set_compression(Compression::SNAPPY)
-            .set_dictionary_enabled(false)
-            .set_statistics_enabled(EnabledStatistics::None)
-            .set_offset_index_disabled(true)
-            // A scenario's rows in one batch per column (a few thousand rows).
-            .set_write_batch_size(1 << 16);
-        for f in schema.fields() {
-            let column = || f.name().as_str().into();
-            builder = match f.name().as_str() {
-                // Noisy doubles: snappy finds nothing to compress.
-                "position_x" | "position_y" | "heading" | "velocity_x" | "velocity_y" => {
-                    builder.set_column_compression(column(), Compression::UNCOMPRESSED)
-                }
-                _ if f.data_type() == &DataType::Utf8 => {
-                    builder.set_column_dictionary_enabled(column(), true)
-                }
-                // Steps count up, the others are constant along a track or a file.
-                _ if matches!(f.data_type(), DataType::Int64 | DataType::UInt64) => {
-                    builder.set_column_encoding(column(), Encoding::DELTA_BINARY_PACKED)
-                }
-                _ => builder,
-            };
-        }
-        let mut props = builder.build();
-        add_encoded_arrow_schema_to_metadata(&schema, &mut props);
-        let parquet_schema = ArrowSchemaConverter::new()
-            .convert(&schema)
-            .map_err(|e| e.to_string())?;
-        Ok((props, parquet_schema))
-    });
-    let (props, parquet_schema) = settings
+    SETTINGS
+        .get_or_init(|| {
+            let schema = scenario_schema();
+            let mut props = WriterProperties::builder()
+                .set_compression(Compression::UNCOMPRESSED)
+                .set_dictionary_enabled(false)
+                .set_statistics_enabled(EnabledStatistics::None)
+                .set_offset_index_disabled(true)
+                .build();
+            add_encoded_arrow_schema_to_metadata(&schema, &mut props);
+            let parquet_schema = ArrowSchemaConverter::new()
+                .convert(&schema)
+                .map_err(|e| e.to_string())?;
+            Ok((Arc::new(props), parquet_schema))
+        })
         .as_ref()
-        .map_err(|e| parquet::errors::ParquetError::General(e.clone()))?;
-    Ok(ArrowWriterOptions::new()
-        .with_properties(props.clone())
-        .with_parquet_schema(parquet_schema.clone())
-        .with_skip_arrow_metadata(true))
+        .map_err(|e| ParquetError::General(e.clone()))
 }
 
-/// A string column of `rows` rows: the dictionary `values` indexed by `keys`.
-fn dictionary_column(keys: &Int32Array, values: StringArray) -> Result<ArrayRef, ArrowError> {
-    Ok(Arc::new(DictionaryArray::<Int32Type>::try_new(
-        keys.clone(),
-        Arc::new(values),
-    )?))
+/// Steps beyond which `timestep` is written plain rather than as a dictionary of steps.
+const MAX_STEP_DICTIONARY: usize = 1 << 16;
+
+/// Bits needed for the values `0..=max` (0 for a single value).
+fn bit_width(max: u64) -> u8 {
+    (64 - max.leading_zeros()) as u8
 }
 
-/// The rows of a scenario as an arrow batch with the string columns as dictionaries (see
-/// [`write_schema`]).
-fn scenario_batch(scenario: &Scenario) -> Result<RecordBatch, WriteScenarioError> {
+/// An unsigned LEB128 varint (the headers of the RLE / bit-packing hybrid).
+fn put_varint(out: &mut Vec<u8>, mut v: u64) {
+    while v >= 0x80 {
+        out.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+/// A run of `count` copies of `value` in the RLE / bit-packing hybrid encoding.
+fn put_rle_run(out: &mut Vec<u8>, count: usize, value: u64, bit_width: u8) {
+    if count == 0 {
+        return;
+    }
+    put_varint(out, (count as u64) << 1);
+    out.extend_from_slice(&value.to_le_bytes()[..usize::from(bit_width).div_ceil(8)]);
+}
+
+/// Values bit-packed in the RLE / bit-packing hybrid encoding (runs of at most 63
+/// groups of 8, the last group padded with zeros).
+fn put_bit_packed(out: &mut Vec<u8>, values: &[u64], bit_width: u8) {
+    const GROUPS_PER_RUN: usize = 63;
+    for run in values.chunks(8 * GROUPS_PER_RUN) {
+        let groups = run.len().div_ceil(8);
+        put_varint(out, ((groups as u64) << 1) | 1);
+        let (mut acc, mut bits) = (0u128, 0u32);
+        for k in 0..groups * 8 {
+            acc |= u128::from(run.get(k).copied().unwrap_or(0)) << bits;
+            bits += u32::from(bit_width);
+            while bits >= 8 {
+                out.push(acc as u8);
+                acc >>= 8;
+                bits -= 8;
+            }
+        }
+    }
+}
+
+/// The definition levels of a data page of an optional column: every row present
+/// (level 1) or every row null (level 0), one RLE run behind its 4-byte length.
+fn put_definition_levels(out: &mut Vec<u8>, rows: usize, present: bool) {
+    let start = out.len();
+    out.extend_from_slice(&[0; 4]);
+    put_rle_run(out, rows, u64::from(present), 1);
+    let len = (out.len() - start - 4) as u32;
+    out[start..start + 4].copy_from_slice(&len.to_le_bytes());
+}
+
+/// One encoded column chunk: an optional dictionary page (plain values, count) and
+/// one data page (definition levels, then the values in `encoding`).
+struct ColumnChunk {
+    dictionary: Option<(Vec<u8>, u32)>,
+    data: Vec<u8>,
+    encoding: Encoding,
+}
+
+impl ColumnChunk {
+    /// A column of plain values, every row present (`values` already encoded).
+    fn plain(rows: usize, values: impl FnOnce(&mut Vec<u8>)) -> ColumnChunk {
+        let mut data = Vec::new();
+        put_definition_levels(&mut data, rows, true);
+        values(&mut data);
+        ColumnChunk {
+            dictionary: None,
+            data,
+            encoding: Encoding::PLAIN,
+        }
+    }
+
+    /// A column of nulls.
+    fn null(rows: usize) -> ColumnChunk {
+        let mut data = Vec::new();
+        put_definition_levels(&mut data, rows, false);
+        ColumnChunk {
+            dictionary: None,
+            data,
+            encoding: Encoding::PLAIN,
+        }
+    }
+
+    /// A dictionary column: `dictionary` holds the `entries` plain values, `runs` the
+    /// (rows, entry) runs of the rows in order.
+    fn dictionary(
+        rows: usize,
+        dictionary: Vec<u8>,
+        entries: usize,
+        runs: impl Iterator<Item = (usize, usize)>,
+    ) -> ColumnChunk {
+        let mut data = Vec::new();
+        put_definition_levels(&mut data, rows, true);
+        let width = bit_width(entries.saturating_sub(1) as u64);
+        data.push(width);
+        for (count, entry) in runs {
+            put_rle_run(&mut data, count, entry as u64, width);
+        }
+        ColumnChunk {
+            dictionary: Some((dictionary, entries as u32)),
+            data,
+            encoding: Encoding::RLE_DICTIONARY,
+        }
+    }
+
+    /// A column with one value in every row (`value` plainly encoded).
+    fn constant(rows: usize, value: &[u8]) -> ColumnChunk {
+        ColumnChunk::dictionary(rows, value.to_vec(), 1, std::iter::once((rows, 0)))
+    }
+
+    /// Writes the pages and appends the chunk to the row group.
+    fn append_to<W: Write + Send>(
+        self,
+        row_group: &mut SerializedRowGroupWriter<'_, W>,
+        column: ColumnDescPtr,
+        rows: usize,
+    ) -> Result<(), ParquetError> {
+        let mut sink = TrackedWrite::new(Vec::new());
+        let mut pages = SerializedPageWriter::new(&mut sink);
+        let mut dictionary_offset = None;
+        let mut encodings = vec![Encoding::RLE, self.encoding];
+        if let Some((values, entries)) = self.dictionary {
+            let len = values.len();
+            let page = Page::DictionaryPage {
+                buf: values.into(),
+                num_values: entries,
+                encoding: Encoding::PLAIN,
+                is_sorted: false,
+            };
+            let spec = pages.write_page(CompressedPage::new(page, len))?;
+            dictionary_offset = Some(spec.offset as i64);
+            encodings.push(Encoding::PLAIN);
+        }
+        let len = self.data.len();
+        let page = Page::DataPage {
+            buf: self.data.into(),
+            num_values: rows as u32,
+            encoding: self.encoding,
+            def_level_encoding: Encoding::RLE,
+            rep_level_encoding: Encoding::RLE,
+            statistics: None,
+        };
+        let data_offset = pages.write_page(CompressedPage::new(page, len))?.offset as i64;
+        pages.close()?;
+        let bytes = Bytes::from(sink.into_inner()?);
+        let size = bytes.len() as i64;
+        let metadata = ColumnChunkMetaData::builder(column)
+            .set_compression(Compression::UNCOMPRESSED)
+            .set_encodings(encodings)
+            .set_total_compressed_size(size)
+            .set_total_uncompressed_size(size)
+            .set_num_values(rows as i64)
+            .set_data_page_offset(data_offset)
+            .set_dictionary_page_offset(dictionary_offset)
+            .build()?;
+        row_group.append_column(
+            &bytes,
+            ColumnCloseResult {
+                bytes_written: size as u64,
+                rows_written: rows as u64,
+                metadata,
+                bloom_filter: None,
+                column_index: None,
+                offset_index: None,
+            },
+        )
+    }
+}
+
+/// Plain booleans: one bit each, least significant bit first.
+fn put_plain_bools(out: &mut Vec<u8>, values: impl Iterator<Item = bool>) {
+    let (mut byte, mut bits) = (0u8, 0);
+    for v in values {
+        byte |= u8::from(v) << bits;
+        bits += 1;
+        if bits == 8 {
+            out.push(byte);
+            (byte, bits) = (0, 0);
+        }
+    }
+    if bits > 0 {
+        out.push(byte);
+    }
+}
+
+/// A plain BYTE_ARRAY value.
+fn put_plain_str(out: &mut Vec<u8>, s: &str) {
+    out.extend_from_slice(&(s.len() as u32).to_le_bytes());
+    out.extend_from_slice(s.as_bytes());
+}
+
+/// A constant string column (or a null one).
+fn constant_str(rows: usize, value: Option<&str>) -> ColumnChunk {
+    match value {
+        Some(v) => {
+            let mut plain = Vec::with_capacity(4 + v.len());
+            put_plain_str(&mut plain, v);
+            ColumnChunk::constant(rows, &plain)
+        }
+        None => ColumnChunk::null(rows),
+    }
+}
+
+/// The track id column: a dictionary of the track ids, one run per track.
+fn track_ids(scenario: &Scenario, rows: usize) -> ColumnChunk {
+    let mut dictionary = Vec::new();
+    for t in &scenario.tracks {
+        put_plain_str(&mut dictionary, &t.track_id);
+    }
+    let runs = scenario
+        .tracks
+        .iter()
+        .enumerate()
+        .map(|(k, t)| (t.object_states.len(), k));
+    ColumnChunk::dictionary(rows, dictionary, scenario.tracks.len(), runs)
+}
+
+/// A dictionary column with one value per track (`value`; equal values share an
+/// entry, there are few: types, categories), one run per track.
+fn per_track<T: PartialEq + Copy>(
+    scenario: &Scenario,
+    rows: usize,
+    value: impl Fn(&Track) -> T,
+    put: impl Fn(&mut Vec<u8>, T),
+) -> ColumnChunk {
+    let mut entries: Vec<T> = Vec::new();
+    let mut entry_of = Vec::with_capacity(scenario.tracks.len());
+    for t in &scenario.tracks {
+        let v = value(t);
+        let e = match entries.iter().position(|x| *x == v) {
+            Some(e) => e,
+            None => {
+                entries.push(v);
+                entries.len() - 1
+            }
+        };
+        entry_of.push(e);
+    }
+    let mut dictionary = Vec::new();
+    for &v in &entries {
+        put(&mut dictionary, v);
+    }
+    let runs = scenario
+        .tracks
+        .iter()
+        .zip(entry_of)
+        .map(|(t, e)| (t.object_states.len(), e));
+    ColumnChunk::dictionary(rows, dictionary, entries.len(), runs)
+}
+
+/// Encodes the columns of a scenario, in [`COLUMNS`] order, and writes the file into
+/// `file`: one row group, one data page per column. Strings, integers and the two
+/// timestamps are dictionary encoded (tracks are runs of rows, so every column but
+/// `timestep` is a handful of RLE runs), the state doubles and `observed` plain.
+fn encode_scenario(
+    scenario: &Scenario,
+    file: &mut Vec<u8>,
+    path_for_errors: &Path,
+) -> Result<(), WriteScenarioError> {
     let overflow = |what| WriteScenarioError::Overflow {
         scenario_id: scenario.scenario_id.clone(),
         what,
     };
-    let arrow_error = |source| WriteScenarioError::Arrow {
-        scenario_id: scenario.scenario_id.clone(),
-        source,
-    };
     let rows: usize = scenario.tracks.iter().map(|t| t.object_states.len()).sum();
     let num_timestamps =
         i64::try_from(scenario.num_timestamps).map_err(|_| overflow("num_timestamps"))?;
-    let tracks = i32::try_from(scenario.tracks.len()).map_err(|_| overflow("track count"))?;
-    let mut observed = Vec::with_capacity(rows);
-    let mut track = Vec::with_capacity(rows);
-    let mut object_category = Vec::with_capacity(rows);
-    let mut timestep = Vec::with_capacity(rows);
-    let mut position_x = Vec::with_capacity(rows);
-    let mut position_y = Vec::with_capacity(rows);
-    let mut heading = Vec::with_capacity(rows);
-    let mut velocity_x = Vec::with_capacity(rows);
-    let mut velocity_y = Vec::with_capacity(rows);
-    for (k, t) in (0..tracks).zip(&scenario.tracks) {
-        let category = t.category.code();
-        for state in &t.object_states {
-            observed.push(state.observed);
-            track.push(k);
-            object_category.push(category);
-            timestep.push(i64::try_from(state.timestep).map_err(|_| overflow("timestep"))?);
-            position_x.push(state.position[0]);
-            position_y.push(state.position[1]);
-            heading.push(state.heading);
-            velocity_x.push(state.velocity[0]);
-            velocity_y.push(state.velocity[1]);
+    let states = || scenario.tracks.iter().flat_map(|t| &t.object_states);
+    let last_step = states().map(|s| s.timestep).max().unwrap_or(0);
+    i64::try_from(last_step).map_err(|_| overflow("timestep"))?;
+    let put_i64 = |out: &mut Vec<u8>, v: i64| out.extend_from_slice(&v.to_le_bytes());
+    let doubles = |value: fn(&ObjectState) -> f64| {
+        ColumnChunk::plain(rows, |out| {
+            out.reserve(8 * rows);
+            for s in states() {
+                out.extend_from_slice(&value(s).to_le_bytes());
+            }
+        })
+    };
+    let timestep = if last_step > MAX_STEP_DICTIONARY {
+        ColumnChunk::plain(rows, |out| {
+            for s in states() {
+                put_i64(out, s.timestep as i64);
+            }
+        })
+    } else {
+        // A dictionary of the steps 0..=last_step: the indices are the steps, bit packed.
+        let mut dictionary = Vec::with_capacity(8 * (last_step + 1));
+        for t in 0..=last_step as i64 {
+            put_i64(&mut dictionary, t);
         }
-    }
-    let track = Int32Array::from(track);
-    let zeros = Int32Array::from(vec![0; rows]);
-    let constant_str = |value: Option<&str>| -> Result<ArrayRef, WriteScenarioError> {
-        match value {
-            Some(v) => dictionary_column(&zeros, StringArray::from(vec![v])).map_err(arrow_error),
-            None => dictionary_column(&Int32Array::new_null(rows), StringArray::from(vec![""]))
-                .map_err(arrow_error),
+        let mut data = Vec::new();
+        put_definition_levels(&mut data, rows, true);
+        let width = bit_width(last_step as u64);
+        data.push(width);
+        if width == 0 {
+            put_rle_run(&mut data, rows, 0, 0);
+        } else {
+            let steps: Vec<u64> = states().map(|s| s.timestep as u64).collect();
+            put_bit_packed(&mut data, &steps, width);
+        }
+        ColumnChunk {
+            dictionary: Some((dictionary, last_step as u32 + 1)),
+            data,
+            encoding: Encoding::RLE_DICTIONARY,
         }
     };
-    let repeat_int = |value: i64| -> ArrayRef {
-        Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(
-            value, rows,
-        )))
-    };
-    let repeat_float = |value: f64| -> ArrayRef {
-        Arc::new(Float64Array::from_iter_values(std::iter::repeat_n(
-            value, rows,
-        )))
-    };
-    let map_id: ArrayRef = match scenario.map_id {
-        Some(v) => Arc::new(UInt64Array::from_iter_values(std::iter::repeat_n(v, rows))),
-        None => Arc::new(UInt64Array::new_null(rows)),
-    };
-    let track_ids = StringArray::from_iter_values(scenario.tracks.iter().map(|t| &t.track_id));
-    let object_types =
-        StringArray::from_iter_values(scenario.tracks.iter().map(|t| t.object_type.as_str()));
-    let columns: Vec<ArrayRef> = vec![
-        Arc::new(BooleanArray::from(observed)),
-        dictionary_column(&track, track_ids).map_err(arrow_error)?,
-        dictionary_column(&track, object_types).map_err(arrow_error)?,
-        Arc::new(Int64Array::from(object_category)),
-        Arc::new(Int64Array::from(timestep)),
-        Arc::new(Float64Array::from(position_x)),
-        Arc::new(Float64Array::from(position_y)),
-        Arc::new(Float64Array::from(heading)),
-        Arc::new(Float64Array::from(velocity_x)),
-        Arc::new(Float64Array::from(velocity_y)),
-        constant_str(Some(&scenario.scenario_id))?,
-        repeat_float(scenario.start_timestamp as f64),
-        repeat_float(scenario.end_timestamp as f64),
-        repeat_int(num_timestamps),
-        constant_str(Some(&scenario.focal_track_id))?,
-        constant_str(Some(&scenario.city))?,
-        map_id,
-        constant_str(scenario.slice_id.as_deref())?,
+    let columns = [
+        ColumnChunk::plain(rows, |out| {
+            put_plain_bools(out, states().map(|s| s.observed))
+        }),
+        track_ids(scenario, rows),
+        per_track(scenario, rows, |t| t.object_type.as_str(), put_plain_str),
+        per_track(scenario, rows, |t| t.category.code(), put_i64),
+        timestep,
+        doubles(|s| s.position[0]),
+        doubles(|s| s.position[1]),
+        doubles(|s| s.heading),
+        doubles(|s| s.velocity[0]),
+        doubles(|s| s.velocity[1]),
+        constant_str(rows, Some(&scenario.scenario_id)),
+        ColumnChunk::constant(rows, &(scenario.start_timestamp as f64).to_le_bytes()),
+        ColumnChunk::constant(rows, &(scenario.end_timestamp as f64).to_le_bytes()),
+        ColumnChunk::constant(rows, &num_timestamps.to_le_bytes()),
+        constant_str(rows, Some(&scenario.focal_track_id)),
+        constant_str(rows, Some(&scenario.city)),
+        match scenario.map_id {
+            Some(v) => ColumnChunk::constant(rows, &v.to_le_bytes()),
+            None => ColumnChunk::null(rows),
+        },
+        constant_str(rows, scenario.slice_id.as_deref()),
     ];
-    RecordBatch::try_new(write_schema(), columns).map_err(arrow_error)
+    write_file(columns, rows, file).map_err(|source| WriteScenarioError::Parquet {
+        path: path_for_errors.to_path_buf(),
+        source,
+    })
+}
+
+/// Writes a file of one row group from its column chunks, in schema order.
+fn write_file(
+    columns: [ColumnChunk; COLUMNS.len()],
+    rows: usize,
+    file: &mut Vec<u8>,
+) -> Result<(), ParquetError> {
+    let (props, schema) = writer_settings()?;
+    let mut writer = SerializedFileWriter::new(file, schema.root_schema_ptr(), props.clone())?;
+    let mut row_group = writer.next_row_group()?;
+    for (i, chunk) in columns.into_iter().enumerate() {
+        chunk.append_to(&mut row_group, schema.column(i), rows)?;
+    }
+    row_group.close()?;
+    writer.close()?;
+    Ok(())
 }
 
 /// Writes scenario parquet files, keeping its file buffer from one file to the next
@@ -720,17 +936,8 @@ impl ScenarioWriter {
         scenario: &Scenario,
         path_for_errors: &Path,
     ) -> Result<&[u8], WriteScenarioError> {
-        let batch = scenario_batch(scenario)?;
-        let parquet_error = |source| WriteScenarioError::Parquet {
-            path: path_for_errors.to_path_buf(),
-            source,
-        };
         self.file.clear();
-        let options = writer_options().map_err(parquet_error)?;
-        let mut writer = ArrowWriter::try_new_with_options(&mut self.file, write_schema(), options)
-            .map_err(parquet_error)?;
-        writer.write(&batch).map_err(parquet_error)?;
-        writer.close().map_err(parquet_error)?;
+        encode_scenario(scenario, &mut self.file, path_for_errors)?;
         Ok(&self.file)
     }
 
@@ -958,5 +1165,83 @@ mod tests {
         let p = dir.path().join("s.parquet");
         write_scenario(&s, &p).unwrap();
         assert_eq!(read_scenario(&p).unwrap(), s);
+    }
+
+    #[test]
+    fn every_encoding_path_round_trips() {
+        let track = |id: &str, object_type, category, steps: &[usize]| Track {
+            track_id: id.into(),
+            object_type,
+            category,
+            object_states: steps
+                .iter()
+                .map(|&t| ObjectState {
+                    observed: t % 3 != 0,
+                    timestep: t,
+                    position: [t as f64 * 0.25, -1.5 - t as f64],
+                    heading: -0.5 + t as f64 * 1e-3,
+                    velocity: [1.0 / (t as f64 + 1.0), 0.0],
+                })
+                .collect(),
+        };
+        let scenario = |num_timestamps, tracks| Scenario {
+            scenario_id: "z".into(),
+            city: "synthetic".into(),
+            focal_track_id: "1".into(),
+            start_timestamp: 2_000_000,
+            end_timestamp: 3_000_000,
+            num_timestamps,
+            map_id: Some(u64::MAX),
+            slice_id: Some("log".into()),
+            tracks,
+        };
+        let long: Vec<usize> = (0..600).collect();
+        let cases = [
+            // One state: a one-entry step dictionary (zero-bit indices).
+            scenario(
+                1,
+                vec![track(
+                    "1",
+                    ObjectType::Vehicle,
+                    TrackCategory::FocalTrack,
+                    &[0],
+                )],
+            ),
+            // Several bit-packed runs, repeated types and categories, a gap in the steps.
+            scenario(
+                600,
+                vec![
+                    track("1", ObjectType::Vehicle, TrackCategory::FocalTrack, &long),
+                    track(
+                        "2",
+                        ObjectType::Pedestrian,
+                        TrackCategory::TrackFragment,
+                        &[3, 9],
+                    ),
+                    track(
+                        "3",
+                        ObjectType::Vehicle,
+                        TrackCategory::TrackFragment,
+                        &long[..77],
+                    ),
+                ],
+            ),
+            // Steps past the step dictionary: plain steps.
+            scenario(
+                MAX_STEP_DICTIONARY + 10,
+                vec![track(
+                    "1",
+                    ObjectType::Cyclist,
+                    TrackCategory::ScoredTrack,
+                    &[0, MAX_STEP_DICTIONARY + 1, MAX_STEP_DICTIONARY + 9],
+                )],
+            ),
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        for (k, s) in cases.iter().enumerate() {
+            let p = dir.path().join(format!("{k}.parquet"));
+            write_scenario(s, &p).unwrap();
+            assert_eq!(&read_scenario(&p).unwrap(), s, "case {k}");
+        }
     }
 }
