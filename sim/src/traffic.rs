@@ -391,6 +391,9 @@ struct LaneMotion {
     /// Lateral offset from the centerline, metres (left positive), during a lane change.
     lateral: f64,
     idm: Idm,
+    /// `2 sqrt(accel decel)` of `idm`, the scale of the IDM's braking term (computed
+    /// once: it sat on every step's critical path).
+    brake: f64,
     /// Cleared to enter the intersection lane that follows.
     cleared: bool,
     /// Has come to a stop at the current stop line.
@@ -680,6 +683,7 @@ impl Traffic {
             route: Vec::new(),
             lateral: 0.0,
             idm,
+            brake: 2.0 * (idm.accel * idm.decel).sqrt(),
             cleared: false,
             stopped: false,
             reserved: None,
@@ -909,15 +913,13 @@ impl Traffic {
         None
     }
 
-    fn idm_accel(idm: &Idm, v: f64, v0: f64, leader: Option<(f64, f64)>) -> f64 {
+    fn idm_accel(idm: &Idm, brake: f64, v: f64, v0: f64, leader: Option<(f64, f64)>) -> f64 {
         let v0 = v0.max(0.1);
         let free = 1.0 - (v / v0).powi(4);
         let interaction = match leader {
             Some((gap, vl)) => {
                 let gap = gap.max(0.1);
-                let s_star = idm.jam
-                    + (v * idm.headway + v * (v - vl) / (2.0 * (idm.accel * idm.decel).sqrt()))
-                        .max(0.0);
+                let s_star = idm.jam + (v * idm.headway + v * (v - vl) / brake).max(0.0);
                 (s_star / gap).powi(2)
             }
             None => 0.0,
@@ -990,7 +992,7 @@ impl Traffic {
         };
         let v0 = v_cap(m.lane);
         let leader = self.leader(me, m, 80.0);
-        let mut accel = Self::idm_accel(&m.idm, v, v0, leader);
+        let mut accel = Self::idm_accel(&m.idm, m.brake, v, v0, leader);
         // Slow for curves and limits ahead on the route.
         let mut dist = info.length - m.station;
         for &r in &m.route {
@@ -1031,7 +1033,13 @@ impl Traffic {
                 self.touch(n);
             } else {
                 // A virtual stopped obstacle at the line.
-                let stop = Self::idm_accel(&m.idm, v, v0, Some(((to_line - 1.0).max(0.0), 0.0)));
+                let stop = Self::idm_accel(
+                    &m.idm,
+                    m.brake,
+                    v,
+                    v0,
+                    Some(((to_line - 1.0).max(0.0), 0.0)),
+                );
                 accel = accel.min(stop);
             }
         }
