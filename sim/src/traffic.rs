@@ -478,6 +478,8 @@ pub struct Traffic {
     kin: Vec<(f64, f64)>,
     /// Scratch: indices of the agents leaving the map this step.
     leaving: Vec<usize>,
+    /// Scratch: per agent, its acceleration this step.
+    accels: Vec<f64>,
 }
 
 impl Traffic {
@@ -526,6 +528,7 @@ impl Traffic {
             ego: None,
             kin: Vec::new(),
             leaving: Vec::new(),
+            accels: Vec::new(),
         };
         t.next_id = 10_000 + t.rng.random_range(0..100_000u64);
         t.rebuild_occupancy();
@@ -932,20 +935,35 @@ impl Traffic {
         // `occupancy`, `busy` and `kin` already describe the agents (see their docs).
         let mut leaving = std::mem::take(&mut self.leaving);
         leaving.clear();
+        let mut accels = std::mem::take(&mut self.accels);
+        accels.clear();
         let mut agents = std::mem::take(&mut self.agents);
         let map = self.map.clone();
+        // Two passes over the agents, the same work in the same order as one: every
+        // decision and random draw first (agent order), then the moves. No agent reads
+        // another's motion or state during a step (only the snapshots `occupancy` and
+        // `kin`, and `busy`, which the decisions update in agent order as before), so
+        // deferring the moves changes nothing, and the long arithmetic chain of each
+        // agent's acceleration no longer holds up the next agent.
         for (i, a) in agents.iter_mut().enumerate() {
-            match &mut a.motion {
-                Motion::Lane(m) => {
-                    // The state is updated in place (a returned copy cost a stall here).
-                    if !self.step_lane(&map, i, a.id, a.agent_type, m, &mut a.state) {
-                        leaving.push(i);
-                    }
+            let accel = match &mut a.motion {
+                Motion::Lane(m) => self.plan_lane(&map, i, a.id, a.agent_type, m, &a.state),
+                Motion::Walk(w) => {
+                    self.step_walk(a.id, w, &mut a.state);
+                    0.0
                 }
-                Motion::Walk(w) => self.step_walk(a.id, w, &mut a.state),
+            };
+            accels.push(accel);
+        }
+        for ((i, a), &accel) in agents.iter_mut().enumerate().zip(&accels) {
+            if let Motion::Lane(m) = &mut a.motion
+                && !self.move_lane(&map, a.id, a.agent_type, m, accel, &mut a.state)
+            {
+                leaving.push(i);
             }
         }
         self.agents = agents;
+        self.accels = accels;
         for &i in leaving.iter().rev() {
             self.agents.remove(i);
         }
@@ -971,15 +989,17 @@ impl Traffic {
         self.steps += 1;
     }
 
-    fn step_lane(
+    /// The decisions of a lane agent for this step (route, intersection clearance, lane
+    /// change) and its acceleration (before the limits [`Self::move_lane`] applies).
+    fn plan_lane(
         &mut self,
         map: &TrafficMap,
         me: usize,
         id: u64,
         agent_type: AgentType,
         m: &mut LaneMotion,
-        state: &mut TrueState,
-    ) -> bool {
+        here: &TrueState,
+    ) -> f64 {
         let decide = m.speed * self.config.decision_seconds + 8.0;
         let ego_like = self.ego == Some(id);
         self.extend_route(map, m, agent_type, decide, ego_like);
@@ -1062,11 +1082,26 @@ impl Traffic {
                     .collect();
                 if !sides.is_empty() {
                     let (target, sign) = sides[self.rng.random_range(0..sides.len())];
-                    self.try_lane_change(m, state, target, sign);
+                    self.try_lane_change(m, here, target, sign);
                 }
             }
         }
-        // Integrate.
+        accel
+    }
+
+    /// Moves a lane agent by one step at `accel` and writes its new state; false when
+    /// it leaves the map.
+    fn move_lane(
+        &self,
+        map: &TrafficMap,
+        id: u64,
+        agent_type: AgentType,
+        m: &mut LaneMotion,
+        accel: f64,
+        state: &mut TrueState,
+    ) -> bool {
+        let lanes = &map.lanes;
+        let v = m.speed;
         let accel = accel.clamp(-8.0, m.idm.accel);
         let v_new = (v + accel * DT).max(0.0);
         let ds = 0.5 * (v + v_new) * DT;
