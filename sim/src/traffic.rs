@@ -104,6 +104,8 @@ enum Control {
 /// Per-lane data precomputed from the lane graph.
 #[derive(Debug)]
 struct LaneInfo {
+    /// The lane segment's id in the graph.
+    id: u64,
     length: f64,
     width: f64,
     lane_type: LaneType,
@@ -119,10 +121,47 @@ struct LaneInfo {
     control: Control,
     /// Longest route length ahead, capped (small near map-edge exits).
     forward: f64,
-    /// Heading of each centerline segment, radians.
-    seg_heading: Vec<f64>,
-    /// Unit direction (cos, sin) of each centerline segment.
-    seg_dir: Vec<[f64; 2]>,
+    /// The centerline segments, in order (one, at the first point, when the centerline
+    /// has fewer than two points): all that placing an agent on the lane needs, side by
+    /// side in memory.
+    segments: Vec<Segment>,
+}
+
+/// One centerline segment of a lane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Segment {
+    /// Station of its first point, metres.
+    start: f64,
+    /// Its first point.
+    base: Point2<f64>,
+    /// Unit direction (cos, sin).
+    dir: [f64; 2],
+    /// Heading, radians.
+    heading: f64,
+}
+
+/// The segments of a centerline (see [`LaneInfo::segments`]).
+fn lane_segments(centerline: &[Point2<f64>], stations: &[f64]) -> Vec<Segment> {
+    let mut segments: Vec<Segment> = (0..centerline.len().saturating_sub(1))
+        .map(|k| {
+            let heading = lamp_map::geometry::segment_heading(centerline, k);
+            Segment {
+                start: stations.get(k).copied().unwrap_or(0.0),
+                base: centerline[k],
+                dir: [heading.cos(), heading.sin()],
+                heading,
+            }
+        })
+        .collect();
+    if segments.is_empty() {
+        segments.push(Segment {
+            start: stations.first().copied().unwrap_or(0.0),
+            base: centerline.first().copied().unwrap_or(Point2::origin()),
+            dir: [1.0, 0.0],
+            heading: 0.0,
+        });
+    }
+    segments
 }
 
 /// The lane graph prepared for traffic: shared by every [`Traffic`] on one map.
@@ -198,6 +237,7 @@ impl TrafficMap {
                     f64::INFINITY
                 };
                 LaneInfo {
+                    id: l.id,
                     length: l.length(),
                     width: l.width,
                     lane_type: l.lane_type,
@@ -214,15 +254,7 @@ impl TrafficMap {
                         Control::Yield
                     },
                     forward: 0.0,
-                    seg_heading: (0..n.saturating_sub(1))
-                        .map(|k| lamp_map::geometry::segment_heading(&l.centerline, k))
-                        .collect(),
-                    seg_dir: (0..n.saturating_sub(1))
-                        .map(|k| {
-                            let h = lamp_map::geometry::segment_heading(&l.centerline, k);
-                            [h.cos(), h.sin()]
-                        })
-                        .collect(),
+                    segments: lane_segments(&l.centerline, &l.stations),
                 }
             })
             .collect();
@@ -317,14 +349,14 @@ impl TrafficMap {
 
 /// The centerline segment holding `station`, searched forward from `hint` (stations
 /// only grow along a lane), or from the start when the hint is past it.
-fn segment_hint(stations: &[f64], station: f64, hint: usize) -> usize {
-    let last = stations.len().saturating_sub(2);
-    let mut k = if stations.get(hint).is_some_and(|&s| s <= station) {
-        hint.min(last)
+fn segment_hint(segments: &[Segment], station: f64, hint: usize) -> usize {
+    let last = segments.len().saturating_sub(1);
+    let mut k = if segments.get(hint).is_some_and(|s| s.start <= station) {
+        hint
     } else {
         0
     };
-    while k < last && stations[k + 1] <= station {
+    while k < last && segments[k + 1].start <= station {
         k += 1;
     }
     k
@@ -359,6 +391,9 @@ struct LaneMotion {
     /// Lateral offset from the centerline, metres (left positive), during a lane change.
     lateral: f64,
     idm: Idm,
+    /// `2 sqrt(accel decel)` of `idm`, the scale of the IDM's braking term (computed
+    /// once: it sat on every step's critical path).
+    brake: f64,
     /// Cleared to enter the intersection lane that follows.
     cleared: bool,
     /// Has come to a stop at the current stop line.
@@ -441,6 +476,10 @@ pub struct Traffic {
     ego: Option<u64>,
     /// Per agent, (speed, body length) at the start of the step.
     kin: Vec<(f64, f64)>,
+    /// Scratch: indices of the agents leaving the map this step.
+    leaving: Vec<usize>,
+    /// Scratch: per agent, its acceleration this step.
+    accels: Vec<f64>,
 }
 
 impl Traffic {
@@ -488,6 +527,8 @@ impl Traffic {
             is_touched: vec![false; n],
             ego: None,
             kin: Vec::new(),
+            leaving: Vec::new(),
+            accels: Vec::new(),
         };
         t.next_id = 10_000 + t.rng.random_range(0..100_000u64);
         t.rebuild_occupancy();
@@ -645,6 +686,7 @@ impl Traffic {
             route: Vec::new(),
             lateral: 0.0,
             idm,
+            brake: 2.0 * (idm.accel * idm.decel).sqrt(),
             cleared: false,
             stopped: false,
             reserved: None,
@@ -652,7 +694,7 @@ impl Traffic {
             segment: 0,
         };
         let mut motion = motion;
-        motion.segment = segment_hint(&map.graph.lanes()[lane as usize].stations, station, 0);
+        motion.segment = segment_hint(&info.segments, station, 0);
         let state = self.lane_pose(id, agent_type, &motion, 0.0);
         self.occupancy[lane as usize].push((station, self.agents.len() as u32));
         self.occupancy[lane as usize].sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -729,13 +771,14 @@ impl Traffic {
         m: &LaneMotion,
         lateral_rate: f64,
     ) -> TrueState {
-        let seg = &self.map.graph.lanes()[m.lane as usize];
         let info = &self.map.lanes[m.lane as usize];
-        let k = m.segment.min(info.seg_dir.len().saturating_sub(1));
-        let h = info.seg_heading.get(k).copied().unwrap_or(0.0);
-        let [c, sn] = info.seg_dir.get(k).copied().unwrap_or([1.0, 0.0]);
-        let s0 = seg.stations.get(k).copied().unwrap_or(0.0);
-        let base = seg.centerline.get(k).copied().unwrap_or(Point2::origin());
+        // `segments` is never empty and `m.segment` within it (see `segment_hint`).
+        let Segment {
+            start: s0,
+            base,
+            dir: [c, sn],
+            heading: h,
+        } = info.segments[m.segment.min(info.segments.len() - 1)];
         let along = m.station - s0;
         let p = Point2::new(base.x + along * c, base.y + along * sn);
         let (x, y) = (p.x - m.lateral * sn, p.y + m.lateral * c);
@@ -753,7 +796,7 @@ impl Traffic {
             heading,
             vx: m.speed * dir[0],
             vy: m.speed * dir[1],
-            lane: Some(seg.id),
+            lane: Some(info.id),
         }
     }
 
@@ -873,15 +916,13 @@ impl Traffic {
         None
     }
 
-    fn idm_accel(idm: &Idm, v: f64, v0: f64, leader: Option<(f64, f64)>) -> f64 {
+    fn idm_accel(idm: &Idm, brake: f64, v: f64, v0: f64, leader: Option<(f64, f64)>) -> f64 {
         let v0 = v0.max(0.1);
         let free = 1.0 - (v / v0).powi(4);
         let interaction = match leader {
             Some((gap, vl)) => {
                 let gap = gap.max(0.1);
-                let s_star = idm.jam
-                    + (v * idm.headway + v * (v - vl) / (2.0 * (idm.accel * idm.decel).sqrt()))
-                        .max(0.0);
+                let s_star = idm.jam + (v * idm.headway + v * (v - vl) / brake).max(0.0);
                 (s_star / gap).powi(2)
             }
             None => 0.0,
@@ -892,25 +933,41 @@ impl Traffic {
     /// Advances the simulation by one step of [`DT`].
     pub fn step(&mut self) {
         // `occupancy`, `busy` and `kin` already describe the agents (see their docs).
-        let mut remove = Vec::new();
+        let mut leaving = std::mem::take(&mut self.leaving);
+        leaving.clear();
+        let mut accels = std::mem::take(&mut self.accels);
+        accels.clear();
         let mut agents = std::mem::take(&mut self.agents);
         let map = self.map.clone();
+        // Two passes over the agents, the same work in the same order as one: every
+        // decision and random draw first (agent order), then the moves. No agent reads
+        // another's motion or state during a step (only the snapshots `occupancy` and
+        // `kin`, and `busy`, which the decisions update in agent order as before), so
+        // deferring the moves changes nothing, and the long arithmetic chain of each
+        // agent's acceleration no longer holds up the next agent.
         for (i, a) in agents.iter_mut().enumerate() {
-            match &mut a.motion {
-                Motion::Lane(m) => {
-                    let (state, alive) = self.step_lane(&map, i, a.id, a.agent_type, m, &a.state);
-                    a.state = state;
-                    if !alive {
-                        remove.push(i);
-                    }
+            let accel = match &mut a.motion {
+                Motion::Lane(m) => self.plan_lane(&map, i, a.id, a.agent_type, m, &a.state),
+                Motion::Walk(w) => {
+                    self.step_walk(a.id, w, &mut a.state);
+                    0.0
                 }
-                Motion::Walk(w) => a.state = self.step_walk(a.id, w),
+            };
+            accels.push(accel);
+        }
+        for ((i, a), &accel) in agents.iter_mut().enumerate().zip(&accels) {
+            if let Motion::Lane(m) = &mut a.motion
+                && !self.move_lane(&map, a.id, a.agent_type, m, accel, &mut a.state)
+            {
+                leaving.push(i);
             }
         }
         self.agents = agents;
-        for &i in remove.iter().rev() {
+        self.accels = accels;
+        for &i in leaving.iter().rev() {
             self.agents.remove(i);
         }
+        self.leaving = leaving;
         // Keep the population: enter at map-edge entry lanes (or anywhere if none).
         self.rebuild_occupancy();
         let missing = self
@@ -932,15 +989,17 @@ impl Traffic {
         self.steps += 1;
     }
 
-    fn step_lane(
+    /// The decisions of a lane agent for this step (route, intersection clearance, lane
+    /// change) and its acceleration (before the limits [`Self::move_lane`] applies).
+    fn plan_lane(
         &mut self,
         map: &TrafficMap,
         me: usize,
         id: u64,
         agent_type: AgentType,
         m: &mut LaneMotion,
-        prev: &TrueState,
-    ) -> (TrueState, bool) {
+        here: &TrueState,
+    ) -> f64 {
         let decide = m.speed * self.config.decision_seconds + 8.0;
         let ego_like = self.ego == Some(id);
         self.extend_route(map, m, agent_type, decide, ego_like);
@@ -953,7 +1012,7 @@ impl Traffic {
         };
         let v0 = v_cap(m.lane);
         let leader = self.leader(me, m, 80.0);
-        let mut accel = Self::idm_accel(&m.idm, v, v0, leader);
+        let mut accel = Self::idm_accel(&m.idm, m.brake, v, v0, leader);
         // Slow for curves and limits ahead on the route.
         let mut dist = info.length - m.station;
         for &r in &m.route {
@@ -994,7 +1053,13 @@ impl Traffic {
                 self.touch(n);
             } else {
                 // A virtual stopped obstacle at the line.
-                let stop = Self::idm_accel(&m.idm, v, v0, Some(((to_line - 1.0).max(0.0), 0.0)));
+                let stop = Self::idm_accel(
+                    &m.idm,
+                    m.brake,
+                    v,
+                    v0,
+                    Some(((to_line - 1.0).max(0.0), 0.0)),
+                );
                 accel = accel.min(stop);
             }
         }
@@ -1017,11 +1082,26 @@ impl Traffic {
                     .collect();
                 if !sides.is_empty() {
                     let (target, sign) = sides[self.rng.random_range(0..sides.len())];
-                    self.try_lane_change(m, prev, target, sign);
+                    self.try_lane_change(m, here, target, sign);
                 }
             }
         }
-        // Integrate.
+        accel
+    }
+
+    /// Moves a lane agent by one step at `accel` and writes its new state; false when
+    /// it leaves the map.
+    fn move_lane(
+        &self,
+        map: &TrafficMap,
+        id: u64,
+        agent_type: AgentType,
+        m: &mut LaneMotion,
+        accel: f64,
+        state: &mut TrueState,
+    ) -> bool {
+        let lanes = &map.lanes;
+        let v = m.speed;
         let accel = accel.clamp(-8.0, m.idm.accel);
         let v_new = (v + accel * DT).max(0.0);
         let ds = 0.5 * (v + v_new) * DT;
@@ -1060,15 +1140,11 @@ impl Traffic {
             }
         }
         if !alive {
-            return (*prev, false);
+            return false;
         }
-        m.segment = segment_hint(
-            &self.map.graph.lanes()[m.lane as usize].stations,
-            m.station,
-            m.segment,
-        );
-        let state = self.lane_pose(id, agent_type, m, lateral_rate);
-        (state, true)
+        m.segment = segment_hint(&lanes[m.lane as usize].segments, m.station, m.segment);
+        *state = self.lane_pose(id, agent_type, m, lateral_rate);
+        true
     }
 
     fn try_lane_change(&mut self, m: &mut LaneMotion, here: &TrueState, target: u32, sign: f64) {
@@ -1105,7 +1181,7 @@ impl Traffic {
         m.stopped = false;
     }
 
-    fn step_walk(&mut self, id: u64, w: &mut Walk) -> TrueState {
+    fn step_walk(&mut self, id: u64, w: &mut Walk, state: &mut TrueState) {
         let mut speed = w.speed;
         if w.pause > 0.0 {
             w.pause -= DT;
@@ -1123,20 +1199,22 @@ impl Traffic {
                 let noise: f64 = self.rng.random_range(-0.05..0.05);
                 w.heading = lamp_map::geometry::wrap_angle(w.heading + 0.3 * err + noise);
                 let step = (w.speed * DT).min(d);
-                w.pos.x += step * w.heading.cos();
-                w.pos.y += step * w.heading.sin();
+                let (sin, cos) = w.heading.sin_cos();
+                w.pos.x += step * cos;
+                w.pos.y += step * sin;
             }
         }
-        TrueState {
+        let (sin, cos) = w.heading.sin_cos();
+        *state = TrueState {
             id,
             agent_type: AgentType::Pedestrian,
             x: w.pos.x,
             y: w.pos.y,
             heading: w.heading,
-            vx: speed * w.heading.cos(),
-            vy: speed * w.heading.sin(),
+            vx: speed * cos,
+            vy: speed * sin,
             lane: None,
-        }
+        };
     }
 }
 
