@@ -94,6 +94,69 @@ pub fn kinematic_paths(coefficients: Tensor<2>, degree: usize) -> Tensor<3> {
     Tensor::stack::<3>(vec![dx.cumsum(1), dy.cumsum(1)], 2).reshape([rows, FUTURE_STEPS, 2])
 }
 
+/// Speed (scaled units per step, 0.05 m per step) added along the agent's heading to a
+/// slow base path's step before taking its direction in [`kinematic_residual_paths`]:
+/// where the base barely moves, its direction is the agent's heading, not noise. The
+/// bias fades as exp(-(speed / bias)²), so a moving base keeps its own direction.
+const BASE_DIRECTION_BIAS: f32 = 0.05 * SPEED_UNIT;
+
+/// Paths `[rows, 60, 2]` (scaled agent frame) that refine the base paths `base [rows, 60,
+/// 2]` (an intention's path, or the previous decoder layer's) in speed and heading, with
+/// the coefficients of [`kinematic_paths`]: step s moves at speed softplus(logit_s +
+/// softplus⁻¹(base speed_s)) along the base's step direction turned by heading_s. All
+/// coefficients zero give the base path back (where it moves at least a few cm per
+/// step); whatever the coefficients, the path never jumps sideways and only reverses
+/// where the heading turns by more than a right angle.
+pub fn kinematic_residual_paths(
+    coefficients: Tensor<2>,
+    degree: usize,
+    base: Tensor<3>,
+) -> Tensor<3> {
+    let [rows, width] = coefficients.dims();
+    debug_assert_eq!(width, kinematic_coefficients(degree));
+    let device = coefficients.device();
+    let base = base.detach();
+    let origin = Tensor::<3>::zeros([rows, 1, 2], &device);
+    let previous = Tensor::cat(vec![origin, base.clone().narrow(1, 0, FUTURE_STEPS - 1)], 1);
+    let step = base - previous;
+    let sx = step.clone().narrow(2, 0, 1).reshape([rows, FUTURE_STEPS]);
+    let sy = step.narrow(2, 1, 1).reshape([rows, FUTURE_STEPS]);
+    let base_speed = (sx.clone().powi_scalar(2) + sy.clone().powi_scalar(2)).sqrt();
+    let fade = base_speed
+        .clone()
+        .div_scalar(BASE_DIRECTION_BIAS)
+        .powi_scalar(2)
+        .neg()
+        .exp();
+    let bx = sx + fade.mul_scalar(BASE_DIRECTION_BIAS);
+    let norm = (bx.clone().powi_scalar(2) + sy.clone().powi_scalar(2))
+        .add_scalar(1e-12)
+        .sqrt();
+    let (ux, uy) = (bx / norm.clone(), sy / norm);
+    // softplus⁻¹(y) = ln(e^y - 1), with y kept off 0.
+    let base_logit = base_speed
+        .div_scalar(SPEED_UNIT)
+        .clamp_min(1e-3)
+        .exp()
+        .sub_scalar(1.0)
+        .log();
+    let full = Tensor::<2>::from_data(
+        TensorData::new(bernstein_rows(degree, 0), [degree + 1, FUTURE_STEPS]),
+        &device,
+    );
+    let tail = Tensor::<2>::from_data(
+        TensorData::new(bernstein_rows(degree, 1), [degree, FUTURE_STEPS]),
+        &device,
+    );
+    let speed_logit = coefficients.clone().narrow(1, 0, degree + 1).matmul(full) + base_logit;
+    let turn = coefficients.narrow(1, degree + 1, degree).matmul(tail);
+    let speed = burn::tensor::activation::softplus(speed_logit, 1.0).mul_scalar(SPEED_UNIT);
+    let (cos, sin) = (turn.clone().cos(), turn.sin());
+    let dx = speed.clone() * (ux.clone() * cos.clone() - uy.clone() * sin.clone());
+    let dy = speed * (ux * sin + uy * cos);
+    Tensor::stack::<3>(vec![dx.cumsum(1), dy.cumsum(1)], 2).reshape([rows, FUTURE_STEPS, 2])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -173,5 +236,66 @@ mod tests {
             assert!(path[2 * s] >= previous);
             previous = path[2 * s];
         }
+    }
+
+    #[test]
+    fn zero_kinematic_residuals_give_the_base_path_back() {
+        let degree = 4;
+        let device = Device::flex();
+        // A base that curves left at 0.8 m per step, and one that stands still.
+        let mut base = Vec::new();
+        let (mut x, mut y, mut heading) = (0.0f32, 0.0f32, 0.0f32);
+        for _ in 0..FUTURE_STEPS {
+            heading += 0.02;
+            x += 0.8 * SPEED_UNIT * heading.cos();
+            y += 0.8 * SPEED_UNIT * heading.sin();
+            base.extend([x, y]);
+        }
+        base.extend(vec![0.0f32; 2 * FUTURE_STEPS]);
+        let base =
+            Tensor::<3>::from_data(TensorData::new(base.clone(), [2, FUTURE_STEPS, 2]), &device);
+        let zeros = Tensor::<2>::zeros([2, kinematic_coefficients(degree)], &device);
+        let p = kinematic_residual_paths(zeros, degree, base.clone())
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let b = base.into_data().try_to_vec::<f32>().unwrap();
+        for i in 0..2 * FUTURE_STEPS {
+            assert!(
+                (p[i] - b[i]).abs() < 1e-2 * SPEED_UNIT,
+                "{i}: {} {}",
+                p[i],
+                b[i]
+            );
+        }
+        // Standing still stays (almost) still and never moves backwards.
+        let still = &p[2 * FUTURE_STEPS..];
+        assert!(
+            still.iter().all(|v| v.abs() < 0.1 * SPEED_UNIT),
+            "{still:?}"
+        );
+        assert!(still.chunks(2).all(|q| q[0] >= 0.0));
+        // A turn of the heading turns the path: all heading coefficients at pi/4.
+        let mut c = vec![0.0f32; degree + 1];
+        c.extend(vec![std::f32::consts::FRAC_PI_4; degree]);
+        let c = Tensor::<2>::from_data(
+            TensorData::new(c, [1, kinematic_coefficients(degree)]),
+            &device,
+        );
+        let straight = Tensor::<3>::from_data(
+            TensorData::new(
+                (1..=FUTURE_STEPS)
+                    .flat_map(|s| [s as f32 * SPEED_UNIT, 0.0])
+                    .collect::<Vec<f32>>(),
+                [1, FUTURE_STEPS, 2],
+            ),
+            &device,
+        );
+        let turned = kinematic_residual_paths(c, degree, straight)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let end = [turned[2 * FUTURE_STEPS - 2], turned[2 * FUTURE_STEPS - 1]];
+        assert!(end[1] > 0.3 * end[0] && end[0] > 0.0, "{end:?}");
     }
 }

@@ -35,6 +35,11 @@ pub enum PathForm {
     /// Each layer predicts a non-negative speed profile and a heading profile
     /// (Bernstein polynomials, [`crate::basis::kinematic_paths`]), integrated from "now".
     Kinematic,
+    /// Each layer refines the speed and the heading of the intention's path or the
+    /// previous layer's ([`crate::basis::kinematic_residual_paths`]): zero output follows
+    /// that path, and the path never jumps sideways.
+    #[serde(rename = "kinematic_residual")]
+    KinematicResidual,
 }
 
 /// Which mode of a target the stage-2 loss trains towards its ground truth (the
@@ -243,7 +248,11 @@ impl ModelConfig {
                 format!("{} must be at most 24 (0: no basis)", self.path_basis),
             );
         }
-        if self.path_form == PathForm::Kinematic && self.path_basis == 0 {
+        if matches!(
+            self.path_form,
+            PathForm::Kinematic | PathForm::KinematicResidual
+        ) && self.path_basis == 0
+        {
             return invalid(
                 "path_basis",
                 "path_form \"kinematic\" needs a basis degree of at least 1".into(),
@@ -337,7 +346,9 @@ impl ModelConfig {
     pub fn head_path_dim(&self) -> usize {
         match self.path_form {
             PathForm::Residual => self.primitive_output_dim(),
-            PathForm::Kinematic => crate::basis::kinematic_coefficients(self.path_basis),
+            PathForm::Kinematic | PathForm::KinematicResidual => {
+                crate::basis::kinematic_coefficients(self.path_basis)
+            }
         }
     }
 

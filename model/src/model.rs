@@ -284,6 +284,12 @@ impl LampModel {
             let mu = match (config.path_form, config.path_basis) {
                 (PathForm::Kinematic, degree) => crate::basis::kinematic_paths(head_path, degree)
                     .reshape([b, l, FUTURE_STEPS, 2]),
+                (PathForm::KinematicResidual, degree) => crate::basis::kinematic_residual_paths(
+                    head_path,
+                    degree,
+                    path.reshape([b * l, FUTURE_STEPS, 2]),
+                )
+                .reshape([b, l, FUTURE_STEPS, 2]),
                 (PathForm::Residual, 0) => path + head_path.reshape([b, l, FUTURE_STEPS, 2]),
                 (PathForm::Residual, degree) => {
                     path + crate::basis::paths_from_coefficients(head_path, degree).reshape([
@@ -659,8 +665,8 @@ mod tests {
 
     #[test]
     fn kinematic_modes_never_turn_back_from_one_step_to_the_next() {
-        for config in [ModelConfig::lamp_s(), ModelConfig::mtr_s()] {
-            assert_eq!(config.path_form, PathForm::Kinematic, "{}", config.name);
+        for mut config in [ModelConfig::lamp_s(), ModelConfig::mtr_s()] {
+            config.path_form = PathForm::Kinematic;
             let device = Device::flex();
             let model = LampModel::new(&config, &device);
             let (scene, map) = straight_road_scene(3);
