@@ -77,6 +77,17 @@ pub fn kinematic_coefficients(degree: usize) -> usize {
 pub fn kinematic_paths(coefficients: Tensor<2>, degree: usize) -> Tensor<3> {
     let [rows, width] = coefficients.dims();
     debug_assert_eq!(width, kinematic_coefficients(degree));
+    let (speed_logit, heading) = speed_and_heading_profiles(coefficients, degree);
+    let speed = burn::tensor::activation::softplus(speed_logit, 1.0).mul_scalar(SPEED_UNIT);
+    let dx = speed.clone() * heading.clone().cos();
+    let dy = speed * heading.sin();
+    integrate_steps(dx, dy, rows)
+}
+
+/// The speed-logit and heading profiles `[rows, 60]` that kinematic coefficients
+/// `[rows, 2 * degree + 1]` weight: the full Bernstein basis for the speed, B_1..B_n
+/// (0 at "now") for the heading.
+fn speed_and_heading_profiles(coefficients: Tensor<2>, degree: usize) -> (Tensor<2>, Tensor<2>) {
     let device = coefficients.device();
     let full = Tensor::<2>::from_data(
         TensorData::new(bernstein_rows(degree, 0), [degree + 1, FUTURE_STEPS]),
@@ -88,9 +99,11 @@ pub fn kinematic_paths(coefficients: Tensor<2>, degree: usize) -> Tensor<3> {
     );
     let speed_logit = coefficients.clone().narrow(1, 0, degree + 1).matmul(full);
     let heading = coefficients.narrow(1, degree + 1, degree).matmul(tail);
-    let speed = burn::tensor::activation::softplus(speed_logit, 1.0).mul_scalar(SPEED_UNIT);
-    let dx = speed.clone() * heading.clone().cos();
-    let dy = speed * heading.sin();
+    (speed_logit, heading)
+}
+
+/// The path `[rows, 60, 2]` of per-step moves `dx`, `dy` `[rows, 60]`: their running sum.
+fn integrate_steps(dx: Tensor<2>, dy: Tensor<2>, rows: usize) -> Tensor<3> {
     Tensor::stack::<3>(vec![dx.cumsum(1), dy.cumsum(1)], 2).reshape([rows, FUTURE_STEPS, 2])
 }
 
@@ -140,21 +153,13 @@ pub fn kinematic_residual_paths(
         .exp()
         .sub_scalar(1.0)
         .log();
-    let full = Tensor::<2>::from_data(
-        TensorData::new(bernstein_rows(degree, 0), [degree + 1, FUTURE_STEPS]),
-        &device,
-    );
-    let tail = Tensor::<2>::from_data(
-        TensorData::new(bernstein_rows(degree, 1), [degree, FUTURE_STEPS]),
-        &device,
-    );
-    let speed_logit = coefficients.clone().narrow(1, 0, degree + 1).matmul(full) + base_logit;
-    let turn = coefficients.narrow(1, degree + 1, degree).matmul(tail);
-    let speed = burn::tensor::activation::softplus(speed_logit, 1.0).mul_scalar(SPEED_UNIT);
+    let (speed_logit, turn) = speed_and_heading_profiles(coefficients, degree);
+    let speed =
+        burn::tensor::activation::softplus(speed_logit + base_logit, 1.0).mul_scalar(SPEED_UNIT);
     let (cos, sin) = (turn.clone().cos(), turn.sin());
     let dx = speed.clone() * (ux.clone() * cos.clone() - uy.clone() * sin.clone());
     let dy = speed * (ux * sin + uy * cos);
-    Tensor::stack::<3>(vec![dx.cumsum(1), dy.cumsum(1)], 2).reshape([rows, FUTURE_STEPS, 2])
+    integrate_steps(dx, dy, rows)
 }
 
 #[cfg(test)]
