@@ -191,7 +191,6 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
             "--targets {n}: must be 1..={MAX_AGENTS}"
         );
         let (scene, map) = straight_road_scene(n);
-        let mut times = Vec::with_capacity(args.iterations);
         let mut timed = Vec::with_capacity(args.iterations);
         for i in 0..args.warmup + args.iterations {
             let counters = Counters::now();
@@ -205,10 +204,10 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
                 outcomes.len()
             );
             if i >= args.warmup {
-                times.push(elapsed);
                 timed.push((elapsed, counters));
             }
         }
+        let mut times: Vec<f64> = timed.iter().map(|(wall, _)| *wall).collect();
         times.sort_by(f64::total_cmp);
         let p50 = percentile(&times, 0.5);
         let gflop = flops_per_target * n as f64 / 1e9;
