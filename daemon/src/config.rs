@@ -45,6 +45,8 @@ pub struct IpcConfig {
     pub max_scene_publishers: usize,
     /// Most prediction readers.
     pub max_prediction_readers: usize,
+    /// Scenes queued for the daemon before the oldest is overwritten unseen.
+    pub scene_queue: usize,
     /// Sets buffered per reader.
     pub reader_buffer: usize,
     /// Sets one reader may hold at once.
@@ -191,6 +193,12 @@ impl ServeConfig {
         if self.ipc.max_scene_publishers == 0 || self.ipc.max_prediction_readers == 0 {
             bail!("[ipc] max_scene_publishers and max_prediction_readers must be at least 1");
         }
+        if self.ipc.scene_queue < 2 {
+            bail!(
+                "[ipc] scene_queue = {} must be at least 2 (the daemon holds one scene while the next arrives)",
+                self.ipc.scene_queue
+            );
+        }
         if self.ipc.reader_buffer == 0 || self.ipc.reader_max_borrowed == 0 {
             bail!("[ipc] reader_buffer and reader_max_borrowed must be at least 1");
         }
@@ -243,6 +251,10 @@ mod tests {
         assert_eq!(c.serve.mode, LoopMode::Event);
         assert_eq!(c.predictor.name, "lamp");
         assert_eq!(c.map.file, "");
+        assert!(
+            c.ipc.scene_queue >= 4,
+            "a shallow scene queue loses scenes uncounted"
+        );
         assert_eq!(c.ipc_settings().iceoryx_prefix, None);
     }
 
@@ -268,6 +280,8 @@ mod tests {
         let e = ServeConfig::from_toml_str("[ipc]\nnamespace = \"a b\"\n", "test").unwrap_err();
         assert!(format!("{e:#}").contains("namespace"), "{e:#}");
         assert!(ServeConfig::from_toml_str("[serve]\nheartbeat_ms = 0\n", "test").is_err());
+        let e = ServeConfig::from_toml_str("[ipc]\nscene_queue = 1\n", "test").unwrap_err();
+        assert!(format!("{e:#}").contains("scene_queue"), "{e:#}");
     }
 
     #[test]

@@ -468,7 +468,7 @@ fn create_services(
         .publish_subscribe::<SceneSnapshot>()
         .max_publishers(ipc.max_scene_publishers)
         .max_subscribers(2)
-        .subscriber_max_buffer_size(2)
+        .subscriber_max_buffer_size(ipc.scene_queue)
         .subscriber_max_borrowed_samples(2)
         .history_size(0)
         .enable_safe_overflow(true)
@@ -477,7 +477,7 @@ fn create_services(
         .map_err(|e| anyhow!("creating {}: {e:?}", names.scene))?;
     let scene = scene_factory
         .subscriber_builder()
-        .buffer_size(2)
+        .buffer_size(ipc.scene_queue)
         .create()
         .map_err(|e| anyhow!("subscribing to {}: {e:?}", names.scene))?;
     let scene_event = node
