@@ -21,6 +21,12 @@
 //! adds the hand-over to a worker thread. Both modes are run: event (WaitSet and
 //! listener wake-ups) and busy-poll (daemon and client spin).
 //!
+//! Floors, measured in the same run, that no implementation of the contract gets under
+//! on this machine: the wake-up of a thread blocked in the kernel (`park`/`unpark`,
+//! one hop; an event-driven round trip has two), and the validation of the same scene
+//! repeated on one thread (its data hot in that core's cache; the daemon reads a scene
+//! another core has just written).
+//!
 //! Baseline: the same payloads (a scene of the same agents with full histories, and a
 //! prediction set with six modes of sixty points per target) as serde structs, encoded
 //! with bincode, sent over a Unix stream socket to a server thread that decodes, answers
@@ -37,8 +43,8 @@ use anyhow::{Context, anyhow};
 use hdrhistogram::Histogram;
 use lamp_client::{Attachment, synthetic};
 use lamp_shared::{
-    FUTURE_STEPS, HISTORY_STEPS, MAX_AGENTS, MODES, SceneSnapshot, WireAgent, WireState,
-    monotonic_ns, zeroed_box,
+    FUTURE_STEPS, HISTORY_STEPS, Histories, MAX_AGENTS, MODES, SceneSnapshot, Validated,
+    ValidationLimits, Validator, WireAgent, WireState, monotonic_ns, zeroed_box,
 };
 use serde::{Deserialize, Serialize};
 
@@ -476,6 +482,10 @@ fn run_baseline(
 /// Everything `--json` prints.
 #[derive(Debug, Serialize)]
 struct Report {
+    /// Wake-up of a thread blocked in the kernel, one hop (`park`/`unpark`).
+    wake_floor: Percentiles,
+    /// Validation of the scene on one thread, its data hot in the cache.
+    validate_hot: Percentiles,
     /// Round trip of the headline mode (event mode unless `--mode busy-poll`).
     p50_us: f64,
     p99_us: f64,
@@ -501,6 +511,80 @@ struct Report {
     baseline_set_bytes: usize,
 }
 
+/// Wake-up of a sleeping thread, one hop: a partner thread parks (blocks in the kernel)
+/// and this one, after giving it time to fall asleep, unparks it; the partner takes the
+/// time it woke. An event-driven round trip has two such hops (the daemon woken by the
+/// scene, the planner by the answer), whatever carries the data.
+fn wake_floor(iterations: usize, warmup: usize) -> anyhow::Result<Percentiles> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    /// Time the partner gets to block before each unpark.
+    const ASLEEP: Duration = Duration::from_micros(200);
+    let total = (iterations.min(5_000) + warmup.min(500)) as u64;
+    let skip = warmup.min(500) as u64;
+    // Odd: the partner's turn; even: ours. `sent` holds the unpark time.
+    let token = Arc::new(AtomicU64::new(0));
+    let sent = Arc::new(AtomicU64::new(0));
+    let partner = {
+        let (token, sent) = (Arc::clone(&token), Arc::clone(&sent));
+        let mut h = histogram()?;
+        std::thread::Builder::new()
+            .name("wake-floor".into())
+            .spawn(move || -> anyhow::Result<Percentiles> {
+                for i in 0..total {
+                    while token.load(Ordering::Acquire) != 2 * i + 1 {
+                        std::thread::park();
+                    }
+                    let woke = monotonic_ns();
+                    if i >= skip {
+                        h.record(woke.saturating_sub(sent.load(Ordering::Acquire)).max(1))
+                            .context("recording")?;
+                    }
+                    token.store(2 * i + 2, Ordering::Release);
+                }
+                Ok(Percentiles::of(&h))
+            })
+            .context("spawning the wake-up partner")?
+    };
+    for i in 0..total {
+        let until = Instant::now() + ASLEEP;
+        while Instant::now() < until {
+            std::hint::spin_loop();
+        }
+        sent.store(monotonic_ns(), Ordering::Release);
+        token.store(2 * i + 1, Ordering::Release);
+        partner.thread().unpark();
+        while token.load(Ordering::Acquire) != 2 * i + 2 {
+            std::hint::spin_loop();
+        }
+    }
+    partner
+        .join()
+        .map_err(|_| anyhow!("the wake-up partner panicked"))?
+}
+
+/// The daemon's validation of the bench scene of `agents` agents (histories checked in place, as for the no-op
+/// predictor), repeated on this thread: the compute part of "validate + answer".
+fn validate_hot(agents: usize, iterations: usize, warmup: usize) -> anyhow::Result<Percentiles> {
+    let mut scene = template(agents);
+    scene.header.capture_time_ns = 10_000_000_000;
+    let mut validator = Validator::independent(ValidationLimits::default());
+    let mut out = Validated::default();
+    let mut h = histogram()?;
+    for i in 0..iterations + warmup {
+        let start = Instant::now();
+        validator
+            .validate_with(&scene, &mut out, Histories::Skip)
+            .context("validating the bench scene")?;
+        std::hint::black_box(&out);
+        if i >= warmup {
+            h.record(start.elapsed().as_nanos() as u64)
+                .context("recording")?;
+        }
+    }
+    Ok(Percentiles::of(&h))
+}
+
 /// Runs the benchmark.
 pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
     init_logging();
@@ -524,12 +608,16 @@ pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
     };
     let (baseline, baseline_scene_bytes, baseline_set_bytes) =
         run_baseline(&args, &scene).context("socket baseline")?;
+    let wake_floor = wake_floor(args.iterations, args.warmup).context("wake-up floor")?;
+    let validate_hot = validate_hot(args.agents, args.iterations, args.warmup)?;
     let (headline_mode, headline) = match (&event, &busy_poll) {
         (Some(e), _) => ("event", e.round_trip),
         (None, Some(b)) => ("busy-poll", b.round_trip),
         (None, None) => return Err(anyhow!("no mode was run")),
     };
     let report = Report {
+        wake_floor,
+        validate_hot,
         p50_us: headline.p50_us,
         p99_us: headline.p99_us,
         p999_us: headline.p999_us,
@@ -576,6 +664,11 @@ pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
         row(&format!("iceoryx2 {name}: round trip"), &f.round_trip);
     }
     row("serde+bincode over UDS: round trip", &report.baseline);
+    row("floor: wake a sleeping thread, one hop", &report.wake_floor);
+    row(
+        "floor: validate, hot cache, one thread",
+        &report.validate_hot,
+    );
     println!(
         "baseline / iceoryx2 {headline_mode} at p50: {:.1}x  (payloads: shm {} + {} bytes in place; bincode {} + {} bytes)",
         report.ratio_p50,

@@ -55,3 +55,49 @@ fn a_bad_config_key_and_an_unknown_predictor_are_refused() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("oracle"));
 }
+
+#[test]
+fn bench_ipc_json_has_the_round_trip_the_baseline_and_the_floors() {
+    let out = lampd()
+        .args([
+            "bench",
+            "ipc",
+            "--json",
+            "--iterations",
+            "200",
+            "--warmup",
+            "20",
+        ])
+        .env_remove("LAMP_CONFIG")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for key in ["p50_us", "p99_us", "baseline_p50_us", "ratio_p50"] {
+        let v = report[key].as_f64();
+        assert!(v.is_some_and(|v| v > 0.0), "{key}: {report}");
+    }
+    for floor in ["wake_floor", "validate_hot"] {
+        assert!(
+            report[floor]["p50_us"].as_f64().is_some_and(|v| v > 0.0),
+            "{floor}: {report}"
+        );
+        assert!(
+            report[floor]["count"].as_u64().is_some_and(|n| n >= 200),
+            "{floor}: {report}"
+        );
+    }
+    // Every measured round trip of both modes and the baseline.
+    for mode in ["event", "busy_poll", "baseline"] {
+        let rt = if mode == "baseline" {
+            &report[mode]
+        } else {
+            &report[mode]["round_trip"]
+        };
+        assert_eq!(rt["count"].as_u64(), Some(200), "{mode}: {report}");
+    }
+}
