@@ -52,7 +52,7 @@ enum PlotCommand {
     Primitives(plot_primitives::PlotPrimitivesArgs),
 }
 
-fn main() -> anyhow::Result<()> {
+fn run() -> anyhow::Result<()> {
     // Before any thread starts: keep the model's tensor buffers in the heap.
     lamp_daemon::allocator::tune_for_tensors();
     let cli = Cli::parse();
@@ -68,4 +68,8 @@ fn main() -> anyhow::Result<()> {
         Command::Plot(PlotCommand::Primitives(args)) => plot_primitives::run(args),
         Command::Soak(args) => soak::run(args),
     }
+}
+
+fn main() -> std::process::ExitCode {
+    lamp_shared::exit_code(run())
 }

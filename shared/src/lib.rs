@@ -34,6 +34,7 @@
 
 pub mod limits;
 pub mod plain;
+pub mod report;
 pub mod scene;
 pub mod service;
 pub mod validate;
@@ -41,6 +42,7 @@ pub mod wire;
 
 pub use limits::*;
 pub use plain::{Plain, bytes, bytes_mut, zeroed_box};
+pub use report::{error_report, exit_code};
 pub use scene::*;
 pub use service::{DEFAULT_NAMESPACE, NamespaceError, ServiceNames, monotonic_ns};
 pub use validate::{

@@ -140,8 +140,8 @@ pub enum DatasetError {
     /// A scenario file could not be read.
     #[error(transparent)]
     Scenario(#[from] ReadScenarioError),
-    /// A map file could not be read.
-    #[error("data set map {path}: {source}")]
+    /// A map file could not be read (the map error names the file).
+    #[error("data set: {source}")]
     Map {
         /// The map file.
         path: PathBuf,

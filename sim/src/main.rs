@@ -147,7 +147,7 @@ fn inspect(path: PathBuf) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn main() -> anyhow::Result<()> {
+fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Dataset(args) => dataset(args),
@@ -155,4 +155,8 @@ fn main() -> anyhow::Result<()> {
         Command::Publish(args) => cmd::publish::run(args),
         Command::Plan(args) => cmd::plan::run(args),
     }
+}
+
+fn main() -> std::process::ExitCode {
+    lamp_shared::exit_code(run())
 }

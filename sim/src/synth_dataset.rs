@@ -106,8 +106,8 @@ pub enum WriteDatasetError {
     /// No map was given, or no scenario asked for.
     #[error("data set spec: {0}")]
     Spec(String),
-    /// A map file could not be read.
-    #[error("map {path}: {source}")]
+    /// A map file could not be read (the map error names the file).
+    #[error("{source}")]
     Map {
         /// The map file.
         path: PathBuf,

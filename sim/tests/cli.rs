@@ -59,3 +59,25 @@ fn a_missing_output_folder_argument_is_a_clear_error() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--out"));
 }
+
+#[test]
+fn a_missing_map_file_is_one_line_that_names_it_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = dir.path().join("no-such-map.json");
+    let out = lamp_sim()
+        .args(["dataset", "--scenarios", "3", "--quiet", "--maps"])
+        .arg(&map)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        // A user's RUST_BACKTRACE must not turn an error about their input into a trace.
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 1, "{err}");
+    assert!(lines[0].starts_with("error: map "), "{err}");
+    assert!(lines[0].contains("cannot read"), "{err}");
+    assert_eq!(lines[0].matches("no-such-map.json").count(), 1, "{err}");
+}

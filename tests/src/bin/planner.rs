@@ -21,7 +21,7 @@ struct Args {
     slow_ms: u64,
 }
 
-fn main() -> anyhow::Result<()> {
+fn run() -> anyhow::Result<()> {
     let args = Args::parse();
     let lamp = Attachment::attach_named(&args.ipc.settings(), "lamp-test-planner")?;
     let reader = lamp.prediction_reader()?;
@@ -60,4 +60,8 @@ fn main() -> anyhow::Result<()> {
         }
         drop(set);
     }
+}
+
+fn main() -> std::process::ExitCode {
+    lamp_shared::exit_code(run())
 }

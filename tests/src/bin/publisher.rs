@@ -31,7 +31,7 @@ struct Args {
     start_seq: u64,
 }
 
-fn main() -> anyhow::Result<()> {
+fn run() -> anyhow::Result<()> {
     let args = Args::parse();
     let lamp = Attachment::attach_named(&args.ipc.settings(), "lamp-test-publisher")?;
     let publisher = lamp
@@ -60,4 +60,8 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    lamp_shared::exit_code(run())
 }
