@@ -563,8 +563,9 @@ fn wake_floor(iterations: usize, warmup: usize) -> anyhow::Result<Percentiles> {
         .map_err(|_| anyhow!("the wake-up partner panicked"))?
 }
 
-/// The daemon's validation of the bench scene of `agents` agents (histories checked in place, as for the no-op
-/// predictor), repeated on this thread: the compute part of "validate + answer".
+/// The daemon's validation of the bench scene of `agents` agents (histories checked in
+/// place, as for the no-op predictor), repeated on this thread: the compute part of
+/// "validate + answer".
 fn validate_hot(agents: usize, iterations: usize, warmup: usize) -> anyhow::Result<Percentiles> {
     let mut scene = template(agents);
     scene.header.capture_time_ns = 10_000_000_000;

@@ -248,14 +248,17 @@ impl ModelConfig {
                 format!("{} must be at most 24 (0: no basis)", self.path_basis),
             );
         }
-        if matches!(
-            self.path_form,
-            PathForm::Kinematic | PathForm::KinematicResidual
-        ) && self.path_basis == 0
+        let kinematic_form = match self.path_form {
+            PathForm::Kinematic => Some("kinematic"),
+            PathForm::KinematicResidual => Some("kinematic_residual"),
+            PathForm::Residual => None,
+        };
+        if let Some(form) = kinematic_form
+            && self.path_basis == 0
         {
             return invalid(
                 "path_basis",
-                "path_form \"kinematic\" needs a basis degree of at least 1".into(),
+                format!("path_form \"{form}\" needs a basis degree of at least 1"),
             );
         }
         if self.n_points < 2 {
