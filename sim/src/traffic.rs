@@ -916,6 +916,58 @@ impl Traffic {
         None
     }
 
+    /// Whether the lane the agent's route leaves the intersection by has room for it at
+    /// its start (don't block the box): an agent that entered with its exit queued up
+    /// would stop inside and hold the conflicting lanes, and queues would lock each other.
+    fn room_after_intersection(&self, m: &LaneMotion) -> bool {
+        let lanes = &self.map.lanes;
+        let Some(at) = m
+            .route
+            .iter()
+            .position(|&r| !lanes[r as usize].is_intersection)
+        else {
+            return true;
+        };
+        let need = m.idm.length + m.idm.jam + 1.0;
+        let mut at = at;
+        // A link too short to wait on between two intersections belongs to the box.
+        while lanes[m.route[at] as usize].length < need
+            && m
+                .route
+                .get(at + 1)
+                .is_some_and(|&n| lanes[n as usize].is_intersection)
+        {
+            let Some(next) = m.route[at + 1..]
+                .iter()
+                .position(|&r| !lanes[r as usize].is_intersection)
+            else {
+                return true;
+            };
+            at += 1 + next;
+        }
+        let exit = m.route[at] as usize;
+        // It may have to wait at the line of a next intersection close behind.
+        let mut room = match m.route.get(at + 1) {
+            Some(&n) if lanes[n as usize].is_intersection && lanes[exit].length >= need => {
+                lanes[exit].length - 1.0
+            }
+            _ => f64::INFINITY,
+        };
+        // Free space up to the rear of the first agent ahead, along the route.
+        let mut start = 0.0;
+        for &r in &m.route[at..] {
+            if start >= need {
+                break;
+            }
+            if let Some(&(s, i)) = self.occupancy[r as usize].first() {
+                room = room.min(start + s - self.kin[i as usize].1);
+                break;
+            }
+            start += lanes[r as usize].length;
+        }
+        room >= need
+    }
+
     fn idm_accel(idm: &Idm, brake: f64, v: f64, v0: f64, leader: Option<(f64, f64)>) -> f64 {
         let v0 = v0.max(0.1);
         let free = 1.0 - (v / v0).powi(4);
@@ -1041,7 +1093,14 @@ impl Traffic {
                 && lanes[n as usize]
                     .conflicts
                     .iter()
-                    .all(|&c| self.busy[c as usize] == 0);
+                    .all(|&c| self.busy[c as usize] == 0)
+                && self.room_after_intersection(m);
+            // Only the first agent of the queue may take the intersection: a follower
+            // that reserved it would lock out its own leader at the line.
+            let first = self.occupancy[m.lane as usize]
+                .iter()
+                .all(|&(s, i)| i as usize == me || s <= m.station);
+            let free = free && first;
             let may_go = match info.control {
                 Control::Stop => m.stopped && free,
                 Control::Yield => free && to_line < 12.0 && v < 6.0,
@@ -1288,6 +1347,43 @@ mod tests {
     }
 
     use std::collections::HashMap;
+
+    #[test]
+    fn queues_at_intersections_never_lock_up() {
+        // Six minutes on three synthetic maps, three seeds each: queues form at stops and
+        // drain. A follower reserving the intersection ahead of its own leader, or an
+        // agent entering a box it cannot leave, once locked whole maps (nine in ten lane
+        // agents stopped after three minutes).
+        for map_seed in 1..=3 {
+            let graph = lamp_map::SyntheticMapConfig::default()
+                .generate(map_seed)
+                .unwrap();
+            let m = Arc::new(TrafficMap::new(
+                Arc::new(graph),
+                &TrafficConfig::default(),
+                7,
+            ));
+            for seed in 0..3 {
+                let mut t = Traffic::new(m.clone(), TrafficConfig::default(), seed).unwrap();
+                let (mut stopped, mut seen) = (0, 0);
+                for step in 0..3600 {
+                    t.step();
+                    if step >= 2400 && step % 100 == 0 {
+                        for s in t.states().filter(|s| s.lane.is_some()) {
+                            seen += 1;
+                            stopped += usize::from(s.vx.hypot(s.vy) < 0.3);
+                        }
+                    }
+                }
+                let share = stopped as f64 / seen as f64;
+                assert!(
+                    share < 0.5,
+                    "map {map_seed} seed {seed}: {:.0} % of lane agents stopped in the sixth minute",
+                    share * 100.0
+                );
+            }
+        }
+    }
 
     #[test]
     fn same_past_at_a_fork_can_take_different_successors() {
