@@ -31,7 +31,7 @@ use lamp_metrics::{GroundTruth, Modes, accuracy};
 use lamp_model::checkpoint;
 use lamp_model::config::{IntentionKind, ModelConfig};
 use lamp_model::features::POSITION_SCALE;
-use lamp_model::loss::{intention_endpoints, stage1_loss, stage2_loss};
+use lamp_model::loss::{intention_prior_points, stage1_loss, stage2_loss};
 use lamp_model::model::LampModel;
 use lamp_model::nms::nms_endpoints;
 use lamp_model::primitives::{PrimitiveAutoencoder, code_usage};
@@ -717,7 +717,7 @@ fn stage2(
             .map_err(|e| anyhow::anyhow!("loading the stage-2 optimizer record: {e:?}"))?;
     }
     let lamp = model.config.intention == IntentionKind::Lamp;
-    let endpoints = lamp.then(|| intention_endpoints(&model));
+    let endpoints = lamp.then(|| intention_prior_points(&model));
     let ends = endpoints.as_deref();
     let start = Instant::now();
     let steps = s.epoch_steps(train_refs.len());

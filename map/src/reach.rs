@@ -162,8 +162,19 @@ impl<'g> ReachableSet<'g> {
     /// set is empty. What the intention selector's teacher measures for primitive
     /// endpoints.
     pub fn distance_to(&self, p: &Point2<f64>) -> f64 {
+        self.distance_to_beyond(p, 0.0)
+    }
+
+    /// Distance from `p` to the reachable stretches that lie at least `min_travel` metres
+    /// along the lanes from the pose (where an agent that cannot stop sooner may be);
+    /// infinite when there are none.
+    pub fn distance_to_beyond(&self, p: &Point2<f64>, min_travel: f64) -> f64 {
         let mut best = f64::INFINITY;
         for r in &self.lanes {
+            let from = r.from_station + (min_travel - r.entry_distance).max(0.0);
+            if from > r.to_station {
+                continue;
+            }
             let Some(&i) = self.graph.index.get(&r.lane_id) else {
                 continue;
             };
@@ -174,13 +185,7 @@ impl<'g> ReachableSet<'g> {
                 continue;
             }
             let l = &self.graph.lanes[i as usize];
-            let d = distance_to_polyline_part(
-                &l.centerline,
-                &l.stations,
-                r.from_station,
-                r.to_station,
-                p,
-            );
+            let d = distance_to_polyline_part(&l.centerline, &l.stations, from, r.to_station, p);
             best = best.min(d);
         }
         best
@@ -472,6 +477,15 @@ mod tests {
         // A point on the lane beyond the budget is farther than one inside it.
         assert!(small.distance_to(&l.point_at(3.0)) < 1e-6);
         assert!(small.distance_to(&l.point_at(9.0)) > 2.0);
+        // Only the stretch at least 3 m along counts with a minimum travel of 3 m.
+        assert!(small.distance_to_beyond(&l.point_at(5.0), 3.0) < 1e-6);
+        let near = small.distance_to_beyond(&l.point_at(2.0), 3.0);
+        assert!((near - 2.0).abs() < 1e-3, "{near}");
+        assert!(
+            small
+                .distance_to_beyond(&l.point_at(2.0), 6.0)
+                .is_infinite()
+        );
         let big = g.reachable_lanes(&pose, 300.0);
         assert!(big.len() > small.len());
         for lane in small.lanes() {

@@ -118,6 +118,24 @@ pub struct ModelConfig {
     pub intention: IntentionKind,
     /// Sharpness alpha of the lane prior P_lane = softmax(-alpha d_k), 1/metres.
     pub alpha: f32,
+    /// Margin of the lane prior's reachable-lane budget, metres: the teacher's reachable
+    /// lanes are those within speed x 6 s plus this margin along the lanes.
+    #[serde(default = "default_reach_margin")]
+    pub reach_margin: f32,
+    /// Points of each primitive's path the lane prior judges, evenly spaced in time and
+    /// the last at the endpoint: d_k is the largest of their distances to the reachable
+    /// lanes (1: the endpoint alone, as in the paper).
+    #[serde(default = "default_prior_points")]
+    pub prior_points: usize,
+    /// Hardest braking the lane prior allows, m/s^2: reachable lane points lie at least as
+    /// far along the lanes as braking this hard from the current speed takes the agent in
+    /// 6 s (0: no lower bound).
+    #[serde(default)]
+    pub reach_brake: f32,
+    /// Least distance between the primitive endpoints of the intentions the selector
+    /// passes on, metres: its top L are taken greedily, skipping near copies (0: plain top L).
+    #[serde(default)]
+    pub selection_spacing: f32,
     /// Weight of the intention-selector KL loss.
     pub lambda_is: f32,
     /// Weight of the dense future prediction loss.
@@ -142,6 +160,14 @@ pub struct ModelConfig {
 
 fn default_vq_beta() -> f32 {
     0.25
+}
+
+fn default_prior_points() -> usize {
+    1
+}
+
+fn default_reach_margin() -> f32 {
+    20.0
 }
 
 fn default_history_stride() -> usize {
@@ -276,6 +302,12 @@ impl ModelConfig {
                 format!("{} must lie in {MODES}..={} (modes..=k)", self.l, self.k),
             );
         }
+        if !(1..=FUTURE_STEPS).contains(&self.prior_points) {
+            return invalid(
+                "prior_points",
+                format!("{} must lie in 1..={FUTURE_STEPS}", self.prior_points),
+            );
+        }
         if self.intention == IntentionKind::Mtr && self.l != self.k {
             return invalid(
                 "l",
@@ -312,6 +344,9 @@ impl ModelConfig {
             }
         }
         for (field, value) in [
+            ("reach_margin", self.reach_margin),
+            ("reach_brake", self.reach_brake),
+            ("selection_spacing", self.selection_spacing),
             ("lambda_is", self.lambda_is),
             ("lambda_dmp", self.lambda_dmp),
             ("vq_beta", self.vq_beta),
@@ -473,6 +508,22 @@ mod tests {
         let mut c = ModelConfig::lamp_s();
         c.l = 2;
         assert!(c.validate().unwrap_err().to_string().contains("`l`"));
+        let mut c = ModelConfig::lamp_s();
+        c.prior_points = 0;
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("prior_points")
+        );
+        let mut c = ModelConfig::lamp_s();
+        c.reach_margin = -1.0;
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("reach_margin")
+        );
         let mut c = ModelConfig::lamp_s();
         c.quantizer = QuantizerKind::Fsq;
         c.fsq_levels = vec![4, 4];

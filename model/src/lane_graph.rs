@@ -16,7 +16,7 @@ use crate::features::{
     featurise_target,
 };
 use crate::frame::AgentFrame;
-use crate::loss::{TrainingTargets, endpoint_distances, intention_endpoints};
+use crate::loss::{TrainingTargets, endpoint_distances, intention_prior_points};
 use crate::model::LampModel;
 use crate::predictor::{ScenePredictor, TargetOutcome};
 
@@ -59,24 +59,32 @@ impl MapContext for LaneGraph {
     }
 }
 
-/// The lane-prior distances d_k (metres, at most [`MAX_LANE_DISTANCE_M`]) from each
-/// intention endpoint (agent frame, metres) to the lanes reachable from the frame's pose
-/// within `budget_m` metres along the lanes.
+/// The lane-prior distances d_k (metres, at most [`MAX_LANE_DISTANCE_M`]) of each
+/// intention to the lanes reachable from the frame's pose within `budget_m` metres along
+/// the lanes: the largest distance of its `per_intention` points (agent frame, metres,
+/// intention by intention; see [`crate::loss::intention_prior_points`]), counting only
+/// the stretches at least `min_travel_m` along the lanes.
 pub fn reachable_lane_distances(
     graph: &LaneGraph,
     frame: &AgentFrame,
-    endpoints: &[[f32; 2]],
+    points: &[[f32; 2]],
+    per_intention: usize,
     budget_m: f64,
+    min_travel_m: f64,
 ) -> Vec<f32> {
     let reachable = graph.reachable_lanes(&frame_pose(frame), budget_m);
-    endpoint_distances(frame, endpoints, |p| {
-        let d = reachable.distance_to(&Point2::new(p[0] as f64, p[1] as f64)) as f32;
+    let d = endpoint_distances(frame, points, |p| {
+        let p = Point2::new(p[0] as f64, p[1] as f64);
+        let d = reachable.distance_to_beyond(&p, min_travel_m) as f32;
         if d.is_finite() {
             d.min(MAX_LANE_DISTANCE_M)
         } else {
             MAX_LANE_DISTANCE_M
         }
-    })
+    });
+    d.chunks(per_intention.max(1))
+        .map(|c| c.iter().copied().fold(0.0, f32::max))
+        .collect()
 }
 
 /// The observed future of one agent of a scene (ground truth), world frame.
@@ -92,8 +100,9 @@ pub struct AgentFuture {
 
 /// A stage-2 training batch of the targets `targets` (scene indices) of `scene`: the
 /// features (the same code as serving), each target's ground-truth future in its frame,
-/// the lane-prior distances of the model's intention endpoints to its reachable lanes
-/// (within `budget_m`), and every context agent's future for the dense loss. Agents
+/// the lane-prior distances of the model's intentions (their prior points) to its
+/// reachable lanes (within `budget_m`), and every context agent's future for the dense
+/// loss. Agents
 /// without an entry in `futures` count as unobserved.
 pub fn training_batch(
     model: &LampModel,
@@ -105,7 +114,8 @@ pub fn training_batch(
     device: &Device,
 ) -> Result<(BatchTensors, TrainingTargets), FeatureError> {
     let config = &model.config;
-    let endpoints = intention_endpoints(model);
+    let prior_points = intention_prior_points(model);
+    let per_intention = config.prior_points.max(1);
     let a = config.n_agents_ctx;
     let future_of = |index: usize| {
         let id = scene.agents[index].track_id;
@@ -139,12 +149,17 @@ pub fn training_batch(
             local(&f.frame, fut, &mut agent_future, &mut agent_valid);
         }
         distances.extend(reachable_lane_distances(
-            graph, &f.frame, &endpoints, budget_m,
+            graph,
+            &f.frame,
+            &prior_points,
+            per_intention,
+            budget_m,
+            0.0,
         ));
         features.push(f);
     }
     let b = features.len();
-    let k = endpoints.len();
+    let k = prior_points.len() / per_intention;
     let batch = batch_tensors(config, &features, device);
     let targets = TrainingTargets {
         future: Tensor::from_data(TensorData::new(future, [b, FUTURE_STEPS, 2]), device),
@@ -299,7 +314,14 @@ mod tests {
         let agent = agent_on_lane(&graph, 0, 1);
         let (_, last) = agent.last_valid().unwrap();
         let frame = AgentFrame::of_state(last);
-        let d = reachable_lane_distances(&graph, &frame, &[[0.0, 0.0], [0.0, 500.0]], 100.0);
+        let d =
+            reachable_lane_distances(&graph, &frame, &[[0.0, 0.0], [0.0, 500.0]], 1, 100.0, 0.0);
+        assert!(d[0] < 0.5, "{d:?}");
+        assert!(d[1] > 10.0 && d[1] <= MAX_LANE_DISTANCE_M, "{d:?}");
+        // Judged by two points, an intention is as far as its farther point.
+        let both =
+            reachable_lane_distances(&graph, &frame, &[[0.0, 500.0], [0.0, 0.0]], 2, 100.0, 0.0);
+        assert_eq!(both, vec![d[1]]);
         assert!(d[0] < 0.5, "{d:?}");
         assert!(d[1] > 10.0 && d[1] <= MAX_LANE_DISTANCE_M, "{d:?}");
     }

@@ -43,19 +43,26 @@ pub fn endpoint_distances(
         .collect()
 }
 
-/// The endpoints `[K]` of the model's primitives (LAMP) or anchors (MTR), metres, agent frame.
-pub fn intention_endpoints(model: &LampModel) -> Vec<[f32; 2]> {
+/// The points of every intention that the lane prior judges (`prior_points` of the model
+/// config per intention, evenly spaced in time, the last at the endpoint), `[K x n]`
+/// intention by intention, metres, agent frame.
+pub fn intention_prior_points(model: &LampModel) -> Vec<[f32; 2]> {
+    let n = model.config.prior_points.clamp(1, FUTURE_STEPS);
     let (_, paths) = model.intention_queries();
-    let k = paths.dims()[0];
-    let ends = paths.narrow(1, FUTURE_STEPS - 1, 1).reshape([k * 2]);
-    ends.into_data()
-        .try_to_vec::<f32>()
-        .map(|v| {
-            v.chunks(2)
-                .map(|c| [c[0] / POSITION_SCALE, c[1] / POSITION_SCALE])
-                .collect()
+    let [k, t, _] = paths.dims();
+    let Ok(values) = paths.into_data().try_to_vec::<f32>() else {
+        return Vec::new();
+    };
+    (0..k)
+        .flat_map(|i| {
+            let values = &values;
+            (1..=n).map(move |j| {
+                let step = t * j / n - 1;
+                let at = (i * t + step) * 2;
+                [values[at] / POSITION_SCALE, values[at + 1] / POSITION_SCALE]
+            })
         })
-        .unwrap_or_default()
+        .collect()
 }
 
 /// A stage-2 training batch: features and the ground truth of every target.
@@ -65,8 +72,8 @@ pub struct TrainingTargets {
     pub future: Tensor<3>,
     /// Which future steps are observed `[B, 60]` (1 or 0).
     pub future_valid: Tensor<2>,
-    /// Distances d_k from each intention's endpoint to the target's reachable lanes
-    /// `[B, K]`, metres (LAMP only; ignored for MTR).
+    /// Lane-prior distances d_k of each intention (its prior points) to the target's
+    /// reachable lanes `[B, K]`, metres (LAMP only; ignored for MTR).
     pub lane_distances: Option<Tensor<2>>,
     /// Ground-truth futures of every context agent `[B, A, 60, 2]`, metres, target frame.
     pub agent_futures: Tensor<4>,

@@ -249,7 +249,16 @@ impl LampModel {
                 let c = ctx_proj.forward(context);
                 let q = q_proj.forward(queries.clone());
                 let logits = c.matmul(q.transpose()).div_scalar((d as f32).sqrt());
-                let (_, idx) = logits.clone().topk_with_indices(l, 1);
+                let idx = if config.selection_spacing > 0.0 {
+                    spaced_top(
+                        logits.clone(),
+                        paths.clone().narrow(1, FUTURE_STEPS - 1, 1).reshape([k, 2]),
+                        l,
+                        config.selection_spacing * POSITION_SCALE,
+                    )
+                } else {
+                    logits.clone().topk_with_indices(l, 1).1
+                };
                 (Some(logits), idx)
             }
             _ => {
@@ -493,6 +502,57 @@ impl ModelOutput {
     }
 }
 
+/// The selector's top `l` intentions of each row of `logits` `[B, K]`, taken greedily by
+/// decreasing logit and skipping an intention whose primitive endpoint (`endpoints`
+/// `[K, 2]`) lies within `spacing` of one already taken; when fewer than `l` are that far
+/// apart, the most likely skipped ones fill the rest. Returns `[B, l]` indices.
+fn spaced_top(logits: Tensor<2>, endpoints: Tensor<2>, l: usize, spacing: f32) -> Tensor<2, Int> {
+    let [b, k] = logits.dims();
+    let device = logits.device();
+    let scores = logits.into_data().try_to_vec::<f32>().unwrap_or_default();
+    let ends = endpoints
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap_or_default();
+    let mut out: Vec<i64> = Vec::with_capacity(b * l);
+    for row in 0..b {
+        let s = scores.get(row * k..(row + 1) * k).unwrap_or(&[]);
+        let mut order: Vec<usize> = (0..s.len()).collect();
+        order.sort_by(|&x, &y| s[y].total_cmp(&s[x]).then(x.cmp(&y)));
+        let end = |i: usize| {
+            [
+                ends.get(2 * i).copied().unwrap_or(0.0),
+                ends.get(2 * i + 1).copied().unwrap_or(0.0),
+            ]
+        };
+        let mut taken: Vec<usize> = Vec::with_capacity(l);
+        let mut skipped: Vec<usize> = Vec::new();
+        let best = order.first().map_or(0.0, |&i| s[i]);
+        for &i in &order {
+            if taken.len() == l {
+                break;
+            }
+            // Only intentions the selector finds about as likely as its best (within a
+            // factor of ten) are taken for being far from the others.
+            if s[i] < best - std::f32::consts::LN_10 {
+                skipped.push(i);
+                continue;
+            }
+            let e = end(i);
+            let near = taken.iter().any(|&j| {
+                let f = end(j);
+                (e[0] - f[0]).hypot(e[1] - f[1]) < spacing
+            });
+            if near { skipped.push(i) } else { taken.push(i) }
+        }
+        skipped.sort_by(|&x, &y| s[y].total_cmp(&s[x]).then(x.cmp(&y)));
+        taken.extend(skipped.into_iter().take(l - taken.len()));
+        taken.resize(l, 0);
+        out.extend(taken.iter().map(|&i| i as i64));
+    }
+    Tensor::<2, Int>::from_data(TensorData::new(out, [b, l]), &device)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -704,7 +764,11 @@ mod tests {
 
     #[test]
     fn selected_intentions_are_the_top_l_of_the_selector() {
-        let config = ModelConfig::lamp_s();
+        // The paper's plain top L (lamp-s spaces them: `spaced_top`).
+        let config = ModelConfig {
+            selection_spacing: 0.0,
+            ..ModelConfig::lamp_s()
+        };
         let device = Device::flex();
         let model = LampModel::new(&config, &device);
         let (scene, map) = straight_road_scene(2);
@@ -730,6 +794,38 @@ mod tests {
         unique.sort();
         unique.dedup();
         assert_eq!(unique.len(), config.l);
+    }
+
+    #[test]
+    fn spaced_selection_skips_near_copies_and_unlikely_intentions() {
+        let device = Device::flex();
+        // Intentions 0-2 end within 1 m of each other; 3 ends 20 m away; 4 is far too but
+        // ten times less likely than the best; 5 is a copy of 3.
+        let ends = [
+            [10.0, 0.0],
+            [10.5, 0.0],
+            [11.0, 0.0],
+            [30.0, 0.0],
+            [0.0, 40.0],
+            [30.2, 0.0],
+        ];
+        let endpoints = Tensor::<2>::from_data(
+            TensorData::new(ends.iter().flatten().copied().collect::<Vec<f32>>(), [6, 2]),
+            &device,
+        );
+        let logits = Tensor::<2>::from_data(
+            TensorData::new(vec![5.0f32, 4.9, 4.8, 4.5, 2.0, 4.4], [1, 6]),
+            &device,
+        );
+        let pick = |l: usize| {
+            spaced_top(logits.clone(), endpoints.clone(), l, 5.0)
+                .into_data()
+                .iter::<i64>()
+                .collect::<Vec<i64>>()
+        };
+        // 0 and 3 are far apart; the rest fill by logit, the unlikely 4 last.
+        assert_eq!(pick(2), vec![0, 3]);
+        assert_eq!(pick(6), vec![0, 3, 1, 2, 5, 4]);
     }
 
     #[test]

@@ -5,8 +5,9 @@
 //! A [`SceneSample`] holds one scene (history up to "now"), the world-frame future of each
 //! of its agents where known, and its lane graph. [`collate`] featurises a list of
 //! [`TargetRef`]s, puts every future in its target's agent frame, and (LAMP) computes the
-//! lane-prior distances d_k of the intention endpoints to the target's reachable lanes
-//! ([`crate::lane_graph`]).
+//! lane-prior distances d_k of the intentions to the target's reachable lanes, those it
+//! can reach in 6 s between braking at `reach_brake` and speed x 6 s + `reach_margin`
+//! ([`crate::lane_graph`], [`min_travel`]).
 
 use std::sync::Arc;
 
@@ -24,11 +25,23 @@ use crate::frame::AgentFrame;
 use crate::lane_graph::reachable_lane_distances;
 use crate::loss::TrainingTargets;
 
-/// Horizon of the reachable-lane search, seconds: budget = speed x horizon, plus a margin.
+/// Horizon of the reachable-lane search, seconds: budget = speed x horizon, plus the
+/// model config's `reach_margin`.
 pub const REACH_HORIZON_S: f64 = 6.0;
 
-/// Margin added to the reachable-lane budget, metres.
-pub const REACH_MARGIN_M: f64 = 20.0;
+/// How far along its lanes an agent at `speed` gets in [`REACH_HORIZON_S`] at the least,
+/// braking at `brake` m/s^2 (0: no bound).
+pub fn min_travel(speed: f64, brake: f64) -> f64 {
+    if brake <= 0.0 {
+        return 0.0;
+    }
+    let t = REACH_HORIZON_S;
+    if speed > brake * t {
+        speed * t - 0.5 * brake * t * t
+    } else {
+        speed * speed / (2.0 * brake)
+    }
+}
 
 /// The future of one agent: 60 world-frame points and which are observed.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -152,13 +165,14 @@ pub struct Batch {
     pub futures: Vec<([[f32; 2]; FUTURE_STEPS], [bool; FUTURE_STEPS])>,
 }
 
-/// Builds a batch of `refs`. `intention_endpoints` (agent frame, metres; LAMP) gives the
-/// lane-prior distances; `None` leaves them out (MTR).
+/// Builds a batch of `refs`. `prior_points` (agent frame, metres; LAMP; see
+/// [`crate::loss::intention_prior_points`]) gives the lane-prior distances; `None` leaves
+/// them out (MTR).
 pub fn collate(
     config: &ModelConfig,
     scenes: &[SceneSample],
     refs: &[TargetRef],
-    intention_endpoints: Option<&[[f32; 2]]>,
+    prior_points: Option<&[[f32; 2]]>,
     device: &Device,
 ) -> Result<Batch, CollateError> {
     if refs.is_empty() {
@@ -216,17 +230,19 @@ pub fn collate(
                 }
             }
         }
-        if let Some(ends) = intention_endpoints {
+        if let Some(points) = prior_points {
             let speed = sample.scene.agents[r.agent]
                 .last_valid()
                 .map(|(_, s)| s.vx.hypot(s.vy) as f64)
                 .unwrap_or(0.0);
-            let budget = speed * REACH_HORIZON_S + REACH_MARGIN_M;
+            let budget = speed * REACH_HORIZON_S + config.reach_margin as f64;
             distances.extend(reachable_lane_distances(
                 &sample.map,
                 &f.frame,
-                ends,
+                points,
+                config.prior_points,
                 budget,
+                min_travel(speed, config.reach_brake as f64),
             ));
         }
         futures.push((points, valid));
@@ -234,8 +250,10 @@ pub fn collate(
     }
     let n = refs.len();
     let inputs = batch_tensors(config, &features, device);
-    let lane_distances = intention_endpoints
-        .map(|ends| Tensor::from_data(TensorData::new(distances, [n, ends.len()]), device));
+    let lane_distances = prior_points.map(|points| {
+        let k = points.len() / config.prior_points.max(1);
+        Tensor::from_data(TensorData::new(distances, [n, k]), device)
+    });
     let targets = TrainingTargets {
         future: Tensor::from_data(TensorData::new(future, [n, FUTURE_STEPS, 2]), device),
         future_valid: Tensor::from_data(TensorData::new(future_valid, [n, FUTURE_STEPS]), device),
@@ -338,6 +356,16 @@ pub fn codebook_health(usage: &[u64]) -> (usize, f64) {
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    #[test]
+    fn min_travel_brakes_to_a_stop_or_for_the_whole_horizon() {
+        assert_eq!(min_travel(10.0, 0.0), 0.0);
+        // 10 m/s at 4 m/s^2 stops after 12.5 m, within the 6 s.
+        assert!((min_travel(10.0, 4.0) - 12.5).abs() < 1e-9);
+        // 30 m/s at 4 m/s^2 still moves at 6 m/s after 6 s: 180 - 72 m.
+        assert!((min_travel(30.0, 4.0) - 108.0).abs() < 1e-9);
+        assert_eq!(min_travel(0.0, 4.0), 0.0);
+    }
 
     #[test]
     fn kmeans_finds_two_clusters() {

@@ -932,8 +932,7 @@ impl Traffic {
         let mut at = at;
         // A link too short to wait on between two intersections belongs to the box.
         while lanes[m.route[at] as usize].length < need
-            && m
-                .route
+            && m.route
                 .get(at + 1)
                 .is_some_and(|&n| lanes[n as usize].is_intersection)
         {
