@@ -133,7 +133,9 @@ pub struct ModelConfig {
     #[serde(default)]
     pub reach_brake: f32,
     /// Least distance between the primitive endpoints of the intentions the selector
-    /// passes on, metres: its top L are taken greedily, skipping near copies (0: plain top L).
+    /// passes on, metres: its top L are taken greedily among the intentions at least a
+    /// tenth as likely as its best, skipping near copies, then filled by probability
+    /// (0: plain top L).
     #[serde(default)]
     pub selection_spacing: f32,
     /// Weight of the intention-selector KL loss.
