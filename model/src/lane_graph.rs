@@ -19,6 +19,7 @@ use crate::frame::AgentFrame;
 use crate::loss::{TrainingTargets, endpoint_distances, intention_prior_points};
 use crate::model::LampModel;
 use crate::predictor::{ScenePredictor, TargetOutcome};
+use crate::train::min_travel;
 
 /// Largest lane-prior distance, metres: endpoints farther (or an empty reachable set)
 /// count as this far, which keeps P_lane finite.
@@ -101,9 +102,9 @@ pub struct AgentFuture {
 /// A stage-2 training batch of the targets `targets` (scene indices) of `scene`: the
 /// features (the same code as serving), each target's ground-truth future in its frame,
 /// the lane-prior distances of the model's intentions (their prior points) to its
-/// reachable lanes (within `budget_m`), and every context agent's future for the dense
-/// loss. Agents
-/// without an entry in `futures` count as unobserved.
+/// reachable lanes (within `budget_m`, beyond the config's braking bound), and every
+/// context agent's future for the dense loss. Agents without an entry in `futures` count
+/// as unobserved.
 pub fn training_batch(
     model: &LampModel,
     graph: &LaneGraph,
@@ -148,13 +149,16 @@ pub fn training_batch(
             let fut = f.agent_indices.get(slot).and_then(|&j| future_of(j));
             local(&f.frame, fut, &mut agent_future, &mut agent_valid);
         }
+        let speed = scene.agents[index]
+            .last_valid()
+            .map_or(0.0, |(_, s)| s.vx.hypot(s.vy) as f64);
         distances.extend(reachable_lane_distances(
             graph,
             &f.frame,
             &prior_points,
             per_intention,
             budget_m,
-            0.0,
+            min_travel(speed, config.reach_brake as f64),
         ));
         features.push(f);
     }
