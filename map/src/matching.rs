@@ -17,9 +17,12 @@ pub struct TrajectoryMatchConfig {
     /// Most links (successor or same-direction neighbour) between the lanes of two
     /// consecutive matched steps for them to count as connected.
     pub max_hops: usize,
-    /// A step shorter than this (metres) keeps the previous heading (a standing agent's
-    /// jitter says nothing about its direction).
-    pub min_step: f64,
+    /// The direction of travel is judged over displacements of at least this length
+    /// (metres): a point takes the heading of its displacement from the last point where
+    /// the heading was judged once that displacement is this long, and keeps the
+    /// previous heading until then. Tracker jitter of a standing agent (centimetres per
+    /// step, back and forth) says nothing about its direction.
+    pub min_displacement: f64,
     /// Most candidate lanes considered per step.
     pub max_candidates: usize,
 }
@@ -29,7 +32,7 @@ impl Default for TrajectoryMatchConfig {
         TrajectoryMatchConfig {
             width_margin: 0.0,
             max_hops: 3,
-            min_step: 0.05,
+            min_displacement: 1.0,
             max_candidates: 6,
         }
     }
@@ -188,17 +191,17 @@ impl ReachableSet<'_> {
         config: &TrajectoryMatchConfig,
     ) -> TrajectoryLaneMatch {
         let g = self.graph;
-        // Step headings.
+        // Step headings, judged over displacements of at least `min_displacement`.
         let mut heading = self.pose.rotation.angle();
-        let mut prev = Point2::from(self.pose.translation.vector);
+        let mut anchor = Point2::from(self.pose.translation.vector);
         let mut headings = Vec::with_capacity(points.len());
         for p in points {
-            let d = p - prev;
-            if d.norm() >= config.min_step {
+            let d = p - anchor;
+            if d.norm() >= config.min_displacement {
                 heading = d.y.atan2(d.x);
+                anchor = *p;
             }
             headings.push(heading);
-            prev = *p;
         }
         // Candidates per step.
         let search = g.max_lane_width() * 0.5 + config.width_margin.max(0.0);
@@ -382,6 +385,29 @@ mod tests {
         // Starting on the lane facing forward then reversing: against the direction.
         let m2 = g.match_trajectory(&pose_on(l, s0), &pts);
         assert!(m2.any_against_direction());
+    }
+
+    #[test]
+    fn a_standing_agent_s_jitter_is_not_against_the_direction() {
+        let g = graph();
+        let l = road_lane(&g);
+        let pose = pose_on(l, 10.0);
+        let c = l.point_at(10.0);
+        // Tracker jitter: back and forth by up to 12 cm along and across the lane.
+        let jitter = |t: usize| {
+            let a = (t as f64 * 2.3).sin() * 0.12;
+            let b = (t as f64 * 1.7).cos() * 0.06;
+            Point2::new(c.x + a, c.y + b)
+        };
+        let pts: Vec<Point2<f64>> = (1..=60).map(jitter).collect();
+        let m = g.match_trajectory(&pose, &pts);
+        assert!(m.follows_lane_rules(), "{:?}", m.steps);
+        // Creeping back 3 m at 5 cm per step is judged as driving backwards.
+        let creep: Vec<Point2<f64>> = (1..=60)
+            .map(|t| l.point_at(10.0 - 0.05 * t as f64))
+            .collect();
+        let m = g.match_trajectory(&pose, &creep);
+        assert!(m.any_against_direction(), "{:?}", m.steps);
     }
 
     #[test]

@@ -8,7 +8,9 @@
 //!   its first point lies on a lane reachable from the agent's current pose, every point
 //!   is matched to a lane within that lane's width, consecutive matched lanes are
 //!   connected in the graph (successors and same-direction left/right neighbours), and
-//!   no step drives against its lane's direction (heading difference over 90 degrees).
+//!   no step drives against its lane's direction (heading difference over 90 degrees;
+//!   the direction of travel is judged over displacements of at least a metre, so the
+//!   tracker jitter of a standing agent is not driving backwards).
 //!
 //! The same definition applies to every agent type (DESIGN.md section 7); for people on
 //! foot and on bicycles, who need not keep to lanes, the figure of the `vehicles`
