@@ -210,6 +210,9 @@ struct CurvePoint {
     nll: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     selector_kl: Option<f64>,
+    /// Lane-adherence loss (metres, summed over decoder layers), when weighted.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    lane: Option<f64>,
     elapsed_s: f64,
 }
 
@@ -733,7 +736,8 @@ fn stage2(
             format!("stage 2 epoch {}/{}", epoch + 1, s.epochs),
         );
         bar.set_position(state.step_in_epoch as u64);
-        let (mut sum, mut nll, mut kl, mut count) = (0.0, 0.0, 0.0, 0usize);
+        let (mut sum, mut nll, mut kl, mut lane, mut count) = (0.0, 0.0, 0.0, 0.0, 0usize);
+        let weighs_lane = model.config.lambda_lane > 0.0;
         let mut stopped = false;
         for step in state.step_in_epoch..steps {
             let chunk = &order[step * s.batch_size..((step + 1) * s.batch_size).min(order.len())];
@@ -745,6 +749,7 @@ fn stage2(
             }
             nll += scalar(loss.nll.clone());
             kl += scalar(loss.selector_kl.clone());
+            lane += scalar(loss.lane.clone());
             let grads = GradientsParams::from_grads(loss.total.backward(), &model);
             model = optim.step(s.lr_at(state.step, total_steps), model, grads);
             state.step += 1;
@@ -763,6 +768,7 @@ fn stage2(
                         loss: sum / count as f64,
                         nll: Some(nll / count as f64),
                         selector_kl: lamp.then_some(kl / count as f64),
+                        lane: weighs_lane.then_some(lane / count as f64),
                         elapsed_s: elapsed(state, start),
                         ..CurvePoint::default()
                     },
@@ -803,6 +809,7 @@ fn stage2(
             min_fde6: Some(fde),
             nll: Some(nll / count.max(1) as f64),
             selector_kl: lamp.then_some(kl / count.max(1) as f64),
+            lane: weighs_lane.then_some(lane / count.max(1) as f64),
             elapsed_s: elapsed(state, start),
             ..CurvePoint::default()
         };

@@ -142,6 +142,12 @@ pub struct ModelConfig {
     pub lambda_is: f32,
     /// Weight of the dense future prediction loss.
     pub lambda_dmp: f32,
+    /// Weight of the lane-adherence loss (a departure from the paper; 0: off): the mean
+    /// distance (metres) by which the points of every decoded mode but the positive one
+    /// lie outside the lanes the target can reach in 6 s accelerating at 2 m/s^2, plus
+    /// `reach_margin` ([`crate::loss::lane_adherence`]).
+    #[serde(default)]
+    pub lambda_lane: f32,
     /// Commitment weight beta of the plain VQ-VAE.
     #[serde(default = "default_vq_beta")]
     pub vq_beta: f32,
@@ -351,6 +357,7 @@ impl ModelConfig {
             ("selection_spacing", self.selection_spacing),
             ("lambda_is", self.lambda_is),
             ("lambda_dmp", self.lambda_dmp),
+            ("lambda_lane", self.lambda_lane),
             ("vq_beta", self.vq_beta),
         ] {
             if !(value.is_finite() && value >= 0.0) {
@@ -517,6 +524,14 @@ mod tests {
                 .unwrap_err()
                 .to_string()
                 .contains("prior_points")
+        );
+        let mut c = ModelConfig::lamp_s();
+        c.lambda_lane = -1.0;
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("lambda_lane")
         );
         let mut c = ModelConfig::lamp_s();
         c.reach_margin = -1.0;

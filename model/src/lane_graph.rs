@@ -16,7 +16,7 @@ use crate::features::{
     featurise_target,
 };
 use crate::frame::AgentFrame;
-use crate::loss::{TrainingTargets, endpoint_distances, intention_prior_points};
+use crate::loss::{LanePoints, TrainingTargets, endpoint_distances, intention_prior_points};
 use crate::model::LampModel;
 use crate::predictor::{ScenePredictor, TargetOutcome};
 use crate::train::min_travel;
@@ -24,6 +24,56 @@ use crate::train::min_travel;
 /// Largest lane-prior distance, metres: endpoints farther (or an empty reachable set)
 /// count as this far, which keeps P_lane finite.
 pub const MAX_LANE_DISTANCE_M: f32 = 100.0;
+
+/// Most reachable-lane points of one target for the lane-adherence loss
+/// ([`reachable_lane_points`]).
+pub const MAX_LANE_POINTS: usize = 256;
+
+/// Spacing of the reachable-lane points along the centerlines, metres.
+pub const LANE_POINT_SPACING_M: f64 = 2.0;
+
+/// Points along the centerlines of the lanes reachable from the frame's pose within
+/// `budget_m` metres along the lanes, every [`LANE_POINT_SPACING_M`], in the agent frame
+/// (metres), each with its radius: half the lane's width there plus half the spacing, so
+/// that a point on a reachable lane lies within the radius of one of them. At most
+/// [`MAX_LANE_POINTS`] (thinned to every n-th point, the radii widened to cover the
+/// gaps); empty when the pose matches no lane.
+pub fn reachable_lane_points(
+    graph: &LaneGraph,
+    frame: &AgentFrame,
+    budget_m: f64,
+) -> Vec<[f32; 3]> {
+    let reachable = graph.reachable_lanes(&frame_pose(frame), budget_m);
+    let mut out = Vec::new();
+    for r in reachable.lanes() {
+        let Some(lane) = graph.lane(r.lane_id) else {
+            continue;
+        };
+        let mut s = r.from_station;
+        loop {
+            let at = s.min(r.to_station);
+            let p = lane.point_at(at);
+            let local = frame.to_local([p.x as f32, p.y as f32]);
+            let radius = 0.5 * lane.width_at(at) + 0.5 * LANE_POINT_SPACING_M;
+            out.push([local[0], local[1], radius as f32]);
+            if s >= r.to_station {
+                break;
+            }
+            s += LANE_POINT_SPACING_M;
+        }
+    }
+    if out.len() > MAX_LANE_POINTS {
+        // Every `stride`-th point, each covering the gap to the next kept one.
+        let stride = out.len().div_ceil(MAX_LANE_POINTS);
+        let widen = (stride - 1) as f32 * 0.5 * LANE_POINT_SPACING_M as f32;
+        out = out
+            .iter()
+            .step_by(stride)
+            .map(|&[x, y, r]| [x, y, r + widen])
+            .collect();
+    }
+    out
+}
 
 /// The world pose of an agent frame in lamp-map's f64 types.
 pub fn frame_pose(frame: &AgentFrame) -> Isometry2<f64> {
@@ -142,6 +192,7 @@ pub fn training_batch(
     let (mut future, mut future_valid) = (Vec::new(), Vec::new());
     let (mut agent_future, mut agent_valid) = (Vec::new(), Vec::new());
     let mut distances = Vec::new();
+    let mut lane_points = Vec::new();
     for &index in targets {
         let f = featurise_target(config, scene, index, graph)?;
         local(&f.frame, future_of(index), &mut future, &mut future_valid);
@@ -160,6 +211,9 @@ pub fn training_batch(
             budget_m,
             min_travel(speed, config.reach_brake as f64),
         ));
+        if config.lambda_lane > 0.0 {
+            lane_points.push(reachable_lane_points(graph, &f.frame, budget_m));
+        }
         features.push(f);
     }
     let b = features.len();
@@ -170,6 +224,7 @@ pub fn training_batch(
         future_valid: Tensor::from_data(TensorData::new(future_valid, [b, FUTURE_STEPS]), device),
         lane_distances: (k == config.k)
             .then(|| Tensor::from_data(TensorData::new(distances, [b, k]), device)),
+        lane_points: (config.lambda_lane > 0.0).then(|| LanePoints::new(&lane_points, device)),
         agent_futures: Tensor::from_data(
             TensorData::new(agent_future, [b, a, FUTURE_STEPS, 2]),
             device,
@@ -328,6 +383,33 @@ mod tests {
         assert_eq!(both, vec![d[1]]);
         assert!(d[0] < 0.5, "{d:?}");
         assert!(d[1] > 10.0 && d[1] <= MAX_LANE_DISTANCE_M, "{d:?}");
+    }
+
+    #[test]
+    fn reachable_lane_points_start_at_the_agent_and_stay_within_the_budget() {
+        let graph = LaneGraph::default_map();
+        let agent = agent_on_lane(&graph, 0, 1);
+        let (_, last) = agent.last_valid().unwrap();
+        let frame = AgentFrame::of_state(last);
+        let points = reachable_lane_points(&graph, &frame, 40.0);
+        assert!(
+            points.len() > 10 && points.len() <= MAX_LANE_POINTS,
+            "{}",
+            points.len()
+        );
+        // A point of the agent's own lane lies at the agent, and none lies farther than
+        // the budget along the lanes (straight-line distance is never longer).
+        assert!(points.iter().any(|p| p[0].hypot(p[1]) < 1.5), "{points:?}");
+        for p in &points {
+            assert!(
+                p[0].hypot(p[1]) <= 40.0 + LANE_POINT_SPACING_M as f32,
+                "{p:?}"
+            );
+            assert!(p[2] > 1.0 && p[2] < 5.0, "radius {p:?}");
+        }
+        // Off the map: no reachable lane, no point.
+        let far = AgentFrame::new(50_000.0, 0.0, 0.0);
+        assert!(reachable_lane_points(&graph, &far, 40.0).is_empty());
     }
 
     #[test]

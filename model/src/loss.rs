@@ -30,6 +30,82 @@ pub fn selector_kl(prior: Tensor<2>, logits: Tensor<2>) -> Tensor<1> {
         .div_scalar(b as f32)
 }
 
+/// Where a padded lane point lies, metres from the agent: never the nearest.
+const PADDING_DISTANCE_M: f32 = 1000.0;
+
+/// Every `LANE_STEP_STRIDE`-th step of a mode (ending at the last) is judged by
+/// [`lane_adherence`].
+const LANE_STEP_STRIDE: usize = 3;
+
+/// The points of each target's reachable lanes, for [`lane_adherence`].
+#[derive(Debug, Clone)]
+pub struct LanePoints {
+    /// Centerline points `[B, R, 2]`, metres, agent frame (padding far away).
+    pub points: Tensor<3>,
+    /// Radius of each point `[B, R]`, metres: within it a position is on that lane.
+    pub radius: Tensor<2>,
+    /// Whether the target has any reachable lane `[B]` (1 or 0).
+    pub present: Tensor<1>,
+}
+
+impl LanePoints {
+    /// Stacks per-target points `[x, y, radius]` (agent frame, metres; see
+    /// [`crate::lane_graph::reachable_lane_points`]), padded to the longest.
+    pub fn new(per_target: &[Vec<[f32; 3]>], device: &Device) -> LanePoints {
+        let b = per_target.len();
+        let r = per_target.iter().map(Vec::len).max().unwrap_or(0).max(1);
+        let mut points = Vec::with_capacity(b * r * 2);
+        let mut radius = Vec::with_capacity(b * r);
+        let mut present = Vec::with_capacity(b);
+        for target in per_target {
+            for i in 0..r {
+                let [x, y, rad] =
+                    target
+                        .get(i)
+                        .copied()
+                        .unwrap_or([PADDING_DISTANCE_M, PADDING_DISTANCE_M, 0.0]);
+                points.extend_from_slice(&[x, y]);
+                radius.push(rad);
+            }
+            present.push(if target.is_empty() { 0.0 } else { 1.0 });
+        }
+        LanePoints {
+            points: Tensor::from_data(TensorData::new(points, [b, r, 2]), device),
+            radius: Tensor::from_data(TensorData::new(radius, [b, r]), device),
+            present: Tensor::from_data(TensorData::new(present, [b]), device),
+        }
+    }
+}
+
+/// The lane-adherence loss `[1]`: the mean distance (metres) by which the points of the
+/// modes `mu [B, L, 60, 2]` (scaled agent frame; every third step) lie outside the
+/// target's reachable lanes (outside the radius of every lane point), over the modes
+/// that `weight [B, L]` (1 or 0) keeps and the targets that have reachable lanes.
+pub fn lane_adherence(mu: Tensor<4>, lanes: &LanePoints, weight: Tensor<2>) -> Tensor<1> {
+    let [b, l, t, _] = mu.dims();
+    let steps: Vec<i64> = (0..t)
+        .filter(|s| (t - 1 - s) % LANE_STEP_STRIDE == 0)
+        .map(|s| s as i64)
+        .collect();
+    let n = steps.len();
+    let device = mu.device();
+    let idx = Tensor::<1, Int>::from_data(TensorData::new(steps, [n]), &device);
+    let p = mu
+        .select(2, idx)
+        .reshape([b, l * n, 2])
+        .div_scalar(POSITION_SCALE);
+    let q = lanes.points.clone();
+    let p2 = p.clone().powf_scalar(2.0).sum_dim(2); // [B, LN, 1]
+    let q2 = q.clone().powf_scalar(2.0).sum_dim(2).swap_dims(1, 2); // [B, 1, R]
+    let cross = p.matmul(q.swap_dims(1, 2)); // [B, LN, R]
+    let d = (p2 + q2 - cross.mul_scalar(2.0)).clamp_min(1e-6).sqrt();
+    let excess = d - lanes.radius.clone().unsqueeze_dim::<3>(1);
+    let outside = excess.min_dim(2).clamp_min(0.0).reshape([b, l, n]);
+    let per_mode = outside.mean_dim(2).reshape([b, l]);
+    let kept = weight * lanes.present.clone().unsqueeze_dim::<2>(1);
+    (per_mode * kept.clone()).sum() / kept.sum().clamp_min(1.0)
+}
+
 /// The distances d_k `[K]` (metres) from the endpoint of each primitive (agent frame,
 /// metres) to the reachable-lane set, given `distance_to` of a world-frame point.
 pub fn endpoint_distances(
@@ -75,6 +151,9 @@ pub struct TrainingTargets {
     /// Lane-prior distances d_k of each intention (its prior points) to the target's
     /// reachable lanes `[B, K]`, metres (LAMP only; ignored for MTR).
     pub lane_distances: Option<Tensor<2>>,
+    /// The target's reachable-lane points for the lane-adherence loss (when the config
+    /// weights it).
+    pub lane_points: Option<LanePoints>,
     /// Ground-truth futures of every context agent `[B, A, 60, 2]`, metres, target frame.
     pub agent_futures: Tensor<4>,
     /// Which of those steps are observed `[B, A, 60]` (1 or 0).
@@ -94,6 +173,9 @@ pub struct Stage2Loss {
     pub selector_kl: Tensor<1>,
     /// Dense future prediction loss L_DMP.
     pub dmp: Tensor<1>,
+    /// Lane-adherence loss of the modes, summed over decoder layers (zero without lane
+    /// points).
+    pub lane: Tensor<1>,
 }
 
 /// Bivariate Gaussian NLL per step `[B, 60]` of the modes picked by `best [B]`.
@@ -198,6 +280,7 @@ pub fn stage2_loss(
     let valid_count = valid.clone().sum_dim(1).clamp_min(1.0); // [B, 1]
     let mut nll = Tensor::<1>::zeros([1], &device);
     let mut score_ce = Tensor::<1>::zeros([1], &device);
+    let mut lane = Tensor::<1>::zeros([1], &device);
     let intention_best = match config.positive_mode {
         PositiveMode::Intention => Some(intention_positive(
             out.intention_paths.clone(),
@@ -214,8 +297,14 @@ pub fn stage2_loss(
         let step_nll = gmm_nll_of(layer, best.clone(), gt.clone());
         nll = nll + ((step_nll * valid.clone()).sum_dim(1) / valid_count.clone()).mean();
         let log_p = log_softmax(layer.scores.clone(), 1);
-        let picked = log_p.gather(1, best.reshape([b, 1]));
+        let picked = log_p.gather(1, best.clone().reshape([b, 1]));
         score_ce = score_ce - picked.mean();
+        if let Some(points) = &targets.lane_points {
+            // Every mode but the positive one, which the NLL already draws to the truth.
+            let l = layer.scores.dims()[1];
+            let others = best.clone().one_hot::<2>(l).float().neg().add_scalar(1.0);
+            lane = lane + lane_adherence(layer.mu.clone(), points, others);
+        }
     }
     let selector = match (&out.selector_logits, &targets.lane_distances) {
         (Some(logits), Some(d)) => selector_kl(lane_prior(d.clone(), config.alpha), logits.clone()),
@@ -231,13 +320,15 @@ pub fn stage2_loss(
     let total = nll.clone()
         + score_ce.clone()
         + selector.clone().mul_scalar(config.lambda_is)
-        + dmp.clone().mul_scalar(config.lambda_dmp);
+        + dmp.clone().mul_scalar(config.lambda_dmp)
+        + lane.clone().mul_scalar(config.lambda_lane);
     Stage2Loss {
         total,
         nll,
         score_ce,
         selector_kl: selector,
         dmp,
+        lane,
     }
 }
 
@@ -272,6 +363,41 @@ mod tests {
     use crate::features::tests::straight_road_scene;
     use crate::features::{batch_tensors, featurise_target};
     use lamp_shared::limits::FUTURE_STEPS;
+
+    #[test]
+    fn lane_adherence_is_the_distance_outside_the_nearest_lane_point() {
+        let device = Device::flex();
+        // One target, lane points along x every metre with radius 2; a second target
+        // without lanes.
+        let along: Vec<[f32; 3]> = (0..120).map(|i| [i as f32, 0.0, 2.0]).collect();
+        let lanes = LanePoints::new(&[along, Vec::new()], &device);
+        let mode = |y: f32| -> Vec<f32> {
+            (0..60)
+                .flat_map(|t| [t as f32 * POSITION_SCALE, y * POSITION_SCALE])
+                .collect()
+        };
+        let mu = |y0: f32, y1: f32| {
+            let mut v = mode(y0);
+            v.extend(mode(y1));
+            v.extend(mode(50.0));
+            v.extend(mode(50.0));
+            Tensor::<4>::from_data(TensorData::new(v, [2, 2, 60, 2]), &device)
+        };
+        // On the lane: nothing; the target without lanes never counts.
+        let all = Tensor::<2>::ones([2, 2], &device);
+        let on = lane_adherence(mu(0.0, 1.5), &lanes, all.clone()).into_scalar::<f32>();
+        assert!(on.abs() < 1e-4, "{on}");
+        // One mode 5 m to the side: 3 m outside the radius, half of the modes.
+        let off = lane_adherence(mu(0.0, 5.0), &lanes, all).into_scalar::<f32>();
+        assert!((off - 1.5).abs() < 1e-3, "{off}");
+        // Weighted out, the mode off the lane does not count.
+        let first = Tensor::<2>::from_data(
+            TensorData::new(vec![1.0f32, 0.0, 1.0, 1.0], [2, 2]),
+            &device,
+        );
+        let kept = lane_adherence(mu(0.0, 5.0), &lanes, first).into_scalar::<f32>();
+        assert!(kept.abs() < 1e-4, "{kept}");
+    }
 
     #[test]
     fn the_intention_positive_is_the_intention_nearest_the_last_observed_point() {
@@ -373,6 +499,7 @@ mod tests {
                 burn::tensor::Distribution::Uniform(0.0, 10.0),
                 &device,
             )),
+            lane_points: None,
             agent_futures: Tensor::zeros([2, a, 60, 2], &device),
             agent_futures_valid: Tensor::ones([2, a, 60], &device),
         };
@@ -410,6 +537,27 @@ mod tests {
         );
         assert!(s1.total.into_scalar::<f32>().is_finite());
         assert_eq!(s1.indices.dims(), [2]);
+        // With lane points far to the side and a weight: a positive lane term whose
+        // gradient reaches the decoder heads.
+        let mut with_lane = model.clone();
+        with_lane.config.lambda_lane = 2.0;
+        let side: Vec<[f32; 3]> = (0..40).map(|i| [i as f32 * 2.0, 30.0, 2.5]).collect();
+        let lane_targets = TrainingTargets {
+            lane_points: Some(LanePoints::new(&[side.clone(), side], &device)),
+            ..targets
+        };
+        let lane = stage2_loss(&with_lane, &batch, &lane_targets);
+        let lane_term = lane.lane.clone().into_scalar::<f32>();
+        assert!(lane_term > 1.0 && lane_term.is_finite(), "{lane_term}");
+        let lane_grads = lane.total.backward();
+        let head = with_lane.heads[1].weight.val().grad(&lane_grads);
+        assert!(
+            head.expect("head gradient")
+                .abs()
+                .sum()
+                .into_scalar::<f32>()
+                > 0.0
+        );
     }
 
     #[test]

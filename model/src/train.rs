@@ -22,12 +22,24 @@ use crate::features::{
     BatchTensors, FeatureError, POSITION_SCALE, TargetFeatures, batch_tensors, featurise_target,
 };
 use crate::frame::AgentFrame;
-use crate::lane_graph::reachable_lane_distances;
-use crate::loss::TrainingTargets;
+use crate::lane_graph::{reachable_lane_distances, reachable_lane_points};
+use crate::loss::{LanePoints, TrainingTargets};
 
 /// Horizon of the reachable-lane search, seconds: budget = speed x horizon, plus the
 /// model config's `reach_margin`.
 pub const REACH_HORIZON_S: f64 = 6.0;
+
+/// Acceleration (m/s^2) that the lane-adherence loss's reachable lanes allow for: they
+/// reach as far as accelerating this hard from the current speed for
+/// [`REACH_HORIZON_S`] takes the agent, plus the config's `reach_margin`.
+pub const LANE_POINT_ACCELERATION: f64 = 2.0;
+
+/// The budget (metres along the lanes) of the lane-adherence loss's reachable lanes for
+/// an agent at `speed` (see [`LANE_POINT_ACCELERATION`]).
+pub fn lane_point_budget(speed: f64, margin: f64) -> f64 {
+    let t = REACH_HORIZON_S;
+    speed * t + 0.5 * LANE_POINT_ACCELERATION * t * t + margin
+}
 
 /// How far along its lanes an agent at `speed` gets in [`REACH_HORIZON_S`] at the least,
 /// braking at `brake` m/s^2 (0: no bound).
@@ -186,6 +198,7 @@ pub fn collate(
     let mut agent_futures = vec![0.0f32; refs.len() * a_slots * FUTURE_STEPS * 2];
     let mut agent_valid = vec![0.0f32; refs.len() * a_slots * FUTURE_STEPS];
     let mut distances: Vec<f32> = Vec::new();
+    let mut lane_points = Vec::new();
     for (b, r) in refs.iter().enumerate() {
         let missing = CollateError::NoSuchTarget {
             scene: r.scene,
@@ -230,12 +243,19 @@ pub fn collate(
                 }
             }
         }
+        let speed = sample.scene.agents[r.agent]
+            .last_valid()
+            .map(|(_, s)| s.vx.hypot(s.vy) as f64)
+            .unwrap_or(0.0);
+        let budget = speed * REACH_HORIZON_S + config.reach_margin as f64;
+        if config.lambda_lane > 0.0 {
+            lane_points.push(reachable_lane_points(
+                &sample.map,
+                &f.frame,
+                lane_point_budget(speed, config.reach_margin as f64),
+            ));
+        }
         if let Some(points) = prior_points {
-            let speed = sample.scene.agents[r.agent]
-                .last_valid()
-                .map(|(_, s)| s.vx.hypot(s.vy) as f64)
-                .unwrap_or(0.0);
-            let budget = speed * REACH_HORIZON_S + config.reach_margin as f64;
             distances.extend(reachable_lane_distances(
                 &sample.map,
                 &f.frame,
@@ -258,6 +278,7 @@ pub fn collate(
         future: Tensor::from_data(TensorData::new(future, [n, FUTURE_STEPS, 2]), device),
         future_valid: Tensor::from_data(TensorData::new(future_valid, [n, FUTURE_STEPS]), device),
         lane_distances,
+        lane_points: (config.lambda_lane > 0.0).then(|| LanePoints::new(&lane_points, device)),
         agent_futures: Tensor::from_data(
             TensorData::new(agent_futures, [n, a_slots, FUTURE_STEPS, 2]),
             device,
