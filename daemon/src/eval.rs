@@ -406,6 +406,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     );
     print!("{}", outcome.report.to_markdown());
     println!();
+    let failures = outcome.report.fr_failures_markdown();
+    if !failures.is_empty() {
+        println!("Why modes fail FR (share of all modes, first rule broken):\n");
+        print!("{failures}");
+        println!();
+    }
     for ((name, u), t) in args
         .predictors
         .iter()

@@ -96,7 +96,33 @@ fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
         assert!((0.0..=1.0 + 1e-9).contains(&gap), "brier term {gap}");
         assert!(number(row, "FR") <= number(row, "DAC") + 1e-12);
         assert!(number(row, "minADE6") < 100.0);
+        // Every mode is feasible or fails one rule first: the shares sum to 1 with FR,
+        // and outside-the-area failures are exactly what DAC misses.
+        let failures = &row["fr_failures"];
+        let shares: f64 = [
+            "outside_drivable_area",
+            "start_lane_unreachable",
+            "off_lane",
+            "disconnected",
+            "against_direction",
+        ]
+        .iter()
+        .map(|k| number(failures, k))
+        .sum();
+        assert!(
+            (shares + number(row, "FR") - 1.0).abs() < 1e-9,
+            "{failures}"
+        );
+        let outside = number(failures, "outside_drivable_area");
+        assert!(
+            (outside - (1.0 - number(row, "DAC"))).abs() < 1e-9,
+            "{failures}"
+        );
     }
+    assert!(
+        stdout.contains("| predictor | subset | FR | outside drivable area |"),
+        "{stdout}"
+    );
 
     // The dump: one entry per predictor and scored agent, world frame.
     let dumped: serde_json::Value =

@@ -7,16 +7,66 @@ use crate::forecast::{GroundTruth, MetricsError, Modes};
 use lamp_shared::{AgentType, MODES};
 use serde::{Deserialize, Serialize};
 
-/// Which modes of a forecast are feasible, as judged against the map.
+/// Why a mode fails FR: the first rule it breaks, in the order they are checked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrFailure {
+    /// A point lies outside the drivable area (the mode fails DAC too).
+    OutsideDrivableArea,
+    /// The first point's lane is not reachable from the agent's pose.
+    StartLaneUnreachable,
+    /// A point lies on no lane (not within any lane's width).
+    OffLane,
+    /// Two consecutive matched lanes are not connected in the lane graph.
+    Disconnected,
+    /// A step drives against its lane's direction.
+    AgainstDirection,
+}
+
+impl FrFailure {
+    /// Every failure, in the order the rules are checked.
+    pub const ALL: [FrFailure; 5] = [
+        FrFailure::OutsideDrivableArea,
+        FrFailure::StartLaneUnreachable,
+        FrFailure::OffLane,
+        FrFailure::Disconnected,
+        FrFailure::AgainstDirection,
+    ];
+
+    /// The column name of the failure table.
+    pub fn name(self) -> &'static str {
+        match self {
+            FrFailure::OutsideDrivableArea => "outside drivable area",
+            FrFailure::StartLaneUnreachable => "start lane unreachable",
+            FrFailure::OffLane => "off lane",
+            FrFailure::Disconnected => "disconnected",
+            FrFailure::AgainstDirection => "against direction",
+        }
+    }
+}
+
+/// Which modes of a forecast are feasible, as judged against the map, and why the others
+/// are not.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Feasibility {
     /// Mode k has every point in the drivable area (the DAC test).
     pub in_drivable_area: [bool; MODES],
     /// Mode k passes DAC and the lane rules (the FR test); implies `in_drivable_area[k]`.
     pub feasible: [bool; MODES],
+    /// Why mode k fails FR (`None` where it is feasible).
+    pub failures: [Option<FrFailure>; MODES],
 }
 
 impl Feasibility {
+    /// The judgement of modes that fail as `failures` says (`None`: feasible).
+    pub fn from_failures(failures: [Option<FrFailure>; MODES]) -> Feasibility {
+        Feasibility {
+            in_drivable_area: failures.map(|f| f != Some(FrFailure::OutsideDrivableArea)),
+            feasible: failures.map(|f| f.is_none()),
+            failures,
+        }
+    }
+
     /// DAC of one agent: the share of its modes wholly in the drivable area.
     pub fn dac(&self) -> f64 {
         share(&self.in_drivable_area)
@@ -112,6 +162,8 @@ struct Sums {
     dac: f64,
     fr: f64,
     dwf: f64,
+    /// Per [`FrFailure::ALL`]: the sum over judged agents of the share of modes failing so.
+    failures: [f64; 5],
 }
 
 impl Sums {
@@ -129,6 +181,10 @@ impl Sums {
             self.dac += f.dac();
             self.fr += f.fr();
             self.dwf += dwf;
+            for (sum, kind) in self.failures.iter_mut().zip(FrFailure::ALL) {
+                let n = f.failures.iter().filter(|&&x| x == Some(kind)).count();
+                *sum += n as f64 / MODES as f64;
+            }
         }
     }
 
@@ -145,6 +201,9 @@ impl Sums {
         self.dac += o.dac;
         self.fr += o.fr;
         self.dwf += o.dwf;
+        for (a, b) in self.failures.iter_mut().zip(o.failures) {
+            *a += b;
+        }
     }
 
     fn row(&self, predictor: &str, subset: Subset) -> EvalRow {
@@ -165,7 +224,43 @@ impl Sums {
             apd: mean(self.apd, n),
             fpd: mean(self.fpd, n),
             dwf: mean(self.dwf, j),
+            fr_failures: (j > 0).then(|| FrFailureShares {
+                outside_drivable_area: self.failures[0] / j as f64,
+                start_lane_unreachable: self.failures[1] / j as f64,
+                off_lane: self.failures[2] / j as f64,
+                disconnected: self.failures[3] / j as f64,
+                against_direction: self.failures[4] / j as f64,
+            }),
         }
+    }
+}
+
+/// The share of all modes (of the agents judged) that fail FR for each reason; with FR
+/// they sum to 1.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FrFailureShares {
+    /// A point outside the drivable area.
+    pub outside_drivable_area: f64,
+    /// The first point's lane is not reachable.
+    pub start_lane_unreachable: f64,
+    /// A point on no lane.
+    pub off_lane: f64,
+    /// Consecutive lanes not connected.
+    pub disconnected: f64,
+    /// A step against the lane's direction.
+    pub against_direction: f64,
+}
+
+impl FrFailureShares {
+    /// The shares in the order of [`FrFailure::ALL`].
+    pub fn values(&self) -> [f64; 5] {
+        [
+            self.outside_drivable_area,
+            self.start_lane_unreachable,
+            self.off_lane,
+            self.disconnected,
+            self.against_direction,
+        ]
     }
 }
 
@@ -269,6 +364,9 @@ pub struct EvalRow {
     /// Diversity (final pairwise displacement) within the feasible modes.
     #[serde(rename = "DwF")]
     pub dwf: Option<f64>,
+    /// Why modes fail FR, where feasibility was judged.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fr_failures: Option<FrFailureShares>,
 }
 
 /// The figures of one evaluation: the JSON of `lampd eval --json`.
@@ -343,6 +441,41 @@ impl EvalReport {
         }
         out
     }
+
+    /// Why modes fail FR, as markdown: per row with a feasibility judgement, the share of
+    /// all its modes that break each rule first ([`FrFailure::ALL`]), three decimals.
+    /// Empty when no row was judged.
+    pub fn fr_failures_markdown(&self) -> String {
+        let judged: Vec<(&EvalRow, FrFailureShares)> = self
+            .rows
+            .iter()
+            .filter_map(|r| r.fr_failures.map(|f| (r, f)))
+            .collect();
+        if judged.is_empty() {
+            return String::new();
+        }
+        let mut out = String::from("| predictor | subset | FR |");
+        for f in FrFailure::ALL {
+            out.push_str(&format!(" {} |", f.name()));
+        }
+        out.push_str("\n|---|---|---:|");
+        for _ in FrFailure::ALL {
+            out.push_str("---:|");
+        }
+        out.push('\n');
+        for (row, shares) in judged {
+            out.push_str(&format!("| {} | {} |", row.predictor, row.subset.name()));
+            match row.fr {
+                Some(fr) => out.push_str(&format!(" {fr:.3} |")),
+                None => out.push_str(" - |"),
+            }
+            for v in shares.values() {
+                out.push_str(&format!(" {v:.3} |"));
+            }
+            out.push('\n');
+        }
+        out
+    }
 }
 
 #[cfg(test)]
@@ -373,9 +506,16 @@ mod tests {
                 apd: ade * 10.0,
                 fpd: fde * 10.0,
             },
-            feasibility: feas.map(|(d, f)| Feasibility {
-                in_drivable_area: d,
-                feasible: f,
+            feasibility: feas.map(|(d, f)| {
+                Feasibility::from_failures(std::array::from_fn(|k| {
+                    if !d[k] {
+                        Some(FrFailure::OutsideDrivableArea)
+                    } else if !f[k] {
+                        Some(FrFailure::Disconnected)
+                    } else {
+                        None
+                    }
+                }))
             }),
             dwf: feas.map(|_| 1.5),
         }
@@ -414,6 +554,19 @@ mod tests {
         assert!(eq(v.apd, 15.0));
         assert!(eq(v.fpd, 20.0));
         assert!(eq(v.dwf, 1.5));
+        // Failures: A has 3 disconnected modes, B 3 outside the area and 3 disconnected;
+        // with FR they account for every mode.
+        let f = v.fr_failures.unwrap();
+        assert!(eq(Some(f.outside_drivable_area), 0.25));
+        assert!(eq(Some(f.disconnected), 0.5));
+        assert!(eq(
+            Some(f.off_lane + f.start_lane_unreachable + f.against_direction),
+            0.0
+        ));
+        assert!(eq(
+            Some(f.values().iter().sum::<f64>() + v.fr.unwrap()),
+            1.0
+        ));
         let a = agg.row("x", Subset::All);
         assert_eq!(a.count, 3);
         assert!(eq(a.min_ade, 3.5 / 3.0));
@@ -473,10 +626,7 @@ mod tests {
     fn json_has_the_issue_field_names_and_round_trips() {
         let gt = GroundTruth::full(std::array::from_fn(|t| [t as f32, 0.0]));
         let modes: Modes = [gt.points; MODES];
-        let feas = Feasibility {
-            in_drivable_area: [true; MODES],
-            feasible: [true; MODES],
-        };
+        let feas = Feasibility::from_failures([None; MODES]);
         let m = agent_metrics(&modes, &[1.0 / 6.0; MODES], &gt, Some(feas)).unwrap();
         let mut agg = Aggregator::new();
         agg.add(AgentType::Vehicle, &m);
@@ -513,7 +663,9 @@ mod tests {
         ] {
             assert!(keys.contains(&key), "missing {key} in {keys:?}");
         }
-        assert_eq!(keys.len(), 13);
+        // And why modes fail FR, where it was judged.
+        assert!(keys.contains(&"fr_failures"), "{keys:?}");
+        assert_eq!(keys.len(), 14);
         // Exact modes, uniform probabilities: minADE = 0, brier = (5/6)^2.
         assert_eq!(row["minADE6"], 0.0);
         let b = row["b_minFDE6"].as_f64().unwrap();

@@ -16,9 +16,9 @@
 //! foot and on bicycles, who need not keep to lanes, the figure of the `vehicles`
 //! subset is the meaningful one.
 
-use crate::aggregate::Feasibility;
+use crate::aggregate::{Feasibility, FrFailure};
 use crate::forecast::Modes;
-use lamp_map::{Isometry2, LaneGraph, Point2, TrajectoryMatchConfig, Vector2};
+use lamp_map::{Isometry2, LaneGraph, Point2, TrajectoryLaneMatch, TrajectoryMatchConfig, Vector2};
 use lamp_shared::{AgentState, MODES};
 
 /// Distance (metres) added to the longest mode's path length for the reachable-lane
@@ -67,20 +67,31 @@ pub fn feasibility(graph: &LaneGraph, current_pose: &Isometry2<f64>, modes: &Mod
             longest = longest.max(length);
         }
     }
-    let mut feasible = [false; MODES];
+    let mut failures = [Some(FrFailure::OutsideDrivableArea); MODES];
     if in_drivable_area.iter().any(|&d| d) {
         let reachable = graph.reachable_lanes(current_pose, longest + REACHABLE_MARGIN_M);
         let config = TrajectoryMatchConfig::default();
         for (k, mode) in points.iter().enumerate() {
-            feasible[k] = in_drivable_area[k]
-                && reachable
-                    .match_trajectory(mode, &config)
-                    .follows_lane_rules();
+            if in_drivable_area[k] {
+                failures[k] = lane_rule_failure(&reachable.match_trajectory(mode, &config));
+            }
         }
     }
-    Feasibility {
-        in_drivable_area,
-        feasible,
+    Feasibility::from_failures(failures)
+}
+
+/// The first lane rule a matched trajectory breaks, in the order FR states them.
+fn lane_rule_failure(m: &TrajectoryLaneMatch) -> Option<FrFailure> {
+    if m.follows_lane_rules() {
+        None
+    } else if !m.start_lane_reachable {
+        Some(FrFailure::StartLaneUnreachable)
+    } else if m.steps.is_empty() || !m.all_matched() {
+        Some(FrFailure::OffLane)
+    } else if !m.all_connected() {
+        Some(FrFailure::Disconnected)
+    } else {
+        Some(FrFailure::AgainstDirection)
     }
 }
 
@@ -152,8 +163,8 @@ mod tests {
     /// - D: east, drifting 0.2 m per step north up to y = 4 (inside lane 2, westbound):
     ///   in the area, but drives east on a westbound lane (and lane 2 is no lane-change
     ///   target of lane 1): DAC, not FR. Ends (70, 4).
-    /// - E: standing still at (10, 0): DAC; steps under 5 cm keep the pose heading, so
-    ///   it stays on lane 1 in its direction: FR. Ends (10, 0).
+    /// - E: standing still at (10, 0): DAC; displacements under 1 m keep the pose
+    ///   heading, so it stays on lane 1 in its direction: FR. Ends (10, 0).
     /// - F: east, drifting 0.2 m per step south to y = -3.5 (lane 3's centerline): DAC;
     ///   FR only when lane 3 is lane 1's right neighbour. Ends (70, -3.5).
     fn modes() -> Modes {
@@ -188,6 +199,19 @@ mod tests {
         assert_eq!(f.feasible, [true, false, false, false, true, false]);
         assert!((f.dac() - 5.0 / 6.0).abs() < 1e-12);
         assert!((f.fr() - 2.0 / 6.0).abs() < 1e-12);
+        // Why: B reverses, C leaves the area, D and F cross to lanes lane 1 has no link to.
+        use FrFailure::*;
+        assert_eq!(
+            f.failures,
+            [
+                None,
+                Some(AgainstDirection),
+                Some(OutsideDrivableArea),
+                Some(Disconnected),
+                None,
+                Some(Disconnected)
+            ]
+        );
         let gt = GroundTruth::full(modes()[0]);
         let m = agent_metrics(&modes(), &[1.0 / 6.0; MODES], &gt, Some(f)).unwrap();
         assert!((m.dwf.unwrap() - 60.0).abs() < 1e-6);

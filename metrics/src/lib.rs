@@ -42,8 +42,8 @@ pub mod forecast;
 
 pub use accuracy::{Accuracy, MISS_THRESHOLD_M, accuracy};
 pub use aggregate::{
-    AgentMetrics, Aggregator, EvalReport, EvalRow, Feasibility, Subset, TABLE_COLUMNS,
-    agent_metrics,
+    AgentMetrics, Aggregator, EvalReport, EvalRow, Feasibility, FrFailure, FrFailureShares, Subset,
+    TABLE_COLUMNS, agent_metrics,
 };
 pub use diversity::{
     Diversity, diversity, diversity_within_feasible, mean_pairwise_endpoint_distance,

@@ -19,7 +19,7 @@ use crate::frame::AgentFrame;
 use crate::loss::{LanePoints, TrainingTargets, endpoint_distances, intention_prior_points};
 use crate::model::LampModel;
 use crate::predictor::{ScenePredictor, TargetOutcome};
-use crate::train::min_travel;
+use crate::train::{lane_point_budget, min_travel};
 
 /// Largest lane-prior distance, metres: endpoints farther (or an empty reachable set)
 /// count as this far, which keeps P_lane finite.
@@ -152,9 +152,10 @@ pub struct AgentFuture {
 /// A stage-2 training batch of the targets `targets` (scene indices) of `scene`: the
 /// features (the same code as serving), each target's ground-truth future in its frame,
 /// the lane-prior distances of the model's intentions (their prior points) to its
-/// reachable lanes (within `budget_m`, beyond the config's braking bound), and every
-/// context agent's future for the dense loss. Agents without an entry in `futures` count
-/// as unobserved.
+/// reachable lanes (within `budget_m`, beyond the config's braking bound), the
+/// reachable-lane points of the lane-adherence loss when the config weights it (as
+/// `collate` builds them), and every context agent's future for the dense loss. Agents
+/// without an entry in `futures` count as unobserved.
 pub fn training_batch(
     model: &LampModel,
     graph: &LaneGraph,
@@ -212,7 +213,11 @@ pub fn training_batch(
             min_travel(speed, config.reach_brake as f64),
         ));
         if config.lambda_lane > 0.0 {
-            lane_points.push(reachable_lane_points(graph, &f.frame, budget_m));
+            lane_points.push(reachable_lane_points(
+                graph,
+                &f.frame,
+                lane_point_budget(speed, config.reach_margin as f64),
+            ));
         }
         features.push(f);
     }
