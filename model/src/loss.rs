@@ -477,6 +477,11 @@ mod tests {
         assert!(elsewhere > 0.1, "{elsewhere}");
     }
 
+    /// Whether a parameter got a gradient with some nonzero entry.
+    fn has_gradient(grad: Option<Tensor<2>>) -> bool {
+        grad.is_some_and(|g| g.abs().sum().into_scalar::<f32>() > 0.0)
+    }
+
     #[test]
     fn stage_losses_are_finite_and_give_gradients() {
         let device = Device::flex().autodiff();
@@ -514,14 +519,9 @@ mod tests {
         let other_total = other.total.clone().into_scalar::<f32>();
         assert!(other_total.is_finite(), "{other_total}");
         let other_grads = other.total.backward();
-        let head = by_intention.heads[0].weight.val().grad(&other_grads);
-        assert!(
-            head.expect("head gradient")
-                .abs()
-                .sum()
-                .into_scalar::<f32>()
-                > 0.0
-        );
+        assert!(has_gradient(
+            by_intention.heads[0].weight.val().grad(&other_grads)
+        ));
         let grads = loss.total.backward();
         let g = model.encoder[0]
             .attn
@@ -550,14 +550,9 @@ mod tests {
         let lane_term = lane.lane.clone().into_scalar::<f32>();
         assert!(lane_term > 1.0 && lane_term.is_finite(), "{lane_term}");
         let lane_grads = lane.total.backward();
-        let head = with_lane.heads[1].weight.val().grad(&lane_grads);
-        assert!(
-            head.expect("head gradient")
-                .abs()
-                .sum()
-                .into_scalar::<f32>()
-                > 0.0
-        );
+        assert!(has_gradient(
+            with_lane.heads[1].weight.val().grad(&lane_grads)
+        ));
     }
 
     #[test]
