@@ -749,7 +749,9 @@ fn stage2(
             }
             nll += scalar(loss.nll.clone());
             kl += scalar(loss.selector_kl.clone());
-            lane += scalar(loss.lane.clone());
+            if weighs_lane {
+                lane += scalar(loss.lane.clone());
+            }
             let grads = GradientsParams::from_grads(loss.total.backward(), &model);
             model = optim.step(s.lr_at(state.step, total_steps), model, grads);
             state.step += 1;

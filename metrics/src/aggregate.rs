@@ -224,13 +224,8 @@ impl Sums {
             apd: mean(self.apd, n),
             fpd: mean(self.fpd, n),
             dwf: mean(self.dwf, j),
-            fr_failures: (j > 0).then(|| FrFailureShares {
-                outside_drivable_area: self.failures[0] / j as f64,
-                start_lane_unreachable: self.failures[1] / j as f64,
-                off_lane: self.failures[2] / j as f64,
-                disconnected: self.failures[3] / j as f64,
-                against_direction: self.failures[4] / j as f64,
-            }),
+            fr_failures: (j > 0)
+                .then(|| FrFailureShares::from_values(self.failures.map(|f| f / j as f64))),
         }
     }
 }
@@ -252,6 +247,17 @@ pub struct FrFailureShares {
 }
 
 impl FrFailureShares {
+    /// The shares from values in the order of [`FrFailure::ALL`].
+    pub fn from_values(v: [f64; 5]) -> FrFailureShares {
+        FrFailureShares {
+            outside_drivable_area: v[0],
+            start_lane_unreachable: v[1],
+            off_lane: v[2],
+            disconnected: v[3],
+            against_direction: v[4],
+        }
+    }
+
     /// The shares in the order of [`FrFailure::ALL`].
     pub fn values(&self) -> [f64; 5] {
         [

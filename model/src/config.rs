@@ -510,6 +510,8 @@ mod tests {
 
     #[test]
     fn invalid_values_are_refused_with_the_field() {
+        let refused =
+            |c: ModelConfig, field: &str| c.validate().unwrap_err().to_string().contains(field);
         let mut c = ModelConfig::lamp_s();
         c.heads = 3;
         let err = c.validate().unwrap_err().to_string();
@@ -519,28 +521,13 @@ mod tests {
         assert!(c.validate().unwrap_err().to_string().contains("`l`"));
         let mut c = ModelConfig::lamp_s();
         c.prior_points = 0;
-        assert!(
-            c.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("prior_points")
-        );
+        assert!(refused(c, "prior_points"));
         let mut c = ModelConfig::lamp_s();
         c.lambda_lane = -1.0;
-        assert!(
-            c.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("lambda_lane")
-        );
+        assert!(refused(c, "lambda_lane"));
         let mut c = ModelConfig::lamp_s();
         c.reach_margin = -1.0;
-        assert!(
-            c.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("reach_margin")
-        );
+        assert!(refused(c, "reach_margin"));
         let mut c = ModelConfig::lamp_s();
         c.quantizer = QuantizerKind::Fsq;
         c.fsq_levels = vec![4, 4];
