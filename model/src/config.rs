@@ -138,6 +138,13 @@ pub struct ModelConfig {
     /// (0: plain top L).
     #[serde(default)]
     pub selection_spacing: f32,
+    /// Lane-aligned intention paths (a departure from the paper): each intention's path
+    /// (primitive or anchor line) is replaced, target by target, by the reachable route
+    /// that fits it best, driven with the intention's own travel along it, where one fits
+    /// within [`crate::lane_graph::ALIGN_TOLERANCE_M`] plus a tenth of its length; the
+    /// decoder refines from there. Off: every target starts from the same paths.
+    #[serde(default)]
+    pub align_intentions: bool,
     /// Weight of the intention-selector KL loss.
     pub lambda_is: f32,
     /// Weight of the dense future prediction loss.

@@ -12,7 +12,7 @@
 
 use burn::prelude::*;
 
-use lamp_shared::limits::HISTORY_STEPS;
+use lamp_shared::limits::{FUTURE_STEPS, HISTORY_STEPS};
 use lamp_shared::{AgentType, Scene};
 
 use crate::config::{AGENT_STEP_FEATURES, MAP_POINT_FEATURES, ModelConfig};
@@ -59,6 +59,29 @@ pub trait MapContext {
         points_per_polyline: usize,
         spacing: f32,
     ) -> Vec<MapPolyline>;
+
+    /// The intention paths `paths` (K paths of 60 points, agent frame, metres) aligned to
+    /// the lanes an agent of type `agent_type` at the frame's pose can reach, flat and
+    /// scaled (`[K, 60, 2]` times [`POSITION_SCALE`]), where the map has lanes; `None`
+    /// (the default): it has none, the paths stay as they are.
+    fn lane_aligned_paths(
+        &self,
+        frame: &AgentFrame,
+        agent_type: AgentType,
+        paths: &[[f32; 2]],
+    ) -> Option<Vec<f32>> {
+        let _ = (frame, agent_type, paths);
+        None
+    }
+}
+
+/// `paths` (agent frame, metres) flat and scaled, as [`TargetFeatures::intention_paths`]
+/// holds them.
+pub fn scaled_paths(paths: &[[f32; 2]]) -> Vec<f32> {
+    paths
+        .iter()
+        .flat_map(|p| [p[0] * POSITION_SCALE, p[1] * POSITION_SCALE])
+        .collect()
 }
 
 /// A map given as plain world-frame polylines (for data without a lane graph); pieces are
@@ -195,6 +218,10 @@ pub struct TargetFeatures {
     pub map_valid: Vec<bool>,
     /// `[P, 2]`: each polyline's middle point (scaled, agent frame).
     pub map_pos: Vec<f32>,
+    /// `[K, 60, 2]`: the target's own intention paths (scaled, agent frame) where the
+    /// config aligns intentions to lanes ([`crate::lane_graph::lane_aligned_paths`]);
+    /// empty otherwise.
+    pub intention_paths: Vec<f32>,
 }
 
 /// Builds the features of agent `index` of `scene` with polylines from `map`.
@@ -263,6 +290,7 @@ pub fn featurise_target(
         map_point_valid: vec![false; config.n_polylines * config.n_points],
         map_valid: vec![false; config.n_polylines],
         map_pos: vec![0.0; config.n_polylines * 2],
+        intention_paths: Vec::new(),
     };
     let slots = std::iter::once(index).chain(neighbours.iter().map(|(_, j)| *j));
     for (slot, j) in slots.enumerate() {
@@ -350,6 +378,9 @@ pub struct BatchTensors {
     pub map_valid: Tensor<2, Bool>,
     /// `[B, P, 2]`.
     pub map_pos: Tensor<3>,
+    /// `[B, K, 60, 2]`: each target's own intention paths (scaled), where every target of
+    /// the batch has them; `None`: the model's shared paths.
+    pub intention_paths: Option<Tensor<4>>,
 }
 
 /// Stacks the features of `targets` (at least one) into tensors on `device`.
@@ -398,6 +429,15 @@ pub fn batch_tensors(
         ),
         map_valid: Tensor::from_data(TensorData::new(bools(|f| &f.map_valid), [b, p]), device),
         map_pos: Tensor::from_data(TensorData::new(floats(|f| &f.map_pos), [b, p, 2]), device),
+        intention_paths: (b > 0 && targets.iter().all(|f| !f.intention_paths.is_empty())).then(
+            || {
+                let k = targets[0].intention_paths.len() / (FUTURE_STEPS * 2);
+                Tensor::from_data(
+                    TensorData::new(floats(|f| &f.intention_paths), [b, k, FUTURE_STEPS, 2]),
+                    device,
+                )
+            },
+        ),
     }
 }
 

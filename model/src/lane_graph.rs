@@ -5,18 +5,22 @@
 use std::sync::Arc;
 
 use lamp_map::{Isometry2, LaneGraph, Point2, Vector2};
+use lamp_predict::lane_following::{RouteLine, route_lines};
 use lamp_predict::{PredictError, Predictor};
-use lamp_shared::{AgentPrediction, AgentStatus, Scene};
+use lamp_shared::limits::STEP_SECONDS;
+use lamp_shared::{AgentPrediction, AgentStatus, AgentType, Scene};
 
 use burn::prelude::*;
 use lamp_shared::limits::FUTURE_STEPS;
 
 use crate::features::{
-    BatchTensors, FeatureError, MapContext, MapPolyline, PolylineKind, batch_tensors,
-    featurise_target,
+    BatchTensors, FeatureError, MapContext, MapPolyline, POSITION_SCALE, PolylineKind,
+    batch_tensors, featurise_target, scaled_paths,
 };
 use crate::frame::AgentFrame;
-use crate::loss::{LanePoints, TrainingTargets, endpoint_distances, intention_prior_points};
+use crate::loss::{
+    LanePoints, TrainingTargets, endpoint_distances, intention_path_points, intention_prior_points,
+};
 use crate::model::LampModel;
 use crate::predictor::{ScenePredictor, TargetOutcome};
 use crate::train::{lane_point_budget, min_travel};
@@ -84,6 +88,92 @@ pub fn frame_pose(frame: &AgentFrame) -> Isometry2<f64> {
     )
 }
 
+/// Base tolerance of intention alignment, metres: an intention takes the reachable route
+/// that fits it best where their mean distance (at 1 to 6 s) is at most this plus a tenth
+/// of the intention's length.
+pub const ALIGN_TOLERANCE_M: f64 = 2.0;
+
+/// Future steps at which an intention's path is compared with a route (1, 2, ... 6 s).
+const ALIGN_STEPS: [usize; 6] = [9, 19, 29, 39, 49, 59];
+
+/// Intentions shorter than this (metres) keep their path: a standing agent has no route
+/// to follow.
+const ALIGN_MIN_TRAVEL_M: f64 = 1.0;
+
+/// The intention paths `paths` (K paths of 60 points, agent frame, metres) of an agent of
+/// type `agent_type` at the frame's pose, aligned to the lanes it can reach, flat and
+/// scaled (`[K, 60, 2]` times [`POSITION_SCALE`]): each path that travels at least a
+/// metre is replaced by the route of [`lamp_predict::lane_following::route_lines`] that
+/// fits it best (mean distance at 1 to 6 s), driven with the path's own travel along it
+/// and the agent's offset from the route decaying, where that fit is within
+/// [`ALIGN_TOLERANCE_M`] plus a tenth of the path's length. Paths that fit no route (or
+/// every path, for agents that do not drive on lanes or match none) stay as they are.
+pub fn lane_aligned_paths(
+    graph: &LaneGraph,
+    frame: &AgentFrame,
+    agent_type: AgentType,
+    paths: &[[f32; 2]],
+) -> Vec<f32> {
+    let travels: Vec<[f64; FUTURE_STEPS]> = paths
+        .chunks_exact(FUTURE_STEPS)
+        .map(|path| {
+            let mut travel = [0.0; FUTURE_STEPS];
+            let mut s = 0.0;
+            let mut previous = [0.0f32; 2];
+            for (t, p) in path.iter().enumerate() {
+                s += ((p[0] - previous[0]) as f64).hypot((p[1] - previous[1]) as f64);
+                travel[t] = s;
+                previous = *p;
+            }
+            travel
+        })
+        .collect();
+    let lane_driver = agent_type.is_vehicle_like() || agent_type == AgentType::Cyclist;
+    let longest = travels
+        .iter()
+        .map(|t| t[FUTURE_STEPS - 1])
+        .fold(0.0, f64::max);
+    let routes = if lane_driver {
+        route_lines(graph, agent_type, &frame_pose(frame), longest + 5.0)
+    } else {
+        Vec::new()
+    };
+    let mut out = Vec::with_capacity(paths.len() * 2);
+    let time = |t: usize| (t + 1) as f64 * STEP_SECONDS as f64;
+    for (path, travel) in paths.chunks_exact(FUTURE_STEPS).zip(&travels) {
+        let length = travel[FUTURE_STEPS - 1];
+        let fit = |r: &RouteLine| {
+            ALIGN_STEPS
+                .iter()
+                .map(|&t| {
+                    let q = r.point_at(travel[t], time(t));
+                    let p = frame.to_world(path[t]);
+                    (q.x - p[0] as f64).hypot(q.y - p[1] as f64)
+                })
+                .sum::<f64>()
+                / ALIGN_STEPS.len() as f64
+        };
+        let best = routes
+            .iter()
+            .map(|r| (fit(r), r))
+            .filter(|(d, _)| d.is_finite())
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        match best {
+            Some((d, r))
+                if length >= ALIGN_MIN_TRAVEL_M && d <= ALIGN_TOLERANCE_M + 0.1 * length =>
+            {
+                for (t, &s) in travel.iter().enumerate() {
+                    let q = r.point_at(s, time(t));
+                    let local = frame.to_local([q.x as f32, q.y as f32]);
+                    out.extend_from_slice(&[local[0] * POSITION_SCALE, local[1] * POSITION_SCALE]);
+                }
+            }
+            _ => out.extend(scaled_paths(path)),
+        }
+    }
+    out
+}
+
 impl MapContext for LaneGraph {
     fn polylines_near(
         &self,
@@ -107,6 +197,15 @@ impl MapContext for LaneGraph {
             kind: PolylineKind::LaneCenterline,
         })
         .collect()
+    }
+
+    fn lane_aligned_paths(
+        &self,
+        frame: &AgentFrame,
+        agent_type: AgentType,
+        paths: &[[f32; 2]],
+    ) -> Option<Vec<f32>> {
+        Some(lane_aligned_paths(self, frame, agent_type, paths))
     }
 }
 
@@ -194,8 +293,21 @@ pub fn training_batch(
     let (mut agent_future, mut agent_valid) = (Vec::new(), Vec::new());
     let mut distances = Vec::new();
     let mut lane_points = Vec::new();
+    let path_points = if config.align_intentions {
+        intention_path_points(model)
+    } else {
+        Vec::new()
+    };
     for &index in targets {
-        let f = featurise_target(config, scene, index, graph)?;
+        let mut f = featurise_target(config, scene, index, graph)?;
+        if config.align_intentions {
+            f.intention_paths = lane_aligned_paths(
+                graph,
+                &f.frame,
+                scene.agents[index].agent_type,
+                &path_points,
+            );
+        }
         local(&f.frame, future_of(index), &mut future, &mut future_valid);
         for slot in 0..a {
             let fut = f.agent_indices.get(slot).and_then(|&j| future_of(j));
@@ -415,6 +527,149 @@ mod tests {
         // Off the map: no reachable lane, no point.
         let far = AgentFrame::new(50_000.0, 0.0, 0.0);
         assert!(reachable_lane_points(&graph, &far, 40.0).is_empty());
+    }
+
+    /// A path of 60 points from the origin along the agent frame's x axis at `speed`
+    /// m/s, curving with `curvature` (1/m).
+    fn arc(speed: f32, curvature: f32) -> Vec<[f32; 2]> {
+        let (mut x, mut y, mut h) = (0.0f32, 0.0f32, 0.0f32);
+        (0..FUTURE_STEPS)
+            .map(|_| {
+                let step = speed * STEP_SECONDS;
+                x += step * h.cos();
+                y += step * h.sin();
+                h += step * curvature;
+                [x, y]
+            })
+            .collect()
+    }
+
+    fn unscaled(flat: &[f32]) -> Vec<[f32; 2]> {
+        flat.chunks(2)
+            .map(|p| [p[0] / POSITION_SCALE, p[1] / POSITION_SCALE])
+            .collect()
+    }
+
+    fn travel(path: &[[f32; 2]]) -> f32 {
+        let mut previous = [0.0f32; 2];
+        path.iter()
+            .map(|p| {
+                let d = (p[0] - previous[0]).hypot(p[1] - previous[1]);
+                previous = *p;
+                d
+            })
+            .sum()
+    }
+
+    #[test]
+    fn aligned_intentions_follow_reachable_lanes_at_their_own_speed() {
+        let graph = LaneGraph::default_map();
+        let agent = agent_on_lane(&graph, 0, 1);
+        let (_, last) = agent.last_valid().unwrap();
+        let frame = AgentFrame::of_state(last);
+        let reachable = graph.reachable_lanes(&frame_pose(&frame), 200.0);
+        // A slightly bending path at 5 m/s, one turning back on itself, one standing.
+        let bending = arc(5.0, 0.004);
+        let u_turn = arc(5.0, 0.2);
+        let standing = vec![[0.02f32, 0.01]; FUTURE_STEPS];
+        let paths: Vec<[f32; 2]> = [bending.clone(), u_turn.clone(), standing.clone()].concat();
+        let aligned = lane_aligned_paths(&graph, &frame, AgentType::Vehicle, &paths);
+        assert_eq!(aligned.len(), 3 * FUTURE_STEPS * 2);
+        let aligned = unscaled(&aligned);
+        let (bent, turned, stood) = (
+            &aligned[..FUTURE_STEPS],
+            &aligned[FUTURE_STEPS..2 * FUTURE_STEPS],
+            &aligned[2 * FUTURE_STEPS..],
+        );
+        // The bending path now lies on the lanes, and travels as far as it did.
+        let worst_before = bending
+            .iter()
+            .map(|p| reachable.distance_to(&to_point(frame.to_world(*p))))
+            .fold(0.0, f64::max);
+        let worst_after = bent
+            .iter()
+            .map(|p| reachable.distance_to(&to_point(frame.to_world(*p))))
+            .fold(0.0, f64::max);
+        assert!(worst_after < 0.5, "{worst_after} (before {worst_before})");
+        assert!((travel(bent) - travel(&bending)).abs() < 1.0);
+        // The U-turn fits no route, and the standing path needs none: both unchanged.
+        for (kept, original) in [(turned, &u_turn), (stood, &standing)] {
+            for (a, b) in kept.iter().zip(original) {
+                assert!((a[0] - b[0]).abs() < 1e-3 && (a[1] - b[1]).abs() < 1e-3);
+            }
+        }
+        // A pedestrian does not drive on lanes: every path stays.
+        let walker = unscaled(&lane_aligned_paths(
+            &graph,
+            &frame,
+            AgentType::Pedestrian,
+            &paths,
+        ));
+        assert!((walker[FUTURE_STEPS - 1][1] - bending[FUTURE_STEPS - 1][1]).abs() < 1e-3);
+        // Off the map: no lane, every path stays.
+        let far = AgentFrame::new(50_000.0, 0.0, 0.0);
+        let off = unscaled(&lane_aligned_paths(
+            &graph,
+            &far,
+            AgentType::Vehicle,
+            &paths,
+        ));
+        assert!((off[FUTURE_STEPS - 1][1] - bending[FUTURE_STEPS - 1][1]).abs() < 1e-3);
+    }
+
+    fn to_point(p: [f32; 2]) -> Point2<f64> {
+        Point2::new(p[0] as f64, p[1] as f64)
+    }
+
+    #[test]
+    fn a_model_with_aligned_intentions_decodes_each_target_from_its_own_paths() {
+        let graph = Arc::new(LaneGraph::default_map());
+        let device = Device::flex();
+        let mut config = ModelConfig::lamp_s();
+        config.align_intentions = true;
+        let model = LampModel::new(&config, &device);
+        let scene = Scene {
+            agents: vec![agent_on_lane(&graph, 0, 1), agent_on_lane(&graph, 3, 2)],
+            ..Scene::default()
+        };
+        let paths = intention_path_points(&model);
+        let mut features = Vec::new();
+        for index in 0..2 {
+            let mut f = featurise_target(&config, &scene, index, graph.as_ref()).unwrap();
+            f.intention_paths = lane_aligned_paths(&graph, &f.frame, AgentType::Vehicle, &paths);
+            features.push(f);
+        }
+        let batch = batch_tensors(&config, &features, &device);
+        let own = batch
+            .intention_paths
+            .clone()
+            .expect("aligned paths in the batch");
+        assert_eq!(own.dims(), [2, config.k, FUTURE_STEPS, 2]);
+        let out = model.forward(&batch);
+        // The decoder starts from the target's own path of each selected intention.
+        let selected = out.selected.into_data().iter::<i64>().collect::<Vec<i64>>();
+        let starts = out.intention_paths.into_data().try_to_vec::<f32>().unwrap();
+        let own = own.into_data().try_to_vec::<f32>().unwrap();
+        let l = config.l;
+        for b in 0..2 {
+            for j in 0..l {
+                let k = selected[b * l + j] as usize;
+                let at = |t: usize| ((b * l + j) * FUTURE_STEPS + t) * 2;
+                let own_at = |t: usize| ((b * config.k + k) * FUTURE_STEPS + t) * 2;
+                for t in [0, FUTURE_STEPS - 1] {
+                    assert_eq!(starts[at(t)], own[own_at(t)]);
+                    assert_eq!(starts[at(t) + 1], own[own_at(t) + 1]);
+                }
+            }
+        }
+        // Served, the same config predicts through the lane graph.
+        let bytes = checkpoint::to_bytes(model).unwrap();
+        let inner = ScenePredictor::from_checkpoint_bytes(&config, &bytes, device).unwrap();
+        let mut predictor = LampPredictor::new(inner, graph);
+        let mut predicted = Vec::new();
+        predictor.predict(&scene, &mut predicted).unwrap();
+        assert_eq!(predicted.len(), 2);
+        assert!(predicted.iter().all(|p| p.status == AgentStatus::Ok));
     }
 
     #[test]

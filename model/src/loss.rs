@@ -123,7 +123,19 @@ pub fn endpoint_distances(
 /// config per intention, evenly spaced in time, the last at the endpoint), `[K x n]`
 /// intention by intention, metres, agent frame.
 pub fn intention_prior_points(model: &LampModel) -> Vec<[f32; 2]> {
-    let n = model.config.prior_points.clamp(1, FUTURE_STEPS);
+    intention_points(model, model.config.prior_points)
+}
+
+/// Every point of the model's K intention paths (agent frame, metres, path by path): the
+/// paths that lane alignment starts from.
+pub fn intention_path_points(model: &LampModel) -> Vec<[f32; 2]> {
+    intention_points(model, FUTURE_STEPS)
+}
+
+/// `n` points (1 to 60) of each intention path, evenly spaced in time, the last at the
+/// endpoint.
+fn intention_points(model: &LampModel, n: usize) -> Vec<[f32; 2]> {
+    let n = n.clamp(1, FUTURE_STEPS);
     let (_, paths) = model.intention_queries();
     let [k, t, _] = paths.dims();
     let Ok(values) = paths.into_data().try_to_vec::<f32>() else {

@@ -271,7 +271,17 @@ impl LampModel {
         };
         let flat = selected.clone().reshape([b * l]);
         let mut x = queries.select(0, flat.clone()).reshape([b, l, d]);
-        let intention_paths = paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]);
+        let intention_paths = match &batch.intention_paths {
+            // Each target's own (lane-aligned) paths of its selected intentions.
+            Some(own) => {
+                let idx = selected
+                    .clone()
+                    .reshape([b, l, 1, 1])
+                    .expand([b, l, FUTURE_STEPS, 2]);
+                own.clone().gather(1, idx)
+            }
+            None => paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]),
+        };
         let mut path = intention_paths.clone();
 
         let mut layers = Vec::with_capacity(self.decoder.len());

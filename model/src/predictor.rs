@@ -13,7 +13,9 @@ use lamp_shared::{AgentPrediction, AgentStatus, Scene};
 
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::ModelConfig;
-use crate::features::{FeatureError, MapContext, TargetFeatures, batch_tensors, featurise_target};
+use crate::features::{
+    FeatureError, MapContext, TargetFeatures, batch_tensors, featurise_target, scaled_paths,
+};
 use crate::frame::AgentFrame;
 use crate::model::{LampModel, OutputError};
 use crate::nms::nms_endpoints;
@@ -28,6 +30,9 @@ pub const DEFAULT_MAX_BATCH: usize = lamp_shared::limits::MAX_AGENTS;
 #[derive(Debug)]
 pub struct ScenePredictor {
     model: LampModel,
+    /// The model's intention paths (agent frame, metres) where its config aligns them to
+    /// lanes; empty otherwise.
+    intention_paths: Vec<[f32; 2]>,
     device: Device,
     model_id: String,
     max_batch: usize,
@@ -50,8 +55,15 @@ pub enum TargetOutcome {
 impl ScenePredictor {
     /// Wraps a model (moved to inference mode) and its id.
     pub fn new(model: LampModel, model_id: String, device: Device) -> ScenePredictor {
+        let model = model.valid();
+        let intention_paths = if model.config.align_intentions {
+            crate::loss::intention_path_points(&model)
+        } else {
+            Vec::new()
+        };
         ScenePredictor {
-            model: model.valid(),
+            model,
+            intention_paths,
             device,
             model_id,
             max_batch: DEFAULT_MAX_BATCH,
@@ -171,7 +183,12 @@ impl ScenePredictor {
                 continue;
             }
             match featurise_target(config, scene, index, map) {
-                Ok(f) => {
+                Ok(mut f) => {
+                    if config.align_intentions {
+                        f.intention_paths = map
+                            .lane_aligned_paths(&f.frame, agent.agent_type, &self.intention_paths)
+                            .unwrap_or_else(|| scaled_paths(&self.intention_paths));
+                    }
                     slots.push(outcomes.len());
                     outcomes.push(None);
                     features.push(f);

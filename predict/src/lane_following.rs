@@ -123,33 +123,116 @@ fn travel_profile(v0: f64, a: f64, factor: f64) -> [f64; FUTURE_STEPS] {
     out
 }
 
-/// Points along `line` (cumulative `stations`) at the travelled distances, with a
-/// lateral offset decaying from `offset0`; past the line's end, straight on.
-fn along(
-    line: &[Point2<f64>],
-    stations: &[f64],
-    travel: &[f64; FUTURE_STEPS],
-    offset0: f64,
-) -> [[f32; 2]; FUTURE_STEPS] {
-    let mut out = [[0.0f32; 2]; FUTURE_STEPS];
-    let total = stations.last().copied().unwrap_or(0.0);
-    let n = line.len();
-    for (k, o) in out.iter_mut().enumerate() {
-        let t = (k + 1) as f64 * STEP_SECONDS as f64;
-        let s = travel[k];
-        let (base, seg) = lamp_map::geometry::point_at_station(line, stations, s.min(total));
+/// A route an agent can follow from its pose: the route's centerline (world frame), its
+/// cumulative stations, the agent's lateral offset from it at the start (metres, left
+/// positive) and its weight (the start lane's match quality times one over the number of
+/// choices at each fork; lower for a lane change).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RouteLine {
+    /// Centerline points from the agent's start station, world frame.
+    pub line: Vec<Point2<f64>>,
+    /// Cumulative length along `line` at each point, metres.
+    pub stations: Vec<f64>,
+    /// The agent's lateral offset from the centerline at the start, metres.
+    pub offset: f64,
+    /// The route's weight (unnormalised).
+    pub weight: f64,
+}
+
+impl RouteLine {
+    /// The point `travel` metres along the route at `t` seconds, with the start offset
+    /// decayed (time constant 1.5 s); past the route's end, straight on.
+    pub fn point_at(&self, travel: f64, t: f64) -> Point2<f64> {
+        let total = self.stations.last().copied().unwrap_or(0.0);
+        let n = self.line.len();
+        let (base, seg) =
+            lamp_map::geometry::point_at_station(&self.line, &self.stations, travel.min(total));
         let seg = seg.min(n.saturating_sub(2));
-        let dir = lamp_map::geometry::direction(&line[seg], &line[seg + 1], Vector2::x());
+        let dir = match (self.line.get(seg), self.line.get(seg + 1)) {
+            (Some(a), Some(b)) => lamp_map::geometry::direction(a, b, Vector2::x()),
+            _ => Vector2::x(),
+        };
         let normal = Vector2::new(-dir.y, dir.x);
-        let p =
-            base + dir * (s - total).max(0.0) + normal * (offset0 * (-t / OFFSET_DECAY_S).exp());
-        *o = [p.x as f32, p.y as f32];
+        base + dir * (travel - total).max(0.0)
+            + normal * (self.offset * (-t / OFFSET_DECAY_S).exp())
+    }
+
+    /// The points along the route at the travelled distances `travel` (one per future
+    /// step).
+    pub fn along(&self, travel: &[f64; FUTURE_STEPS]) -> [[f32; 2]; FUTURE_STEPS] {
+        let mut out = [[0.0f32; 2]; FUTURE_STEPS];
+        for (k, o) in out.iter_mut().enumerate() {
+            let p = self.point_at(travel[k], (k + 1) as f64 * STEP_SECONDS as f64);
+            *o = [p.x as f32, p.y as f32];
+        }
+        out
+    }
+}
+
+/// Every route an agent of type `agent_type` at `pose` can follow for `length` metres:
+/// from each lane its pose matches (lanes of its kind when any match), and, weighted
+/// lower, from their same-direction neighbours (lane changes); up to 8 routes from each
+/// start. Empty when no lane matches the pose.
+pub fn route_lines(
+    graph: &LaneGraph,
+    agent_type: AgentType,
+    pose: &Isometry2<f64>,
+    length: f64,
+) -> Vec<RouteLine> {
+    let mut starts: Vec<LaneMatch> = graph.match_pose(pose, &ReachableConfig::default());
+    let fits = |m: &LaneMatch| {
+        let t = graph.lane(m.lane_id).map(|l| l.lane_type);
+        match agent_type {
+            AgentType::Cyclist => true,
+            AgentType::Bus => t != Some(LaneType::Bike),
+            _ => t == Some(LaneType::Vehicle) || t == Some(LaneType::Bus),
+        }
+    };
+    if starts.iter().any(fits) {
+        starts.retain(fits);
+    }
+    let position = Point2::from(pose.translation.vector);
+    // Start points: each matched lane, and its same-direction neighbours (lane changes).
+    let mut origins: Vec<(lamp_map::LaneId, f64, f64, f64)> = Vec::new(); // lane, station, offset, weight
+    for m in &starts {
+        let w = (-0.5 * (m.distance / 1.5).powi(2)).exp()
+            * (-0.5 * (m.heading_difference / 0.5).powi(2)).exp();
+        origins.push((m.lane_id, m.station, m.offset, w.max(1e-6)));
+    }
+    for m in &starts {
+        let (left, right) = graph.lane_change_neighbors(m.lane_id);
+        for n in [left, right].into_iter().flatten() {
+            if origins.iter().any(|o| o.0 == n) {
+                continue;
+            }
+            let Some(l) = graph.lane(n) else { continue };
+            let pr = lamp_map::geometry::project_on_polyline(&l.centerline, &l.stations, &position);
+            origins.push((n, pr.station, pr.offset, LANE_CHANGE_WEIGHT * 0.5));
+        }
+    }
+    let mut out = Vec::new();
+    for (lane, station, offset, w) in origins {
+        for r in graph.lane_routes(lane, station, length, 8) {
+            // One over the number of choices at each fork.
+            let mut prior = 1.0;
+            for id in &r.lanes[..r.lanes.len().saturating_sub(1)] {
+                prior /= graph.successors_in_graph(*id).len().max(1) as f64;
+            }
+            let line = r.centerline(graph);
+            if line.len() < 2 {
+                continue;
+            }
+            let stations = lamp_map::geometry::cumulative_lengths(&line);
+            out.push(RouteLine {
+                line,
+                stations,
+                offset,
+                weight: w * prior,
+            });
+        }
     }
     out
 }
-
-/// A route's centerline, its stations, the agent's lateral offset and the route weight.
-type RouteLine = (Vec<Point2<f64>>, Vec<f64>, f64, f64);
 
 /// A mode candidate: its points and weight.
 struct Mode {
@@ -165,64 +248,12 @@ pub fn predict_agent(graph: &LaneGraph, agent: &Agent) -> Option<AgentPrediction
         return None;
     }
     let (pose, speed, accel) = motion(agent)?;
-    let mut starts: Vec<LaneMatch> = graph.match_pose(&pose, &ReachableConfig::default());
-    let fits = |m: &LaneMatch| {
-        let t = graph.lane(m.lane_id).map(|l| l.lane_type);
-        match agent.agent_type {
-            AgentType::Cyclist => true,
-            AgentType::Bus => t != Some(LaneType::Bike),
-            _ => t == Some(LaneType::Vehicle) || t == Some(LaneType::Bus),
-        }
-    };
-    if starts.iter().any(fits) {
-        starts.retain(fits);
-    }
-    if starts.is_empty() {
-        return None;
-    }
     let travel = travel_profile(speed, accel, 1.0);
     let needed = travel[FUTURE_STEPS - 1] * SPEED_VARIANTS[3].0 + 5.0;
-    let position = Point2::from(pose.translation.vector);
-
-    // Start points: each matched lane, and its same-direction neighbours (lane changes).
-    let mut origins: Vec<(lamp_map::LaneId, f64, f64, f64)> = Vec::new(); // lane, station, offset, weight
-    for m in &starts {
-        let w = (-0.5 * (m.distance / 1.5).powi(2)).exp()
-            * (-0.5 * (m.heading_difference / 0.5).powi(2)).exp();
-        origins.push((m.lane_id, m.station, m.offset, w.max(1e-6)));
-    }
-    for m in starts.clone() {
-        let (left, right) = graph.lane_change_neighbors(m.lane_id);
-        for n in [left, right].into_iter().flatten() {
-            if origins.iter().any(|o| o.0 == n) {
-                continue;
-            }
-            let Some(l) = graph.lane(n) else { continue };
-            let pr = lamp_map::geometry::project_on_polyline(&l.centerline, &l.stations, &position);
-            origins.push((n, pr.station, pr.offset, LANE_CHANGE_WEIGHT * 0.5));
-        }
-    }
-
+    let mut routes = route_lines(graph, agent.agent_type, &pose, needed);
     let mut modes: Vec<Mode> = Vec::new();
-    let mut route_lines: Vec<RouteLine> = Vec::new();
-    for (lane, station, offset, w) in origins {
-        let routes = graph.lane_routes(lane, station, needed, 8);
-        for r in routes {
-            // One over the number of choices at each fork.
-            let mut prior = 1.0;
-            for id in &r.lanes[..r.lanes.len().saturating_sub(1)] {
-                prior /= graph.successors_in_graph(*id).len().max(1) as f64;
-            }
-            let line = r.centerline(graph);
-            if line.len() < 2 {
-                continue;
-            }
-            let st = lamp_map::geometry::cumulative_lengths(&line);
-            let points = along(&line, &st, &travel, offset);
-            let weight = w * prior;
-            route_lines.push((line, st, offset, weight));
-            push_merged(&mut modes, points, weight);
-        }
+    for r in &routes {
+        push_merged(&mut modes, r.along(&travel), r.weight);
     }
     if modes.is_empty() {
         return None;
@@ -230,15 +261,15 @@ pub fn predict_agent(graph: &LaneGraph, agent: &Agent) -> Option<AgentPrediction
     modes.sort_by(|a, b| b.weight.total_cmp(&a.weight));
     modes.truncate(MODES);
     // Pad with speed variants of the likeliest routes.
-    route_lines.sort_by(|a, b| b.3.total_cmp(&a.3));
+    routes.sort_by(|a, b| b.weight.total_cmp(&a.weight));
     'pad: for &(factor, wf) in &SPEED_VARIANTS {
-        for (line, st, offset, weight) in &route_lines {
+        for r in &routes {
             if modes.len() >= MODES {
                 break 'pad;
             }
-            let points = along(line, st, &travel_profile(speed, accel, factor), *offset);
+            let points = r.along(&travel_profile(speed, accel, factor));
             let before = modes.len();
-            push_merged(&mut modes, points, weight * wf);
+            push_merged(&mut modes, points, r.weight * wf);
             if modes.len() > before {
                 break;
             }
