@@ -31,7 +31,7 @@ use lamp_metrics::{GroundTruth, Modes, accuracy};
 use lamp_model::checkpoint;
 use lamp_model::config::{IntentionKind, ModelConfig};
 use lamp_model::features::POSITION_SCALE;
-use lamp_model::loss::{intention_prior_points, stage1_loss, stage2_loss};
+use lamp_model::loss::{intention_path_points, intention_prior_points, stage1_loss, stage2_loss};
 use lamp_model::model::LampModel;
 use lamp_model::nms::nms_endpoints;
 use lamp_model::primitives::{PrimitiveAutoencoder, code_usage};
@@ -303,7 +303,7 @@ fn target_refs(config: &ModelConfig, scenes: &[SceneSample]) -> Vec<TargetRef> {
     for (i, s) in scenes.iter().enumerate() {
         for agent in s.targets() {
             let r = TargetRef { scene: i, agent };
-            if collate(config, scenes, &[r], None, &device).is_ok() {
+            if collate(config, scenes, &[r], None, None, &device).is_ok() {
                 refs.push(r);
             }
         }
@@ -372,6 +372,7 @@ fn validate_stage2(
     scenes: &[SceneSample],
     refs: &[TargetRef],
     endpoints: Option<&[[f32; 2]]>,
+    intention_paths: Option<&[[f32; 2]]>,
     batch_size: usize,
 ) -> anyhow::Result<(f64, f64, f64)> {
     let device = Device::flex();
@@ -379,7 +380,14 @@ fn validate_stage2(
     let (mut loss, mut batches) = (0.0, 0usize);
     let (mut ade, mut fde, mut n) = (0.0, 0.0, 0usize);
     for chunk in refs.chunks(batch_size.max(1)) {
-        let batch = collate(&model.config, scenes, chunk, endpoints, &device)?;
+        let batch = collate(
+            &model.config,
+            scenes,
+            chunk,
+            endpoints,
+            intention_paths,
+            &device,
+        )?;
         loss += scalar(stage2_loss(&model, &batch.inputs, &batch.targets).total);
         batches += 1;
         let modes = model.forward(&batch.inputs).final_modes()?;
@@ -722,6 +730,11 @@ fn stage2(
     let lamp = model.config.intention == IntentionKind::Lamp;
     let endpoints = lamp.then(|| intention_prior_points(&model));
     let ends = endpoints.as_deref();
+    let aligned = model
+        .config
+        .align_intentions
+        .then(|| intention_path_points(&model));
+    let aligned = aligned.as_deref();
     let start = Instant::now();
     let steps = s.epoch_steps(train_refs.len());
     let total_steps = (s.epochs * steps) as u64;
@@ -741,7 +754,7 @@ fn stage2(
         let mut stopped = false;
         for step in state.step_in_epoch..steps {
             let chunk = &order[step * s.batch_size..((step + 1) * s.batch_size).min(order.len())];
-            let batch = collate(&model.config, train_scenes, chunk, ends, &device)?;
+            let batch = collate(&model.config, train_scenes, chunk, ends, aligned, &device)?;
             let loss = stage2_loss(&model, &batch.inputs, &batch.targets);
             let total = scalar(loss.total.clone());
             if !total.is_finite() {
@@ -797,7 +810,7 @@ fn stage2(
         }
         bar.finish_and_clear();
         let (val_loss, ade, fde) =
-            validate_stage2(&model, val_scenes, val_refs, ends, s.batch_size)?;
+            validate_stage2(&model, val_scenes, val_refs, ends, aligned, s.batch_size)?;
         state.epoch += 1;
         state.step_in_epoch = 0;
         let point = CurvePoint {

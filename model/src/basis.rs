@@ -162,6 +162,76 @@ pub fn kinematic_residual_paths(
     integrate_steps(dx, dy, rows)
 }
 
+/// Lateral offset (scaled units) that an offset output of 1 stands for in
+/// [`frenet_refine`]: 1 m.
+pub const LATERAL_UNIT: f32 = crate::features::POSITION_SCALE;
+
+/// Refines the travel along a reference line `travel [rows, 60]` and the offset from it
+/// `lateral [rows, 60]` (scaled; an intention's, or the previous decoder layer's) with the
+/// coefficients of [`kinematic_paths`]: step s travels softplus(logit_s + softplus⁻¹(base
+/// step_s)) [`SPEED_UNIT`]s (never backwards), and the offset moves by the second profile
+/// in [`LATERAL_UNIT`]s (0 at "now"). All coefficients zero give the base back.
+pub fn frenet_refine(
+    coefficients: Tensor<2>,
+    degree: usize,
+    travel: Tensor<2>,
+    lateral: Tensor<2>,
+) -> (Tensor<2>, Tensor<2>) {
+    let [rows, width] = coefficients.dims();
+    debug_assert_eq!(width, kinematic_coefficients(degree));
+    let device = coefficients.device();
+    let travel = travel.detach();
+    let previous = Tensor::cat(
+        vec![
+            Tensor::<2>::zeros([rows, 1], &device),
+            travel.clone().narrow(1, 0, FUTURE_STEPS - 1),
+        ],
+        1,
+    );
+    let base_logit = (travel - previous)
+        .clamp_min(0.0)
+        .div_scalar(SPEED_UNIT)
+        .clamp_min(1e-3)
+        .exp()
+        .sub_scalar(1.0)
+        .log();
+    let (speed_logit, offset) = speed_and_heading_profiles(coefficients, degree);
+    let step =
+        burn::tensor::activation::softplus(speed_logit + base_logit, 1.0).mul_scalar(SPEED_UNIT);
+    (
+        step.cumsum(1),
+        lateral.detach() + offset.mul_scalar(LATERAL_UNIT),
+    )
+}
+
+/// The points `[rows, 60, 2]` `travel [rows, 60]` along reference lines `reference [rows,
+/// M, 2]` (a point every `spacing`, all scaled; linear between them, straight on along
+/// the last segment past the end), moved `lateral [rows, 60]` along the line's left
+/// normal.
+pub fn frenet_points(
+    reference: Tensor<3>,
+    spacing: f32,
+    travel: Tensor<2>,
+    lateral: Tensor<2>,
+) -> Tensor<3> {
+    let [rows, m, _] = reference.dims();
+    let at = travel.div_scalar(spacing);
+    let index = at.clone().detach().floor().clamp(0.0, (m - 2) as f32).int();
+    let fraction = (at - index.clone().float()).reshape([rows, FUTURE_STEPS, 1]);
+    let index = index
+        .reshape([rows, FUTURE_STEPS, 1])
+        .expand([rows, FUTURE_STEPS, 2]);
+    let start = reference.clone().gather(1, index.clone());
+    let segment = reference.gather(1, index.add_scalar(1)) - start.clone();
+    let sx = segment.clone().narrow(2, 0, 1);
+    let sy = segment.clone().narrow(2, 1, 1);
+    let length = (sx.clone().powi_scalar(2) + sy.clone().powi_scalar(2))
+        .sqrt()
+        .clamp_min(1e-6);
+    let normal = Tensor::cat(vec![sy.neg(), sx], 2) / length;
+    start + segment * fraction + normal * lateral.reshape([rows, FUTURE_STEPS, 1])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -176,6 +246,85 @@ mod tests {
             let sum: f64 = (0..degree).map(|j| v[j * FUTURE_STEPS + s] as f64).sum();
             assert!((sum + (1.0 - t).powi(degree as i32) - 1.0).abs() < 1e-5);
         }
+    }
+
+    #[test]
+    fn frenet_modes_turn_where_the_reference_turns_at_any_speed() {
+        let device = Device::flex();
+        let degree = 4;
+        let spacing = 2.0 * crate::features::POSITION_SCALE;
+        // An L-shaped reference line: 20 m along x, then along y (scaled).
+        let m = 64;
+        let mut line = Vec::new();
+        for j in 0..m {
+            let s = j as f32 * spacing;
+            let corner = 10.0 * spacing;
+            if s <= corner {
+                line.extend_from_slice(&[s, 0.0]);
+            } else {
+                line.extend_from_slice(&[corner, s - corner]);
+            }
+        }
+        let reference = Tensor::<3>::from_data(TensorData::new(line.clone(), [1, m, 2]), &device);
+        // Base: 0.5 m per step (5 m/s), offset 0.
+        let base: Vec<f32> = (1..=FUTURE_STEPS)
+            .map(|t| t as f32 * 0.5 * crate::features::POSITION_SCALE)
+            .collect();
+        let travel =
+            Tensor::<2>::from_data(TensorData::new(base.clone(), [1, FUTURE_STEPS]), &device);
+        let lateral = Tensor::<2>::zeros([1, FUTURE_STEPS], &device);
+        // Zero coefficients give the base back.
+        let zero = Tensor::<2>::zeros([1, kinematic_coefficients(degree)], &device);
+        let (t0, d0) = frenet_refine(zero, degree, travel.clone(), lateral.clone());
+        let t0 = t0.into_data().try_to_vec::<f32>().unwrap();
+        for (a, b) in t0.iter().zip(&base) {
+            assert!(
+                (a - b).abs() < 1e-3 * crate::features::POSITION_SCALE + 1e-4,
+                "{a} {b}"
+            );
+        }
+        assert!(
+            d0.into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+                .iter()
+                .all(|d| d.abs() < 1e-6)
+        );
+        // Twice the speed (a speed logit far up): every point still lies on the L.
+        let mut fast = vec![0.0f32; kinematic_coefficients(degree)];
+        fast[..=degree].fill(1.5);
+        let fast = Tensor::<2>::from_data(
+            TensorData::new(fast, [1, kinematic_coefficients(degree)]),
+            &device,
+        );
+        let (t1, d1) = frenet_refine(fast, degree, travel, lateral);
+        let points = frenet_points(reference, spacing, t1.clone(), d1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let t1 = t1.into_data().try_to_vec::<f32>().unwrap();
+        assert!(t1[FUTURE_STEPS - 1] > 1.5 * base[FUTURE_STEPS - 1]);
+        let corner = 10.0 * spacing;
+        for p in points.chunks(2) {
+            let on_first = p[1].abs() < 1e-4 && p[0] <= corner + 1e-4;
+            let on_second = (p[0] - corner).abs() < 1e-4 && p[1] >= -1e-4;
+            assert!(on_first || on_second, "{p:?} off the reference line");
+        }
+        // A lateral offset moves the points along the left normal.
+        let reference = Tensor::<3>::from_data(TensorData::new(line, [1, m, 2]), &device);
+        let s = Tensor::<2>::from_data(
+            TensorData::new(vec![spacing * 2.5; FUTURE_STEPS], [1, FUTURE_STEPS]),
+            &device,
+        );
+        let d = Tensor::<2>::from_data(
+            TensorData::new(vec![0.1f32; FUTURE_STEPS], [1, FUTURE_STEPS]),
+            &device,
+        );
+        let shifted = frenet_points(reference, spacing, s, d)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!((shifted[0] - spacing * 2.5).abs() < 1e-5 && (shifted[1] - 0.1).abs() < 1e-5);
     }
 
     #[test]

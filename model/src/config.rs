@@ -40,6 +40,11 @@ pub enum PathForm {
     /// that path, and the path never jumps sideways.
     #[serde(rename = "kinematic_residual")]
     KinematicResidual,
+    /// Each layer refines the speed along the intention's reference line and the offset
+    /// from it (a Frenet frame: [`crate::basis::frenet_refine`]), so that a mode following
+    /// a lane-aligned intention turns where the lane turns whatever its speed. Needs
+    /// `align_intentions` (a departure from the paper).
+    Frenet,
 }
 
 /// Which mode of a target the stage-2 loss trains towards its ground truth (the
@@ -292,8 +297,15 @@ impl ModelConfig {
         let kinematic_form = match self.path_form {
             PathForm::Kinematic => Some("kinematic"),
             PathForm::KinematicResidual => Some("kinematic_residual"),
+            PathForm::Frenet => Some("frenet"),
             PathForm::Residual => None,
         };
+        if self.path_form == PathForm::Frenet && !self.align_intentions {
+            return invalid(
+                "path_form",
+                "\"frenet\" needs align_intentions = true (reference lines)".to_string(),
+            );
+        }
         if let Some(form) = kinematic_form
             && self.path_basis == 0
         {
@@ -400,7 +412,7 @@ impl ModelConfig {
     pub fn head_path_dim(&self) -> usize {
         match self.path_form {
             PathForm::Residual => self.primitive_output_dim(),
-            PathForm::Kinematic | PathForm::KinematicResidual => {
+            PathForm::Kinematic | PathForm::KinematicResidual | PathForm::Frenet => {
                 crate::basis::kinematic_coefficients(self.path_basis)
             }
         }
@@ -532,6 +544,11 @@ mod tests {
         let mut c = ModelConfig::lamp_s();
         c.lambda_lane = -1.0;
         assert!(refused(c, "lambda_lane"));
+        // Frenet modes need the reference lines of aligned intentions.
+        let mut c = ModelConfig::lamp_s();
+        assert_eq!((c.path_form, c.align_intentions), (PathForm::Frenet, true));
+        c.align_intentions = false;
+        assert!(refused(c, "path_form"));
         let mut c = ModelConfig::lamp_s();
         c.reach_margin = -1.0;
         assert!(refused(c, "reach_margin"));

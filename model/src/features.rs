@@ -60,28 +60,169 @@ pub trait MapContext {
         spacing: f32,
     ) -> Vec<MapPolyline>;
 
-    /// The intention paths `paths` (K paths of 60 points, agent frame, metres) aligned to
-    /// the lanes an agent of type `agent_type` at the frame's pose can reach, flat and
-    /// scaled (`[K, 60, 2]` times [`POSITION_SCALE`]), where the map has lanes; `None`
-    /// (the default): it has none, the paths stay as they are.
-    fn lane_aligned_paths(
+    /// The intentions of paths `paths` (K paths of 60 points, agent frame, metres) aligned
+    /// to the lanes an agent of type `agent_type` at the frame's pose can reach, where the
+    /// map has lanes; `None` (the default): it has none, and the intentions keep their
+    /// paths ([`TargetIntentions::unaligned`]).
+    fn lane_aligned_intentions(
         &self,
         frame: &AgentFrame,
         agent_type: AgentType,
         paths: &[[f32; 2]],
-    ) -> Option<Vec<f32>> {
+    ) -> Option<TargetIntentions> {
         let _ = (frame, agent_type, paths);
         None
     }
 }
 
-/// `paths` (agent frame, metres) flat and scaled, as [`TargetFeatures::intention_paths`]
-/// holds them.
-pub fn scaled_paths(paths: &[[f32; 2]]) -> Vec<f32> {
-    paths
-        .iter()
-        .flat_map(|p| [p[0] * POSITION_SCALE, p[1] * POSITION_SCALE])
-        .collect()
+/// Points of each intention's reference line ([`TargetIntentions::reference`]).
+pub const REFERENCE_POINTS: usize = 128;
+
+/// Spacing of the points of a reference line along it, metres (128 points: 254 m, more
+/// than 6 s at 40 m/s).
+pub const REFERENCE_SPACING_M: f32 = 2.0;
+
+/// One target's own intentions where the config aligns them to lanes: for each of the K
+/// intentions, its path and the same path as a reference line, a travel along it and a
+/// lateral offset from it (the Frenet form that [`crate::config::PathForm::Frenet`] modes
+/// refine). All scaled (metres times [`POSITION_SCALE`]), agent frame.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TargetIntentions {
+    /// `[K, 60, 2]`: the path the decoder starts from.
+    pub paths: Vec<f32>,
+    /// `[K, REFERENCE_POINTS, 2]`: the line the path follows (a route's centerline, or
+    /// the intention's own path), a point every [`REFERENCE_SPACING_M`] from its start,
+    /// straight on past its end.
+    pub reference: Vec<f32>,
+    /// `[K, 60]`: the distance travelled along the reference line at each step.
+    pub travel: Vec<f32>,
+    /// `[K, 60]`: the offset from the reference line at each step (left positive).
+    pub lateral: Vec<f32>,
+}
+
+impl TargetIntentions {
+    /// The intentions of `paths` (K paths of 60 points, agent frame, metres) as they are:
+    /// each its own reference line, no lateral offset.
+    pub fn unaligned(paths: &[[f32; 2]]) -> TargetIntentions {
+        let mut out = TargetIntentions::default();
+        for path in paths.chunks_exact(FUTURE_STEPS) {
+            out.push_unaligned(path);
+        }
+        out
+    }
+
+    /// Adds an intention that keeps its path `path` (60 points, agent frame, metres).
+    pub fn push_unaligned(&mut self, path: &[[f32; 2]]) {
+        let travel = travelled(path);
+        // The path resampled along its length, straight on past its end (along the
+        // agent's heading where it barely moves).
+        let mut direction = [1.0f32, 0.0];
+        let mut previous = [0.0f32; 2];
+        for p in path {
+            let (dx, dy) = (p[0] - previous[0], p[1] - previous[1]);
+            let d = dx.hypot(dy);
+            if d > 1e-3 {
+                direction = [dx / d, dy / d];
+            }
+            previous = *p;
+        }
+        let end = *path.last().unwrap_or(&[0.0, 0.0]);
+        let length = travel[FUTURE_STEPS - 1];
+        let mut segment = 0;
+        for j in 0..REFERENCE_POINTS {
+            let s = j as f32 * REFERENCE_SPACING_M;
+            let q = if s >= length {
+                let beyond = s - length;
+                [
+                    end[0] + direction[0] * beyond,
+                    end[1] + direction[1] * beyond,
+                ]
+            } else {
+                while segment + 1 < FUTURE_STEPS && travel[segment] < s {
+                    segment += 1;
+                }
+                let (a, sa) = if segment == 0 {
+                    ([0.0, 0.0], 0.0)
+                } else {
+                    (path[segment - 1], travel[segment - 1])
+                };
+                let b = path[segment];
+                let span = travel[segment] - sa;
+                let f = if span > 1e-6 { (s - sa) / span } else { 0.0 };
+                [a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f]
+            };
+            self.reference
+                .extend_from_slice(&[q[0] * POSITION_SCALE, q[1] * POSITION_SCALE]);
+        }
+        self.paths.extend(
+            path.iter()
+                .flat_map(|p| [p[0] * POSITION_SCALE, p[1] * POSITION_SCALE]),
+        );
+        self.travel
+            .extend(travel.iter().map(|s| s * POSITION_SCALE));
+        self.lateral.extend([0.0; FUTURE_STEPS]);
+    }
+
+    /// Adds an intention that follows a line: `reference_at(s)` is the line's point `s`
+    /// metres from its start (agent frame), `path` the intention's path on it (60 points,
+    /// metres), driven `travel` metres along it with offsets `lateral` (metres).
+    pub fn push_along(
+        &mut self,
+        reference_at: impl Fn(f32) -> [f32; 2],
+        path: &[[f32; 2]; FUTURE_STEPS],
+        travel: &[f32; FUTURE_STEPS],
+        lateral: &[f32; FUTURE_STEPS],
+    ) {
+        for j in 0..REFERENCE_POINTS {
+            let q = reference_at(j as f32 * REFERENCE_SPACING_M);
+            self.reference
+                .extend_from_slice(&[q[0] * POSITION_SCALE, q[1] * POSITION_SCALE]);
+        }
+        self.paths.extend(
+            path.iter()
+                .flat_map(|p| [p[0] * POSITION_SCALE, p[1] * POSITION_SCALE]),
+        );
+        self.travel
+            .extend(travel.iter().map(|s| s * POSITION_SCALE));
+        self.lateral
+            .extend(lateral.iter().map(|d| d * POSITION_SCALE));
+    }
+
+    /// How many intentions it holds.
+    pub fn len(&self) -> usize {
+        self.travel.len() / FUTURE_STEPS
+    }
+
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.travel.is_empty()
+    }
+}
+
+/// The distance travelled along `path` (from the origin) at each of its points.
+pub fn travelled(path: &[[f32; 2]]) -> [f32; FUTURE_STEPS] {
+    let mut out = [0.0; FUTURE_STEPS];
+    let mut s = 0.0;
+    let mut previous = [0.0f32; 2];
+    for (o, p) in out.iter_mut().zip(path) {
+        s += (p[0] - previous[0]).hypot(p[1] - previous[1]);
+        *o = s;
+        previous = *p;
+    }
+    out
+}
+
+/// Each target's own intentions of a batch (see [`TargetIntentions`]), scaled.
+#[derive(Debug, Clone)]
+pub struct IntentionTensors {
+    /// `[B, K, 60, 2]`.
+    pub paths: Tensor<4>,
+    /// `[B, K, REFERENCE_POINTS, 2]`.
+    pub reference: Tensor<4>,
+    /// `[B, K, 60]`.
+    pub travel: Tensor<3>,
+    /// `[B, K, 60]`.
+    pub lateral: Tensor<3>,
 }
 
 /// A map given as plain world-frame polylines (for data without a lane graph); pieces are
@@ -218,10 +359,9 @@ pub struct TargetFeatures {
     pub map_valid: Vec<bool>,
     /// `[P, 2]`: each polyline's middle point (scaled, agent frame).
     pub map_pos: Vec<f32>,
-    /// `[K, 60, 2]`: the target's own intention paths (scaled, agent frame) where the
-    /// config aligns intentions to lanes ([`crate::lane_graph::lane_aligned_paths`]);
-    /// empty otherwise.
-    pub intention_paths: Vec<f32>,
+    /// The target's own intentions where the config aligns them to lanes
+    /// ([`crate::lane_graph::lane_aligned_intentions`]); `None` otherwise.
+    pub intentions: Option<TargetIntentions>,
 }
 
 /// Builds the features of agent `index` of `scene` with polylines from `map`.
@@ -290,7 +430,7 @@ pub fn featurise_target(
         map_point_valid: vec![false; config.n_polylines * config.n_points],
         map_valid: vec![false; config.n_polylines],
         map_pos: vec![0.0; config.n_polylines * 2],
-        intention_paths: Vec::new(),
+        intentions: None,
     };
     let slots = std::iter::once(index).chain(neighbours.iter().map(|(_, j)| *j));
     for (slot, j) in slots.enumerate() {
@@ -378,9 +518,9 @@ pub struct BatchTensors {
     pub map_valid: Tensor<2, Bool>,
     /// `[B, P, 2]`.
     pub map_pos: Tensor<3>,
-    /// `[B, K, 60, 2]`: each target's own intention paths (scaled), where every target of
-    /// the batch has them; `None`: the model's shared paths.
-    pub intention_paths: Option<Tensor<4>>,
+    /// Each target's own intentions, where every target of the batch has them (as many
+    /// of them); `None`: every target starts from the model's shared paths.
+    pub intentions: Option<IntentionTensors>,
 }
 
 /// Stacks the features of `targets` (at least one) into tensors on `device`.
@@ -429,16 +569,41 @@ pub fn batch_tensors(
         ),
         map_valid: Tensor::from_data(TensorData::new(bools(|f| &f.map_valid), [b, p]), device),
         map_pos: Tensor::from_data(TensorData::new(floats(|f| &f.map_pos), [b, p, 2]), device),
-        intention_paths: (b > 0 && targets.iter().all(|f| !f.intention_paths.is_empty())).then(
-            || {
-                let k = targets[0].intention_paths.len() / (FUTURE_STEPS * 2);
-                Tensor::from_data(
-                    TensorData::new(floats(|f| &f.intention_paths), [b, k, FUTURE_STEPS, 2]),
-                    device,
-                )
-            },
-        ),
+        intentions: own_intentions(targets, device),
     }
+}
+
+/// The intentions of every target stacked, where every target has as many (at least one).
+fn own_intentions(targets: &[TargetFeatures], device: &Device) -> Option<IntentionTensors> {
+    let first = targets.first()?.intentions.as_ref()?;
+    let k = first.len();
+    let all: Option<Vec<&TargetIntentions>> = targets
+        .iter()
+        .map(|f| f.intentions.as_ref().filter(|i| i.len() == k))
+        .collect();
+    let all = all.filter(|_| k > 0)?;
+    let b = all.len();
+    let floats = |get: fn(&TargetIntentions) -> &Vec<f32>| -> Vec<f32> {
+        all.iter().flat_map(|i| get(i).iter().copied()).collect()
+    };
+    Some(IntentionTensors {
+        paths: Tensor::from_data(
+            TensorData::new(floats(|i| &i.paths), [b, k, FUTURE_STEPS, 2]),
+            device,
+        ),
+        reference: Tensor::from_data(
+            TensorData::new(floats(|i| &i.reference), [b, k, REFERENCE_POINTS, 2]),
+            device,
+        ),
+        travel: Tensor::from_data(
+            TensorData::new(floats(|i| &i.travel), [b, k, FUTURE_STEPS]),
+            device,
+        ),
+        lateral: Tensor::from_data(
+            TensorData::new(floats(|i| &i.lateral), [b, k, FUTURE_STEPS]),
+            device,
+        ),
+    })
 }
 
 #[cfg(test)]

@@ -14,8 +14,8 @@ use burn::prelude::*;
 use lamp_shared::limits::FUTURE_STEPS;
 
 use crate::features::{
-    BatchTensors, FeatureError, MapContext, MapPolyline, POSITION_SCALE, PolylineKind,
-    batch_tensors, featurise_target, scaled_paths,
+    BatchTensors, FeatureError, MapContext, MapPolyline, PolylineKind, TargetIntentions,
+    batch_tensors, featurise_target, travelled,
 };
 use crate::frame::AgentFrame;
 use crate::loss::{
@@ -100,53 +100,42 @@ const ALIGN_STEPS: [usize; 6] = [9, 19, 29, 39, 49, 59];
 /// to follow.
 const ALIGN_MIN_TRAVEL_M: f64 = 1.0;
 
-/// The intention paths `paths` (K paths of 60 points, agent frame, metres) of an agent of
-/// type `agent_type` at the frame's pose, aligned to the lanes it can reach, flat and
-/// scaled (`[K, 60, 2]` times [`POSITION_SCALE`]): each path that travels at least a
-/// metre is replaced by the route of [`lamp_predict::lane_following::route_lines`] that
-/// fits it best (mean distance at 1 to 6 s), driven with the path's own travel along it
-/// and the agent's offset from the route decaying, where that fit is within
-/// [`ALIGN_TOLERANCE_M`] plus a tenth of the path's length. Paths that fit no route (or
-/// every path, for agents that do not drive on lanes or match none) stay as they are.
-pub fn lane_aligned_paths(
+/// The intentions of paths `paths` (K paths of 60 points, agent frame, metres) of an
+/// agent of type `agent_type` at the frame's pose, aligned to the lanes it can reach:
+/// each path that travels at least a metre follows the route of
+/// [`lamp_predict::lane_following::route_lines`] that fits it best (mean distance at 1 to
+/// 6 s), driven with the path's own travel along it and the agent's offset from the route
+/// decaying, where that fit is within [`ALIGN_TOLERANCE_M`] plus a tenth of the path's
+/// length. Paths that fit no route (or every path, for agents that do not drive on lanes
+/// or match none) stay as they are.
+pub fn lane_aligned_intentions(
     graph: &LaneGraph,
     frame: &AgentFrame,
     agent_type: AgentType,
     paths: &[[f32; 2]],
-) -> Vec<f32> {
-    let travels: Vec<[f64; FUTURE_STEPS]> = paths
-        .chunks_exact(FUTURE_STEPS)
-        .map(|path| {
-            let mut travel = [0.0; FUTURE_STEPS];
-            let mut s = 0.0;
-            let mut previous = [0.0f32; 2];
-            for (t, p) in path.iter().enumerate() {
-                s += ((p[0] - previous[0]) as f64).hypot((p[1] - previous[1]) as f64);
-                travel[t] = s;
-                previous = *p;
-            }
-            travel
-        })
-        .collect();
+) -> TargetIntentions {
+    let travels: Vec<[f32; FUTURE_STEPS]> =
+        paths.chunks_exact(FUTURE_STEPS).map(travelled).collect();
     let lane_driver = agent_type.is_vehicle_like() || agent_type == AgentType::Cyclist;
     let longest = travels
         .iter()
-        .map(|t| t[FUTURE_STEPS - 1])
+        .map(|t| t[FUTURE_STEPS - 1] as f64)
         .fold(0.0, f64::max);
     let routes = if lane_driver {
         route_lines(graph, agent_type, &frame_pose(frame), longest + 5.0)
     } else {
         Vec::new()
     };
-    let mut out = Vec::with_capacity(paths.len() * 2);
+    let mut out = TargetIntentions::default();
     let time = |t: usize| (t + 1) as f64 * STEP_SECONDS as f64;
+    let local = |p: Point2<f64>| frame.to_local([p.x as f32, p.y as f32]);
     for (path, travel) in paths.chunks_exact(FUTURE_STEPS).zip(&travels) {
-        let length = travel[FUTURE_STEPS - 1];
+        let length = travel[FUTURE_STEPS - 1] as f64;
         let fit = |r: &RouteLine| {
             ALIGN_STEPS
                 .iter()
                 .map(|&t| {
-                    let q = r.point_at(travel[t], time(t));
+                    let q = r.point_at(travel[t] as f64, time(t));
                     let p = frame.to_world(path[t]);
                     (q.x - p[0] as f64).hypot(q.y - p[1] as f64)
                 })
@@ -162,13 +151,20 @@ pub fn lane_aligned_paths(
             Some((d, r))
                 if length >= ALIGN_MIN_TRAVEL_M && d <= ALIGN_TOLERANCE_M + 0.1 * length =>
             {
-                for (t, &s) in travel.iter().enumerate() {
-                    let q = r.point_at(s, time(t));
-                    let local = frame.to_local([q.x as f32, q.y as f32]);
-                    out.extend_from_slice(&[local[0] * POSITION_SCALE, local[1] * POSITION_SCALE]);
+                let mut on_route = [[0.0f32; 2]; FUTURE_STEPS];
+                let mut lateral = [0.0f32; FUTURE_STEPS];
+                for t in 0..FUTURE_STEPS {
+                    on_route[t] = local(r.point_at(travel[t] as f64, time(t)));
+                    lateral[t] = r.offset_at(time(t)) as f32;
                 }
+                out.push_along(
+                    |s| local(r.centerline_at(s as f64).0),
+                    &on_route,
+                    travel,
+                    &lateral,
+                );
             }
-            _ => out.extend(scaled_paths(path)),
+            _ => out.push_unaligned(path),
         }
     }
     out
@@ -199,13 +195,13 @@ impl MapContext for LaneGraph {
         .collect()
     }
 
-    fn lane_aligned_paths(
+    fn lane_aligned_intentions(
         &self,
         frame: &AgentFrame,
         agent_type: AgentType,
         paths: &[[f32; 2]],
-    ) -> Option<Vec<f32>> {
-        Some(lane_aligned_paths(self, frame, agent_type, paths))
+    ) -> Option<TargetIntentions> {
+        Some(lane_aligned_intentions(self, frame, agent_type, paths))
     }
 }
 
@@ -301,12 +297,12 @@ pub fn training_batch(
     for &index in targets {
         let mut f = featurise_target(config, scene, index, graph)?;
         if config.align_intentions {
-            f.intention_paths = lane_aligned_paths(
+            f.intentions = Some(lane_aligned_intentions(
                 graph,
                 &f.frame,
                 scene.agents[index].agent_type,
                 &path_points,
-            );
+            ));
         }
         local(&f.frame, future_of(index), &mut future, &mut future_valid);
         for slot in 0..a {
@@ -431,7 +427,7 @@ impl Predictor for LampPredictor {
 mod tests {
     use super::*;
     use crate::checkpoint;
-    use crate::config::ModelConfig;
+    use crate::config::{ModelConfig, PathForm};
     use crate::features::featurise_target;
     use crate::model::LampModel;
     use burn::prelude::Device;
@@ -561,6 +557,8 @@ mod tests {
             .sum()
     }
 
+    use crate::features::POSITION_SCALE;
+
     #[test]
     fn aligned_intentions_follow_reachable_lanes_at_their_own_speed() {
         let graph = LaneGraph::default_map();
@@ -573,7 +571,8 @@ mod tests {
         let u_turn = arc(5.0, 0.2);
         let standing = vec![[0.02f32, 0.01]; FUTURE_STEPS];
         let paths: Vec<[f32; 2]> = [bending.clone(), u_turn.clone(), standing.clone()].concat();
-        let aligned = lane_aligned_paths(&graph, &frame, AgentType::Vehicle, &paths);
+        let intentions = lane_aligned_intentions(&graph, &frame, AgentType::Vehicle, &paths);
+        let aligned = intentions.paths.clone();
         assert_eq!(aligned.len(), 3 * FUTURE_STEPS * 2);
         let aligned = unscaled(&aligned);
         let (bent, turned, stood) = (
@@ -599,21 +598,13 @@ mod tests {
             }
         }
         // A pedestrian does not drive on lanes: every path stays.
-        let walker = unscaled(&lane_aligned_paths(
-            &graph,
-            &frame,
-            AgentType::Pedestrian,
-            &paths,
-        ));
+        let walker =
+            unscaled(&lane_aligned_intentions(&graph, &frame, AgentType::Pedestrian, &paths).paths);
         assert!((walker[FUTURE_STEPS - 1][1] - bending[FUTURE_STEPS - 1][1]).abs() < 1e-3);
         // Off the map: no lane, every path stays.
         let far = AgentFrame::new(50_000.0, 0.0, 0.0);
-        let off = unscaled(&lane_aligned_paths(
-            &graph,
-            &far,
-            AgentType::Vehicle,
-            &paths,
-        ));
+        let off =
+            unscaled(&lane_aligned_intentions(&graph, &far, AgentType::Vehicle, &paths).paths);
         assert!((off[FUTURE_STEPS - 1][1] - bending[FUTURE_STEPS - 1][1]).abs() < 1e-3);
     }
 
@@ -623,10 +614,18 @@ mod tests {
 
     #[test]
     fn a_model_with_aligned_intentions_decodes_each_target_from_its_own_paths() {
+        for form in [PathForm::KinematicResidual, PathForm::Frenet] {
+            decodes_each_target_from_its_own_paths(form);
+        }
+    }
+
+    fn decodes_each_target_from_its_own_paths(form: PathForm) {
         let graph = Arc::new(LaneGraph::default_map());
         let device = Device::flex();
         let mut config = ModelConfig::lamp_s();
         config.align_intentions = true;
+        config.path_form = form;
+        config.validate().unwrap();
         let model = LampModel::new(&config, &device);
         let scene = Scene {
             agents: vec![agent_on_lane(&graph, 0, 1), agent_on_lane(&graph, 3, 2)],
@@ -636,14 +635,21 @@ mod tests {
         let mut features = Vec::new();
         for index in 0..2 {
             let mut f = featurise_target(&config, &scene, index, graph.as_ref()).unwrap();
-            f.intention_paths = lane_aligned_paths(&graph, &f.frame, AgentType::Vehicle, &paths);
+            f.intentions = Some(lane_aligned_intentions(
+                &graph,
+                &f.frame,
+                AgentType::Vehicle,
+                &paths,
+            ));
             features.push(f);
         }
         let batch = batch_tensors(&config, &features, &device);
         let own = batch
-            .intention_paths
-            .clone()
-            .expect("aligned paths in the batch");
+            .intentions
+            .as_ref()
+            .expect("aligned intentions in the batch")
+            .paths
+            .clone();
         assert_eq!(own.dims(), [2, config.k, FUTURE_STEPS, 2]);
         let out = model.forward(&batch);
         // The decoder starts from the target's own path of each selected intention.
@@ -670,6 +676,12 @@ mod tests {
         predictor.predict(&scene, &mut predicted).unwrap();
         assert_eq!(predicted.len(), 2);
         assert!(predicted.iter().all(|p| p.status == AgentStatus::Ok));
+        assert!(
+            predicted
+                .iter()
+                .flat_map(|p| p.modes.iter().flatten())
+                .all(|q| q[0].is_finite() && q[1].is_finite())
+        );
     }
 
     #[test]

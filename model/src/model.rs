@@ -15,7 +15,7 @@ use lamp_shared::limits::FUTURE_STEPS;
 use crate::config::{
     AGENT_STEP_FEATURES, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig, PathForm,
 };
-use crate::features::{BatchTensors, POSITION_SCALE};
+use crate::features::{BatchTensors, POSITION_SCALE, REFERENCE_SPACING_M};
 use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
 use crate::primitives::PrimitiveAutoencoder;
 
@@ -271,16 +271,37 @@ impl LampModel {
         };
         let flat = selected.clone().reshape([b * l]);
         let mut x = queries.select(0, flat.clone()).reshape([b, l, d]);
-        let intention_paths = match &batch.intention_paths {
-            // Each target's own (lane-aligned) paths of its selected intentions.
-            Some(own) => {
-                let idx = selected
-                    .clone()
-                    .reshape([b, l, 1, 1])
-                    .expand([b, l, FUTURE_STEPS, 2]);
-                own.clone().gather(1, idx)
-            }
+        // Each target's own (lane-aligned) intentions, where the batch has them.
+        let own = batch.intentions.as_ref();
+        let pick = |values: Tensor<4>| {
+            let [_, _, n, c] = values.dims();
+            let idx = selected.clone().reshape([b, l, 1, 1]).expand([b, l, n, c]);
+            values.gather(1, idx)
+        };
+        let pick_steps = |values: Tensor<3>| {
+            let idx = selected
+                .clone()
+                .reshape([b, l, 1])
+                .expand([b, l, FUTURE_STEPS]);
+            values.gather(1, idx).reshape([b * l, FUTURE_STEPS])
+        };
+        let intention_paths = match own {
+            Some(own) => pick(own.paths.clone()),
             None => paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]),
+        };
+        // Frenet modes: the reference line of each selected intention, and the travel
+        // along it and the offset from it that each layer refines.
+        let mut frenet = match (config.path_form, own) {
+            (PathForm::Frenet, Some(own)) => {
+                let reference = pick(own.reference.clone());
+                let m = reference.dims()[2];
+                Some((
+                    reference.reshape([b * l, m, 2]),
+                    pick_steps(own.travel.clone()),
+                    pick_steps(own.lateral.clone()),
+                ))
+            }
+            _ => None,
         };
         let mut path = intention_paths.clone();
 
@@ -303,12 +324,31 @@ impl LampModel {
             let mu = match (config.path_form, config.path_basis) {
                 (PathForm::Kinematic, degree) => crate::basis::kinematic_paths(head_path, degree)
                     .reshape([b, l, FUTURE_STEPS, 2]),
-                (PathForm::KinematicResidual, degree) => crate::basis::kinematic_residual_paths(
-                    head_path,
-                    degree,
-                    path.reshape([b * l, FUTURE_STEPS, 2]),
-                )
-                .reshape([b, l, FUTURE_STEPS, 2]),
+                (PathForm::Frenet, degree) if frenet.is_some() => {
+                    let Some((reference, travel, lateral)) = frenet.take() else {
+                        unreachable!("checked by the guard")
+                    };
+                    let (travel, lateral) =
+                        crate::basis::frenet_refine(head_path, degree, travel, lateral);
+                    let mu = crate::basis::frenet_points(
+                        reference.clone(),
+                        REFERENCE_SPACING_M * POSITION_SCALE,
+                        travel.clone(),
+                        lateral.clone(),
+                    );
+                    frenet = Some((reference, travel.detach(), lateral.detach()));
+                    mu.reshape([b, l, FUTURE_STEPS, 2])
+                }
+                // Without reference lines (a batch built without intentions), Frenet
+                // modes refine the path as kinematic residuals do.
+                (PathForm::KinematicResidual | PathForm::Frenet, degree) => {
+                    crate::basis::kinematic_residual_paths(
+                        head_path,
+                        degree,
+                        path.reshape([b * l, FUTURE_STEPS, 2]),
+                    )
+                    .reshape([b, l, FUTURE_STEPS, 2])
+                }
                 (PathForm::Residual, 0) => path + head_path.reshape([b, l, FUTURE_STEPS, 2]),
                 (PathForm::Residual, degree) => {
                     path + crate::basis::paths_from_coefficients(head_path, degree).reshape([

@@ -14,7 +14,7 @@ use lamp_shared::{AgentPrediction, AgentStatus, Scene};
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::ModelConfig;
 use crate::features::{
-    FeatureError, MapContext, TargetFeatures, batch_tensors, featurise_target, scaled_paths,
+    FeatureError, MapContext, TargetFeatures, TargetIntentions, batch_tensors, featurise_target,
 };
 use crate::frame::AgentFrame;
 use crate::model::{LampModel, OutputError};
@@ -185,9 +185,14 @@ impl ScenePredictor {
             match featurise_target(config, scene, index, map) {
                 Ok(mut f) => {
                     if config.align_intentions {
-                        f.intention_paths = map
-                            .lane_aligned_paths(&f.frame, agent.agent_type, &self.intention_paths)
-                            .unwrap_or_else(|| scaled_paths(&self.intention_paths));
+                        f.intentions = Some(
+                            map.lane_aligned_intentions(
+                                &f.frame,
+                                agent.agent_type,
+                                &self.intention_paths,
+                            )
+                            .unwrap_or_else(|| TargetIntentions::unaligned(&self.intention_paths)),
+                        );
                     }
                     slots.push(outcomes.len());
                     outcomes.push(None);

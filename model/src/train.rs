@@ -22,7 +22,7 @@ use crate::features::{
     BatchTensors, FeatureError, POSITION_SCALE, TargetFeatures, batch_tensors, featurise_target,
 };
 use crate::frame::AgentFrame;
-use crate::lane_graph::{reachable_lane_distances, reachable_lane_points};
+use crate::lane_graph::{lane_aligned_intentions, reachable_lane_distances, reachable_lane_points};
 use crate::loss::{LanePoints, TrainingTargets};
 
 /// Horizon of the reachable-lane search, seconds: budget = speed x horizon, plus the
@@ -179,12 +179,15 @@ pub struct Batch {
 
 /// Builds a batch of `refs`. `prior_points` (agent frame, metres; LAMP; see
 /// [`crate::loss::intention_prior_points`]) gives the lane-prior distances; `None` leaves
-/// them out (MTR).
+/// them out (MTR). `intention_paths` (every point of the model's intention paths, see
+/// [`crate::loss::intention_path_points`]) gives each target its lane-aligned
+/// intentions, as serving does where the config aligns them; `None`: the shared paths.
 pub fn collate(
     config: &ModelConfig,
     scenes: &[SceneSample],
     refs: &[TargetRef],
     prior_points: Option<&[[f32; 2]]>,
+    intention_paths: Option<&[[f32; 2]]>,
     device: &Device,
 ) -> Result<Batch, CollateError> {
     if refs.is_empty() {
@@ -205,12 +208,20 @@ pub fn collate(
             agent: r.agent,
         };
         let sample = scenes.get(r.scene).ok_or(missing)?;
-        let f = featurise_target(config, &sample.scene, r.agent, sample.map.as_ref()).map_err(
+        let mut f = featurise_target(config, &sample.scene, r.agent, sample.map.as_ref()).map_err(
             |source| CollateError::Feature {
                 scene: r.scene,
                 source,
             },
         )?;
+        if let Some(paths) = intention_paths {
+            f.intentions = Some(lane_aligned_intentions(
+                &sample.map,
+                &f.frame,
+                sample.scene.agents[r.agent].agent_type,
+                paths,
+            ));
+        }
         let (points, valid) = sample.local_future(r.agent).ok_or(CollateError::NoFuture {
             scene: r.scene,
             track_id: f.track_id,
@@ -474,9 +485,11 @@ mod tests {
             &scenes,
             &[TargetRef { scene: 0, agent: 0 }],
             Some(&ends),
+            None,
             &device,
         )
         .expect("collates");
+        assert!(batch.inputs.intentions.is_none());
         let f = batch
             .targets
             .future
@@ -498,12 +511,28 @@ mod tests {
         assert!(d[0] < d[1], "{d:?}");
         let av = batch.targets.agent_futures_valid.sum().into_scalar::<f32>();
         assert_eq!(av, 60.0, "the target's own future in slot 0");
-        assert!(collate(&config, &scenes, &[], None, &device).is_err());
+        // With the model's intention paths, each target gets its own intentions.
+        let straight: Vec<[f32; 2]> = (1..=FUTURE_STEPS).map(|t| [t as f32 * 0.5, 0.0]).collect();
+        let own = collate(
+            &config,
+            &scenes,
+            &[TargetRef { scene: 0, agent: 0 }],
+            Some(&ends[..1]),
+            Some(&straight),
+            &device,
+        )
+        .expect("collates")
+        .inputs
+        .intentions
+        .expect("aligned intentions");
+        assert_eq!(own.paths.dims(), [1, 1, FUTURE_STEPS, 2]);
+        assert!(collate(&config, &scenes, &[], None, None, &device).is_err());
         assert!(
             collate(
                 &config,
                 &scenes,
                 &[TargetRef { scene: 1, agent: 0 }],
+                None,
                 None,
                 &device
             )

@@ -140,9 +140,9 @@ pub struct RouteLine {
 }
 
 impl RouteLine {
-    /// The point `travel` metres along the route at `t` seconds, with the start offset
-    /// decayed (time constant 1.5 s); past the route's end, straight on.
-    pub fn point_at(&self, travel: f64, t: f64) -> Point2<f64> {
+    /// The centerline's point `travel` metres along the route and its direction there;
+    /// past the route's end, straight on.
+    pub fn centerline_at(&self, travel: f64) -> (Point2<f64>, Vector2<f64>) {
         let total = self.stations.last().copied().unwrap_or(0.0);
         let n = self.line.len();
         let (base, seg) =
@@ -152,9 +152,20 @@ impl RouteLine {
             (Some(a), Some(b)) => lamp_map::geometry::direction(a, b, Vector2::x()),
             _ => Vector2::x(),
         };
-        let normal = Vector2::new(-dir.y, dir.x);
-        base + dir * (travel - total).max(0.0)
-            + normal * (self.offset * (-t / OFFSET_DECAY_S).exp())
+        (base + dir * (travel - total).max(0.0), dir)
+    }
+
+    /// The agent's offset from the centerline (left positive) `t` seconds from now: the
+    /// start offset decaying with a time constant of 1.5 s.
+    pub fn offset_at(&self, t: f64) -> f64 {
+        self.offset * (-t / OFFSET_DECAY_S).exp()
+    }
+
+    /// The point `travel` metres along the route at `t` seconds, offset from the
+    /// centerline by [`RouteLine::offset_at`]; past the route's end, straight on.
+    pub fn point_at(&self, travel: f64, t: f64) -> Point2<f64> {
+        let (p, dir) = self.centerline_at(travel);
+        p + Vector2::new(-dir.y, dir.x) * self.offset_at(t)
     }
 
     /// The points along the route at the travelled distances `travel` (one per future
