@@ -1,13 +1,15 @@
 //! `lampd bench infer`: per-scene latency of the learned model for several target counts,
 //! its FLOPs per scene, and the achieved GFLOP/s beside a plain matrix multiply measured in
-//! the same run.
+//! the same run. The scene drives the lanes of the default synthetic map, so lane-aligned
+//! intentions pay for their routes as they do in the daemon.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
+use lamp_map::LaneGraph;
 use lamp_model::predictor::{BACKEND, Device, ScenePredictor, matmul_gflops};
-use lamp_model::synthetic::straight_road_scene;
+use lamp_model::synthetic::lane_graph_scene;
 use lamp_shared::limits::MAX_AGENTS;
 
 /// Arguments of this subcommand.
@@ -184,13 +186,14 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
     let config = predictor.config().clone();
     let flops_per_target = config.flops_per_target() as f64;
     let matmul = matmul_gflops(&Device::flex(), 512, 20);
+    let map = LaneGraph::default_map();
     let mut rows = Vec::new();
     for &n in &args.targets {
         anyhow::ensure!(
             (1..=MAX_AGENTS).contains(&n),
             "--targets {n}: must be 1..={MAX_AGENTS}"
         );
-        let (scene, map) = straight_road_scene(n);
+        let scene = lane_graph_scene(&map, n);
         let mut timed = Vec::with_capacity(args.iterations);
         for i in 0..args.warmup + args.iterations {
             let counters = Counters::now();

@@ -218,11 +218,22 @@ pub fn frenet_points(
     let at = travel.div_scalar(spacing);
     let index = at.clone().detach().floor().clamp(0.0, (m - 2) as f32).int();
     let fraction = (at - index.clone().float()).reshape([rows, FUTURE_STEPS, 1]);
-    let index = index
-        .reshape([rows, FUTURE_STEPS, 1])
-        .expand([rows, FUTURE_STEPS, 2]);
-    let start = reference.clone().gather(1, index.clone());
-    let segment = reference.gather(1, index.add_scalar(1)) - start.clone();
+    // Point i of row r is row r * M + i of the flattened lines: a select over whole
+    // rows, far cheaper than an element-wise gather.
+    let device = reference.device();
+    let offsets = Tensor::<1, Int>::arange(0..rows as i64, &device)
+        .mul_scalar(m as i64)
+        .reshape([rows, 1]);
+    let flat = (index + offsets).reshape([rows * FUTURE_STEPS]);
+    let points = reference.reshape([rows * m, 2]);
+    let start = points
+        .clone()
+        .select(0, flat.clone())
+        .reshape([rows, FUTURE_STEPS, 2]);
+    let segment = points
+        .select(0, flat.add_scalar(1))
+        .reshape([rows, FUTURE_STEPS, 2])
+        - start.clone();
     let sx = segment.clone().narrow(2, 0, 1);
     let sy = segment.clone().narrow(2, 1, 1);
     let length = (sx.clone().powi_scalar(2) + sy.clone().powi_scalar(2))

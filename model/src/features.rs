@@ -163,18 +163,21 @@ impl TargetIntentions {
         self.lateral.extend([0.0; FUTURE_STEPS]);
     }
 
-    /// Adds an intention that follows a line: `reference_at(s)` is the line's point `s`
-    /// metres from its start (agent frame), `path` the intention's path on it (60 points,
-    /// metres), driven `travel` metres along it with offsets `lateral` (metres).
+    /// Adds an intention that follows a line: `reference` its points every
+    /// [`REFERENCE_SPACING_M`] from its start (agent frame, metres; the first
+    /// [`REFERENCE_POINTS`] are kept, the last repeated if it has fewer), `path` the
+    /// intention's path on it (60 points, metres), driven `travel` metres along it with
+    /// offsets `lateral` (metres).
     pub fn push_along(
         &mut self,
-        reference_at: impl Fn(f32) -> [f32; 2],
+        reference: &[[f32; 2]],
         path: &[[f32; 2]; FUTURE_STEPS],
         travel: &[f32; FUTURE_STEPS],
         lateral: &[f32; FUTURE_STEPS],
     ) {
+        let last = reference.last().copied().unwrap_or([0.0, 0.0]);
         for j in 0..REFERENCE_POINTS {
-            let q = reference_at(j as f32 * REFERENCE_SPACING_M);
+            let q = reference.get(j).copied().unwrap_or(last);
             self.reference
                 .extend_from_slice(&[q[0] * POSITION_SCALE, q[1] * POSITION_SCALE]);
         }

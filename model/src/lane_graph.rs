@@ -14,8 +14,8 @@ use burn::prelude::*;
 use lamp_shared::limits::FUTURE_STEPS;
 
 use crate::features::{
-    BatchTensors, FeatureError, MapContext, MapPolyline, PolylineKind, TargetIntentions,
-    batch_tensors, featurise_target, travelled,
+    BatchTensors, FeatureError, MapContext, MapPolyline, PolylineKind, REFERENCE_POINTS,
+    REFERENCE_SPACING_M, TargetIntentions, batch_tensors, featurise_target, travelled,
 };
 use crate::frame::AgentFrame;
 use crate::loss::{
@@ -121,23 +121,24 @@ pub fn lane_aligned_intentions(
         .iter()
         .map(|t| t[FUTURE_STEPS - 1] as f64)
         .fold(0.0, f64::max);
-    let routes = if lane_driver {
+    // Each route once, as the reference line its intentions will carry.
+    let routes: Vec<RouteReference> = if lane_driver {
         route_lines(graph, agent_type, &frame_pose(frame), longest + 5.0)
+            .iter()
+            .map(|r| RouteReference::new(r, frame))
+            .collect()
     } else {
         Vec::new()
     };
     let mut out = TargetIntentions::default();
-    let time = |t: usize| (t + 1) as f64 * STEP_SECONDS as f64;
-    let local = |p: Point2<f64>| frame.to_local([p.x as f32, p.y as f32]);
     for (path, travel) in paths.chunks_exact(FUTURE_STEPS).zip(&travels) {
         let length = travel[FUTURE_STEPS - 1] as f64;
-        let fit = |r: &RouteLine| {
+        let fit = |r: &RouteReference| {
             ALIGN_STEPS
                 .iter()
                 .map(|&t| {
-                    let q = r.point_at(travel[t] as f64, time(t));
-                    let p = frame.to_world(path[t]);
-                    (q.x - p[0] as f64).hypot(q.y - p[1] as f64)
+                    let q = r.point(travel[t], t);
+                    (q[0] - path[t][0]).hypot(q[1] - path[t][1]) as f64
                 })
                 .sum::<f64>()
                 / ALIGN_STEPS.len() as f64
@@ -152,22 +153,56 @@ pub fn lane_aligned_intentions(
                 if length >= ALIGN_MIN_TRAVEL_M && d <= ALIGN_TOLERANCE_M + 0.1 * length =>
             {
                 let mut on_route = [[0.0f32; 2]; FUTURE_STEPS];
-                let mut lateral = [0.0f32; FUTURE_STEPS];
-                for t in 0..FUTURE_STEPS {
-                    on_route[t] = local(r.point_at(travel[t] as f64, time(t)));
-                    lateral[t] = r.offset_at(time(t)) as f32;
+                for (t, p) in on_route.iter_mut().enumerate() {
+                    *p = r.point(travel[t], t);
                 }
-                out.push_along(
-                    |s| local(r.centerline_at(s as f64).0),
-                    &on_route,
-                    travel,
-                    &lateral,
-                );
+                out.push_along(&r.points, &on_route, travel, &r.lateral);
             }
             _ => out.push_unaligned(path),
         }
     }
     out
+}
+
+/// A route as the reference line of the intentions aligned to it: its centerline every
+/// [`REFERENCE_SPACING_M`] (agent frame, metres), and the agent's offset from it at each
+/// future step.
+struct RouteReference {
+    points: Vec<[f32; 2]>,
+    lateral: [f32; FUTURE_STEPS],
+}
+
+impl RouteReference {
+    fn new(route: &RouteLine, frame: &AgentFrame) -> RouteReference {
+        let points = (0..REFERENCE_POINTS)
+            .map(|j| {
+                let (p, _) = route.centerline_at((j as f32 * REFERENCE_SPACING_M) as f64);
+                frame.to_local([p.x as f32, p.y as f32])
+            })
+            .collect();
+        let mut lateral = [0.0f32; FUTURE_STEPS];
+        for (t, d) in lateral.iter_mut().enumerate() {
+            *d = route.offset_at((t + 1) as f64 * STEP_SECONDS as f64) as f32;
+        }
+        RouteReference { points, lateral }
+    }
+
+    /// The point `travel` metres along the line at future step `t`, moved by the offset
+    /// there along the left normal: linear between the reference points, straight on past
+    /// the last (as [`crate::basis::frenet_points`] reads a reference line).
+    fn point(&self, travel: f32, t: usize) -> [f32; 2] {
+        let last = self.points.len().saturating_sub(2);
+        let at = travel.max(0.0) / REFERENCE_SPACING_M;
+        let i = (at.floor() as usize).min(last);
+        let f = at - i as f32;
+        let (Some(a), Some(b)) = (self.points.get(i), self.points.get(i + 1)) else {
+            return self.points.first().copied().unwrap_or([0.0, 0.0]);
+        };
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let norm = dx.hypot(dy).max(1e-6);
+        let d = self.lateral[t];
+        [a[0] + dx * f - dy / norm * d, a[1] + dy * f + dx / norm * d]
+    }
 }
 
 impl MapContext for LaneGraph {

@@ -271,37 +271,41 @@ impl LampModel {
         };
         let flat = selected.clone().reshape([b * l]);
         let mut x = queries.select(0, flat.clone()).reshape([b, l, d]);
-        // Each target's own (lane-aligned) intentions, where the batch has them.
-        let own = batch.intentions.as_ref();
-        let pick = |values: Tensor<4>| {
-            let [_, _, n, c] = values.dims();
-            let idx = selected.clone().reshape([b, l, 1, 1]).expand([b, l, n, c]);
-            values.gather(1, idx)
-        };
-        let pick_steps = |values: Tensor<3>| {
-            let idx = selected
-                .clone()
-                .reshape([b, l, 1])
-                .expand([b, l, FUTURE_STEPS]);
-            values.gather(1, idx).reshape([b * l, FUTURE_STEPS])
-        };
-        let intention_paths = match own {
-            Some(own) => pick(own.paths.clone()),
-            None => paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]),
-        };
-        // Frenet modes: the reference line of each selected intention, and the travel
+        // Each target's own (lane-aligned) intentions, where the batch has them; for
+        // Frenet modes also the reference line of each selected intention, and the travel
         // along it and the offset from it that each layer refines.
-        let mut frenet = match (config.path_form, own) {
-            (PathForm::Frenet, Some(own)) => {
-                let reference = pick(own.reference.clone());
-                let m = reference.dims()[2];
-                Some((
-                    reference.reshape([b * l, m, 2]),
-                    pick_steps(own.travel.clone()),
-                    pick_steps(own.lateral.clone()),
-                ))
+        let (intention_paths, mut frenet) = match batch.intentions.as_ref() {
+            Some(own) => {
+                // Row b * K + k of target b's intention k: a select over whole rows is far
+                // cheaper than an element-wise gather.
+                let offsets = Tensor::<1, Int>::arange(0..b as i64, &device)
+                    .mul_scalar(k as i64)
+                    .reshape([b, 1]);
+                let rows = (selected.clone() + offsets).reshape([b * l]);
+                let pick = |values: Tensor<4>| {
+                    let [_, _, n, c] = values.dims();
+                    values
+                        .reshape([b * k, n, c])
+                        .select(0, rows.clone())
+                        .reshape([b, l, n, c])
+                };
+                let pick_steps = |values: Tensor<3>| {
+                    values
+                        .reshape([b * k, FUTURE_STEPS])
+                        .select(0, rows.clone())
+                };
+                let frenet = (config.path_form == PathForm::Frenet).then(|| {
+                    let reference = pick(own.reference.clone());
+                    let m = reference.dims()[2];
+                    (
+                        reference.reshape([b * l, m, 2]),
+                        pick_steps(own.travel.clone()),
+                        pick_steps(own.lateral.clone()),
+                    )
+                });
+                (pick(own.paths.clone()), frenet)
             }
-            _ => None,
+            None => (paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]), None),
         };
         let mut path = intention_paths.clone();
 
