@@ -106,13 +106,15 @@ impl TargetIntentions {
     pub fn unaligned(paths: &[[f32; 2]]) -> TargetIntentions {
         let mut out = TargetIntentions::default();
         for path in paths.chunks_exact(FUTURE_STEPS) {
-            out.push_unaligned(path);
+            if let Ok(path) = path.try_into() {
+                out.push_unaligned(path);
+            }
         }
         out
     }
 
     /// Adds an intention that keeps its path `path` (60 points, agent frame, metres).
-    pub fn push_unaligned(&mut self, path: &[[f32; 2]]) {
+    pub fn push_unaligned(&mut self, path: &[[f32; 2]; FUTURE_STEPS]) {
         let travel = travelled(path);
         // The path resampled along its length, straight on past its end (along the
         // agent's heading where it barely moves).
@@ -126,12 +128,13 @@ impl TargetIntentions {
             }
             previous = *p;
         }
-        let end = *path.last().unwrap_or(&[0.0, 0.0]);
+        let end = path[FUTURE_STEPS - 1];
         let length = travel[FUTURE_STEPS - 1];
         let mut segment = 0;
+        let mut reference = Vec::with_capacity(REFERENCE_POINTS);
         for j in 0..REFERENCE_POINTS {
             let s = j as f32 * REFERENCE_SPACING_M;
-            let q = if s >= length {
+            reference.push(if s >= length {
                 let beyond = s - length;
                 [
                     end[0] + direction[0] * beyond,
@@ -150,17 +153,9 @@ impl TargetIntentions {
                 let span = travel[segment] - sa;
                 let f = if span > 1e-6 { (s - sa) / span } else { 0.0 };
                 [a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f]
-            };
-            self.reference
-                .extend_from_slice(&[q[0] * POSITION_SCALE, q[1] * POSITION_SCALE]);
+            });
         }
-        self.paths.extend(
-            path.iter()
-                .flat_map(|p| [p[0] * POSITION_SCALE, p[1] * POSITION_SCALE]),
-        );
-        self.travel
-            .extend(travel.iter().map(|s| s * POSITION_SCALE));
-        self.lateral.extend([0.0; FUTURE_STEPS]);
+        self.push_along(&reference, path, &travel, &[0.0; FUTURE_STEPS]);
     }
 
     /// Adds an intention that follows a line: `reference` its points every

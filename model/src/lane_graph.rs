@@ -158,7 +158,11 @@ pub fn lane_aligned_intentions(
                 }
                 out.push_along(&r.points, &on_route, travel, &r.lateral);
             }
-            _ => out.push_unaligned(path),
+            _ => {
+                if let Ok(path) = path.try_into() {
+                    out.push_unaligned(path);
+                }
+            }
         }
     }
     out
