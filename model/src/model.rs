@@ -325,13 +325,17 @@ impl LampModel {
                 .clone()
                 .narrow(2, 0, path_dim)
                 .reshape([b * l, path_dim]);
-            let mu = match (config.path_form, config.path_basis) {
-                (PathForm::Kinematic, degree) => crate::basis::kinematic_paths(head_path, degree)
-                    .reshape([b, l, FUTURE_STEPS, 2]),
-                (PathForm::Frenet, degree) if frenet.is_some() => {
-                    let Some((reference, travel, lateral)) = frenet.take() else {
-                        unreachable!("checked by the guard")
-                    };
+            // `frenet` is only ever set for Frenet modes.
+            let mu = match (config.path_form, config.path_basis, frenet.take()) {
+                (PathForm::Kinematic, degree, _) => {
+                    crate::basis::kinematic_paths(head_path, degree).reshape([
+                        b,
+                        l,
+                        FUTURE_STEPS,
+                        2,
+                    ])
+                }
+                (PathForm::Frenet, degree, Some((reference, travel, lateral))) => {
                     let (travel, lateral) =
                         crate::basis::frenet_refine(head_path, degree, travel, lateral);
                     let mu = crate::basis::frenet_points(
@@ -345,7 +349,7 @@ impl LampModel {
                 }
                 // Without reference lines (a batch built without intentions), Frenet
                 // modes refine the path as kinematic residuals do.
-                (PathForm::KinematicResidual | PathForm::Frenet, degree) => {
+                (PathForm::KinematicResidual | PathForm::Frenet, degree, _) => {
                     crate::basis::kinematic_residual_paths(
                         head_path,
                         degree,
@@ -353,8 +357,8 @@ impl LampModel {
                     )
                     .reshape([b, l, FUTURE_STEPS, 2])
                 }
-                (PathForm::Residual, 0) => path + head_path.reshape([b, l, FUTURE_STEPS, 2]),
-                (PathForm::Residual, degree) => {
+                (PathForm::Residual, 0, _) => path + head_path.reshape([b, l, FUTURE_STEPS, 2]),
+                (PathForm::Residual, degree, _) => {
                     path + crate::basis::paths_from_coefficients(head_path, degree).reshape([
                         b,
                         l,
