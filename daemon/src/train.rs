@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use lamp_metrics::{GroundTruth, Modes, accuracy};
 use lamp_model::checkpoint;
 use lamp_model::config::{IntentionKind, ModelConfig};
-use lamp_model::features::POSITION_SCALE;
+use lamp_model::features::{POSITION_SCALE, SharedIntentions};
 use lamp_model::loss::{intention_path_points, intention_prior_points, stage1_loss, stage2_loss};
 use lamp_model::model::LampModel;
 use lamp_model::nms::nms_endpoints;
@@ -372,7 +372,7 @@ fn validate_stage2(
     scenes: &[SceneSample],
     refs: &[TargetRef],
     endpoints: Option<&[[f32; 2]]>,
-    intention_paths: Option<&[[f32; 2]]>,
+    intentions: Option<&SharedIntentions>,
     batch_size: usize,
 ) -> anyhow::Result<(f64, f64, f64)> {
     let device = Device::flex();
@@ -380,14 +380,7 @@ fn validate_stage2(
     let (mut loss, mut batches) = (0.0, 0usize);
     let (mut ade, mut fde, mut n) = (0.0, 0.0, 0usize);
     for chunk in refs.chunks(batch_size.max(1)) {
-        let batch = collate(
-            &model.config,
-            scenes,
-            chunk,
-            endpoints,
-            intention_paths,
-            &device,
-        )?;
+        let batch = collate(&model.config, scenes, chunk, endpoints, intentions, &device)?;
         loss += scalar(stage2_loss(&model, &batch.inputs, &batch.targets).total);
         batches += 1;
         let modes = model.forward(&batch.inputs).final_modes()?;
@@ -733,8 +726,8 @@ fn stage2(
     let aligned = model
         .config
         .align_intentions
-        .then(|| intention_path_points(&model));
-    let aligned = aligned.as_deref();
+        .then(|| SharedIntentions::new(intention_path_points(&model)));
+    let aligned = aligned.as_ref();
     let start = Instant::now();
     let steps = s.epoch_steps(train_refs.len());
     let total_steps = (s.epochs * steps) as u64;

@@ -60,17 +60,16 @@ pub trait MapContext {
         spacing: f32,
     ) -> Vec<MapPolyline>;
 
-    /// The intentions of paths `paths` (K paths of 60 points, agent frame, metres) aligned
-    /// to the lanes an agent of type `agent_type` at the frame's pose can reach, where the
-    /// map has lanes; `None` (the default): it has none, and the intentions keep their
-    /// paths ([`TargetIntentions::unaligned`]).
+    /// The model's intentions `shared` aligned to the lanes an agent of type `agent_type`
+    /// at the frame's pose can reach, where the map has lanes; `None` (the default): it
+    /// has none, and the intentions keep their paths ([`SharedIntentions::unaligned`]).
     fn lane_aligned_intentions(
         &self,
         frame: &AgentFrame,
         agent_type: AgentType,
-        paths: &[[f32; 2]],
+        shared: &SharedIntentions,
     ) -> Option<TargetIntentions> {
-        let _ = (frame, agent_type, paths);
+        let _ = (frame, agent_type, shared);
         None
     }
 }
@@ -186,6 +185,24 @@ impl TargetIntentions {
             .extend(lateral.iter().map(|d| d * POSITION_SCALE));
     }
 
+    /// Adds a copy of intention `k` of `from` (nothing when it has no such intention).
+    pub fn push_copy(&mut self, from: &TargetIntentions, k: usize) {
+        let steps = k * FUTURE_STEPS..(k + 1) * FUTURE_STEPS;
+        let reference = k * REFERENCE_POINTS * 2..(k + 1) * REFERENCE_POINTS * 2;
+        let points = steps.start * 2..steps.end * 2;
+        if let (Some(p), Some(r), Some(t), Some(d)) = (
+            from.paths.get(points),
+            from.reference.get(reference),
+            from.travel.get(steps.clone()),
+            from.lateral.get(steps),
+        ) {
+            self.paths.extend_from_slice(p);
+            self.reference.extend_from_slice(r);
+            self.travel.extend_from_slice(t);
+            self.lateral.extend_from_slice(d);
+        }
+    }
+
     /// How many intentions it holds.
     pub fn len(&self) -> usize {
         self.travel.len() / FUTURE_STEPS
@@ -194,6 +211,24 @@ impl TargetIntentions {
     /// Whether it holds none.
     pub fn is_empty(&self) -> bool {
         self.travel.is_empty()
+    }
+}
+
+/// The model's K intention paths, the same for every target before alignment: built once
+/// per model (serving) or per training stage, not per target.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SharedIntentions {
+    /// K paths of 60 points, agent frame, metres, path by path.
+    pub paths: Vec<[f32; 2]>,
+    /// The same paths as intentions that keep them ([`TargetIntentions::unaligned`]).
+    pub unaligned: TargetIntentions,
+}
+
+impl SharedIntentions {
+    /// The intentions of `paths` (K paths of 60 points, agent frame, metres).
+    pub fn new(paths: Vec<[f32; 2]>) -> SharedIntentions {
+        let unaligned = TargetIntentions::unaligned(&paths);
+        SharedIntentions { paths, unaligned }
     }
 }
 

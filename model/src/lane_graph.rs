@@ -15,7 +15,8 @@ use lamp_shared::limits::FUTURE_STEPS;
 
 use crate::features::{
     BatchTensors, FeatureError, MapContext, MapPolyline, PolylineKind, REFERENCE_POINTS,
-    REFERENCE_SPACING_M, TargetIntentions, batch_tensors, featurise_target, travelled,
+    REFERENCE_SPACING_M, SharedIntentions, TargetIntentions, batch_tensors, featurise_target,
+    travelled,
 };
 use crate::frame::AgentFrame;
 use crate::loss::{
@@ -100,8 +101,8 @@ const ALIGN_STEPS: [usize; 6] = [9, 19, 29, 39, 49, 59];
 /// to follow.
 const ALIGN_MIN_TRAVEL_M: f64 = 1.0;
 
-/// The intentions of paths `paths` (K paths of 60 points, agent frame, metres) of an
-/// agent of type `agent_type` at the frame's pose, aligned to the lanes it can reach:
+/// The model's intentions `shared` for an agent of type `agent_type` at the frame's
+/// pose, aligned to the lanes it can reach:
 /// each path that travels at least a metre follows the route of
 /// [`lamp_predict::lane_following::route_lines`] that fits it best (mean distance at 1 to
 /// 6 s), driven with the path's own travel along it and the agent's offset from the route
@@ -112,26 +113,30 @@ pub fn lane_aligned_intentions(
     graph: &LaneGraph,
     frame: &AgentFrame,
     agent_type: AgentType,
-    paths: &[[f32; 2]],
+    shared: &SharedIntentions,
 ) -> TargetIntentions {
+    let lane_driver = agent_type.is_vehicle_like() || agent_type == AgentType::Cyclist;
+    if !lane_driver {
+        return shared.unaligned.clone();
+    }
+    let paths = &shared.paths;
     let travels: Vec<[f32; FUTURE_STEPS]> =
         paths.chunks_exact(FUTURE_STEPS).map(travelled).collect();
-    let lane_driver = agent_type.is_vehicle_like() || agent_type == AgentType::Cyclist;
     let longest = travels
         .iter()
         .map(|t| t[FUTURE_STEPS - 1] as f64)
         .fold(0.0, f64::max);
     // Each route once, as the reference line its intentions will carry.
-    let routes: Vec<RouteReference> = if lane_driver {
+    let routes: Vec<RouteReference> =
         route_lines(graph, agent_type, &frame_pose(frame), longest + 5.0)
             .iter()
             .map(|r| RouteReference::new(r, frame))
-            .collect()
-    } else {
-        Vec::new()
-    };
+            .collect();
+    if routes.is_empty() {
+        return shared.unaligned.clone();
+    }
     let mut out = TargetIntentions::default();
-    for (path, travel) in paths.chunks_exact(FUTURE_STEPS).zip(&travels) {
+    for (k, (path, travel)) in paths.chunks_exact(FUTURE_STEPS).zip(&travels).enumerate() {
         let length = travel[FUTURE_STEPS - 1] as f64;
         let fit = |r: &RouteReference| {
             ALIGN_STEPS
@@ -158,11 +163,7 @@ pub fn lane_aligned_intentions(
                 }
                 out.push_along(&r.points, &on_route, travel, &r.lateral);
             }
-            _ => {
-                if let Ok(path) = path.try_into() {
-                    out.push_unaligned(path);
-                }
-            }
+            _ => out.push_copy(&shared.unaligned, k),
         }
     }
     out
@@ -238,9 +239,9 @@ impl MapContext for LaneGraph {
         &self,
         frame: &AgentFrame,
         agent_type: AgentType,
-        paths: &[[f32; 2]],
+        shared: &SharedIntentions,
     ) -> Option<TargetIntentions> {
-        Some(lane_aligned_intentions(self, frame, agent_type, paths))
+        Some(lane_aligned_intentions(self, frame, agent_type, shared))
     }
 }
 
@@ -328,19 +329,17 @@ pub fn training_batch(
     let (mut agent_future, mut agent_valid) = (Vec::new(), Vec::new());
     let mut distances = Vec::new();
     let mut lane_points = Vec::new();
-    let path_points = if config.align_intentions {
-        intention_path_points(model)
-    } else {
-        Vec::new()
-    };
+    let shared = config
+        .align_intentions
+        .then(|| SharedIntentions::new(intention_path_points(model)));
     for &index in targets {
         let mut f = featurise_target(config, scene, index, graph)?;
-        if config.align_intentions {
+        if let Some(shared) = &shared {
             f.intentions = Some(lane_aligned_intentions(
                 graph,
                 &f.frame,
                 scene.agents[index].agent_type,
-                &path_points,
+                shared,
             ));
         }
         local(&f.frame, future_of(index), &mut future, &mut future_valid);
@@ -467,7 +466,7 @@ mod tests {
     use super::*;
     use crate::checkpoint;
     use crate::config::{ModelConfig, PathForm};
-    use crate::features::featurise_target;
+    use crate::features::{POSITION_SCALE, featurise_target};
     use crate::model::LampModel;
     use burn::prelude::Device;
     use lamp_shared::limits::HISTORY_STEPS;
@@ -585,19 +584,6 @@ mod tests {
             .collect()
     }
 
-    fn travel(path: &[[f32; 2]]) -> f32 {
-        let mut previous = [0.0f32; 2];
-        path.iter()
-            .map(|p| {
-                let d = (p[0] - previous[0]).hypot(p[1] - previous[1]);
-                previous = *p;
-                d
-            })
-            .sum()
-    }
-
-    use crate::features::POSITION_SCALE;
-
     #[test]
     fn aligned_intentions_follow_reachable_lanes_at_their_own_speed() {
         let graph = LaneGraph::default_map();
@@ -609,7 +595,8 @@ mod tests {
         let bending = arc(5.0, 0.004);
         let u_turn = arc(5.0, 0.2);
         let standing = vec![[0.02f32, 0.01]; FUTURE_STEPS];
-        let paths: Vec<[f32; 2]> = [bending.clone(), u_turn.clone(), standing.clone()].concat();
+        let paths =
+            SharedIntentions::new([bending.clone(), u_turn.clone(), standing.clone()].concat());
         let intentions = lane_aligned_intentions(&graph, &frame, AgentType::Vehicle, &paths);
         let aligned = intentions.paths.clone();
         assert_eq!(aligned.len(), 3 * FUTURE_STEPS * 2);
@@ -629,7 +616,9 @@ mod tests {
             .map(|p| reachable.distance_to(&to_point(frame.to_world(*p))))
             .fold(0.0, f64::max);
         assert!(worst_after < 0.5, "{worst_after} (before {worst_before})");
-        assert!((travel(bent) - travel(&bending)).abs() < 1.0);
+        assert!(
+            (travelled(bent)[FUTURE_STEPS - 1] - travelled(&bending)[FUTURE_STEPS - 1]).abs() < 1.0
+        );
         // The U-turn fits no route, and the standing path needs none: both unchanged.
         for (kept, original) in [(turned, &u_turn), (stood, &standing)] {
             for (a, b) in kept.iter().zip(original) {
@@ -670,7 +659,7 @@ mod tests {
             agents: vec![agent_on_lane(&graph, 0, 1), agent_on_lane(&graph, 3, 2)],
             ..Scene::default()
         };
-        let paths = intention_path_points(&model);
+        let paths = SharedIntentions::new(intention_path_points(&model));
         let mut features = Vec::new();
         for index in 0..2 {
             let mut f = featurise_target(&config, &scene, index, graph.as_ref()).unwrap();

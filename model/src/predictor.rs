@@ -14,7 +14,7 @@ use lamp_shared::{AgentPrediction, AgentStatus, Scene};
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::ModelConfig;
 use crate::features::{
-    FeatureError, MapContext, TargetFeatures, TargetIntentions, batch_tensors, featurise_target,
+    FeatureError, MapContext, SharedIntentions, TargetFeatures, batch_tensors, featurise_target,
 };
 use crate::frame::AgentFrame;
 use crate::model::{LampModel, OutputError};
@@ -30,9 +30,8 @@ pub const DEFAULT_MAX_BATCH: usize = lamp_shared::limits::MAX_AGENTS;
 #[derive(Debug)]
 pub struct ScenePredictor {
     model: LampModel,
-    /// The model's intention paths (agent frame, metres) where its config aligns them to
-    /// lanes; empty otherwise.
-    intention_paths: Vec<[f32; 2]>,
+    /// The model's intentions where its config aligns them to lanes.
+    intentions: Option<SharedIntentions>,
     device: Device,
     model_id: String,
     max_batch: usize,
@@ -56,14 +55,13 @@ impl ScenePredictor {
     /// Wraps a model (moved to inference mode) and its id.
     pub fn new(model: LampModel, model_id: String, device: Device) -> ScenePredictor {
         let model = model.valid();
-        let intention_paths = if model.config.align_intentions {
-            crate::loss::intention_path_points(&model)
-        } else {
-            Vec::new()
-        };
+        let intentions = model
+            .config
+            .align_intentions
+            .then(|| SharedIntentions::new(crate::loss::intention_path_points(&model)));
         ScenePredictor {
             model,
-            intention_paths,
+            intentions,
             device,
             model_id,
             max_batch: DEFAULT_MAX_BATCH,
@@ -184,14 +182,10 @@ impl ScenePredictor {
             }
             match featurise_target(config, scene, index, map) {
                 Ok(mut f) => {
-                    if config.align_intentions {
+                    if let Some(shared) = &self.intentions {
                         f.intentions = Some(
-                            map.lane_aligned_intentions(
-                                &f.frame,
-                                agent.agent_type,
-                                &self.intention_paths,
-                            )
-                            .unwrap_or_else(|| TargetIntentions::unaligned(&self.intention_paths)),
+                            map.lane_aligned_intentions(&f.frame, agent.agent_type, shared)
+                                .unwrap_or_else(|| shared.unaligned.clone()),
                         );
                     }
                     slots.push(outcomes.len());

@@ -19,7 +19,8 @@ use rand::Rng;
 
 use crate::config::ModelConfig;
 use crate::features::{
-    BatchTensors, FeatureError, POSITION_SCALE, TargetFeatures, batch_tensors, featurise_target,
+    BatchTensors, FeatureError, POSITION_SCALE, SharedIntentions, TargetFeatures, batch_tensors,
+    featurise_target,
 };
 use crate::frame::AgentFrame;
 use crate::lane_graph::{lane_aligned_intentions, reachable_lane_distances, reachable_lane_points};
@@ -179,15 +180,15 @@ pub struct Batch {
 
 /// Builds a batch of `refs`. `prior_points` (agent frame, metres; LAMP; see
 /// [`crate::loss::intention_prior_points`]) gives the lane-prior distances; `None` leaves
-/// them out (MTR). `intention_paths` (every point of the model's intention paths, see
-/// [`crate::loss::intention_path_points`]) gives each target its lane-aligned
-/// intentions, as serving does where the config aligns them; `None`: the shared paths.
+/// them out (MTR). `intentions` (the model's, see [`SharedIntentions`]) gives each target
+/// its lane-aligned intentions, as serving does where the config aligns them; `None`:
+/// the shared paths.
 pub fn collate(
     config: &ModelConfig,
     scenes: &[SceneSample],
     refs: &[TargetRef],
     prior_points: Option<&[[f32; 2]]>,
-    intention_paths: Option<&[[f32; 2]]>,
+    intentions: Option<&SharedIntentions>,
     device: &Device,
 ) -> Result<Batch, CollateError> {
     if refs.is_empty() {
@@ -214,12 +215,12 @@ pub fn collate(
                 source,
             },
         )?;
-        if let Some(paths) = intention_paths {
+        if let Some(shared) = intentions {
             f.intentions = Some(lane_aligned_intentions(
                 &sample.map,
                 &f.frame,
                 sample.scene.agents[r.agent].agent_type,
-                paths,
+                shared,
             ));
         }
         let (points, valid) = sample.local_future(r.agent).ok_or(CollateError::NoFuture {
@@ -518,7 +519,7 @@ mod tests {
             &scenes,
             &[TargetRef { scene: 0, agent: 0 }],
             Some(&ends[..1]),
-            Some(&straight),
+            Some(&SharedIntentions::new(straight)),
             &device,
         )
         .expect("collates")
