@@ -108,8 +108,13 @@ pub struct ModelConfig {
     pub agent_radius: f32,
     /// Number of intentions K (codebook size for LAMP, k-means endpoints for MTR).
     pub k: usize,
-    /// Intentions L passed to the decoder (top-L of the selector; K for MTR).
+    /// Intentions L passed to the decoder in training (top-L of the selector; K for MTR).
     pub l: usize,
+    /// Intentions decoded in serving, the selector's most likely of them (0: `l`, as in
+    /// the paper). At most `l`: the decoder learns from `l` intentions, and the six modes
+    /// are then kept from fewer, more likely ones, so fewer near copies crowd them.
+    #[serde(default)]
+    pub serving_l: usize,
     /// Dimension D_e of the primitive codes.
     pub d_e: usize,
     /// Hidden width of the primitive encoder and decoder MLPs.
@@ -243,6 +248,17 @@ impl ModelConfig {
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
+    /// The config a model serves with: `l` set to the intentions decoded in serving
+    /// ([`ModelConfig::serving_l`], where it is set).
+    pub fn for_serving(&self) -> ModelConfig {
+        let mut serving = self.clone();
+        if self.serving_l != 0 {
+            serving.l = self.serving_l;
+            serving.serving_l = 0;
+        }
+        serving
+    }
+
     /// The built-in small CPU config (`configs/lamp-s.toml`).
     pub fn lamp_s() -> ModelConfig {
         Self::from_toml_str(LAMP_S_TOML, "configs/lamp-s.toml")
@@ -329,18 +345,27 @@ impl ModelConfig {
                 format!("{} must lie in {MODES}..={} (modes..=k)", self.l, self.k),
             );
         }
+        if self.serving_l != 0 && !(MODES..=self.l).contains(&self.serving_l) {
+            return invalid(
+                "serving_l",
+                format!(
+                    "{} must be 0 or lie in {MODES}..={} (modes..=l)",
+                    self.serving_l, self.l
+                ),
+            );
+        }
         if !(1..=FUTURE_STEPS).contains(&self.prior_points) {
             return invalid(
                 "prior_points",
                 format!("{} must lie in 1..={FUTURE_STEPS}", self.prior_points),
             );
         }
-        if self.intention == IntentionKind::Mtr && self.l != self.k {
+        if self.intention == IntentionKind::Mtr && (self.l != self.k || self.serving_l != 0) {
             return invalid(
                 "l",
                 format!(
-                    "MTR-style intentions decode all K = {} (l is {})",
-                    self.k, self.l
+                    "MTR-style intentions decode all K = {} (l is {}, serving_l {})",
+                    self.k, self.l, self.serving_l
                 ),
             );
         }
@@ -508,6 +533,19 @@ mod tests {
     }
 
     #[test]
+    fn serving_decodes_serving_l_intentions_where_set() {
+        let lamp = ModelConfig::lamp_s();
+        assert!(lamp.serving_l != 0 && lamp.serving_l < lamp.l);
+        let serving = lamp.for_serving();
+        assert_eq!((serving.l, serving.serving_l), (lamp.serving_l, 0));
+        assert!(serving.validate().is_ok());
+        // Without serving_l (MTR, the paper), serving decodes what training does.
+        for config in [ModelConfig::mtr_s(), ModelConfig::paper()] {
+            assert_eq!(config.for_serving(), config);
+        }
+    }
+
+    #[test]
     fn every_ablation_config_parses_and_names_itself_after_its_file() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ablations");
         let mut seen = 0;
@@ -538,6 +576,16 @@ mod tests {
         let mut c = ModelConfig::lamp_s();
         c.l = 2;
         assert!(c.validate().unwrap_err().to_string().contains("`l`"));
+        // Serving decodes at most the intentions it was trained with, and MTR all K.
+        let mut c = ModelConfig::lamp_s();
+        c.serving_l = c.l + 1;
+        assert!(refused(c, "serving_l"));
+        let mut c = ModelConfig::lamp_s();
+        c.serving_l = 2;
+        assert!(refused(c, "serving_l"));
+        let mut c = ModelConfig::mtr_s();
+        c.serving_l = 16;
+        assert!(refused(c, "`l`"));
         let mut c = ModelConfig::lamp_s();
         c.prior_points = 0;
         assert!(refused(c, "prior_points"));

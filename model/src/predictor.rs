@@ -52,9 +52,11 @@ pub enum TargetOutcome {
 }
 
 impl ScenePredictor {
-    /// Wraps a model (moved to inference mode) and its id.
+    /// Wraps a model (moved to inference mode, decoding its config's serving intentions:
+    /// [`ModelConfig::for_serving`]) and its id.
     pub fn new(model: LampModel, model_id: String, device: Device) -> ScenePredictor {
-        let model = model.valid();
+        let mut model = model.valid();
+        model.config = model.config.for_serving();
         let intentions = model
             .config
             .align_intentions
@@ -304,5 +306,21 @@ mod tests {
         let ids: Vec<u64> = pa.iter().map(|p| p.track_id).collect();
         let expected: Vec<u64> = scene.agents.iter().map(|a| a.track_id).collect();
         assert_eq!(ids, expected);
+    }
+
+    #[test]
+    fn the_default_serves_the_selectors_serving_l_intentions() {
+        let trained = ModelConfig::lamp_s();
+        let predictor = ScenePredictor::default_flex().unwrap();
+        assert_eq!(predictor.config(), &trained.for_serving());
+        let (scene, map) = straight_road_scene(3);
+        let feats: Vec<_> = (0..3)
+            .map(|i| crate::features::featurise_target(predictor.config(), &scene, i, &map))
+            .collect::<Result<_, _>>()
+            .unwrap();
+        let batch = crate::features::batch_tensors(predictor.config(), &feats, &predictor.device);
+        let out = predictor.model().forward(&batch);
+        assert_eq!(out.selected.dims(), [3, trained.serving_l]);
+        assert!(trained.serving_l < trained.l);
     }
 }
