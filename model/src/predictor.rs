@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use burn::prelude::*;
+use rayon::prelude::*;
 
 /// The burn device type, re-exported for crates that do not depend on burn.
 pub use burn::tensor::Device;
@@ -172,24 +173,36 @@ impl ScenePredictor {
     pub fn predict_targets(
         &self,
         scene: &Scene,
-        map: &dyn MapContext,
+        map: &(dyn MapContext + Sync),
     ) -> Result<Vec<TargetOutcome>, OutputError> {
         let config = &self.model.config;
-        let mut outcomes: Vec<Option<TargetOutcome>> = Vec::new();
-        let mut features: Vec<TargetFeatures> = Vec::new();
-        let mut slots: Vec<usize> = Vec::new();
-        for (index, agent) in scene.agents.iter().enumerate() {
-            if !agent.predict {
-                continue;
-            }
-            match featurise_target(config, scene, index, map) {
-                Ok(mut f) => {
-                    if let Some(shared) = &self.intentions {
+        // Each target's features and lane-aligned intentions, built in parallel on the
+        // rayon pool (the one the model's forward pass runs on), in scene order.
+        let intentions = self.intentions.as_ref();
+        let prepared: Vec<(usize, Result<TargetFeatures, FeatureError>)> = scene
+            .agents
+            .par_iter()
+            .enumerate()
+            .filter(|(_, agent)| agent.predict)
+            .map(|(index, agent)| {
+                let features = featurise_target(config, scene, index, map).map(|mut f| {
+                    if let Some(shared) = intentions {
                         f.intentions = Some(
                             map.lane_aligned_intentions(&f.frame, agent.agent_type, shared)
                                 .unwrap_or_else(|| shared.unaligned.clone()),
                         );
                     }
+                    f
+                });
+                (index, features)
+            })
+            .collect();
+        let mut outcomes: Vec<Option<TargetOutcome>> = Vec::with_capacity(prepared.len());
+        let mut features: Vec<TargetFeatures> = Vec::with_capacity(prepared.len());
+        let mut slots: Vec<usize> = Vec::with_capacity(prepared.len());
+        for (index, prepared) in prepared {
+            match prepared {
+                Ok(f) => {
                     slots.push(outcomes.len());
                     outcomes.push(None);
                     features.push(f);
@@ -306,6 +319,59 @@ mod tests {
         let ids: Vec<u64> = pa.iter().map(|p| p.track_id).collect();
         let expected: Vec<u64> = scene.agents.iter().map(|a| a.track_id).collect();
         assert_eq!(ids, expected);
+    }
+
+    #[test]
+    fn targets_built_in_parallel_come_back_in_scene_order_with_their_failures() {
+        // The default model on a lane graph, so each target's intentions are aligned.
+        let graph = lamp_map::LaneGraph::default_map();
+        let mut scene = crate::synthetic::lane_graph_scene(&graph, 24);
+        scene.agents[3].predict = false;
+        scene.agents[7].history.truncate(10);
+        let predictor = ScenePredictor::default_flex().unwrap();
+        let outcomes = predictor.predict_targets(&scene, &graph).unwrap();
+        assert_eq!(outcomes.len(), scene.agents.len() - 1);
+        let mut expected = scene.agents.iter().enumerate().filter(|(_, a)| a.predict);
+        for outcome in &outcomes {
+            let (index, agent) = expected.next().unwrap();
+            match outcome {
+                TargetOutcome::Predicted(p) => {
+                    assert_ne!(index, 7);
+                    assert_eq!(p.track_id, agent.track_id);
+                }
+                TargetOutcome::NotFeaturised { index: at, reason } => {
+                    assert_eq!((*at, index), (7, 7), "{reason}");
+                    assert!(matches!(reason, FeatureError::HistoryLength { .. }));
+                }
+            }
+        }
+        // The same answers one target at a time.
+        for (index, agent) in scene
+            .agents
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i == 0 || *i == 12)
+        {
+            let mut alone = scene.clone();
+            for (j, other) in alone.agents.iter_mut().enumerate() {
+                other.predict = j == index;
+            }
+            let single = predictor.predict_targets(&alone, &graph).unwrap();
+            let pick = |o: &TargetOutcome| match o {
+                TargetOutcome::Predicted(p) => (**p).clone(),
+                TargetOutcome::NotFeaturised { reason, .. } => panic!("{reason}"),
+            };
+            let in_scene = outcomes
+                .iter()
+                .find_map(|o| match o {
+                    TargetOutcome::Predicted(p) if p.track_id == agent.track_id => {
+                        Some((**p).clone())
+                    }
+                    _ => None,
+                })
+                .unwrap();
+            assert_eq!(pick(&single[0]), in_scene);
+        }
     }
 
     #[test]
