@@ -29,16 +29,7 @@ pub fn straight_road_scene(n: usize) -> (Scene, PolylineMap) {
                 }
             })
             .collect();
-        agents.push(Agent {
-            track_id: 100 + i as u64,
-            agent_type: if i % 5 == 4 {
-                AgentType::Cyclist
-            } else {
-                AgentType::Vehicle
-            },
-            predict: true,
-            history,
-        });
+        agents.push(numbered_agent(i, history));
     }
     let mut map = PolylineMap::default();
     for lane in 0..4 {
@@ -93,22 +84,27 @@ pub fn lane_graph_scene(graph: &LaneGraph, n: usize) -> Scene {
                 }
             })
             .collect();
-        agents.push(Agent {
-            track_id: 100 + i as u64,
-            agent_type: if i % 5 == 4 {
-                AgentType::Cyclist
-            } else {
-                AgentType::Vehicle
-            },
-            predict: true,
-            history,
-        });
+        agents.push(numbered_agent(i, history));
     }
     Scene {
         sequence: 1,
         capture_time_ns: 0,
         map_id: 0,
         agents,
+    }
+}
+
+/// Target agent `i` of a synthetic scene: track id 100 + i, every fifth a cyclist.
+fn numbered_agent(i: usize, history: Vec<AgentState>) -> Agent {
+    Agent {
+        track_id: 100 + i as u64,
+        agent_type: if i % 5 == 4 {
+            AgentType::Cyclist
+        } else {
+            AgentType::Vehicle
+        },
+        predict: true,
+        history,
     }
 }
 
