@@ -843,12 +843,17 @@ impl PredictClient {
         let start = Instant::now();
         let mut spins = 0u32;
         loop {
+            // Sampled before receiving: a server drops its side of the request only after
+            // sending the answer, so when it was gone before `receive`, no answer can
+            // still come. (Asked after `receive`, an answer sent in between would be
+            // taken for a lost server.)
+            let connected = pending.is_connected();
             match pending.receive() {
                 Ok(Some(response)) => return Ok(PredictResponse { response }),
                 Ok(None) => {}
                 Err(e) => return Err(RequestError::Receive(format!("{e:?}"))),
             }
-            if !pending.is_connected() {
+            if !connected {
                 return Err(RequestError::NoServer {
                     service: self.service.clone(),
                 });
