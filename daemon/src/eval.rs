@@ -9,6 +9,10 @@
 //! all types, are printed as a markdown table and, with `--json`, written as JSON
 //! ([`lamp_metrics::EvalReport`]).
 //!
+//! The same means split by how far the agent travels in the future (under 2 m, 2 to 10,
+//! 10 to 30, 30 m or more; [`lamp_metrics::TravelBucket`]) and by agent type follow, as
+//! a second table and as JSON rows with a `bucket` key.
+//!
 //! Scored agents without a usable prediction (a status without trajectories, or
 //! trajectories that are not finite) are not averaged: they are counted and reported
 //! under the table, so a predictor cannot improve its figures by declining agents
@@ -258,7 +262,8 @@ fn score(
                 continue;
             }
         };
-        aggregator.add(future.agent_type, &metrics);
+        let travel = lamp_metrics::future_travel([current.x, current.y], &gt);
+        aggregator.add(future.agent_type, travel, &metrics);
         if let Some(d) = dump.as_deref_mut() {
             d.push(&DumpedPrediction {
                 scenario_id: &loaded.scenario.scenario_id,
@@ -385,6 +390,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
         rows: evaluated
             .iter()
             .flat_map(|e| e.aggregator.rows(&e.name))
+            .chain(evaluated.iter().flat_map(|e| e.aggregator.bucket_rows(&e.name)))
             .collect(),
     };
     Ok(EvalOutcome {
@@ -406,6 +412,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     );
     print!("{}", outcome.report.to_markdown());
     println!();
+    let buckets = outcome.report.buckets_markdown();
+    if !buckets.is_empty() {
+        println!("By future travel (straight line, current position to the last valid point) and by agent type:\n");
+        print!("{buckets}");
+        println!();
+    }
     let failures = outcome.report.fr_failures_markdown();
     if !failures.is_empty() {
         println!("Why modes fail FR (share of all modes, first rule broken):\n");

@@ -146,6 +146,11 @@ pub struct TrainConfig {
     /// Save a mid-epoch checkpoint every this many steps (0: only at epoch ends).
     #[serde(default)]
     pub checkpoint_every_steps: usize,
+    /// Further data sets mixed into training (real recordings, typically): every
+    /// scenario of each that its filter keeps, used `repeat` times per epoch. They are
+    /// training data only; validation stays on the main data set's val split.
+    #[serde(default)]
+    pub mix: Vec<MixedData>,
     /// Stage 1: the primitive autoencoder (LAMP).
     pub stage1: StageConfig,
     /// Stage 2: end to end.
@@ -159,6 +164,13 @@ impl TrainConfig {
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let config: TrainConfig =
             toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        if let Some(m) = config.mix.iter().find(|m| m.repeat == 0) {
+            bail!(
+                "{}: [[mix]] {} needs repeat >= 1",
+                path.display(),
+                m.data.display()
+            );
+        }
         for (name, s) in [("stage1", &config.stage1), ("stage2", &config.stage2)] {
             if s.batch_size == 0 || !(s.lr.is_finite() && s.lr > 0.0) {
                 bail!(
@@ -168,6 +180,49 @@ impl TrainConfig {
             }
         }
         Ok(config)
+    }
+}
+
+/// A data set mixed into training (`[[mix]]` of a training config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MixedData {
+    /// Data set root in the AV2 layout (or a LAMP synthetic set: then its train split).
+    pub data: PathBuf,
+    /// Only scenarios whose id starts with one of these (empty: all). Lets a config
+    /// keep some real windows out of training, for measuring.
+    #[serde(default)]
+    pub include: Vec<String>,
+    /// How many times each of its targets and futures is used per epoch (at least 1).
+    #[serde(default = "one")]
+    pub repeat: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+impl MixedData {
+    /// The scenarios of this mix, as its filter keeps them.
+    pub fn dataset(&self) -> anyhow::Result<Dataset> {
+        let dataset = Dataset::open(&self.data)
+            .with_context(|| format!("opening the mixed data set {}", self.data.display()))?;
+        let has_splits = dataset.entries().iter().any(|e| e.split.is_some());
+        let dataset = if has_splits {
+            dataset.with_split(Split::Train)
+        } else {
+            dataset
+        };
+        let include = self.include.clone();
+        let dataset = dataset.filtered(|e| {
+            include.is_empty() || include.iter().any(|p| e.scenario_id.starts_with(p.as_str()))
+        });
+        anyhow::ensure!(
+            !dataset.is_empty(),
+            "the mixed data set {} has no scenario its include filter keeps",
+            self.data.display()
+        );
+        Ok(dataset)
     }
 }
 
@@ -486,12 +541,34 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
         (dataset.clone(), dataset)
     };
     let t0 = Instant::now();
-    let train_scenes = load_scenes(&train_set, config.max_train_scenarios);
+    let mut train_scenes = load_scenes(&train_set, config.max_train_scenarios);
     let val_scenes = load_scenes(&val_set, config.max_val_scenarios);
-    let train_refs = target_refs(&model_config, &train_scenes);
+    let mut train_refs = target_refs(&model_config, &train_scenes);
     let val_refs = target_refs(&model_config, &val_scenes);
-    let train_futures = complete_local_futures(&train_scenes);
+    let mut train_futures = complete_local_futures(&train_scenes);
     let val_futures = complete_local_futures(&val_scenes);
+    for mix in &config.mix {
+        let scenes = load_scenes(&mix.dataset()?, 0);
+        let refs = target_refs(&model_config, &scenes);
+        let futures = complete_local_futures(&scenes);
+        println!(
+            "mix: {} scenarios ({} targets, {} complete futures) of {}, each used {} times",
+            scenes.len(),
+            refs.len(),
+            futures.len(),
+            mix.data.display(),
+            mix.repeat
+        );
+        let base = train_scenes.len();
+        for _ in 0..mix.repeat {
+            train_refs.extend(refs.iter().map(|r| TargetRef {
+                scene: base + r.scene,
+                agent: r.agent,
+            }));
+            train_futures.extend_from_slice(&futures);
+        }
+        train_scenes.extend(scenes);
+    }
     println!(
         "data: {} train scenarios ({} targets, {} complete futures), {} val scenarios ({} targets), loaded in {:.1} s",
         train_scenes.len(),
@@ -867,6 +944,46 @@ mod tests {
         assert!(lrs.windows(2).all(|w| w[1] <= w[0]));
     }
 
+    #[test]
+    fn mixed_real_data_is_filtered_by_scenario_id_and_repeat_is_checked() {
+        let nuscenes =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/nuscenes-mini");
+        if !nuscenes.is_dir() {
+            eprintln!("skipping: no nuScenes windows at {}", nuscenes.display());
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let write = |text: &str| {
+            let path = dir.path().join("train.toml");
+            std::fs::write(&path, text).unwrap();
+            TrainConfig::from_file(&path)
+        };
+        let base = "model = \"m.toml\"\ndata = \"d\"\nout = \"o\"\nseed = 1\n";
+        let stages = "[stage1]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n[stage2]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n";
+        let mix = format!(
+            "[[mix]]\ndata = {:?}\ninclude = [\"scene-0061\", \"scene-0103_w000\"]\nrepeat = 3\n",
+            nuscenes.display().to_string()
+        );
+        let config = write(&format!("{base}{mix}{stages}")).unwrap();
+        assert_eq!(config.mix.len(), 1);
+        assert_eq!(config.mix[0].repeat, 3);
+        let ids: Vec<String> = config.mix[0]
+            .dataset()
+            .unwrap()
+            .entries()
+            .iter()
+            .map(|e| e.scenario_id.clone())
+            .collect();
+        assert_eq!(ids.len(), 4, "{ids:?}");
+        assert!(ids.iter().all(|i| i.starts_with("scene-0061") || i == "scene-0103_w000"));
+        let err = write(&format!("{base}{}{stages}", mix.replace("repeat = 3", "repeat = 0")))
+            .unwrap_err();
+        assert!(format!("{err:#}").contains("repeat >= 1"), "{err:#}");
+        let none = write(&format!("{base}{}{stages}", mix.replace("scene-0061", "nothing-").replace("scene-0103_w000", "nothing-")))
+            .unwrap();
+        assert!(none.mix[0].dataset().is_err());
+    }
+
     fn sample_dir() -> Option<PathBuf> {
         let dir =
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/av2/forecasting");
@@ -899,6 +1016,7 @@ mod tests {
             out,
             seed: 5,
             max_train_scenarios: 0,
+            mix: Vec::new(),
             max_val_scenarios: 0,
             checkpoint_every_steps: 0,
             stage1: stage(epochs, 1e-3),

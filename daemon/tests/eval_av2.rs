@@ -62,8 +62,38 @@ fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
     let table: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert!(table["dataset"].is_string());
-    let rows = table["rows"].as_array().unwrap();
+    let all_rows = table["rows"].as_array().unwrap();
+    let (rows, bucket_rows): (Vec<&serde_json::Value>, Vec<&serde_json::Value>) =
+        all_rows.iter().partition(|r| r.get("bucket").is_none());
     assert_eq!(rows.len(), 2 * predictors.len());
+    // The split by future travel: per predictor and subset, the four bands hold every
+    // scored agent once (each has a valid future, so a travel); the split by type too.
+    for p in predictors {
+        for subset in ["vehicles", "all"] {
+            let whole = rows
+                .iter()
+                .find(|r| r["predictor"] == *p && r["subset"] == subset)
+                .unwrap()["count"]
+                .as_u64()
+                .unwrap();
+            let of = |prefix: &str| -> u64 {
+                bucket_rows
+                    .iter()
+                    .filter(|r| {
+                        r["predictor"] == *p
+                            && r["subset"] == subset
+                            && r["bucket"].as_str().unwrap().starts_with(prefix)
+                    })
+                    .map(|r| r["count"].as_u64().unwrap())
+                    .sum()
+            };
+            assert_eq!(of("travel "), whole, "{p} {subset}");
+            if subset == "all" {
+                assert_eq!(of("type "), whole, "{p} {subset}");
+            }
+        }
+    }
+    assert!(stdout.contains("| predictor | subset | bucket | count |"), "{stdout}");
     let mut all_count = None;
     for (i, row) in rows.iter().enumerate() {
         assert_eq!(row["predictor"], predictors[i / 2]);

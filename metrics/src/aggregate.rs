@@ -206,13 +206,14 @@ impl Sums {
         }
     }
 
-    fn row(&self, predictor: &str, subset: Subset) -> EvalRow {
+    fn row(&self, predictor: &str, subset: Subset, bucket: Option<String>) -> EvalRow {
         let mean = |sum: f64, n: u64| (n > 0).then(|| sum / n as f64);
         let n = self.count;
         let j = self.judged;
         EvalRow {
             predictor: predictor.to_string(),
             subset,
+            bucket,
             count: n,
             brier_min_ade: mean(self.brier_min_ade, n),
             brier_min_fde: mean(self.brier_min_fde, n),
@@ -270,7 +271,69 @@ impl FrFailureShares {
     }
 }
 
-/// Averages agent metrics over scored agents, for vehicles and for all types.
+/// How far a scored agent really travels in the future: the straight-line distance from
+/// its position at the current step to its last valid ground-truth point. (A straight
+/// line, not the path length: tracker noise adds to a path's length, so a standing car
+/// would look like it moved.)
+pub fn future_travel(current: [f32; 2], gt: &GroundTruth) -> Option<f64> {
+    let last = (0..gt.points.len()).rev().find(|&t| gt.valid[t])?;
+    let [x, y] = gt.points[last];
+    let d = (f64::from(x) - f64::from(current[0])).hypot(f64::from(y) - f64::from(current[1]));
+    d.is_finite().then_some(d)
+}
+
+/// A band of future travel ([`future_travel`]) that `lampd eval` splits its table by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum TravelBucket {
+    /// Under 2 m: standing or creeping.
+    Under2,
+    /// 2 m to 10 m.
+    From2To10,
+    /// 10 m to 30 m.
+    From10To30,
+    /// 30 m or more: moving traffic.
+    From30,
+}
+
+impl TravelBucket {
+    /// Every band, in table order.
+    pub const ALL: [TravelBucket; 4] = [
+        TravelBucket::Under2,
+        TravelBucket::From2To10,
+        TravelBucket::From10To30,
+        TravelBucket::From30,
+    ];
+
+    /// The band of a travel distance in metres.
+    pub fn of(travel_m: f64) -> TravelBucket {
+        if travel_m < 2.0 {
+            TravelBucket::Under2
+        } else if travel_m < 10.0 {
+            TravelBucket::From2To10
+        } else if travel_m < 30.0 {
+            TravelBucket::From10To30
+        } else {
+            TravelBucket::From30
+        }
+    }
+
+    /// The `bucket` key of its rows (table and JSON).
+    pub fn name(self) -> &'static str {
+        match self {
+            TravelBucket::Under2 => "travel <2m",
+            TravelBucket::From2To10 => "travel 2-10m",
+            TravelBucket::From10To30 => "travel 10-30m",
+            TravelBucket::From30 => "travel >=30m",
+        }
+    }
+
+    fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// Averages agent metrics over scored agents, for vehicles and for all types, and the
+/// same split by future travel ([`TravelBucket`]) and by agent type.
 ///
 /// Every mean is an unweighted mean over agents (each scored agent counts once, as
 /// in the Argoverse 2 evaluation); DAC, FR and DwF average over the agents that had a
@@ -279,6 +342,10 @@ impl FrFailureShares {
 pub struct Aggregator {
     vehicles: Sums,
     all: Sums,
+    /// Per [`Subset::BOTH`], per [`TravelBucket::ALL`].
+    by_travel: [[Sums; 4]; 2],
+    /// Per [`AgentType::ALL`].
+    by_type: [Sums; 7],
 }
 
 impl Aggregator {
@@ -287,18 +354,36 @@ impl Aggregator {
         Aggregator::default()
     }
 
-    /// Adds one scored agent.
-    pub fn add(&mut self, agent_type: AgentType, metrics: &AgentMetrics) {
-        if Subset::Vehicles.contains(agent_type) {
-            self.vehicles.add(metrics);
+    /// Adds one scored agent that travels `travel_m` metres in the future
+    /// ([`future_travel`]; `None` leaves it out of the travel bands only).
+    pub fn add(&mut self, agent_type: AgentType, travel_m: Option<f64>, metrics: &AgentMetrics) {
+        for (i, subset) in Subset::BOTH.iter().enumerate() {
+            if !subset.contains(agent_type) {
+                continue;
+            }
+            match subset {
+                Subset::Vehicles => self.vehicles.add(metrics),
+                Subset::All => self.all.add(metrics),
+            }
+            if let Some(d) = travel_m {
+                self.by_travel[i][TravelBucket::of(d).index()].add(metrics);
+            }
         }
-        self.all.add(metrics);
+        self.by_type[agent_type.code() as usize].add(metrics);
     }
 
     /// Adds everything another aggregator has seen (for per-thread aggregators).
     pub fn merge(&mut self, other: &Aggregator) {
         self.vehicles.merge(&other.vehicles);
         self.all.merge(&other.all);
+        for (a, b) in self.by_travel.iter_mut().zip(&other.by_travel) {
+            for (x, y) in a.iter_mut().zip(b) {
+                x.merge(y);
+            }
+        }
+        for (a, b) in self.by_type.iter_mut().zip(&other.by_type) {
+            a.merge(b);
+        }
     }
 
     /// How many agents of a subset have been added.
@@ -315,7 +400,7 @@ impl Aggregator {
 
     /// The table row of one subset, labelled with `predictor`.
     pub fn row(&self, predictor: &str, subset: Subset) -> EvalRow {
-        self.sums(subset).row(predictor, subset)
+        self.sums(subset).row(predictor, subset, None)
     }
 
     /// The rows of both subsets (vehicles, then all).
@@ -324,6 +409,29 @@ impl Aggregator {
             .iter()
             .map(|&s| self.row(predictor, s))
             .collect()
+    }
+
+    /// The rows split by future travel (per subset, vehicles then all, each band in
+    /// order), then by agent type (subset `all`, every type with a scored agent). Each
+    /// carries its `bucket` key.
+    pub fn bucket_rows(&self, predictor: &str) -> Vec<EvalRow> {
+        let mut rows = Vec::new();
+        for (i, &subset) in Subset::BOTH.iter().enumerate() {
+            for band in TravelBucket::ALL {
+                rows.push(self.by_travel[i][band.index()].row(
+                    predictor,
+                    subset,
+                    Some(band.name().to_string()),
+                ));
+            }
+        }
+        for t in AgentType::ALL {
+            let sums = &self.by_type[t.code() as usize];
+            if sums.count > 0 {
+                rows.push(sums.row(predictor, Subset::All, Some(format!("type {}", t.av2_name()))));
+            }
+        }
+        rows
     }
 }
 
@@ -338,6 +446,10 @@ pub struct EvalRow {
     pub predictor: String,
     /// Which agents were averaged.
     pub subset: Subset,
+    /// Within the subset, the band of future travel or the agent type the row averages
+    /// over (`"travel 10-30m"`, `"type pedestrian"`); absent for the whole subset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bucket: Option<String>,
     /// How many scored agents were averaged.
     pub count: u64,
     /// brier-minADE6.
@@ -430,7 +542,7 @@ impl EvalReport {
             out.push_str("---:|");
         }
         out.push('\n');
-        for row in &self.rows {
+        for row in self.rows.iter().filter(|r| r.bucket.is_none()) {
             out.push_str(&format!(
                 "| {} | {} | {} |",
                 row.predictor,
@@ -455,6 +567,7 @@ impl EvalReport {
         let judged: Vec<(&EvalRow, FrFailureShares)> = self
             .rows
             .iter()
+            .filter(|r| r.bucket.is_none())
             .filter_map(|r| r.fr_failures.map(|f| (r, f)))
             .collect();
         if judged.is_empty() {
@@ -477,6 +590,36 @@ impl EvalReport {
             }
             for v in shares.values() {
                 out.push_str(&format!(" {v:.3} |"));
+            }
+            out.push('\n');
+        }
+        out
+    }
+
+    /// The rows split by future travel and by agent type, as markdown: columns predictor,
+    /// subset, bucket, count, then minADE6, minFDE6, MR, DAC, FR, DwF. Empty when the
+    /// report has no such rows.
+    pub fn buckets_markdown(&self) -> String {
+        let rows: Vec<&EvalRow> = self.rows.iter().filter(|r| r.bucket.is_some()).collect();
+        if rows.is_empty() {
+            return String::new();
+        }
+        let mut out = String::from(
+            "| predictor | subset | bucket | count | minADE6 | minFDE6 | MR | DAC | FR | DwF |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|\n",
+        );
+        for row in rows {
+            out.push_str(&format!(
+                "| {} | {} | {} | {} |",
+                row.predictor,
+                row.subset.name(),
+                row.bucket.as_deref().unwrap_or(""),
+                row.count
+            ));
+            for v in [row.min_ade, row.min_fde, row.miss_rate, row.dac, row.fr, row.dwf] {
+                match v {
+                    Some(v) => out.push_str(&format!(" {v:.3} |")),
+                    None => out.push_str(" - |"),
+                }
             }
             out.push('\n');
         }
@@ -541,12 +684,13 @@ mod tests {
         let half = [true, true, true, false, false, false];
         let none = [false; MODES];
         let mut agg = Aggregator::new();
-        agg.add(AgentType::Vehicle, &metrics(1.0, 3.0, 0.5, Some((t, half))));
+        agg.add(AgentType::Vehicle, Some(40.0), &metrics(1.0, 3.0, 0.5, Some((t, half))));
         agg.add(
             AgentType::Vehicle,
+            Some(12.0),
             &metrics(2.0, 1.0, 1.0, Some((half, none))),
         );
-        agg.add(AgentType::Pedestrian, &metrics(0.5, 0.5, 0.0, None));
+        agg.add(AgentType::Pedestrian, Some(1.0), &metrics(0.5, 0.5, 0.0, None));
         let v = agg.row("x", Subset::Vehicles);
         assert_eq!(v.count, 2);
         let eq = |a: Option<f64>, b: f64| (a.unwrap() - b).abs() < 1e-12;
@@ -635,7 +779,7 @@ mod tests {
         let feas = Feasibility::from_failures([None; MODES]);
         let m = agent_metrics(&modes, &[1.0 / 6.0; MODES], &gt, Some(feas)).unwrap();
         let mut agg = Aggregator::new();
-        agg.add(AgentType::Vehicle, &m);
+        agg.add(AgentType::Vehicle, None, &m);
         let report = EvalReport {
             dataset: "synthetic-val".into(),
             rows: agg.rows("lane"),
@@ -685,7 +829,7 @@ mod tests {
     #[test]
     fn markdown_has_the_paper_columns() {
         let mut agg = Aggregator::new();
-        agg.add(AgentType::Vehicle, &metrics(1.0, 3.0, 0.5, None));
+        agg.add(AgentType::Vehicle, Some(5.0), &metrics(1.0, 3.0, 0.5, None));
         let md = EvalReport {
             dataset: "d".into(),
             rows: agg.rows("kinematic"),
@@ -702,5 +846,60 @@ mod tests {
             md.lines().nth(2).unwrap(),
             "| kinematic | vehicles | 1 | 1.250 | 3.250 | 1.000 | 3.000 | - | - | 10.000 | 30.000 | - | 1.000 |"
         );
+    }
+
+    #[test]
+    fn buckets_split_by_travel_and_type() {
+        let t = [true; MODES];
+        let mut agg = Aggregator::new();
+        agg.add(AgentType::Vehicle, Some(40.0), &metrics(1.0, 3.0, 0.5, Some((t, t))));
+        agg.add(AgentType::Vehicle, Some(30.0), &metrics(2.0, 5.0, 0.5, Some((t, t))));
+        agg.add(AgentType::Vehicle, Some(1.9), &metrics(0.2, 0.4, 0.5, None));
+        agg.add(AgentType::Pedestrian, Some(1.0), &metrics(0.5, 0.5, 0.0, None));
+        // Not in a travel band, but in its type and its subsets.
+        agg.add(AgentType::Cyclist, None, &metrics(0.5, 1.5, 0.0, None));
+        let rows = agg.bucket_rows("x");
+        let find = |subset: Subset, bucket: &str| {
+            rows.iter()
+                .find(|r| r.subset == subset && r.bucket.as_deref() == Some(bucket))
+                .unwrap_or_else(|| panic!("no row {subset:?} {bucket}"))
+        };
+        let fast = find(Subset::Vehicles, "travel >=30m");
+        assert_eq!(fast.count, 2);
+        assert!((fast.min_fde.unwrap() - 4.0).abs() < 1e-12);
+        assert_eq!(find(Subset::Vehicles, "travel <2m").count, 1);
+        assert_eq!(find(Subset::Vehicles, "travel 2-10m").count, 0);
+        assert_eq!(find(Subset::Vehicles, "travel 2-10m").min_fde, None);
+        assert_eq!(find(Subset::All, "travel <2m").count, 2);
+        assert_eq!(find(Subset::All, "type vehicle").count, 3);
+        assert_eq!(find(Subset::All, "type cyclist").count, 1);
+        assert!(!rows.iter().any(|r| r.bucket.as_deref() == Some("type bus")));
+        // The whole-subset rows are unchanged by the split, and keep no bucket key.
+        assert_eq!(agg.row("x", Subset::All).count, 5);
+        let report = EvalReport {
+            dataset: "d".into(),
+            rows: [agg.rows("x"), rows.clone()].concat(),
+        };
+        let json = serde_json::to_value(&report).unwrap();
+        assert!(json["rows"][0].get("bucket").is_none());
+        assert_eq!(json["rows"][2]["bucket"], "travel <2m");
+        // The main table lists the whole subsets only; the bucket table the rest.
+        assert_eq!(report.to_markdown().lines().count(), 4);
+        assert!(report.buckets_markdown().contains("| x | vehicles | travel >=30m | 2 | 1.500 | 4.000 |"));
+    }
+
+    #[test]
+    fn travel_is_the_straight_line_to_the_last_valid_point() {
+        let mut gt = GroundTruth {
+            points: [[0.0; 2]; FUTURE_STEPS],
+            valid: [false; FUTURE_STEPS],
+        };
+        assert_eq!(future_travel([0.0, 0.0], &gt), None);
+        gt.points[10] = [3.0, 4.0];
+        gt.valid[10] = true;
+        gt.points[20] = [100.0, 0.0];
+        assert_eq!(future_travel([0.0, 0.0], &gt), Some(5.0));
+        assert_eq!(TravelBucket::of(5.0), TravelBucket::From2To10);
+        assert_eq!(TravelBucket::of(30.0), TravelBucket::From30);
     }
 }

@@ -27,7 +27,7 @@
 //! assert!(!m.accuracy.miss);
 //!
 //! let mut agg = Aggregator::new();
-//! agg.add(AgentType::Vehicle, &m);
+//! agg.add(AgentType::Vehicle, Some(12.0), &m);
 //! let row = agg.row("kinematic", Subset::Vehicles);
 //! assert_eq!(row.count, 1);
 //! assert!((row.min_ade.unwrap() - 0.5).abs() < 1e-9);
@@ -43,6 +43,7 @@ pub mod forecast;
 pub use accuracy::{Accuracy, MISS_THRESHOLD_M, accuracy};
 pub use aggregate::{
     AgentMetrics, Aggregator, EvalReport, EvalRow, Feasibility, FrFailure, FrFailureShares, Subset,
+    TravelBucket, future_travel,
     TABLE_COLUMNS, agent_metrics,
 };
 pub use diversity::{

@@ -408,6 +408,13 @@ impl Dataset {
         self
     }
 
+    /// Only the scenarios that `keep` accepts.
+    pub fn filtered(mut self, keep: impl FnMut(&DatasetEntry) -> bool) -> Dataset {
+        let mut keep = keep;
+        self.entries.retain(|e| keep(e));
+        self
+    }
+
     /// At most the first `n` scenarios.
     pub fn truncated(mut self, n: usize) -> Dataset {
         self.entries.truncate(n);

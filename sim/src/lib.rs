@@ -10,6 +10,8 @@
 //! - [`traffic`]: traffic on a lane graph (IDM car following, curve speeds, stops and
 //!   yields, random routes at forks, lane changes, buses, cyclists, pedestrians).
 //! - [`generate`]: scenarios cut from simulated logs, observed through a tracker model.
+//! - [`stats`]: motion statistics of a data set (`lamp-sim stats`), to compare synthetic
+//!   traffic with real recordings.
 //! - [`replay`]: the scene stream of `lamp-sim publish` with its faults, and what
 //!   `lamp-sim plan` expects of each answer.
 //!
@@ -31,6 +33,7 @@ pub mod generate;
 mod ipc_args;
 pub mod replay;
 pub mod scenario;
+pub mod stats;
 pub mod synth_dataset;
 pub mod traffic;
 

@@ -26,6 +26,10 @@ enum Command {
     /// Synthetic planner: read predictions, check them against the scenes, report
     /// latency percentiles.
     Plan(cmd::plan::PlanArgs),
+    /// Motion statistics of a data set (speeds, accelerations, headways, free-flow and
+    /// junction speeds, travel of scored vehicles, lane changes, tracker noise), beside
+    /// a second one, with a plot.
+    Stats(cmd::stats::StatsArgs),
     /// Print a summary of a scenario parquet file or a data set.
     Inspect {
         /// A scenario parquet file or a data-set folder (either layout).
@@ -154,6 +158,7 @@ fn run() -> anyhow::Result<()> {
         Command::Inspect { path } => inspect(path),
         Command::Publish(args) => cmd::publish::run(args),
         Command::Plan(args) => cmd::plan::run(args),
+        Command::Stats(args) => cmd::stats::run(args),
     }
 }
 

@@ -1,7 +1,8 @@
-//! The `publish` and `plan` subcommands of `lamp-sim`.
+//! The `publish`, `plan` and `stats` subcommands of `lamp-sim`.
 
 pub mod plan;
 pub mod publish;
+pub mod stats;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
