@@ -120,8 +120,11 @@ pub struct ObservationConfig {
     pub max_dropout: usize,
     /// Position noise, metres (standard deviation, correlated over time).
     pub position_noise: f64,
-    /// Heading noise, radians (larger when nearly stopped).
+    /// Heading noise, radians.
     pub heading_noise: f64,
+    /// Factor on the heading noise of agents slower than 0.5 m/s (real trackers hold a
+    /// standing car's heading steady: AV2's jitter there is under 0.005 rad).
+    pub standing_heading_scale: f64,
     /// Velocity noise, m/s.
     pub velocity_noise: f64,
     /// Steps of warm-up before the first scenario of a log.
@@ -136,9 +139,12 @@ impl Default for ObservationConfig {
             scored_radius: 35.0,
             dropout_rate: 0.004,
             max_dropout: 12,
-            position_noise: 0.06,
-            heading_noise: 0.015,
-            velocity_noise: 0.12,
+            // Calibrated against real AV2 tracks with `lamp-sim stats` (README); the
+            // values before are in `configs/sim/uncalibrated.toml`.
+            position_noise: 0.03,
+            heading_noise: 0.01,
+            standing_heading_scale: 0.3,
+            velocity_noise: 0.3,
             warmup_steps: 150,
         }
     }
@@ -433,7 +439,14 @@ impl ScenarioGenerator {
             let sp = self.obs.position_noise * noise_scale * walker;
             let speed = s.vx.hypot(s.vy);
             let sh =
-                self.obs.heading_noise * noise_scale * if speed < 0.5 { 4.0 } else { 1.0 } * walker;
+                self.obs.heading_noise
+                * noise_scale
+                * if speed < 0.5 {
+                    self.obs.standing_heading_scale
+                } else {
+                    1.0
+                }
+                * walker;
             let sv = self.obs.velocity_noise * noise_scale * walker;
             object_states.push(ObjectState {
                 observed: t < OBSERVED_STEPS,

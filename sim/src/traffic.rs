@@ -50,27 +50,42 @@ pub struct TrafficConfig {
     pub speed_limit: f64,
     /// Most lateral acceleration in curves, m/s^2 (sets the curve speed).
     pub max_lateral_accel: f64,
-    /// Share of intersection approaches with a stop (the others yield).
+    /// Share of intersection approaches with a stop.
     pub stop_share: f64,
+    /// Share of intersection approaches with the right of way (a major road, or a green
+    /// light): agents keep their speed and enter when the junction is clear, braking
+    /// only when it is not. The rest (`1 - stop_share - priority_share`) yield.
+    pub priority_share: f64,
     /// Random lane changes per agent per second (besides those to pass).
     pub lane_change_rate: f64,
     /// Seconds before a fork at which the route is chosen.
     pub decision_seconds: f64,
+    /// Fastest an agent may approach a yield line and go on, m/s.
+    pub yield_speed: f64,
+    /// Arc length over which a lane's curvature is measured, metres (longer windows
+    /// read less of a real centerline's digitising noise as curvature).
+    pub curvature_window: f64,
 }
 
 impl Default for TrafficConfig {
     fn default() -> Self {
         TrafficConfig {
-            lane_agents: 60,
+            lane_agents: 25,
             pedestrians: 8,
             bus_share: 0.05,
             cyclist_share: 0.05,
             motorcyclist_share: 0.03,
-            speed_limit: 13.4,
-            max_lateral_accel: 2.0,
-            stop_share: 0.5,
-            lane_change_rate: 0.02,
+            // Calibrated against real AV2 and nuScenes recordings with `lamp-sim stats`
+            // (README, "Synthetic traffic against real traffic"); the values before are
+            // in `configs/sim/uncalibrated.toml`.
+            speed_limit: 15.0,
+            max_lateral_accel: 4.0,
+            stop_share: 0.15,
+            priority_share: 0.6,
+            lane_change_rate: 0.04,
             decision_seconds: 3.0,
+            yield_speed: 9.0,
+            curvature_window: 8.0,
         }
     }
 }
@@ -99,6 +114,7 @@ pub enum TrafficError {
 enum Control {
     Stop,
     Yield,
+    Priority,
 }
 
 /// Per-lane data precomputed from the lane graph.
@@ -211,19 +227,20 @@ impl TrafficMap {
             .iter()
             .map(|l| {
                 let (left, right) = graph.lane_change_neighbors(l.id);
-                // Curvature: heading change over arc length, over windows of ~4 m.
+                // Curvature: heading change over arc length, over windows of
+                // `curvature_window`.
                 let mut kappa: f64 = 0.0;
                 let n = l.centerline.len();
                 let mut j = 0;
                 for i in 0..n {
-                    while j + 1 < n && l.stations[j] - l.stations[i] < 4.0 {
+                    while j + 1 < n && l.stations[j] - l.stations[i] < config.curvature_window {
                         j += 1;
                     }
                     if j <= i + 1 || j + 1 > n {
                         continue;
                     }
                     let ds = l.stations[j] - l.stations[i];
-                    if ds < 2.0 {
+                    if ds < 0.5 * config.curvature_window {
                         continue;
                     }
                     let h0 = l.heading_at(l.stations[i] + 0.01);
@@ -248,10 +265,10 @@ impl TrafficMap {
                     right: right.and_then(|id| index.get(&id).copied()),
                     speed_limit: curve.clamp(3.0, config.speed_limit),
                     conflicts: Vec::new(),
-                    control: if rng.random::<f64>() < config.stop_share {
-                        Control::Stop
-                    } else {
-                        Control::Yield
+                    control: match rng.random::<f64>() {
+                        r if r < config.stop_share => Control::Stop,
+                        r if r < config.stop_share + config.priority_share => Control::Priority,
+                        _ => Control::Yield,
                     },
                     forward: 0.0,
                     segments: lane_segments(&l.centerline, &l.stations),
@@ -494,6 +511,8 @@ impl Traffic {
             ("cyclist_share", config.cyclist_share),
             ("motorcyclist_share", config.motorcyclist_share),
             ("stop_share", config.stop_share),
+            ("priority_share", config.priority_share),
+            ("stop_share + priority_share", config.stop_share + config.priority_share),
         ] {
             if !(0.0..=1.0).contains(&value) {
                 return Err(TrafficError::BadConfig { field, value });
@@ -503,6 +522,8 @@ impl Traffic {
             ("speed_limit", config.speed_limit),
             ("max_lateral_accel", config.max_lateral_accel),
             ("decision_seconds", config.decision_seconds),
+            ("yield_speed", config.yield_speed),
+            ("curvature_window", config.curvature_window),
         ] {
             if !(value.is_finite() && value > 0.0) {
                 return Err(TrafficError::BadConfig { field, value });
@@ -1102,7 +1123,9 @@ impl Traffic {
             let free = free && first;
             let may_go = match info.control {
                 Control::Stop => m.stopped && free,
-                Control::Yield => free && to_line < 12.0 && v < 6.0,
+                Control::Yield => free && to_line < 12.0 && v < self.config.yield_speed,
+                // Three seconds ahead: time to brake at the line if it is not clear.
+                Control::Priority => free && to_line < (3.0 * v).max(12.0),
             };
             if may_go {
                 m.cleared = true;
