@@ -129,7 +129,8 @@ impl Quantity {
     pub fn unit(self) -> &'static str {
         match self {
             Quantity::Acceleration => "m/s^2",
-            Quantity::YawRate | Quantity::StandingHeadingJitter => "rad/s",
+            Quantity::YawRate => "rad/s",
+            Quantity::StandingHeadingJitter => "rad",
             Quantity::Headway => "s",
             Quantity::ScoredVehicleTravel | Quantity::PositionJitter => "m",
             _ => "m/s",
