@@ -65,6 +65,10 @@ pub struct TrafficConfig {
     /// Arc length over which a lane's curvature is measured, metres (longer windows
     /// read less of a real centerline's digitising noise as curvature).
     pub curvature_window: f64,
+    /// Spread of the pace of a simulated log: each log drives at its own factor, drawn
+    /// uniformly in `1 +- speed_spread`, on every desired speed (slow city centres to
+    /// arterial roads; real logs move up to 17 m/s and more). 0: every log alike.
+    pub speed_spread: f64,
 }
 
 impl Default for TrafficConfig {
@@ -86,6 +90,7 @@ impl Default for TrafficConfig {
             decision_seconds: 3.0,
             yield_speed: 9.0,
             curvature_window: 8.0,
+            speed_spread: 0.0,
         }
     }
 }
@@ -497,6 +502,8 @@ pub struct Traffic {
     leaving: Vec<usize>,
     /// Scratch: per agent, its acceleration this step.
     accels: Vec<f64>,
+    /// This log's factor on every desired speed ([`TrafficConfig::speed_spread`]).
+    pace: f64,
 }
 
 impl Traffic {
@@ -518,6 +525,20 @@ impl Traffic {
                 return Err(TrafficError::BadConfig { field, value });
             }
         }
+        if !(0.0..0.9).contains(&config.speed_spread) {
+            return Err(TrafficError::BadConfig {
+                field: "speed_spread",
+                value: config.speed_spread,
+            });
+        }
+        // Drawn from a stream of its own, so a spread of 0 leaves every other draw as it
+        // was before the spread existed.
+        let pace = if config.speed_spread > 0.0 {
+            let mut r = ChaCha8Rng::seed_from_u64(seed ^ 0x9ace_5eed);
+            r.random_range(1.0 - config.speed_spread..=1.0 + config.speed_spread)
+        } else {
+            1.0
+        };
         for (field, value) in [
             ("speed_limit", config.speed_limit),
             ("max_lateral_accel", config.max_lateral_accel),
@@ -550,6 +571,7 @@ impl Traffic {
             kin: Vec::new(),
             leaving: Vec::new(),
             accels: Vec::new(),
+            pace,
         };
         t.next_id = 10_000 + t.rng.random_range(0..100_000u64);
         t.rebuild_occupancy();
@@ -684,7 +706,8 @@ impl Traffic {
 
     /// Places a lane agent if the lane has room around `station`.
     fn try_spawn_lane_agent(&mut self, lane: u32, station: f64) -> bool {
-        let (agent_type, idm) = self.random_lane_type();
+        let (agent_type, mut idm) = self.random_lane_type();
+        idm.speed_factor *= self.pace;
         let map = self.map.clone();
         let info = &map.lanes[lane as usize];
         if !Self::allowed(agent_type, info.lane_type) {
