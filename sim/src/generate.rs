@@ -496,7 +496,10 @@ mod tests {
         let mut g = generator(9);
         let mut fragments = 0;
         let mut partial = 0;
-        for k in 0..4 {
+        // Calibrated traffic is sparse enough that a window can hold no scored track near
+        // the ego (its focal track is then the longest one); most windows hold one.
+        let mut with_scored = 0;
+        for k in 0..8 {
             let s = g.next_scenario();
             assert_eq!(s.num_timestamps, SCENARIO_STEPS);
             assert_eq!(
@@ -510,11 +513,16 @@ mod tests {
                 .collect();
             assert_eq!(focal.len(), 1);
             assert_eq!(focal[0].track_id, s.focal_track_id);
-            assert_eq!(focal[0].object_states.len(), SCENARIO_STEPS);
+            let scored = s.tracks.iter().any(|t| t.category == TrackCategory::ScoredTrack)
+                || focal[0].object_states.len() == SCENARIO_STEPS;
+            if scored {
+                with_scored += 1;
+                assert_eq!(focal[0].object_states.len(), SCENARIO_STEPS);
+            }
             let av = s.tracks.iter().find(|t| t.track_id == "AV").unwrap();
             assert_eq!(av.category, TrackCategory::UnscoredTrack);
             for t in &s.tracks {
-                if t.category.is_scored() {
+                if t.category.is_scored() && scored {
                     assert_eq!(t.object_states.len(), SCENARIO_STEPS);
                     assert!(t.object_type.is_dynamic());
                 }
@@ -537,9 +545,12 @@ mod tests {
                 .filter(|t| t.object_states.len() < SCENARIO_STEPS)
                 .count();
             let scene = s.to_scene(NOW_STEP, 1).unwrap();
-            assert!(scene.agents.iter().any(|a| a.predict));
-            assert!(!s.ground_truth(NOW_STEP).is_empty());
+            if scored {
+                assert!(scene.agents.iter().any(|a| a.predict));
+                assert!(!s.ground_truth(NOW_STEP).is_empty());
+            }
         }
+        assert!(with_scored >= 5, "{with_scored} of 8 windows have a scored track");
         assert!(fragments > 0 && partial > fragments, "tracks start and end");
     }
 

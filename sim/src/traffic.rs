@@ -1121,6 +1121,18 @@ impl Traffic {
             }
             dist += lanes[r as usize].length;
         }
+        // An agent that took the junction ahead while first in its lane and has since
+        // been cut in front of gives its reservation back: it could lock out the agent
+        // now ahead of it at the line.
+        if m.cleared && !info.is_intersection && m.reserved.is_some() {
+            let first = self.occupancy[m.lane as usize]
+                .iter()
+                .all(|&(s, i)| i as usize == me || s <= m.station);
+            if !first {
+                m.cleared = false;
+                m.reserved = None;
+            }
+        }
         // Intersection control before entering an intersection lane.
         let to_line = info.length - m.station;
         let next = m.route.first().copied();
@@ -1171,7 +1183,12 @@ impl Traffic {
         // intersections, and only with room on the target lane.
         m.change_cooldown -= DT;
         let info = &lanes[m.lane as usize];
-        if m.change_cooldown <= 0.0 && m.lateral == 0.0 && !info.is_intersection && v > 3.0 {
+        if m.change_cooldown <= 0.0
+            && m.lateral == 0.0
+            && !info.is_intersection
+            && !m.cleared
+            && v > 3.0
+        {
             let wants_pass = leader.is_some_and(|(gap, vl)| gap < 30.0 && vl < v0 - 2.0);
             let p_change = if wants_pass {
                 0.05
@@ -1355,15 +1372,91 @@ mod tests {
         assert!(a.states().count() > 10);
     }
 
+    /// Mean speed of the vehicles over a run of `steps`, on the default map with the
+    /// intersection controls that `config` draws.
+    fn mean_vehicle_speed(config: TrafficConfig, steps: usize) -> f64 {
+        let m = Arc::new(TrafficMap::new(
+            Arc::new(LaneGraph::default_map()),
+            &config,
+            1,
+        ));
+        let mut t = Traffic::new(m, config, 3).unwrap();
+        let (mut sum, mut n) = (0.0, 0usize);
+        for _ in 0..steps {
+            t.step();
+            for s in t.states().filter(|s| s.agent_type == AgentType::Vehicle) {
+                sum += s.vx.hypot(s.vy);
+                n += 1;
+            }
+        }
+        sum / n.max(1) as f64
+    }
+
+    #[test]
+    fn approaches_with_the_right_of_way_keep_traffic_moving() {
+        let stops = TrafficConfig {
+            stop_share: 1.0,
+            priority_share: 0.0,
+            ..TrafficConfig::default()
+        };
+        let priority = TrafficConfig {
+            stop_share: 0.0,
+            priority_share: 1.0,
+            ..TrafficConfig::default()
+        };
+        let (a, b) = (mean_vehicle_speed(stops, 400), mean_vehicle_speed(priority, 400));
+        assert!(b > 1.2 * a, "all stops {a:.2} m/s, all priority {b:.2} m/s");
+    }
+
+    #[test]
+    fn a_log_pace_is_drawn_within_the_spread_and_bad_spreads_are_refused() {
+        let m = map();
+        let flat = Traffic::new(m.clone(), TrafficConfig::default(), 9).unwrap();
+        assert_eq!(flat.pace, 1.0);
+        let spread = TrafficConfig {
+            speed_spread: 0.3,
+            ..TrafficConfig::default()
+        };
+        let paces: Vec<f64> = (0..20)
+            .map(|seed| Traffic::new(m.clone(), spread.clone(), seed).unwrap().pace)
+            .collect();
+        assert!(paces.iter().all(|p| (0.7..=1.3).contains(p)), "{paces:?}");
+        assert!(paces.iter().any(|&p| p != paces[0]));
+        for bad in [-0.1, 0.95, f64::NAN] {
+            let config = TrafficConfig {
+                speed_spread: bad,
+                ..TrafficConfig::default()
+            };
+            assert!(matches!(
+                Traffic::new(m.clone(), config, 1),
+                Err(TrafficError::BadConfig { field: "speed_spread", .. })
+            ));
+        }
+        let over = TrafficConfig {
+            stop_share: 0.6,
+            priority_share: 0.6,
+            ..TrafficConfig::default()
+        };
+        assert!(Traffic::new(m, over, 1).is_err());
+    }
+
     #[test]
     fn vehicles_stay_in_the_drivable_area_and_move() {
         let m = map();
         let mut t = Traffic::new(m.clone(), TrafficConfig::default(), 11).unwrap();
         let start: HashMap<u64, (f64, f64)> = t.states().map(|s| (s.id, (s.x, s.y))).collect();
+        // Farthest each starting agent got from its start (agents leave at map edges,
+        // so the end alone undercounts fast traffic).
+        let mut farthest: HashMap<u64, f64> = HashMap::new();
         let mut checked = 0;
         for _ in 0..600 {
             t.step();
             for s in t.states() {
+                if let Some(p) = start.get(&s.id) {
+                    let d = (p.0 - s.x).hypot(p.1 - s.y);
+                    let f = farthest.entry(s.id).or_default();
+                    *f = f.max(d);
+                }
                 assert!(s.x.is_finite() && s.y.is_finite() && s.heading.is_finite());
                 if s.agent_type.is_vehicle_like() {
                     assert!(
@@ -1380,14 +1473,7 @@ mod tests {
             }
         }
         assert!(checked > 10_000);
-        let moved = t
-            .states()
-            .filter(|s| {
-                start
-                    .get(&s.id)
-                    .is_some_and(|p| (p.0 - s.x).hypot(p.1 - s.y) > 20.0)
-            })
-            .count();
+        let moved = farthest.values().filter(|&&d| d > 20.0).count();
         assert!(moved > 5, "traffic flows ({moved} agents moved)");
     }
 
@@ -1438,7 +1524,31 @@ mod tests {
             for _ in 0..80 {
                 t.step();
             }
-            // Lane agents before a fork whose route there is not chosen yet.
+            // Lane agents before a fork whose route there is not chosen yet (stepping on,
+            // a second at a time, until there is one).
+            let candidates_at = |t: &Traffic| -> Vec<(u64, u32)> {
+                t.agents
+                    .iter()
+                    .filter_map(|a| match &a.motion {
+                        Motion::Lane(mm)
+                            if mm.route.is_empty()
+                                && m.lanes[mm.lane as usize].successors.len() >= 2
+                                && m.lanes[mm.lane as usize].length - mm.station > 10.0 =>
+                        {
+                            Some((a.id, mm.lane))
+                        }
+                        _ => None,
+                    })
+                    .collect()
+            };
+            for _ in 0..30 {
+                if !candidates_at(&t).is_empty() {
+                    break;
+                }
+                for _ in 0..10 {
+                    t.step();
+                }
+            }
             let candidates: Vec<(u64, u32)> = t
                 .agents
                 .iter()
