@@ -739,17 +739,18 @@ mod tests {
             (AgentType::Bus, metrics(4.0, 8.0, 0.1, None)),
         ];
         let mut one = Aggregator::new();
-        for (ty, m) in &ms {
-            one.add(*ty, m);
+        for (i, (ty, m)) in ms.iter().enumerate() {
+            one.add(*ty, Some(15.0 * i as f64), m);
         }
         let mut first = Aggregator::new();
-        first.add(ms[0].0, &ms[0].1);
+        first.add(ms[0].0, Some(0.0), &ms[0].1);
         let mut rest = Aggregator::new();
-        for (ty, m) in &ms[1..] {
-            rest.add(*ty, m);
+        for (i, (ty, m)) in ms.iter().enumerate().skip(1) {
+            rest.add(*ty, Some(15.0 * i as f64), m);
         }
         first.merge(&rest);
         assert_eq!(first.rows("p"), one.rows("p"));
+        assert_eq!(first.bucket_rows("p"), one.bucket_rows("p"));
         // A bus is not in "vehicles".
         assert_eq!(one.count(Subset::Vehicles), 1);
         assert_eq!(one.count(Subset::All), 3);

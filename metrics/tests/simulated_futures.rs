@@ -29,7 +29,8 @@ fn ground_truth_futures_of_simulated_vehicles_are_feasible() {
     )
     .unwrap();
     let (mut judged, mut feasible, mut standing) = (0usize, 0usize, 0usize);
-    for _ in 0..12 {
+    // Calibrated traffic is sparse: about one scored vehicle a window.
+    for _ in 0..48 {
         let scenario = generator.next_scenario();
         let scene = scenario.to_scene(NOW_STEP, 1).unwrap();
         for future in scenario.ground_truth(NOW_STEP) {

@@ -55,7 +55,7 @@ fn metrics_speed_on_the_real_map() {
             let t = Instant::now();
             let m = agent_metrics(&modes, &[1.0 / MODES as f32; MODES], &gt, Some(f)).unwrap();
             accuracy_only += t.elapsed().as_secs_f64();
-            agg.add(AgentType::Vehicle, &m);
+            agg.add(AgentType::Vehicle, Some(9.0), &m);
             agents += 1;
         }
     }

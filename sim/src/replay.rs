@@ -158,7 +158,12 @@ impl Replay {
         let scenarios: Vec<(Scenario, u32)> = match &config.source {
             ReplaySource::Synthetic { scenarios } => {
                 let graph = Arc::new(LaneGraph::default_map());
-                let traffic = TrafficConfig::default();
+                // Dense traffic (the calibrated default keeps 25 lane agents a map): a
+                // publisher's scenes should be full of agents to predict.
+                let traffic = TrafficConfig {
+                    lane_agents: 60,
+                    ..TrafficConfig::default()
+                };
                 let map = Arc::new(TrafficMap::new(graph, &traffic, config.seed));
                 let observation = ObservationConfig {
                     range: 1.0e4,
