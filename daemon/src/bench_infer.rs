@@ -1,14 +1,25 @@
 //! `lampd bench infer`: per-scene latency of the learned model for several target counts,
-//! its FLOPs per scene, and the achieved GFLOP/s beside a plain matrix multiply measured in
-//! the same run. The scene drives the lanes of the default synthetic map, so lane-aligned
-//! intentions pay for their routes as they do in the daemon.
+//! where it goes (the stages of [`StageTimes`]), what the scene shares against what each
+//! target adds, its FLOPs per scene, and the achieved GFLOP/s of the forward pass beside a
+//! plain matrix multiply measured in the same run. The scene drives the lanes of the
+//! default synthetic map, so lane-aligned intentions pay for their routes as they do in
+//! the daemon. The report says which Cargo profile the binary was built with.
+//!
+//! Shared and per-target parts: the model encodes each target's own agent-centric copy
+//! of the scene, so no stage is shared by the targets of a scene (the intention queries,
+//! the one thing they share, are computed when the model is loaded: `queries_ms`).
+//! The split comes from the latencies themselves: at each target count n, one more
+//! target costs the slope of the p50 between n and its neighbouring counts (`marginal_ms`),
+//! the per-target part is n times that, and the shared part is what remains of the p50:
+//! the cost of a scene that does not grow with its targets (passes, thread hand-offs,
+//! fixed costs of each operation).
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
 use lamp_map::LaneGraph;
-use lamp_model::predictor::{BACKEND, Device, ScenePredictor, matmul_gflops};
+use lamp_model::predictor::{BACKEND, Device, ScenePredictor, StageTimes, matmul_gflops};
 use lamp_model::synthetic::lane_graph_scene;
 use lamp_shared::limits::MAX_AGENTS;
 
@@ -39,16 +50,163 @@ pub struct BenchInferArgs {
     pub json: bool,
 }
 
+/// The Cargo profile a binary was built with, as the benchmarks report it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct BuildProfile {
+    /// Cargo's profile family: `release` (the release profile and those inheriting from
+    /// it) or `debug` (dev, test).
+    pub profile: &'static str,
+    /// The opt-level of lamp-daemon in that profile (`0` to `3`, `s`, `z`); the
+    /// dependencies (burn among them) follow their own `[profile.*.package]` settings.
+    pub opt_level: &'static str,
+    /// Whether lamp-daemon was built with debug assertions.
+    pub debug_assertions: bool,
+    /// Whether it is an optimised build (opt-level 2 or 3): figures of other builds do
+    /// not describe the product.
+    pub optimised: bool,
+}
+
+impl BuildProfile {
+    /// The profile this binary was built with.
+    pub fn current() -> BuildProfile {
+        BuildProfile::new(
+            env!("LAMPD_BUILD_PROFILE"),
+            env!("LAMPD_BUILD_OPT_LEVEL"),
+            cfg!(debug_assertions),
+        )
+    }
+
+    fn new(profile: &'static str, opt_level: &'static str, debug_assertions: bool) -> Self {
+        BuildProfile {
+            profile,
+            opt_level,
+            debug_assertions,
+            optimised: matches!(opt_level, "2" | "3"),
+        }
+    }
+
+    /// One line: profile, opt-level and debug assertions.
+    pub fn describe(&self) -> String {
+        format!(
+            "profile {}, opt-level {}, debug-assertions {}",
+            self.profile,
+            self.opt_level,
+            if self.debug_assertions { "on" } else { "off" }
+        )
+    }
+
+    /// Warns on stderr when the build is not optimised; returns whether it warned.
+    pub fn warn_if_unoptimised(&self, bench: &str) -> bool {
+        if !self.optimised {
+            eprintln!(
+                "warning: lampd bench {bench} was built without optimisation ({}): its \
+                 figures do not describe the product; build with the dev profile of the \
+                 workspace (opt-level 2) or --release",
+                self.describe()
+            );
+        }
+        !self.optimised
+    }
+}
+
 /// Latency of one target count.
 #[derive(Debug, Clone, serde::Serialize)]
 struct TargetRow {
     n: usize,
     p50_ms: f64,
     p99_ms: f64,
+    /// The part of the p50 scene that does not grow with its targets (see the module
+    /// docs): `p50_ms - n * marginal_ms`.
+    shared_ms: f64,
+    /// The part that grows with its targets, per target (`marginal_ms`, the slope).
+    per_target_ms: f64,
+    /// What one more target costs: the slope of the p50 over the neighbouring counts.
+    marginal_ms: f64,
+    /// `marginal_ms` as a share of the p50 scene.
+    marginal_share: f64,
+    /// p50 of each stage of the scene.
+    stages: StageRow,
     gflop_per_scene: f64,
+    /// GFLOP per scene over the p50 of the forward pass (encode and decode stages).
+    forward_gflops: f64,
+    /// `forward_gflops` as a share of the 512^3 matmul of the same run.
+    forward_matmul_share: f64,
+    /// GFLOP per scene over the p50 of the whole scene.
     achieved_gflops: f64,
     /// Where the slow scenes' time went: see [`SlowScenes`].
     slow: SlowScenes,
+}
+
+/// Median time of each stage of a scene ([`StageTimes`]), ms.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+struct StageRow {
+    features_ms: f64,
+    tensors_ms: f64,
+    encode_ms: f64,
+    decode_ms: f64,
+    output_ms: f64,
+    /// Encode and decode of the same scenes.
+    forward_ms: f64,
+}
+
+impl StageRow {
+    fn of(times: &[StageTimes]) -> StageRow {
+        let p50 = |get: fn(&StageTimes) -> std::time::Duration| {
+            let mut v: Vec<f64> = times.iter().map(|t| get(t).as_secs_f64() * 1e3).collect();
+            v.sort_by(f64::total_cmp);
+            percentile(&v, 0.5)
+        };
+        StageRow {
+            features_ms: p50(|t| t.features),
+            tensors_ms: p50(|t| t.tensors),
+            encode_ms: p50(|t| t.encode),
+            decode_ms: p50(|t| t.decode),
+            output_ms: p50(|t| t.output),
+            forward_ms: p50(|t| t.forward()),
+        }
+    }
+}
+
+/// A straight line through the p50s of all target counts (least squares).
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+struct LineFit {
+    /// Intercept: a scene's cost that does not grow with its targets, ms.
+    fixed_ms: f64,
+    /// Slope: each target's, ms.
+    per_target_ms: f64,
+}
+
+impl LineFit {
+    /// The fit of `points` (target count, ms); `None` with fewer than two counts.
+    fn of(points: &[(f64, f64)]) -> Option<LineFit> {
+        let n = points.len() as f64;
+        let mx = points.iter().map(|p| p.0).sum::<f64>() / n;
+        let my = points.iter().map(|p| p.1).sum::<f64>() / n;
+        let sxx: f64 = points.iter().map(|p| (p.0 - mx).powi(2)).sum();
+        if points.len() < 2 || sxx <= 0.0 {
+            return None;
+        }
+        let sxy: f64 = points.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+        let slope = sxy / sxx;
+        Some(LineFit {
+            fixed_ms: my - slope * mx,
+            per_target_ms: slope,
+        })
+    }
+}
+
+/// What one more target costs at point `i` of `points` (target count, ms, sorted by
+/// count): the slope to the previous and the next count, averaged where both exist; NaN
+/// with a single count.
+fn marginal_at(points: &[(f64, f64)], i: usize) -> f64 {
+    let slope = |a: (f64, f64), b: (f64, f64)| (b.1 - a.1) / (b.0 - a.0);
+    let before = i.checked_sub(1).map(|j| slope(points[j], points[i]));
+    let after = points.get(i + 1).map(|&next| slope(points[i], next));
+    match (before, after) {
+        (Some(a), Some(b)) => 0.5 * (a + b),
+        (Some(s), None) | (None, Some(s)) => s,
+        (None, None) => f64::NAN,
+    }
 }
 
 /// The scenes that took over twice the median, against the median scene: whether they
@@ -164,9 +322,15 @@ impl SlowScenes {
 /// The whole report (`--json`).
 #[derive(Debug, Clone, serde::Serialize)]
 struct Report {
+    build: BuildProfile,
     backend: String,
     model_id: String,
+    parameters: usize,
     matmul_gflops: f64,
+    /// The intention queries all targets share, computed once per model (median of 20), ms.
+    queries_ms: f64,
+    /// The straight line through the p50s of all counts (null with a single count).
+    fit: Option<LineFit>,
     targets: Vec<TargetRow>,
 }
 
@@ -178,27 +342,54 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank.min(sorted.len() - 1)]
 }
 
+/// Measured figures of one target count before the derived columns.
+struct Measured {
+    n: usize,
+    p50: f64,
+    p99: f64,
+    stages: StageRow,
+    slow: SlowScenes,
+}
+
 /// Runs the subcommand.
 pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
+    let build = BuildProfile::current();
+    build.warn_if_unoptimised("infer");
     let predictor = ScenePredictor::load(args.config.as_deref(), args.checkpoint.as_deref())
         .context("loading the model")?
         .with_max_batch(args.max_batch);
     let config = predictor.config().clone();
     let flops_per_target = config.flops_per_target() as f64;
     let matmul = matmul_gflops(&Device::flex(), 512, 20);
+    let queries_ms = {
+        let mut times: Vec<f64> = (0..20)
+            .map(|_| {
+                let start = Instant::now();
+                let shared = predictor.model().shared_queries();
+                let _ = shared.queries.into_data();
+                start.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        percentile(&times, 0.5)
+    };
     let map = LaneGraph::default_map();
-    let mut rows = Vec::new();
-    for &n in &args.targets {
+    let mut counts = args.targets.clone();
+    counts.sort_unstable();
+    counts.dedup();
+    let mut measured = Vec::new();
+    for &n in &counts {
         anyhow::ensure!(
             (1..=MAX_AGENTS).contains(&n),
             "--targets {n}: must be 1..={MAX_AGENTS}"
         );
         let scene = lane_graph_scene(&map, n);
         let mut timed = Vec::with_capacity(args.iterations);
+        let mut stages = Vec::with_capacity(args.iterations);
         for i in 0..args.warmup + args.iterations {
             let counters = Counters::now();
             let start = Instant::now();
-            let outcomes = predictor.predict_targets(&scene, &map)?;
+            let (outcomes, times) = predictor.predict_targets_timed(&scene, &map)?;
             let elapsed = start.elapsed().as_secs_f64();
             let counters = Counters::now().since(counters);
             anyhow::ensure!(
@@ -208,73 +399,192 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
             );
             if i >= args.warmup {
                 timed.push((elapsed, counters));
+                stages.push(times);
             }
         }
         let mut times: Vec<f64> = timed.iter().map(|(wall, _)| *wall).collect();
         times.sort_by(f64::total_cmp);
         let p50 = percentile(&times, 0.5);
-        let gflop = flops_per_target * n as f64 / 1e9;
-        rows.push(TargetRow {
+        measured.push(Measured {
             n,
-            p50_ms: p50 * 1e3,
-            p99_ms: percentile(&times, 0.99) * 1e3,
-            gflop_per_scene: gflop,
-            achieved_gflops: gflop / p50,
+            p50,
+            p99: percentile(&times, 0.99),
+            stages: StageRow::of(&stages),
             slow: SlowScenes::of(&timed, p50),
         });
     }
+    let points: Vec<(f64, f64)> = measured.iter().map(|m| (m.n as f64, m.p50 * 1e3)).collect();
+    let rows: Vec<TargetRow> = measured
+        .into_iter()
+        .enumerate()
+        .map(|(i, m)| {
+            let gflop = flops_per_target * m.n as f64 / 1e9;
+            let marginal = marginal_at(&points, i);
+            let p50_ms = m.p50 * 1e3;
+            let forward_gflops = gflop / (m.stages.forward_ms * 1e-3);
+            TargetRow {
+                n: m.n,
+                p50_ms,
+                p99_ms: m.p99 * 1e3,
+                shared_ms: p50_ms - m.n as f64 * marginal,
+                per_target_ms: marginal,
+                marginal_ms: marginal,
+                marginal_share: marginal / p50_ms,
+                stages: m.stages,
+                gflop_per_scene: gflop,
+                forward_gflops,
+                forward_matmul_share: forward_gflops / matmul,
+                achieved_gflops: gflop / m.p50,
+                slow: m.slow,
+            }
+        })
+        .collect();
     let report = Report {
+        build,
         backend: BACKEND.to_string(),
         model_id: predictor.model_id().to_string(),
+        parameters: predictor.model().parameter_count(),
         matmul_gflops: matmul,
+        queries_ms,
+        fit: LineFit::of(&points),
         targets: rows,
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
-        println!(
-            "model {}  backend {}  params {}  matmul 512^3: {:.1} GFLOP/s",
-            report.model_id,
-            report.backend,
-            predictor.model().parameter_count(),
-            report.matmul_gflops
-        );
-        println!(
-            "{:>8} {:>10} {:>10} {:>14} {:>12}",
-            "targets", "p50 ms", "p99 ms", "GFLOP/scene", "GFLOP/s"
-        );
-        for r in &report.targets {
-            println!(
-                "{:>8} {:>10.2} {:>10.2} {:>14.4} {:>12.2}",
-                r.n, r.p50_ms, r.p99_ms, r.gflop_per_scene, r.achieved_gflops
-            );
-        }
-        println!(
-            "scenes over twice the p50: mean wall and CPU time (every thread) against the \
-             median scene's CPU time, steal time of the machine and involuntary switches"
-        );
-        for r in &report.targets {
-            let s = &r.slow;
-            if s.count == 0 {
-                println!("{:>8}: none (median CPU {:.1} ms)", r.n, s.median_cpu_ms);
-            } else {
-                println!(
-                    "{:>8}: {} scenes, wall {:.1} ms, CPU {:.1} ms of which system {:.1} \
-                     (median scene {:.1} ms), steal {:.1} ms, {:.1} involuntary switches, \
-                     {:.0} page faults (median scene {:.0})",
-                    r.n,
-                    s.count,
-                    s.wall_ms,
-                    s.cpu_ms,
-                    s.system_ms,
-                    s.median_cpu_ms,
-                    s.steal_ms,
-                    s.involuntary_switches,
-                    s.page_faults,
-                    s.median_page_faults
-                );
-            }
-        }
+        print_text(&report);
     }
     Ok(())
+}
+
+fn print_text(report: &Report) {
+    println!(
+        "lampd bench infer: model {}  backend {}  params {}  build: {}",
+        report.model_id,
+        report.backend,
+        report.parameters,
+        report.build.describe()
+    );
+    println!(
+        "matmul 512^3 (burn, this run): {:.1} GFLOP/s; intention queries shared by every \
+         target: {:.2} ms, once per model",
+        report.matmul_gflops, report.queries_ms
+    );
+    println!(
+        "{:>7} {:>8} {:>8} {:>9} {:>10} {:>9} {:>7} {:>7} {:>9} {:>7} {:>9} {:>7}",
+        "targets",
+        "p50 ms",
+        "p99 ms",
+        "shared ms",
+        "per-tgt ms",
+        "+1 tgt ms",
+        "+1 %",
+        "fwd ms",
+        "GFLOP/scn",
+        "fwd GF/s",
+        "of matmul",
+        "GF/s"
+    );
+    for r in &report.targets {
+        println!(
+            "{:>7} {:>8.2} {:>8.2} {:>9.2} {:>10.3} {:>9.3} {:>6.1}% {:>7.2} {:>9.4} {:>7.2} {:>8.1}% {:>7.2}",
+            r.n,
+            r.p50_ms,
+            r.p99_ms,
+            r.shared_ms,
+            r.per_target_ms,
+            r.marginal_ms,
+            100.0 * r.marginal_share,
+            r.stages.forward_ms,
+            r.gflop_per_scene,
+            r.forward_gflops,
+            100.0 * r.forward_matmul_share,
+            r.achieved_gflops
+        );
+    }
+    if let Some(fit) = report.fit {
+        println!(
+            "line through the p50s: {:.2} ms + {:.3} ms per target",
+            fit.fixed_ms, fit.per_target_ms
+        );
+    }
+    println!(
+        "stages, p50 ms (features and lane-aligned intentions, tensors, encoder, decoder, read-back and NMS):"
+    );
+    println!(
+        "{:>7} {:>9} {:>8} {:>8} {:>8} {:>8}",
+        "targets", "features", "tensors", "encode", "decode", "output"
+    );
+    for r in &report.targets {
+        let s = &r.stages;
+        println!(
+            "{:>7} {:>9.2} {:>8.2} {:>8.2} {:>8.2} {:>8.2}",
+            r.n, s.features_ms, s.tensors_ms, s.encode_ms, s.decode_ms, s.output_ms
+        );
+    }
+    println!(
+        "scenes over twice the p50: mean wall and CPU time (every thread) against the \
+         median scene's CPU time, steal time of the machine and involuntary switches"
+    );
+    for r in &report.targets {
+        let s = &r.slow;
+        if s.count == 0 {
+            println!("{:>8}: none (median CPU {:.1} ms)", r.n, s.median_cpu_ms);
+        } else {
+            println!(
+                "{:>8}: {} scenes, wall {:.1} ms, CPU {:.1} ms of which system {:.1} \
+                 (median scene {:.1} ms), steal {:.1} ms, {:.1} involuntary switches, \
+                 {:.0} page faults (median scene {:.0})",
+                r.n,
+                s.count,
+                s.wall_ms,
+                s.cpu_ms,
+                s.system_ms,
+                s.median_cpu_ms,
+                s.steal_ms,
+                s.involuntary_switches,
+                s.page_faults,
+                s.median_page_faults
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_marginal_cost_is_the_slope_over_neighbouring_counts() {
+        // 2 ms fixed and 0.5 ms per target, then 1 ms per target past 32.
+        let points = [(1.0, 2.5), (8.0, 6.0), (32.0, 18.0), (64.0, 50.0)];
+        assert!((marginal_at(&points, 0) - 0.5).abs() < 1e-12);
+        assert!((marginal_at(&points, 1) - 0.5).abs() < 1e-12);
+        assert!((marginal_at(&points, 2) - 0.75).abs() < 1e-12);
+        assert!((marginal_at(&points, 3) - 1.0).abs() < 1e-12);
+        assert!(marginal_at(&points[..1], 0).is_nan());
+        let fit = LineFit::of(&points[..3]).unwrap();
+        assert!((fit.fixed_ms - 2.0).abs() < 1e-9 && (fit.per_target_ms - 0.5).abs() < 1e-9);
+        assert!(LineFit::of(&points[..1]).is_none());
+    }
+
+    #[test]
+    fn only_opt_levels_2_and_3_count_as_optimised() {
+        assert!(BuildProfile::new("release", "3", false).optimised);
+        assert!(BuildProfile::new("debug", "2", true).optimised);
+        for level in ["0", "1", "s", "z"] {
+            let profile = BuildProfile::new("debug", level, true);
+            assert!(!profile.optimised, "{level}");
+            assert!(profile.warn_if_unoptimised("infer"));
+        }
+        assert_eq!(
+            BuildProfile::new("debug", "2", true).describe(),
+            "profile debug, opt-level 2, debug-assertions on"
+        );
+        // The running test binary reports what it was built with.
+        assert_eq!(
+            BuildProfile::current().debug_assertions,
+            cfg!(debug_assertions)
+        );
+    }
 }

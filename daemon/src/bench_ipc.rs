@@ -48,6 +48,7 @@ use lamp_shared::{
 };
 use serde::{Deserialize, Serialize};
 
+use crate::bench_infer::BuildProfile;
 use crate::config::{LoopMode, ServeConfig};
 use crate::inproc::InProcessDaemon;
 use crate::serve::init_logging;
@@ -482,6 +483,8 @@ fn run_baseline(
 /// Everything `--json` prints.
 #[derive(Debug, Serialize)]
 struct Report {
+    /// The Cargo profile this binary was built with.
+    build: BuildProfile,
     /// Wake-up of a thread blocked in the kernel, one hop (`park`/`unpark`).
     wake_floor: Percentiles,
     /// Validation of the scene on one thread, its data hot in the cache.
@@ -589,6 +592,8 @@ fn validate_hot(agents: usize, iterations: usize, warmup: usize) -> anyhow::Resu
 /// Runs the benchmark.
 pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
     init_logging();
+    let build = BuildProfile::current();
+    build.warn_if_unoptimised("ipc");
     if args.agents == 0 || args.agents > MAX_AGENTS {
         return Err(anyhow!("--agents must be 1 to {MAX_AGENTS}"));
     }
@@ -617,6 +622,7 @@ pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
         (None, None) => return Err(anyhow!("no mode was run")),
     };
     let report = Report {
+        build,
         wake_floor,
         validate_hot,
         p50_us: headline.p50_us,
@@ -653,6 +659,7 @@ pub fn run(args: BenchIpcArgs) -> anyhow::Result<()> {
         "lampd bench ipc: {} agents x {} history steps, predictor {}, {} worker(s), {} round trips per mode",
         args.agents, HISTORY_STEPS, args.predictor, args.workers, args.iterations
     );
+    println!("build: {}", report.build.describe());
     println!(
         "{:<38} {:>9} {:>9} {:>9} {:>10}",
         "microseconds", "p50", "p99", "p99.9", "max"

@@ -100,4 +100,71 @@ fn bench_ipc_json_has_the_round_trip_the_baseline_and_the_floors() {
         };
         assert_eq!(rt["count"].as_u64(), Some(200), "{mode}: {report}");
     }
+    check_build(&report, &out.stderr);
+}
+
+/// The report says which profile the binary was built with (the test build: the dev
+/// profile), and stderr warns exactly when it is not optimised.
+fn check_build(report: &serde_json::Value, stderr: &[u8]) {
+    let build = &report["build"];
+    assert_eq!(
+        build["debug_assertions"].as_bool(),
+        Some(cfg!(debug_assertions)),
+        "{report}"
+    );
+    let level = build["opt_level"].as_str().unwrap_or_default().to_string();
+    assert!(
+        ["0", "1", "2", "3", "s", "z"].contains(&level.as_str()),
+        "{report}"
+    );
+    let optimised = build["optimised"].as_bool().unwrap();
+    assert_eq!(optimised, level == "2" || level == "3");
+    let warned = String::from_utf8_lossy(stderr).contains("built without optimisation");
+    assert_eq!(warned, !optimised, "{}", String::from_utf8_lossy(stderr));
+}
+
+#[test]
+fn bench_infer_json_splits_the_scene_into_shared_and_per_target_parts() {
+    let out = lampd()
+        .args([
+            "bench",
+            "infer",
+            "--json",
+            "--targets",
+            "1,4",
+            "--iterations",
+            "3",
+            "--warmup",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    check_build(&report, &out.stderr);
+    assert!(report["matmul_gflops"].as_f64().is_some_and(|v| v > 0.0));
+    let rows = report["targets"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{report}");
+    for row in rows {
+        let get = |key: &str| row[key].as_f64().unwrap_or(f64::NAN);
+        let n = get("n");
+        // Shared and per-target parts add up to the p50 scene.
+        let whole = get("shared_ms") + n * get("per_target_ms");
+        assert!(
+            (whole - get("p50_ms")).abs() < 1e-6 * get("p50_ms"),
+            "{row}"
+        );
+        assert!(
+            (get("marginal_share") * get("p50_ms") - get("marginal_ms")).abs() < 1e-9,
+            "{row}"
+        );
+        let forward = row["stages"]["forward_ms"].as_f64().unwrap();
+        assert!(forward > 0.0 && forward <= get("p50_ms"), "{row}");
+        let share = get("forward_gflops") / report["matmul_gflops"].as_f64().unwrap();
+        assert!((get("forward_matmul_share") - share).abs() < 1e-9, "{row}");
+    }
 }

@@ -92,6 +92,17 @@ pub struct ModelOutput {
     pub dense_future: Tensor<4>,
 }
 
+/// What every target of a forward pass shares ([`LampModel::shared_queries`]).
+#[derive(Debug, Clone)]
+pub struct SharedQueries {
+    /// The K intention queries `[K, d]`.
+    pub queries: Tensor<2>,
+    /// Their paths `[K, 60, 2]` (scaled).
+    pub paths: Tensor<3>,
+    /// The selector's projection of the queries `[K, d]` (LAMP only).
+    pub selector_keys: Option<Tensor<2>>,
+}
+
 /// The initial MTR-style anchors: a fan of endpoints ahead of the agent (scaled units),
 /// replaced by k-means endpoints of the training set.
 fn fan_anchors(k: usize) -> Vec<f32> {
@@ -220,12 +231,47 @@ impl LampModel {
         (self.encoder_norm.forward(x), invalid)
     }
 
+    /// What every target of a forward pass shares: the intention queries, their paths
+    /// and the selector's projection of the queries. The weights alone set them, so a
+    /// frozen model (serving) computes them once ([`LampModel::forward_with`]).
+    pub fn shared_queries(&self) -> SharedQueries {
+        let (queries, paths) = self.intention_queries();
+        let selector_keys = self
+            .selector_query
+            .as_ref()
+            .map(|q_proj| q_proj.forward(queries.clone()));
+        SharedQueries {
+            queries,
+            paths,
+            selector_keys,
+        }
+    }
+
     /// The forward pass over a batch of targets.
     pub fn forward(&self, batch: &BatchTensors) -> ModelOutput {
+        self.forward_with(batch, &self.shared_queries())
+    }
+
+    /// The forward pass over a batch of targets with the queries of
+    /// [`LampModel::shared_queries`] (of this model's weights).
+    pub fn forward_with(&self, batch: &BatchTensors, shared: &SharedQueries) -> ModelOutput {
+        let (memory, invalid) = self.encode(batch);
+        self.decode(batch, memory, invalid, shared)
+    }
+
+    /// The part of the forward pass after [`LampModel::encode`]: the dense future, the
+    /// selector and the decoder, for the targets of `batch` with their encoded tokens
+    /// `memory [B, S, d]` and padding `invalid [B, S]`.
+    pub fn decode(
+        &self,
+        batch: &BatchTensors,
+        memory: Tensor<3>,
+        invalid: Tensor<2, Bool>,
+        shared: &SharedQueries,
+    ) -> ModelOutput {
         let config = &self.config;
         let [b, a, _, _] = batch.agents.dims();
         let d = config.d_model;
-        let (memory, invalid) = self.encode(batch);
 
         // Dense future of every context agent.
         let agent_tokens = memory.clone().narrow(1, 0, a);
@@ -237,18 +283,20 @@ impl LampModel {
             2,
         ]);
 
-        let (queries, paths) = self.intention_queries();
+        let queries = shared.queries.clone();
+        let paths = shared.paths.clone();
         let k = config.k;
         let l = config.l;
         let device = memory.device();
 
         // Selector (LAMP) or all intentions (MTR).
-        let (selector_logits, selected) = match (&self.selector_context, &self.selector_query) {
-            (Some(ctx_proj), Some(q_proj)) => {
+        let (selector_logits, selected) = match (&self.selector_context, &shared.selector_keys) {
+            (Some(ctx_proj), Some(q)) => {
                 let context = memory.clone().narrow(1, 0, 1).reshape([b, d]);
                 let c = ctx_proj.forward(context);
-                let q = q_proj.forward(queries.clone());
-                let logits = c.matmul(q.transpose()).div_scalar((d as f32).sqrt());
+                let logits = c
+                    .matmul(q.clone().transpose())
+                    .div_scalar((d as f32).sqrt());
                 let idx = if config.selection_spacing > 0.0 {
                     spaced_top(
                         logits.clone(),

@@ -2,6 +2,7 @@
 //! `MODES` modes, back to the world frame.
 
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use burn::prelude::*;
 use rayon::prelude::*;
@@ -18,7 +19,7 @@ use crate::features::{
     FeatureError, MapContext, SharedIntentions, TargetFeatures, batch_tensors, featurise_target,
 };
 use crate::frame::AgentFrame;
-use crate::model::{LampModel, OutputError};
+use crate::model::{LampModel, OutputError, SharedQueries};
 use crate::nms::nms_endpoints;
 
 /// Targets per forward pass by default: every target of a scene in one pass. Measured
@@ -31,6 +32,8 @@ pub const DEFAULT_MAX_BATCH: usize = lamp_shared::limits::MAX_AGENTS;
 #[derive(Debug)]
 pub struct ScenePredictor {
     model: LampModel,
+    /// The model's intention queries, the same for every scene (frozen weights).
+    queries: SharedQueries,
     /// The model's intentions where its config aligns them to lanes.
     intentions: Option<SharedIntentions>,
     device: Device,
@@ -62,8 +65,10 @@ impl ScenePredictor {
             .config
             .align_intentions
             .then(|| SharedIntentions::new(crate::loss::intention_path_points(&model)));
+        let queries = model.shared_queries();
         ScenePredictor {
             model,
+            queries,
             intentions,
             device,
             model_id,
@@ -175,7 +180,23 @@ impl ScenePredictor {
         scene: &Scene,
         map: &(dyn MapContext + Sync),
     ) -> Result<Vec<TargetOutcome>, OutputError> {
+        Ok(self.predict_targets_timed(scene, map)?.0)
+    }
+
+    /// [`ScenePredictor::predict_targets`], with the wall time of each of its stages.
+    pub fn predict_targets_timed(
+        &self,
+        scene: &Scene,
+        map: &(dyn MapContext + Sync),
+    ) -> Result<(Vec<TargetOutcome>, StageTimes), OutputError> {
         let config = &self.model.config;
+        let mut times = StageTimes::default();
+        let mut clock = Instant::now();
+        let mut lap = |stage: &mut Duration| {
+            let now = Instant::now();
+            *stage += now - clock;
+            clock = now;
+        };
         // Each target's features and lane-aligned intentions, built in parallel on the
         // rayon pool (the one the model's forward pass runs on), in scene order.
         let intentions = self.intentions.as_ref();
@@ -210,10 +231,17 @@ impl ScenePredictor {
                 Err(reason) => outcomes.push(Some(TargetOutcome::NotFeaturised { index, reason })),
             }
         }
+        lap(&mut times.features);
         let mut modes = Vec::with_capacity(features.len());
         for chunk in features.chunks(self.max_batch) {
             let batch = batch_tensors(config, chunk, &self.device);
-            modes.extend(self.model.forward(&batch).final_modes()?);
+            lap(&mut times.tensors);
+            let (memory, invalid) = self.model.encode(&batch);
+            lap(&mut times.encode);
+            let out = self.model.decode(&batch, memory, invalid, &self.queries);
+            lap(&mut times.decode);
+            modes.extend(out.final_modes()?);
+            lap(&mut times.output);
         }
         for ((slot, f), m) in slots.iter().zip(&features).zip(modes) {
             let endpoints: Vec<[f32; 2]> = m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
@@ -225,7 +253,41 @@ impl ScenePredictor {
             }
             outcomes[*slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
         }
-        Ok(outcomes.into_iter().flatten().collect())
+        let outcomes = outcomes.into_iter().flatten().collect();
+        lap(&mut times.output);
+        Ok((outcomes, times))
+    }
+}
+
+/// Wall time of the stages of one scene's prediction
+/// ([`ScenePredictor::predict_targets_timed`]), summed over its forward passes. The
+/// model encodes each target's own agent-centric copy of the scene, so every stage grows
+/// with the number of targets; what all targets share (the intention queries) is
+/// computed once when the model is loaded.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    /// Each target's features and lane-aligned intentions (in parallel on rayon's pool).
+    pub features: Duration,
+    /// Stacking them into the batch's tensors.
+    pub tensors: Duration,
+    /// The encoder: polyline encoders and the transformer over each target's tokens.
+    pub encode: Duration,
+    /// The dense future, the selector, the decoder and its heads (with the read-back
+    /// of the selector's logits).
+    pub decode: Duration,
+    /// Reading the modes back, NMS, and the world frame.
+    pub output: Duration,
+}
+
+impl StageTimes {
+    /// The forward pass: encoder and decoder.
+    pub fn forward(&self) -> Duration {
+        self.encode + self.decode
+    }
+
+    /// Every stage.
+    pub fn total(&self) -> Duration {
+        self.features + self.tensors + self.encode + self.decode + self.output
     }
 }
 
@@ -388,5 +450,111 @@ mod tests {
         let out = predictor.model().forward(&batch);
         assert_eq!(out.selected.dims(), [3, trained.serving_l]);
         assert!(trained.serving_l < trained.l);
+    }
+
+    /// The two built-in checkpoints on the fixed scene of the golden files: the 12
+    /// targets of `lane_graph_scene` on the default lane graph (lane-aligned intentions
+    /// for lamp-s).
+    fn golden_cases() -> Vec<(&'static str, ScenePredictor)> {
+        let mtr = ScenePredictor::from_checkpoint_bytes(
+            &ModelConfig::mtr_s(),
+            checkpoint::mtr_checkpoint_bytes(),
+            Device::flex(),
+        )
+        .unwrap();
+        vec![
+            ("lamp-s", ScenePredictor::default_flex().unwrap()),
+            ("mtr-s", mtr),
+        ]
+    }
+
+    const GOLDEN_TARGETS: usize = 12;
+
+    fn golden_path(name: &str) -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("testdata")
+            .join(format!("{name}-predictions.bin"))
+    }
+
+    /// Predictions as little-endian bytes: per target its track id (u64), then its six
+    /// probabilities and its six modes of 60 points (f32).
+    fn prediction_bytes(predictions: &[AgentPrediction]) -> Vec<u8> {
+        let mut out = Vec::new();
+        for p in predictions {
+            out.extend_from_slice(&p.track_id.to_le_bytes());
+            for v in p.probs.iter().chain(p.modes.iter().flatten().flatten()) {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    fn golden_predictions(predictor: &ScenePredictor) -> Vec<AgentPrediction> {
+        let graph = lamp_map::LaneGraph::default_map();
+        let scene = crate::synthetic::lane_graph_scene(&graph, GOLDEN_TARGETS);
+        predictor
+            .predict_targets(&scene, &graph)
+            .unwrap()
+            .into_iter()
+            .map(|o| match o {
+                TargetOutcome::Predicted(p) => *p,
+                TargetOutcome::NotFeaturised { reason, .. } => panic!("{reason}"),
+            })
+            .collect()
+    }
+
+    /// Writes the golden files from the code as it is (run once, with `--ignored`, by
+    /// the change that sets what the model predicts).
+    #[test]
+    #[ignore = "writes the golden files"]
+    fn write_golden_predictions() {
+        for (name, predictor) in golden_cases() {
+            let path = golden_path(name);
+            std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+            std::fs::write(&path, prediction_bytes(&golden_predictions(&predictor))).unwrap();
+        }
+    }
+
+    /// The embedded checkpoints predict what they predicted when the golden files were
+    /// written (before the serving path was made faster), to float rounding.
+    #[test]
+    fn embedded_checkpoints_predict_the_golden_scene_as_before() {
+        for (name, predictor) in golden_cases() {
+            let golden = std::fs::read(golden_path(name)).unwrap();
+            let now = prediction_bytes(&golden_predictions(&predictor));
+            let per_target = 8 + 4 * MODES * (1 + FUTURE_STEPS * 2);
+            assert_eq!(golden.len(), GOLDEN_TARGETS * per_target, "{name}");
+            assert_eq!(now.len(), golden.len(), "{name}");
+            let mut worst_point = 0.0f32;
+            let mut worst_prob = 0.0f32;
+            for (t, (g, n)) in golden
+                .chunks(per_target)
+                .zip(now.chunks(per_target))
+                .enumerate()
+            {
+                assert_eq!(g[..8], n[..8], "{name} target {t}: track id");
+                let floats = |b: &[u8]| -> Vec<f32> {
+                    b[8..]
+                        .chunks_exact(4)
+                        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                        .collect()
+                };
+                let (g, n) = (floats(g), floats(n));
+                for (i, (a, b)) in g.iter().zip(&n).enumerate() {
+                    let d = (a - b).abs();
+                    if i < MODES {
+                        worst_prob = worst_prob.max(d);
+                    } else {
+                        worst_point = worst_point.max(d);
+                    }
+                }
+            }
+            // Points are in the world frame (metres, up to a few hundred): rounding of
+            // f32 arithmetic done in another order stays far below a millimetre.
+            assert!(
+                worst_point < 1e-3 && worst_prob < 1e-4,
+                "{name}: points differ by up to {worst_point} m, probabilities by {worst_prob}"
+            );
+        }
     }
 }
