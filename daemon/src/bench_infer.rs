@@ -141,6 +141,7 @@ struct TargetRow {
 #[derive(Debug, Clone, Default, serde::Serialize)]
 struct StageRow {
     features_ms: f64,
+    intentions_ms: f64,
     tensors_ms: f64,
     encode_ms: f64,
     decode_ms: f64,
@@ -158,6 +159,7 @@ impl StageRow {
         };
         StageRow {
             features_ms: p50(|t| t.features),
+            intentions_ms: p50(|t| t.intentions),
             tensors_ms: p50(|t| t.tensors),
             encode_ms: p50(|t| t.encode),
             decode_ms: p50(|t| t.decode),

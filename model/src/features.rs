@@ -72,6 +72,21 @@ pub trait MapContext {
         let _ = (frame, agent_type, shared);
         None
     }
+
+    /// The intentions `which` (indices into `shared`, in that order) of
+    /// [`MapContext::lane_aligned_intentions`], each aligned exactly as there: what the
+    /// decoder reads of a target whose selector kept them. The default aligns them all
+    /// and keeps those; maps that align each intention on its own align only those.
+    fn lane_aligned_selection(
+        &self,
+        frame: &AgentFrame,
+        agent_type: AgentType,
+        shared: &SharedIntentions,
+        which: &[usize],
+    ) -> Option<TargetIntentions> {
+        self.lane_aligned_intentions(frame, agent_type, shared)
+            .map(|all| all.subset(which))
+    }
 }
 
 /// Points of each intention's reference line ([`TargetIntentions::reference`]).
@@ -201,6 +216,21 @@ impl TargetIntentions {
             self.travel.extend_from_slice(t);
             self.lateral.extend_from_slice(d);
         }
+    }
+
+    /// Copies of the intentions `which`, in that order (indices it does not hold are
+    /// left out).
+    pub fn subset(&self, which: &[usize]) -> TargetIntentions {
+        let mut out = TargetIntentions {
+            paths: Vec::with_capacity(which.len() * FUTURE_STEPS * 2),
+            reference: Vec::with_capacity(which.len() * REFERENCE_POINTS * 2),
+            travel: Vec::with_capacity(which.len() * FUTURE_STEPS),
+            lateral: Vec::with_capacity(which.len() * FUTURE_STEPS),
+        };
+        for &k in which {
+            out.push_copy(self, k);
+        }
+        out
     }
 
     /// How many intentions it holds.
@@ -569,18 +599,16 @@ pub fn batch_tensors(
         config.n_polylines,
         config.n_points,
     );
-    let floats = |get: fn(&TargetFeatures) -> &Vec<f32>| -> Vec<f32> {
-        targets
-            .iter()
-            .flat_map(|f| get(f).iter().copied())
-            .collect()
-    };
-    let bools = |get: fn(&TargetFeatures) -> &Vec<bool>| -> Vec<bool> {
-        targets
-            .iter()
-            .flat_map(|f| get(f).iter().copied())
-            .collect()
-    };
+    // Whole slices appended (a copy per target), not element by element.
+    fn stacked<T: Copy>(targets: &[TargetFeatures], get: fn(&TargetFeatures) -> &Vec<T>) -> Vec<T> {
+        let mut out = Vec::with_capacity(targets.iter().map(|f| get(f).len()).sum());
+        for f in targets {
+            out.extend_from_slice(get(f));
+        }
+        out
+    }
+    let floats = |get: fn(&TargetFeatures) -> &Vec<f32>| stacked(targets, get);
+    let bools = |get: fn(&TargetFeatures) -> &Vec<bool>| stacked(targets, get);
     BatchTensors {
         agents: Tensor::from_data(
             TensorData::new(floats(|f| &f.agents), [b, a, t, AGENT_STEP_FEATURES]),
@@ -608,32 +636,50 @@ pub fn batch_tensors(
 
 /// The intentions of every target stacked, where every target has as many (at least one).
 fn own_intentions(targets: &[TargetFeatures], device: &Device) -> Option<IntentionTensors> {
-    let first = targets.first()?.intentions.as_ref()?;
-    let k = first.len();
-    let all: Option<Vec<&TargetIntentions>> = targets
-        .iter()
-        .map(|f| f.intentions.as_ref().filter(|i| i.len() == k))
-        .collect();
-    let all = all.filter(|_| k > 0)?;
-    let b = all.len();
-    let floats = |get: fn(&TargetIntentions) -> &Vec<f32>| -> Vec<f32> {
-        all.iter().flat_map(|i| get(i).iter().copied()).collect()
+    let all: Option<Vec<&TargetIntentions>> =
+        targets.iter().map(|f| f.intentions.as_ref()).collect();
+    stack_intentions(&all?, device)
+}
+
+/// `intentions` (one per target, each as many, at least one) as tensors `[B, K, ..]`;
+/// `None` where they differ in count or hold none.
+pub fn stack_intentions(
+    intentions: &[&TargetIntentions],
+    device: &Device,
+) -> Option<IntentionTensors> {
+    let k = intentions.first()?.len();
+    if k == 0 || intentions.iter().any(|i| i.len() != k) {
+        return None;
+    }
+    let b = intentions.len();
+    let floats = |get: fn(&TargetIntentions) -> &Vec<f32>, per: usize| -> Vec<f32> {
+        let mut out = Vec::with_capacity(b * k * per);
+        for i in intentions {
+            out.extend_from_slice(get(i));
+        }
+        out
     };
     Some(IntentionTensors {
         paths: Tensor::from_data(
-            TensorData::new(floats(|i| &i.paths), [b, k, FUTURE_STEPS, 2]),
+            TensorData::new(
+                floats(|i| &i.paths, FUTURE_STEPS * 2),
+                [b, k, FUTURE_STEPS, 2],
+            ),
             device,
         ),
         reference: Tensor::from_data(
-            TensorData::new(floats(|i| &i.reference), [b, k, REFERENCE_POINTS, 2]),
+            TensorData::new(
+                floats(|i| &i.reference, REFERENCE_POINTS * 2),
+                [b, k, REFERENCE_POINTS, 2],
+            ),
             device,
         ),
         travel: Tensor::from_data(
-            TensorData::new(floats(|i| &i.travel), [b, k, FUTURE_STEPS]),
+            TensorData::new(floats(|i| &i.travel, FUTURE_STEPS), [b, k, FUTURE_STEPS]),
             device,
         ),
         lateral: Tensor::from_data(
-            TensorData::new(floats(|i| &i.lateral), [b, k, FUTURE_STEPS]),
+            TensorData::new(floats(|i| &i.lateral, FUTURE_STEPS), [b, k, FUTURE_STEPS]),
             device,
         ),
     })

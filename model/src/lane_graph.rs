@@ -115,9 +115,37 @@ pub fn lane_aligned_intentions(
     agent_type: AgentType,
     shared: &SharedIntentions,
 ) -> TargetIntentions {
+    aligned_intentions(graph, frame, agent_type, shared, None)
+}
+
+/// [`lane_aligned_intentions`] of the intentions `which` only (indices into `shared`, in
+/// that order), each aligned as there: the routes still reach as far as the longest of
+/// all the intentions.
+pub fn lane_aligned_selection(
+    graph: &LaneGraph,
+    frame: &AgentFrame,
+    agent_type: AgentType,
+    shared: &SharedIntentions,
+    which: &[usize],
+) -> TargetIntentions {
+    aligned_intentions(graph, frame, agent_type, shared, Some(which))
+}
+
+/// The intentions `which` (all where `None`) of `shared`, aligned.
+fn aligned_intentions(
+    graph: &LaneGraph,
+    frame: &AgentFrame,
+    agent_type: AgentType,
+    shared: &SharedIntentions,
+    which: Option<&[usize]>,
+) -> TargetIntentions {
+    let unaligned = || match which {
+        Some(which) => shared.unaligned.subset(which),
+        None => shared.unaligned.clone(),
+    };
     let lane_driver = agent_type.is_vehicle_like() || agent_type == AgentType::Cyclist;
     if !lane_driver {
-        return shared.unaligned.clone();
+        return unaligned();
     }
     let paths = &shared.paths;
     let travels: Vec<[f32; FUTURE_STEPS]> =
@@ -133,10 +161,22 @@ pub fn lane_aligned_intentions(
             .map(|r| RouteReference::new(r, frame))
             .collect();
     if routes.is_empty() {
-        return shared.unaligned.clone();
+        return unaligned();
     }
     let mut out = TargetIntentions::default();
-    for (k, (path, travel)) in paths.chunks_exact(FUTURE_STEPS).zip(&travels).enumerate() {
+    let all: Vec<usize>;
+    let which = match which {
+        Some(which) => which,
+        None => {
+            all = (0..travels.len()).collect();
+            &all
+        }
+    };
+    for &k in which {
+        let steps = k * FUTURE_STEPS..(k + 1) * FUTURE_STEPS;
+        let (Some(path), Some(travel)) = (paths.get(steps), travels.get(k)) else {
+            continue;
+        };
         let length = travel[FUTURE_STEPS - 1] as f64;
         let fit = |r: &RouteReference| {
             ALIGN_STEPS
@@ -242,6 +282,18 @@ impl MapContext for LaneGraph {
         shared: &SharedIntentions,
     ) -> Option<TargetIntentions> {
         Some(lane_aligned_intentions(self, frame, agent_type, shared))
+    }
+
+    fn lane_aligned_selection(
+        &self,
+        frame: &AgentFrame,
+        agent_type: AgentType,
+        shared: &SharedIntentions,
+        which: &[usize],
+    ) -> Option<TargetIntentions> {
+        Some(lane_aligned_selection(
+            self, frame, agent_type, shared, which,
+        ))
     }
 }
 

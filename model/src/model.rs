@@ -15,7 +15,7 @@ use lamp_shared::limits::FUTURE_STEPS;
 use crate::config::{
     AGENT_STEP_FEATURES, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig, PathForm,
 };
-use crate::features::{BatchTensors, POSITION_SCALE, REFERENCE_SPACING_M};
+use crate::features::{BatchTensors, IntentionTensors, POSITION_SCALE, REFERENCE_SPACING_M};
 use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
 use crate::primitives::PrimitiveAutoencoder;
 
@@ -101,6 +101,51 @@ pub struct SharedQueries {
     pub paths: Tensor<3>,
     /// The selector's projection of the queries `[K, d]` (LAMP only).
     pub selector_keys: Option<Tensor<2>>,
+}
+
+/// Which intentions the selector keeps for each target ([`LampModel::select`]).
+#[derive(Debug, Clone)]
+pub struct Selection {
+    /// Selector logits over the K intentions `[B, K]` (LAMP only).
+    pub logits: Option<Tensor<2>>,
+    /// The intentions kept `[B, L]`, in decoding order.
+    pub selected: Tensor<2, Int>,
+}
+
+/// The intentions `selected [B, L]` of each target's own `[B, K, ..]` intentions.
+fn pick_intentions(
+    own: &IntentionTensors,
+    selected: &Tensor<2, Int>,
+    k: usize,
+) -> IntentionTensors {
+    let [b, l] = selected.dims();
+    // Row b * K + k of target b's intention k: a select over whole rows is far cheaper
+    // than an element-wise gather.
+    let offsets = Tensor::<1, Int>::arange(0..b as i64, &selected.device())
+        .mul_scalar(k as i64)
+        .reshape([b, 1]);
+    let rows = (selected.clone() + offsets).reshape([b * l]);
+    let pick = |values: &Tensor<4>| {
+        let [_, _, n, c] = values.dims();
+        values
+            .clone()
+            .reshape([b * k, n, c])
+            .select(0, rows.clone())
+            .reshape([b, l, n, c])
+    };
+    let pick_steps = |values: &Tensor<3>| {
+        values
+            .clone()
+            .reshape([b * k, FUTURE_STEPS])
+            .select(0, rows.clone())
+            .reshape([b, l, FUTURE_STEPS])
+    };
+    IntentionTensors {
+        paths: pick(&own.paths),
+        reference: pick(&own.reference),
+        travel: pick_steps(&own.travel),
+        lateral: pick_steps(&own.lateral),
+    }
 }
 
 /// The initial MTR-style anchors: a fan of endpoints ahead of the agent (scaled units),
@@ -269,28 +314,23 @@ impl LampModel {
         invalid: Tensor<2, Bool>,
         shared: &SharedQueries,
     ) -> ModelOutput {
+        let selection = self.select(&memory, shared);
+        let own = batch
+            .intentions
+            .as_ref()
+            .map(|own| pick_intentions(own, &selection.selected, self.config.k));
+        self.decode_selected(memory, invalid, shared, selection, own.as_ref())
+    }
+
+    /// The selector (LAMP: the top L of the targets' context against the intention
+    /// queries, [`spaced_top`] where the config spaces them) or every intention (MTR), from
+    /// the encoded tokens `memory [B, S, d]`.
+    pub fn select(&self, memory: &Tensor<3>, shared: &SharedQueries) -> Selection {
         let config = &self.config;
-        let [b, a, _, _] = batch.agents.dims();
-        let d = config.d_model;
-
-        // Dense future of every context agent.
-        let agent_tokens = memory.clone().narrow(1, 0, a);
-        let dense_future = linear_rows(&self.dense_head.hidden, agent_tokens);
-        let dense_future = linear_rows(&self.dense_head.output, relu(dense_future)).reshape([
-            b,
-            a,
-            FUTURE_STEPS,
-            2,
-        ]);
-
-        let queries = shared.queries.clone();
-        let paths = shared.paths.clone();
-        let k = config.k;
-        let l = config.l;
+        let [b, _, d] = memory.dims();
+        let (k, l) = (config.k, config.l);
         let device = memory.device();
-
-        // Selector (LAMP) or all intentions (MTR).
-        let (selector_logits, selected) = match (&self.selector_context, &shared.selector_keys) {
+        let (logits, selected) = match (&self.selector_context, &shared.selector_keys) {
             (Some(ctx_proj), Some(q)) => {
                 let context = memory.clone().narrow(1, 0, 1).reshape([b, d]);
                 let c = ctx_proj.forward(context);
@@ -300,7 +340,11 @@ impl LampModel {
                 let idx = if config.selection_spacing > 0.0 {
                     spaced_top(
                         logits.clone(),
-                        paths.clone().narrow(1, FUTURE_STEPS - 1, 1).reshape([k, 2]),
+                        shared
+                            .paths
+                            .clone()
+                            .narrow(1, FUTURE_STEPS - 1, 1)
+                            .reshape([k, 2]),
                         l,
                         config.selection_spacing * POSITION_SCALE,
                     )
@@ -317,43 +361,69 @@ impl LampModel {
                 )
             }
         };
+        Selection { logits, selected }
+    }
+
+    /// The dense future and the decoder for the targets of `memory [B, S, d]` (padding
+    /// `invalid [B, S]`) and their `selection`; `intentions`, where given, holds each
+    /// target's own selected intentions `[B, L, ..]` (in the order of the selection),
+    /// otherwise the decoder starts from the shared paths.
+    pub fn decode_selected(
+        &self,
+        memory: Tensor<3>,
+        invalid: Tensor<2, Bool>,
+        shared: &SharedQueries,
+        selection: Selection,
+        intentions: Option<&IntentionTensors>,
+    ) -> ModelOutput {
+        let config = &self.config;
+        let [b, _, d] = memory.dims();
+        let a = config.n_agents_ctx;
+
+        // Dense future of every context agent.
+        let agent_tokens = memory.clone().narrow(1, 0, a);
+        let dense_future = linear_rows(&self.dense_head.hidden, agent_tokens);
+        let dense_future = linear_rows(&self.dense_head.output, relu(dense_future)).reshape([
+            b,
+            a,
+            FUTURE_STEPS,
+            2,
+        ]);
+
+        let l = config.l;
+        let Selection {
+            logits: selector_logits,
+            selected,
+        } = selection;
         let flat = selected.clone().reshape([b * l]);
-        let mut x = queries.select(0, flat.clone()).reshape([b, l, d]);
-        // Each target's own (lane-aligned) intentions, where the batch has them; for
-        // Frenet modes also the reference line of each selected intention, and the travel
-        // along it and the offset from it that each layer refines.
-        let (intention_paths, mut frenet) = match batch.intentions.as_ref() {
+        let mut x = shared
+            .queries
+            .clone()
+            .select(0, flat.clone())
+            .reshape([b, l, d]);
+        // Each target's own (lane-aligned) intentions, where given; for Frenet modes also
+        // the reference line of each selected intention, and the travel along it and the
+        // offset from it that each layer refines.
+        let (intention_paths, mut frenet) = match intentions {
             Some(own) => {
-                // Row b * K + k of target b's intention k: a select over whole rows is far
-                // cheaper than an element-wise gather.
-                let offsets = Tensor::<1, Int>::arange(0..b as i64, &device)
-                    .mul_scalar(k as i64)
-                    .reshape([b, 1]);
-                let rows = (selected.clone() + offsets).reshape([b * l]);
-                let pick = |values: Tensor<4>| {
-                    let [_, _, n, c] = values.dims();
-                    values
-                        .reshape([b * k, n, c])
-                        .select(0, rows.clone())
-                        .reshape([b, l, n, c])
-                };
-                let pick_steps = |values: Tensor<3>| {
-                    values
-                        .reshape([b * k, FUTURE_STEPS])
-                        .select(0, rows.clone())
-                };
                 let frenet = (config.path_form == PathForm::Frenet).then(|| {
-                    let reference = pick(own.reference.clone());
-                    let m = reference.dims()[2];
+                    let m = own.reference.dims()[2];
                     (
-                        reference.reshape([b * l, m, 2]),
-                        pick_steps(own.travel.clone()),
-                        pick_steps(own.lateral.clone()),
+                        own.reference.clone().reshape([b * l, m, 2]),
+                        own.travel.clone().reshape([b * l, FUTURE_STEPS]),
+                        own.lateral.clone().reshape([b * l, FUTURE_STEPS]),
                     )
                 });
-                (pick(own.paths.clone()), frenet)
+                (own.paths.clone(), frenet)
             }
-            None => (paths.select(0, flat).reshape([b, l, FUTURE_STEPS, 2]), None),
+            None => (
+                shared
+                    .paths
+                    .clone()
+                    .select(0, flat)
+                    .reshape([b, l, FUTURE_STEPS, 2]),
+                None,
+            ),
         };
         let mut path = intention_paths.clone();
 

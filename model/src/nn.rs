@@ -129,16 +129,14 @@ impl Attention {
         let q = linear_rows(&self.query, query)
             .reshape([b, sq, h, dk])
             .swap_dims(1, 2);
-        let kv = linear_rows(&self.key_value, memory).reshape([b, sk, 2, h, dk]);
-        let k = kv
-            .clone()
-            .slice([0..b, 0..sk, 0..1, 0..h, 0..dk])
-            .reshape([b, sk, h, dk])
+        // Keys and values as views `[B, h, Sk, dk]` of the one projection (the key heads,
+        // then the value heads, of each token): the attention op makes each contiguous
+        // once, no copy before.
+        let kv = linear_rows(&self.key_value, memory)
+            .reshape([b, sk, 2 * h, dk])
             .swap_dims(1, 2);
-        let v = kv
-            .slice([0..b, 0..sk, 1..2, 0..h, 0..dk])
-            .reshape([b, sk, h, dk])
-            .swap_dims(1, 2);
+        let k = kv.clone().narrow(1, 0, h);
+        let v = kv.narrow(1, h, h);
         let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
         let ctx = attention(q, k, v, mask, None, AttentionModuleOptions::default());
         let ctx = ctx.swap_dims(1, 2).reshape([b, sq, d]);

@@ -11,12 +11,13 @@ use rayon::prelude::*;
 pub use burn::tensor::Device;
 
 use lamp_shared::limits::{FUTURE_STEPS, MODES};
-use lamp_shared::{AgentPrediction, AgentStatus, Scene};
+use lamp_shared::{AgentPrediction, AgentStatus, AgentType, Scene};
 
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::ModelConfig;
 use crate::features::{
-    FeatureError, MapContext, SharedIntentions, TargetFeatures, batch_tensors, featurise_target,
+    FeatureError, MapContext, SharedIntentions, TargetFeatures, TargetIntentions, batch_tensors,
+    featurise_target, stack_intentions,
 };
 use crate::frame::AgentFrame;
 use crate::model::{LampModel, OutputError, SharedQueries};
@@ -197,29 +198,18 @@ impl ScenePredictor {
             *stage += now - clock;
             clock = now;
         };
-        // Each target's features and lane-aligned intentions, built in parallel on the
-        // rayon pool (the one the model's forward pass runs on), in scene order.
-        let intentions = self.intentions.as_ref();
+        // Each target's features, built in parallel on the rayon pool (the one the
+        // model's forward pass runs on), in scene order.
         let prepared: Vec<(usize, Result<TargetFeatures, FeatureError>)> = scene
             .agents
             .par_iter()
             .enumerate()
             .filter(|(_, agent)| agent.predict)
-            .map(|(index, agent)| {
-                let features = featurise_target(config, scene, index, map).map(|mut f| {
-                    if let Some(shared) = intentions {
-                        f.intentions = Some(
-                            map.lane_aligned_intentions(&f.frame, agent.agent_type, shared)
-                                .unwrap_or_else(|| shared.unaligned.clone()),
-                        );
-                    }
-                    f
-                });
-                (index, features)
-            })
+            .map(|(index, _)| (index, featurise_target(config, scene, index, map)))
             .collect();
         let mut outcomes: Vec<Option<TargetOutcome>> = Vec::with_capacity(prepared.len());
         let mut features: Vec<TargetFeatures> = Vec::with_capacity(prepared.len());
+        let mut agent_types: Vec<AgentType> = Vec::with_capacity(prepared.len());
         let mut slots: Vec<usize> = Vec::with_capacity(prepared.len());
         for (index, prepared) in prepared {
             match prepared {
@@ -227,18 +217,55 @@ impl ScenePredictor {
                     slots.push(outcomes.len());
                     outcomes.push(None);
                     features.push(f);
+                    agent_types.push(scene.agents[index].agent_type);
                 }
                 Err(reason) => outcomes.push(Some(TargetOutcome::NotFeaturised { index, reason })),
             }
         }
         lap(&mut times.features);
         let mut modes = Vec::with_capacity(features.len());
-        for chunk in features.chunks(self.max_batch) {
+        for (chunk, types) in features
+            .chunks(self.max_batch)
+            .zip(agent_types.chunks(self.max_batch))
+        {
             let batch = batch_tensors(config, chunk, &self.device);
             lap(&mut times.tensors);
             let (memory, invalid) = self.model.encode(&batch);
             lap(&mut times.encode);
-            let out = self.model.decode(&batch, memory, invalid, &self.queries);
+            let selection = self.model.select(&memory, &self.queries);
+            lap(&mut times.decode);
+            // Lane-aligned intentions only for the intentions the selector kept: the
+            // decoder reads no other (each is aligned on its own, as all of them were).
+            let own = match self.intentions.as_ref() {
+                Some(shared) => {
+                    let kept = selection
+                        .selected
+                        .clone()
+                        .into_data()
+                        .iter::<i64>()
+                        .map(|i| i as usize)
+                        .collect::<Vec<usize>>();
+                    let per_target = kept.len() / chunk.len().max(1);
+                    let aligned: Vec<TargetIntentions> = chunk
+                        .par_iter()
+                        .zip(types)
+                        .zip(kept.par_chunks(per_target.max(1)))
+                        .map(|((f, agent_type), which)| {
+                            map.lane_aligned_selection(&f.frame, *agent_type, shared, which)
+                                .unwrap_or_else(|| shared.unaligned.subset(which))
+                        })
+                        .collect();
+                    lap(&mut times.intentions);
+                    let aligned: Vec<&TargetIntentions> = aligned.iter().collect();
+                    let stacked = stack_intentions(&aligned, &self.device);
+                    lap(&mut times.tensors);
+                    stacked
+                }
+                None => None,
+            };
+            let out =
+                self.model
+                    .decode_selected(memory, invalid, &self.queries, selection, own.as_ref());
             lap(&mut times.decode);
             modes.extend(out.final_modes()?);
             lap(&mut times.output);
@@ -266,14 +293,17 @@ impl ScenePredictor {
 /// computed once when the model is loaded.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimes {
-    /// Each target's features and lane-aligned intentions (in parallel on rayon's pool).
+    /// Each target's features (in parallel on rayon's pool).
     pub features: Duration,
-    /// Stacking them into the batch's tensors.
+    /// The lane-aligned intentions of each target, of those the selector kept (in
+    /// parallel on rayon's pool).
+    pub intentions: Duration,
+    /// Stacking features and intentions into the batch's tensors.
     pub tensors: Duration,
     /// The encoder: polyline encoders and the transformer over each target's tokens.
     pub encode: Duration,
-    /// The dense future, the selector, the decoder and its heads (with the read-back
-    /// of the selector's logits).
+    /// The selector (with the read-back of its logits), the dense future, the decoder
+    /// and its heads.
     pub decode: Duration,
     /// Reading the modes back, NMS, and the world frame.
     pub output: Duration,
@@ -287,7 +317,7 @@ impl StageTimes {
 
     /// Every stage.
     pub fn total(&self) -> Duration {
-        self.features + self.tensors + self.encode + self.decode + self.output
+        self.features + self.intentions + self.tensors + self.encode + self.decode + self.output
     }
 }
 
