@@ -511,17 +511,24 @@ fn print_text(report: &Report) {
         );
     }
     println!(
-        "stages, p50 ms (features and lane-aligned intentions, tensors, encoder, decoder, read-back and NMS):"
+        "stages, p50 ms (features, lane-aligned intentions, tensors, encoder, selector and \
+         decoder, read-back and NMS):"
     );
     println!(
-        "{:>7} {:>9} {:>8} {:>8} {:>8} {:>8}",
-        "targets", "features", "tensors", "encode", "decode", "output"
+        "{:>7} {:>9} {:>10} {:>8} {:>8} {:>8} {:>8}",
+        "targets", "features", "intentions", "tensors", "encode", "decode", "output"
     );
     for r in &report.targets {
         let s = &r.stages;
         println!(
-            "{:>7} {:>9.2} {:>8.2} {:>8.2} {:>8.2} {:>8.2}",
-            r.n, s.features_ms, s.tensors_ms, s.encode_ms, s.decode_ms, s.output_ms
+            "{:>7} {:>9.2} {:>10.2} {:>8.2} {:>8.2} {:>8.2} {:>8.2}",
+            r.n,
+            s.features_ms,
+            s.intentions_ms,
+            s.tensors_ms,
+            s.encode_ms,
+            s.decode_ms,
+            s.output_ms
         );
     }
     println!(
