@@ -200,6 +200,13 @@ pub enum WaitError {
     /// Waiting on the event failed.
     #[error("waiting on the predictions event failed: {0}")]
     Listen(String),
+    /// The caller holds as many views as the service lends one reader
+    /// (`[ipc] reader_max_borrowed`), so no further set can be taken: drop one first.
+    #[error("this reader holds every view it may ({what}): drop one before waiting for more")]
+    HoldsTooMany {
+        /// What was waited for.
+        what: String,
+    },
 }
 
 /// Why a one-shot prediction request failed.
@@ -687,27 +694,33 @@ impl PredictionView {
     }
 }
 
+/// Whether `candidate` answers a later scene than `current`: the daemon's receipt time
+/// of the scene first (one clock for every publisher, perception's and the daemon's
+/// own), then the sequence. Sets come from several daemon publishers (the IPC thread
+/// and each worker), so the order they are drained in is not the order of their scenes.
+fn is_newer(candidate: &PredictionSet, current: Option<&PredictionSet>) -> bool {
+    current.is_none_or(|c| {
+        (candidate.header.received_time_ns, candidate.header.sequence)
+            > (c.header.received_time_ns, c.header.sequence)
+    })
+}
+
 impl PredictionReader {
-    /// The newest set already delivered, if any; older delivered sets are released.
+    /// The newest set already delivered (the latest scene, [`PredictionReader::wait_newest`]),
+    /// if any; older delivered sets are released.
     pub fn try_newest(&self) -> Result<Option<PredictionView>, WaitError> {
-        let mut newest = None;
-        loop {
-            match self.subscriber.receive() {
-                Ok(Some(sample)) => {
-                    // Release the older one before holding the next.
-                    newest = Some(sample);
-                }
-                Ok(None) => break,
-                Err(e) => return Err(WaitError::Receive(format!("{e:?}"))),
-            }
-        }
-        Ok(newest.map(|sample| PredictionView {
-            sample,
-            received_ns: monotonic_ns(),
-        }))
+        Ok(self
+            .drain(|_| true, "at all")?
+            .map(|sample| PredictionView {
+                sample,
+                received_ns: monotonic_ns(),
+            }))
     }
 
-    /// Waits up to `timeout` for a set (the newest delivered when several are).
+    /// Waits up to `timeout` for a set: the one answering the latest scene (by the
+    /// daemon's receipt time, then sequence) when several are delivered. Views the
+    /// caller still holds stay valid: a planner may hold the current set while it waits
+    /// for the next (up to `[ipc] reader_max_borrowed` views).
     pub fn wait_newest(&self, timeout: Duration) -> Result<PredictionView, WaitError> {
         self.wait_until(timeout, "at all", |_| true)
     }
@@ -720,29 +733,51 @@ impl PredictionReader {
         })
     }
 
-    /// Waits up to `timeout` for the first set that `accept` takes.
+    /// Takes every delivered set, keeping the one `accept` takes that answers the latest
+    /// scene; the others are released at once. When the caller's views leave no room to
+    /// take another, what was found so far is kept (the rest stays queued for the next
+    /// call); with nothing found, that is [`WaitError::HoldsTooMany`].
+    fn drain(
+        &self,
+        mut accept: impl FnMut(&PredictionSet) -> bool,
+        what: &str,
+    ) -> Result<Option<Sample<ipc::Service, PredictionSet, ()>>, WaitError> {
+        let mut found: Option<Sample<ipc::Service, PredictionSet, ()>> = None;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    if accept(sample.payload())
+                        && is_newer(sample.payload(), found.as_ref().map(|f| f.payload()))
+                    {
+                        found = Some(sample);
+                    }
+                }
+                Ok(None) => return Ok(found),
+                Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => {
+                    return match found {
+                        Some(f) => Ok(Some(f)),
+                        None => Err(WaitError::HoldsTooMany {
+                            what: what.to_string(),
+                        }),
+                    };
+                }
+                Err(e) => return Err(WaitError::Receive(format!("{e:?}"))),
+            }
+        }
+    }
+
+    /// Waits up to `timeout` for a set that `accept` takes (the one answering the latest
+    /// scene when several are delivered).
     pub fn wait_until(
         &self,
         timeout: Duration,
         what: &str,
-        mut accept: impl FnMut(&PredictionSet) -> bool,
+        accept: impl FnMut(&PredictionSet) -> bool,
     ) -> Result<PredictionView, WaitError> {
         let start = Instant::now();
+        let mut accept = accept;
         loop {
-            // Drain what was delivered; keep the newest accepted.
-            let mut found = None;
-            loop {
-                match self.subscriber.receive() {
-                    Ok(Some(sample)) => {
-                        if accept(sample.payload()) {
-                            found = Some(sample);
-                        }
-                    }
-                    Ok(None) => break,
-                    Err(e) => return Err(WaitError::Receive(format!("{e:?}"))),
-                }
-            }
-            if let Some(sample) = found {
+            if let Some(sample) = self.drain(&mut accept, what)? {
                 return Ok(PredictionView {
                     sample,
                     received_ns: monotonic_ns(),

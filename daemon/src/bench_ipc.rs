@@ -15,8 +15,8 @@
 //!   holding it).
 //!
 //! The predictor is `noop` unless `--predictor` says otherwise: it computes nothing,
-//! and its answer (track id, status, uniform probabilities per target) is written
-//! straight into shared memory without trajectory points, so the figures are the
+//! and its answer (track id, status `NoTrajectory`, uniform probabilities, points
+//! zeroed, per target) is written straight into shared memory, so the figures are the
 //! transport's. `--workers 0` (the default) predicts on the IPC thread; `--workers 1`
 //! adds the hand-over to a worker thread. Both modes are run: event (WaitSet and
 //! listener wake-ups) and busy-poll (daemon and client spin).
@@ -228,7 +228,8 @@ fn read_entries<'a>(
     for ((track_id, status, probs), agent) in entries.zip(agents) {
         let sum: f32 = probs.iter().sum();
         if track_id != agent.track_id
-            || status != lamp_shared::AgentStatus::Ok.code()
+            || !(status == lamp_shared::AgentStatus::Ok.code()
+                || status == lamp_shared::AgentStatus::NoTrajectory.code())
             || (sum - 1.0).abs() > 1e-3
         {
             return Err(anyhow!(

@@ -15,6 +15,9 @@ pub const CONFIG_ENV: &str = "LAMP_CONFIG";
 /// Config file looked for in the current directory (lookup step 3).
 pub const LOCAL_CONFIG: &str = "lampd.toml";
 
+/// Largest `[validation] max_capture_lead_ms` accepted: 10 s.
+pub const MAX_CAPTURE_LEAD_MS: u64 = 10_000;
+
 /// The whole serve configuration.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -119,6 +122,8 @@ pub struct ValidationConfig {
     pub max_speed_mps: f32,
     /// Largest plausible |coordinate|, m.
     pub max_coordinate_m: f32,
+    /// How far a scene's capture time may be ahead of the daemon's `CLOCK_MONOTONIC`, ms.
+    pub max_capture_lead_ms: u64,
 }
 
 /// `[map]`.
@@ -218,6 +223,12 @@ impl ServeConfig {
         if !(self.validation.max_speed_mps > 0.0 && self.validation.max_coordinate_m > 0.0) {
             bail!("[validation] bounds must be positive");
         }
+        if self.validation.max_capture_lead_ms > MAX_CAPTURE_LEAD_MS {
+            bail!(
+                "[validation] max_capture_lead_ms = {} is over {MAX_CAPTURE_LEAD_MS} (a margin that wide lets one badly stamped scene refuse its publisher's next ones for that long)",
+                self.validation.max_capture_lead_ms
+            );
+        }
         Ok(())
     }
 
@@ -236,6 +247,7 @@ impl ServeConfig {
         lamp_shared::ValidationLimits {
             max_speed_mps: self.validation.max_speed_mps,
             max_coordinate_m: self.validation.max_coordinate_m,
+            max_capture_lead_ns: self.validation.max_capture_lead_ms.saturating_mul(1_000_000),
         }
     }
 }
@@ -280,6 +292,9 @@ mod tests {
         let e = ServeConfig::from_toml_str("[ipc]\nnamespace = \"a b\"\n", "test").unwrap_err();
         assert!(format!("{e:#}").contains("namespace"), "{e:#}");
         assert!(ServeConfig::from_toml_str("[serve]\nheartbeat_ms = 0\n", "test").is_err());
+        let e = ServeConfig::from_toml_str("[validation]\nmax_capture_lead_ms = 3600000\n", "test")
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("max_capture_lead_ms"), "{e:#}");
         let e = ServeConfig::from_toml_str("[ipc]\nscene_queue = 1\n", "test").unwrap_err();
         assert!(format!("{e:#}").contains("scene_queue"), "{e:#}");
     }

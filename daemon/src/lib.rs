@@ -6,6 +6,7 @@
 //! - [`serve`]: the serve loop (iceoryx2 services, WaitSet or busy-poll IPC thread,
 //!   crossbeam workers each publishing into shared memory, heartbeat, signals), driven
 //!   by [`config::ServeConfig`] (`configs/default.toml` compiled in).
+//! - [`status`]: `lampd status`, the live heartbeat of a namespace for an operator.
 //! - [`predictors`]: the one factory from a predictor name (`lamp`, `mtr`, `lane`,
 //!   `kinematic`, `noop`) to a [`lamp_predict::Predictor`], used by serve, eval and demo.
 //! - [`demo`], [`inproc`]: the whole path in one process for a few seconds.
@@ -33,4 +34,5 @@ pub mod plot_scene;
 pub mod predictors;
 pub mod serve;
 pub mod soak;
+pub mod status;
 pub mod train;

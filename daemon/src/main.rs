@@ -2,7 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use lamp_daemon::{
-    bench_infer, bench_ipc, demo, eval, plot_map, plot_primitives, plot_scene, serve, soak, train,
+    bench_infer, bench_ipc, demo, eval, plot_map, plot_primitives, plot_scene, serve, soak, status,
+    train,
 };
 
 /// LAMP prediction daemon: serves multimodal trajectory predictions over shared memory.
@@ -17,6 +18,8 @@ struct Cli {
 enum Command {
     /// Serve predictions over iceoryx2 shared memory until SIGINT/SIGTERM.
     Serve(serve::ServeArgs),
+    /// Print the live heartbeat of a namespace; exit non-zero when no daemon answers.
+    Status(status::StatusArgs),
     /// Run the daemon, a synthetic perception publisher and a planner for a few seconds.
     Demo(demo::DemoArgs),
     /// Benchmarks that print latency percentiles.
@@ -58,6 +61,7 @@ fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(args) => serve::run(args),
+        Command::Status(args) => status::run(args),
         Command::Demo(args) => demo::run(args),
         Command::Bench(BenchCommand::Ipc(args)) => bench_ipc::run(args),
         Command::Bench(BenchCommand::Infer(args)) => bench_infer::run(args),

@@ -118,10 +118,11 @@ pub fn predictor_factory(config: &ServeConfig) -> anyhow::Result<PredictorFactor
 /// Uniform mode probabilities.
 pub const UNIFORM_PROBS: [f32; MODES] = [1.0 / MODES as f32; MODES];
 
-/// Answers every target agent with status `Ok`, uniform probabilities and all points at
-/// zero: it computes nothing. The serve loop recognises its model id and writes only
-/// the per-agent headers and probabilities straight into shared memory (no points), so
-/// `lampd bench ipc` measures the transport, validation and answer headers alone.
+/// Answers every target agent with status `NoTrajectory` (it carries no trajectory),
+/// uniform probabilities and all points at zero: it computes nothing. The serve loop
+/// recognises its model id, validates its scenes without copying the histories, and
+/// writes each entry whole (points zeroed) straight into shared memory, so
+/// `lampd bench ipc` measures the transport, validation and answer alone.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct NoopPredictor;
 
@@ -141,7 +142,7 @@ impl Predictor for NoopPredictor {
         out: &mut Vec<AgentPrediction>,
     ) -> Result<(), PredictError> {
         for agent in scene.agents.iter().filter(|a| a.predict) {
-            let mut p = AgentPrediction::empty(agent.track_id, AgentStatus::Ok);
+            let mut p = AgentPrediction::empty(agent.track_id, AgentStatus::NoTrajectory);
             p.probs = UNIFORM_PROBS;
             out.push(p);
         }

@@ -1,17 +1,24 @@
 //! `lampd serve`: the serve loop.
 //!
-//! The IPC thread creates and holds every service of the namespace, cleans up what dead
-//! nodes of an earlier run left, and then loops (on a WaitSet in event mode, spinning in
-//! busy-poll mode):
+//! The IPC thread cleans up what dead nodes of an earlier run left, refuses to start
+//! when a live daemon already serves the namespace, creates and holds every service of
+//! the namespace, and then loops (on a WaitSet in event mode, spinning in busy-poll
+//! mode):
 //! 1. takes every scene delivered on `<ns>/scene`, keeps the newest (the older ones are
-//!    counted as dropped), and validates it while it still borrows the sample;
+//!    counted as dropped), and validates it while it still borrows the sample (time
+//!    order per publisher, capture times ahead of its clock refused);
 //! 2. answers a bad scene itself (a set with the scene status and no agents), and hands a
 //!    good one to the inference workers over a crossbeam slot of one: a scene still
 //!    waiting there when a newer one comes is dropped and counted (newest wins). With
 //!    `workers = 0` it predicts inline;
 //! 3. answers requests on `<ns>/predict` itself, writing the answer into the response
 //!    sample in place;
-//! 4. publishes the heartbeat on `<ns>/status`.
+//! 4. publishes the heartbeat on `<ns>/status`;
+//! 5. supervises the workers: one that ended (a panic) is logged and counted, the scene
+//!    it held is answered with `PredictorFailed`, and a fresh one takes its place.
+//!
+//! A predictor's output is checked before it is written: a target with a non-finite
+//! number gets `PredictorError` alone. Every entry a set counts is written whole.
 //!
 //! Each worker thread owns its own iceoryx2 node and its own publisher on
 //! `<ns>/predictions` (ports are not `Send`): it loans a sample, writes the set straight
@@ -21,7 +28,7 @@
 //! and node is dropped cleanly.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -35,9 +42,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use lamp_predict::Predictor;
 use lamp_shared::{
-    AgentPrediction, AgentStatus, DaemonStatus, Histories, LatencySummary, MODES, ModelId,
-    PredictionHeader, PredictionSet, SceneHeader, SceneSnapshot, SceneStatus, ServiceNames,
-    Validated, Validator, model_id_bytes, monotonic_ns,
+    AgentPrediction, AgentStatus, DaemonErrorCode, DaemonStatus, Histories, LatencySummary,
+    MODES, ModelId, PredictionHeader, PredictionSet, SceneHeader, SceneSnapshot, SceneStatus,
+    ServiceNames, StreamStamp, TargetSlot, Validated, Validator, model_id_bytes, monotonic_ns,
 };
 
 use crate::config::{LoopMode, ServeConfig};
@@ -172,8 +179,25 @@ pub struct Counters {
     pub agents_rejected: AtomicU64,
     /// Requests answered.
     pub requests_answered: AtomicU64,
+    /// Requests answered with a scene status other than Ok.
+    pub requests_refused: AtomicU64,
     /// Last scene sequence predicted.
     pub last_sequence: AtomicU64,
+    /// Workers that failed and were replaced.
+    pub worker_restarts: AtomicU64,
+    /// [`DaemonErrorCode`] of the last failure.
+    pub last_error: AtomicU32,
+    /// When it happened, `CLOCK_MONOTONIC` ns.
+    pub last_error_time_ns: AtomicU64,
+}
+
+impl Counters {
+    /// Records `code` as the last failure, now.
+    pub fn report_error(&self, code: DaemonErrorCode) {
+        self.last_error_time_ns
+            .store(monotonic_ns(), Ordering::Relaxed);
+        self.last_error.store(code.code(), Ordering::Relaxed);
+    }
 }
 
 /// What a serve run did, returned when it stops.
@@ -189,6 +213,8 @@ pub struct ServeSummary {
     pub scenes_rejected: u64,
     /// Requests answered.
     pub requests_answered: u64,
+    /// Workers that failed and were replaced.
+    pub worker_restarts: u64,
     /// Receive-to-publish latency.
     pub latency: LatencySummary,
 }
@@ -226,6 +252,7 @@ impl Shared {
             scenes_dropped: c.scenes_dropped.load(Ordering::Relaxed),
             scenes_rejected: c.scenes_rejected.load(Ordering::Relaxed),
             requests_answered: c.requests_answered.load(Ordering::Relaxed),
+            worker_restarts: c.worker_restarts.load(Ordering::Relaxed),
             latency: self.latency(),
         }
     }
@@ -234,7 +261,6 @@ impl Shared {
 /// A validated scene on its way to a worker; its buffers come back for reuse.
 #[derive(Default)]
 struct Job {
-    header: SceneHeader,
     received_ns: u64,
     validated: Validated,
 }
@@ -245,6 +271,27 @@ struct Engine {
     model_id: ModelId,
     header_only: bool,
     out: Vec<AgentPrediction>,
+}
+
+/// What [`Engine::predict`] produced for a scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Outcome {
+    /// `Engine::out` holds the predictions.
+    Predicted,
+    /// The predictor answers from the targets alone (no-op): no trajectory.
+    NoTrajectory,
+    /// The predictor failed on the whole scene.
+    Failed,
+}
+
+/// Whether every number of a prediction is finite (a predictor's output is checked
+/// before it reaches shared memory: one bad target fails only itself).
+fn is_finite_prediction(p: &AgentPrediction) -> bool {
+    p.probs.iter().all(|v| v.is_finite())
+        && p.modes
+            .iter()
+            .flatten()
+            .all(|q| q[0].is_finite() && q[1].is_finite())
 }
 
 impl Engine {
@@ -268,67 +315,67 @@ impl Engine {
         }
     }
 
-    /// Predicts a validated scene and writes the whole answer into `dst` (in place).
-    fn answer(
-        &mut self,
-        dst: &mut PredictionSet,
-        header: &SceneHeader,
-        received_ns: u64,
-        v: &Validated,
-    ) {
-        let mut scene_status = SceneStatus::Ok;
-        let predictions: Option<&[AgentPrediction]> = if self.header_only {
-            None
-        } else {
-            self.out.clear();
-            match self.predictor.predict(&v.scene, &mut self.out) {
-                Ok(()) => Some(&self.out),
-                Err(e) => {
-                    tracing::warn!(sequence = header.sequence, error = %e, "predictor failed");
-                    scene_status = SceneStatus::PredictorFailed;
-                    Some(&[])
-                }
+    /// Predicts a validated scene into `self.out`, touching no shared memory (so a
+    /// predictor that panics leaves no half-written sample behind).
+    fn predict(&mut self, v: &Validated) -> Outcome {
+        if self.header_only {
+            return Outcome::NoTrajectory;
+        }
+        self.out.clear();
+        match self.predictor.predict(&v.scene, &mut self.out) {
+            Ok(()) => Outcome::Predicted,
+            Err(e) => {
+                tracing::warn!(sequence = v.header.sequence, error = %e, "predictor failed");
+                Outcome::Failed
             }
-        };
+        }
+    }
+
+    /// Writes the whole answer of `outcome` into `dst` (in place): the header and every
+    /// byte of each entry it counts.
+    fn write(&self, dst: &mut PredictionSet, received_ns: u64, v: &Validated, outcome: Outcome) {
+        let header = &v.header;
         let mut next = 0usize;
         let count = v.targets.len().min(lamp_shared::MAX_AGENTS);
         for (slot, target) in dst.agents.iter_mut().zip(&v.targets[..count]) {
+            let (id, index) = (target.track_id, target.agent_index);
             if target.status != AgentStatus::Ok {
-                slot.write_header(
-                    target.track_id,
-                    target.agent_index,
-                    target.status,
-                    &[0.0; MODES],
-                );
+                slot.write_without_trajectory(id, index, target.status, &[0.0; MODES]);
                 continue;
             }
-            match predictions {
-                None => slot.write_header(
-                    target.track_id,
-                    target.agent_index,
-                    AgentStatus::Ok,
-                    &UNIFORM_PROBS,
-                ),
-                Some(preds) => {
+            match outcome {
+                Outcome::NoTrajectory => {
+                    slot.write_without_trajectory(id, index, AgentStatus::NoTrajectory, &UNIFORM_PROBS)
+                }
+                Outcome::Failed => {
+                    slot.write_without_trajectory(id, index, AgentStatus::PredictorError, &[0.0; MODES])
+                }
+                Outcome::Predicted => {
                     // One prediction per accepted target, in order; tolerate a predictor
                     // that skipped or reordered by looking the track up.
+                    let preds = &self.out;
                     let found = match preds.get(next) {
-                        Some(p) if p.track_id == target.track_id => Some(p),
-                        _ => preds.iter().find(|p| p.track_id == target.track_id),
+                        Some(p) if p.track_id == id => Some(p),
+                        _ => preds.iter().find(|p| p.track_id == id),
                     };
                     next += 1;
                     match found {
-                        Some(p) => slot.write(target.agent_index, p),
-                        None => slot.write_header(
-                            target.track_id,
-                            target.agent_index,
-                            AgentStatus::PredictorError,
-                            &[0.0; MODES],
-                        ),
+                        Some(p) if is_finite_prediction(p) => slot.write(index, p),
+                        Some(_) => {
+                            tracing::warn!(sequence = header.sequence, track_id = id,
+                                "the predictor's output for this target is not finite");
+                            slot.write_without_trajectory(id, index, AgentStatus::PredictorError, &[0.0; MODES])
+                        }
+                        None => slot.write_without_trajectory(id, index, AgentStatus::PredictorError, &[0.0; MODES]),
                     }
                 }
             }
         }
+        let scene_status = if outcome == Outcome::Failed {
+            SceneStatus::PredictorFailed
+        } else {
+            SceneStatus::Ok
+        };
         dst.header = PredictionHeader {
             sequence: header.sequence,
             capture_time_ns: header.capture_time_ns,
@@ -364,6 +411,28 @@ fn answer_rejected(
         map_id: header.map_id,
         reserved: 0,
     };
+}
+
+/// Writes the answer to a scene whose worker failed while holding it: scene status
+/// `PredictorFailed`, every target listed, the accepted ones as `PredictorError`.
+fn answer_failed(dst: &mut PredictionSet, held: &Held, model_id: &ModelId) {
+    let count = held.targets.len().min(lamp_shared::MAX_AGENTS);
+    for (slot, target) in dst.agents.iter_mut().zip(&held.targets[..count]) {
+        let status = if target.status == AgentStatus::Ok {
+            AgentStatus::PredictorError
+        } else {
+            target.status
+        };
+        slot.write_without_trajectory(target.track_id, target.agent_index, status, &[0.0; MODES]);
+    }
+    answer_rejected(
+        dst,
+        &held.header,
+        held.received_ns,
+        model_id,
+        SceneStatus::PredictorFailed,
+    );
+    dst.header.agent_count = count as u32;
 }
 
 /// A publisher of prediction sets with its notifier.
@@ -500,7 +569,9 @@ fn create_services(
         .max_publishers(setters + 1)
         .max_subscribers(ipc.max_prediction_readers)
         .subscriber_max_buffer_size(ipc.reader_buffer)
-        .subscriber_max_borrowed_samples(ipc.reader_max_borrowed.max(2))
+        // One more than a reader may hold, so a planner holding its views can still
+        // take the next set (the reader compares two while it drains).
+        .subscriber_max_borrowed_samples(ipc.reader_max_borrowed.max(2) + 1)
         .history_size(1)
         .enable_safe_overflow(true)
         .max_nodes(ipc.max_nodes)
@@ -584,17 +655,86 @@ fn create_services(
     ))
 }
 
-/// One inference worker: its own node and publisher; predicts jobs until the job
-/// channel closes.
-fn worker(
-    index: usize,
+/// What a worker holds while it answers a scene, kept where the IPC thread can see it:
+/// when the worker fails, the IPC thread answers this scene with `PredictorFailed`.
+#[derive(Debug, Default)]
+struct Held {
+    /// Whether a scene is held now.
+    active: bool,
+    header: SceneHeader,
+    received_ns: u64,
+    /// The scene's targets (buffer reused from scene to scene).
+    targets: Vec<TargetSlot>,
+}
+
+/// Locks a mutex whose data stays consistent even when a holder panicked.
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Everything a worker needs, to start the first ones and their replacements.
+#[derive(Clone)]
+struct WorkerKit {
     config: ServeConfig,
     factory: PredictorFactory,
     jobs: Receiver<Box<Job>>,
     recycle: Sender<Box<Job>>,
     shared: Arc<Shared>,
+}
+
+/// A running worker as the IPC thread supervises it.
+struct WorkerSlot {
+    index: usize,
+    handle: Option<std::thread::JoinHandle<()>>,
+    held: Arc<Mutex<Held>>,
+    /// When it was last started (replacements are at most one a second).
+    started: Instant,
+}
+
+/// Starts worker `index` on its own thread; `ready` is told when it serves.
+fn spawn_worker(
+    index: usize,
+    kit: &WorkerKit,
     ready: Sender<anyhow::Result<()>>,
-) {
+) -> anyhow::Result<WorkerSlot> {
+    let held = Arc::new(Mutex::new(Held {
+        targets: Vec::with_capacity(lamp_shared::MAX_AGENTS),
+        ..Held::default()
+    }));
+    let (k, h) = (kit.clone(), held.clone());
+    let handle = std::thread::Builder::new()
+        .name(format!("lampd-worker-{index}"))
+        .spawn(move || worker(index, k, h, ready))
+        .context("spawning a worker thread")?;
+    Ok(WorkerSlot {
+        index,
+        handle: Some(handle),
+        held,
+        started: Instant::now(),
+    })
+}
+
+/// The text of a panic payload.
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    if let Some(s) = payload.downcast_ref::<&str>() {
+        (*s).to_string()
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "a panic without a message".to_string()
+    }
+}
+
+/// One inference worker: its own node and publisher; predicts jobs until the job
+/// channel closes. What it holds is in `held` while it works on it.
+fn worker(index: usize, kit: WorkerKit, held: Arc<Mutex<Held>>, ready: Sender<anyhow::Result<()>>) {
+    let WorkerKit {
+        config,
+        factory,
+        jobs,
+        recycle,
+        shared,
+    } = kit;
     let setup = (|| {
         let names = ServiceNames::new(&config.ipc.namespace)?;
         let node = create_node(&config, &format!("lampd-worker-{index}"))?;
@@ -608,7 +748,12 @@ fn worker(
             v
         }
         Err(e) => {
-            let _ = ready.send(Err(e.context(format!("worker {index}"))));
+            let e = e.context(format!("worker {index}"));
+            tracing::error!(worker = index, error = %format!("{e:#}"), "a worker could not start");
+            shared
+                .counters
+                .report_error(DaemonErrorCode::WorkerStartFailed);
+            let _ = ready.send(Err(e));
             return;
         }
     };
@@ -629,8 +774,23 @@ fn worker(
                 Err(_) => break,
             }
         };
-        let result = publisher
-            .publish(|set| engine.answer(set, &job.header, job.received_ns, &job.validated));
+        {
+            let mut h = lock(&held);
+            h.active = true;
+            h.header = job.validated.header;
+            h.received_ns = job.received_ns;
+            h.targets.clear();
+            h.targets.extend_from_slice(&job.validated.targets);
+        }
+        let outcome = engine.predict(&job.validated);
+        if outcome == Outcome::Failed {
+            shared
+                .counters
+                .report_error(DaemonErrorCode::PredictorFailed);
+        }
+        let result =
+            publisher.publish(|set| engine.write(set, job.received_ns, &job.validated, outcome));
+        lock(&held).active = false;
         match result {
             Ok(()) => {
                 shared
@@ -640,10 +800,13 @@ fn worker(
                 shared
                     .counters
                     .last_sequence
-                    .store(job.header.sequence, Ordering::Relaxed);
+                    .store(job.validated.header.sequence, Ordering::Relaxed);
                 shared.record_latency(monotonic_ns().saturating_sub(job.received_ns));
             }
             Err(e) => {
+                shared
+                    .counters
+                    .report_error(DaemonErrorCode::PublishFailed);
                 tracing::warn!(worker = index, error = %e, "publishing a prediction set failed")
             }
         }
@@ -659,8 +822,20 @@ pub fn serve(
     ready: Option<&Sender<()>>,
 ) -> anyhow::Result<ServeSummary> {
     config.check()?;
-    let names = ServiceNames::new(&config.ipc.namespace)?;
     let factory = predictor_factory(config)?;
+    serve_with(config, factory, stop, ready)
+}
+
+/// [`serve`] with the predictors of `factory` (one per worker and one for the IPC
+/// thread) instead of the configured one.
+pub fn serve_with(
+    config: &ServeConfig,
+    factory: PredictorFactory,
+    stop: &AtomicBool,
+    ready: Option<&Sender<()>>,
+) -> anyhow::Result<ServeSummary> {
+    config.check()?;
+    let names = ServiceNames::new(&config.ipc.namespace)?;
     let node = create_node(config, "lampd")?;
     let cleaned = node.try_cleanup_dead_nodes();
     if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
@@ -670,6 +845,7 @@ pub fn serve(
             "cleaned up the shared memory of dead nodes"
         );
     }
+    refuse_if_served(&node, config, &names)?;
     let (services, listeners) = create_services(&node, config, &names)?;
     let own_publisher = SetPublisher::open(&node, &names)?;
     let shared = Arc::new(Shared {
@@ -683,34 +859,44 @@ pub fn serve(
     let (job_tx, job_rx) = crossbeam_channel::bounded::<Box<Job>>(1);
     let (recycle_tx, recycle_rx) = crossbeam_channel::unbounded::<Box<Job>>();
     let (ready_tx, ready_rx) = crossbeam_channel::unbounded();
-    let mut handles = Vec::new();
+    let kit = WorkerKit {
+        config: config.clone(),
+        factory: factory.clone(),
+        jobs: job_rx.clone(),
+        recycle: recycle_tx,
+        shared: shared.clone(),
+    };
+    let mut workers = Vec::new();
     for index in 0..config.serve.workers {
-        let (c, f, rx, tx, s, r) = (
-            config.clone(),
-            factory.clone(),
-            job_rx.clone(),
-            recycle_tx.clone(),
-            shared.clone(),
-            ready_tx.clone(),
-        );
-        handles.push(
-            std::thread::Builder::new()
-                .name(format!("lampd-worker-{index}"))
-                .spawn(move || worker(index, c, f, rx, tx, s, r))
-                .context("spawning a worker thread")?,
-        );
+        workers.push(spawn_worker(index, &kit, ready_tx.clone())?);
     }
+    let mut startup = Ok(());
     for _ in 0..config.serve.workers {
-        ready_rx
-            .recv()
-            .map_err(|_| anyhow!("a worker thread ended during start-up"))??;
+        match ready_rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => startup = Err(e),
+            Err(_) => startup = Err(anyhow!("a worker thread ended during start-up")),
+        }
     }
+    let engine = startup.and_then(|()| Ok(Engine::new(factory()?)));
+    let engine = match engine {
+        Ok(engine) => engine,
+        Err(e) => {
+            drop((job_tx, job_rx, kit));
+            for w in workers.iter_mut() {
+                if let Some(h) = w.handle.take() {
+                    let _ = h.join();
+                }
+            }
+            return Err(e);
+        }
+    };
 
     let mut ipc = IpcLoop {
         config,
         services,
         own_publisher,
-        engine: Engine::new(factory()?),
+        engine,
         stream: Validator::stream(config.validation_limits()),
         requests: Validator::independent(config.validation_limits()),
         request_buffer: Validated::default(),
@@ -720,6 +906,8 @@ pub fn serve(
         spare_job: None,
         shared: shared.clone(),
         heartbeat: 0,
+        workers,
+        kit,
     };
     tracing::info!(namespace = %names.namespace, model = ipc.engine.predictor.model_id(), "serving");
     if let Some(r) = ready {
@@ -730,14 +918,73 @@ pub fn serve(
         LoopMode::BusyPoll => ipc.run_busy(&listeners, stop),
     };
     // Closing the job channel ends the workers.
-    let IpcLoop { job_tx, job_rx, .. } = ipc;
-    drop(job_tx);
-    drop(job_rx);
-    for h in handles {
-        let _ = h.join();
+    let IpcLoop {
+        job_tx,
+        job_rx,
+        kit,
+        mut workers,
+        ..
+    } = ipc;
+    drop((job_tx, job_rx, kit));
+    for w in workers.iter_mut() {
+        if let Some(h) = w.handle.take() {
+            let _ = h.join();
+        }
     }
     result?;
     Ok(shared.summary())
+}
+
+/// Refuses to start when another daemon serves the namespace: its status service has a
+/// publisher (only daemons publish there, and the dead ones were just cleaned up). The
+/// error names the live daemon by the pid and model of its last heartbeat.
+fn refuse_if_served(
+    node: &Node<ipc::Service>,
+    config: &ServeConfig,
+    names: &ServiceNames,
+) -> anyhow::Result<()> {
+    let name = service_name(&names.status)?;
+    let Ok(status) = node
+        .service_builder(&name)
+        .publish_subscribe::<DaemonStatus>()
+        .open()
+    else {
+        // Not there (no daemon), or there with another layout (the error of
+        // `create_services` says so).
+        return Ok(());
+    };
+    let publishers = status.dynamic_config().number_of_publishers();
+    if publishers == 0 {
+        return Ok(());
+    }
+    let mut last = None;
+    if let Ok(subscriber) = status.subscriber_builder().create() {
+        // History 1: the live daemon's last heartbeat, if one was sent yet.
+        let deadline = Instant::now() + Duration::from_millis(500);
+        while last.is_none() && Instant::now() < deadline {
+            while let Ok(Some(sample)) = subscriber.receive() {
+                last = Some(*sample.payload());
+            }
+            if last.is_none() {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+    }
+    let who = match last {
+        Some(s) => format!(
+            "lampd pid {} serving {} (heartbeat {})",
+            s.pid,
+            lamp_shared::model_id_str(&s.model_id),
+            s.heartbeat
+        ),
+        None => format!("{publishers} live status publisher(s), no heartbeat yet"),
+    };
+    anyhow::bail!(
+        "namespace {:?} (iceoryx2 prefix {:?}, root {:?}) is already served by {who}; stop it first or use another --namespace",
+        names.namespace,
+        config.ipc.iceoryx_prefix,
+        config.ipc.iceoryx_root
+    )
 }
 
 struct IpcLoop<'c> {
@@ -754,6 +1001,8 @@ struct IpcLoop<'c> {
     spare_job: Option<Box<Job>>,
     shared: Arc<Shared>,
     heartbeat: u64,
+    workers: Vec<WorkerSlot>,
+    kit: WorkerKit,
 }
 
 impl IpcLoop<'_> {
@@ -808,6 +1057,7 @@ impl IpcLoop<'_> {
                 let _ = listeners.request.try_wait(|_| {});
                 self.take_requests();
             }
+            self.supervise();
             if last_beat.elapsed() >= self.heartbeat_period() {
                 last_beat = Instant::now();
                 self.publish_heartbeat();
@@ -829,6 +1079,7 @@ impl IpcLoop<'_> {
             if spins.is_multiple_of(64) {
                 let _ = listeners.request.try_wait(|_| {});
                 self.take_requests();
+                self.supervise();
                 if last_beat.elapsed() >= self.heartbeat_period() {
                     last_beat = Instant::now();
                     self.publish_heartbeat();
@@ -837,6 +1088,63 @@ impl IpcLoop<'_> {
             std::hint::spin_loop();
         }
         Ok(())
+    }
+
+    /// Replaces every worker that ended (a panic, or a failed start): the failure is
+    /// logged and counted, the scene it held is answered with `PredictorFailed`, and a
+    /// fresh worker (node, publisher, predictor) takes its place, at most one a second
+    /// per worker.
+    fn supervise(&mut self) {
+        for i in 0..self.workers.len() {
+            let finished = self.workers[i]
+                .handle
+                .as_ref()
+                .is_some_and(|h| h.is_finished());
+            if finished && let Some(handle) = self.workers[i].handle.take() {
+                let index = self.workers[i].index;
+                let reason = match handle.join() {
+                    Err(payload) => format!("panicked: {}", panic_message(&*payload)),
+                    Ok(()) => "ended".to_string(),
+                };
+                let counters = &self.shared.counters;
+                counters.worker_restarts.fetch_add(1, Ordering::Relaxed);
+                counters.report_error(DaemonErrorCode::WorkerFailed);
+                tracing::error!(worker = index, %reason, "worker failed; starting a fresh one");
+                let held = std::mem::take(&mut *lock(&self.workers[i].held));
+                if held.active {
+                    let model_id = self.engine.model_id;
+                    self.counters_rejected();
+                    self.publish_own(held.received_ns, held.header.sequence, |set| {
+                        answer_failed(set, &held, &model_id)
+                    });
+                }
+            }
+            let w = &mut self.workers[i];
+            if w.handle.is_some() || w.started.elapsed() < Duration::from_secs(1) {
+                // Running, or it failed within a second of its start: replaced later.
+                continue;
+            }
+            // Nobody waits for a replacement to be ready: a start-up failure is logged
+            // by the worker, and it is replaced again a second later.
+            let (ready, _) = crossbeam_channel::bounded(1);
+            match spawn_worker(w.index, &self.kit, ready) {
+                Ok(fresh) => *w = fresh,
+                Err(e) => {
+                    self.shared
+                        .counters
+                        .report_error(DaemonErrorCode::WorkerStartFailed);
+                    tracing::error!(worker = w.index, error = %e, "starting a replacement worker failed");
+                    w.started = Instant::now();
+                }
+            }
+        }
+    }
+
+    fn counters_rejected(&self) {
+        self.shared
+            .counters
+            .scenes_rejected
+            .fetch_add(1, Ordering::Relaxed);
     }
 
     /// Takes every delivered scene, answers the newest; true when there was one.
@@ -858,6 +1166,9 @@ impl IpcLoop<'_> {
                 }
                 Ok(None) => break,
                 Err(e) => {
+                    self.shared
+                        .counters
+                        .report_error(DaemonErrorCode::ReceiveFailed);
                     tracing::warn!(error = ?e, "receiving scenes failed");
                     break;
                 }
@@ -867,6 +1178,12 @@ impl IpcLoop<'_> {
             return false;
         };
         let received_ns = monotonic_ns();
+        // Time order is kept per publisher: iceoryx2's id of the sending port (a
+        // restarted publisher has a new one).
+        let stamp = StreamStamp {
+            source: sample.header().publisher_id().value(),
+            now_ns: received_ns,
+        };
         let snapshot: &SceneSnapshot = sample.payload();
         // Reuse a job's buffers (the one kept from the last inline answer, or one a
         // worker gave back), so a scene allocates nothing.
@@ -875,11 +1192,14 @@ impl IpcLoop<'_> {
             .take()
             .or_else(|| self.recycle_rx.try_recv().ok())
             .unwrap_or_default();
-        job.header = snapshot.header;
         job.received_ns = received_ns;
-        let validation =
-            self.stream
-                .validate_with(snapshot, &mut job.validated, self.engine.histories());
+        let validation = self.stream.validate_stamped(
+            snapshot,
+            &mut job.validated,
+            self.engine.histories(),
+            stamp,
+        );
+        // Everything from here on comes from validation's one copy of the header.
         drop(sample);
         self.shared
             .counters
@@ -893,18 +1213,24 @@ impl IpcLoop<'_> {
                     .scenes_rejected
                     .fetch_add(1, Ordering::Relaxed);
                 let model_id = self.engine.model_id;
-                let header = job.header;
+                let header = job.validated.header;
                 self.publish_own(received_ns, header.sequence, |set| {
                     answer_rejected(set, &header, received_ns, &model_id, e.status())
                 });
                 self.spare_job = Some(job);
             }
             Ok(()) if self.config.serve.workers == 0 => {
-                let engine = &mut self.engine;
+                let outcome = self.engine.predict(&job.validated);
+                if outcome == Outcome::Failed {
+                    self.shared
+                        .counters
+                        .report_error(DaemonErrorCode::PredictorFailed);
+                }
+                let engine = &self.engine;
                 let result = self
                     .own_publisher
-                    .publish(|set| engine.answer(set, &job.header, received_ns, &job.validated));
-                self.count_published(result, received_ns, job.header.sequence);
+                    .publish(|set| engine.write(set, received_ns, &job.validated, outcome));
+                self.count_published(result, received_ns, job.validated.header.sequence);
                 self.spare_job = Some(job);
             }
             Ok(()) => self.hand_over(job),
@@ -942,7 +1268,12 @@ impl IpcLoop<'_> {
                 self.shared
                     .record_latency(monotonic_ns().saturating_sub(received_ns));
             }
-            Err(e) => tracing::warn!(error = %e, "publishing a prediction set failed"),
+            Err(e) => {
+                self.shared
+                    .counters
+                    .report_error(DaemonErrorCode::PublishFailed);
+                tracing::warn!(error = %e, "publishing a prediction set failed")
+            }
         }
     }
 
@@ -958,21 +1289,32 @@ impl IpcLoop<'_> {
                 Ok(Some(active)) => active,
                 Ok(None) => return,
                 Err(e) => {
+                    self.shared
+                        .counters
+                        .report_error(DaemonErrorCode::ReceiveFailed);
                     tracing::warn!(error = ?e, "receiving requests failed");
                     return;
                 }
             };
             let received_ns = monotonic_ns();
             let snapshot: &SceneSnapshot = active.payload();
-            let header = snapshot.header;
             let validation = self.requests.validate_with(
                 snapshot,
                 &mut self.request_buffer,
                 self.engine.histories(),
             );
+            let header = self.request_buffer.header;
+            let outcome = match &validation {
+                Ok(()) => Some(self.engine.predict(&self.request_buffer)),
+                Err(_) => None,
+            };
+            let refused = !matches!(outcome, Some(Outcome::Predicted | Outcome::NoTrajectory));
             let mut response = match active.loan_uninit() {
                 Ok(r) => r,
                 Err(e) => {
+                    self.shared
+                        .counters
+                        .report_error(DaemonErrorCode::ResponseFailed);
                     tracing::warn!(error = ?e, "loaning a response failed");
                     continue;
                 }
@@ -981,11 +1323,19 @@ impl IpcLoop<'_> {
             // memory, ours until sent; the header and counted entries are written whole.
             let response = unsafe {
                 let set = &mut *response.payload_mut().as_mut_ptr();
-                match &validation {
-                    Ok(()) => self
-                        .engine
-                        .answer(set, &header, received_ns, &self.request_buffer),
-                    Err(e) => answer_rejected(
+                match (&validation, outcome) {
+                    (Ok(()), Some(outcome)) => {
+                        self.engine
+                            .write(set, received_ns, &self.request_buffer, outcome)
+                    }
+                    (Ok(()), None) => answer_rejected(
+                        set,
+                        &header,
+                        received_ns,
+                        &self.engine.model_id,
+                        SceneStatus::PredictorFailed,
+                    ),
+                    (Err(e), _) => answer_rejected(
                         set,
                         &header,
                         received_ns,
@@ -997,12 +1347,18 @@ impl IpcLoop<'_> {
             };
             match response.send() {
                 Ok(()) => {
+                    let c = &self.shared.counters;
+                    c.requests_answered.fetch_add(1, Ordering::Relaxed);
+                    if refused {
+                        c.requests_refused.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                Err(e) => {
                     self.shared
                         .counters
-                        .requests_answered
-                        .fetch_add(1, Ordering::Relaxed);
+                        .report_error(DaemonErrorCode::ResponseFailed);
+                    tracing::warn!(error = ?e, "sending a response failed")
                 }
-                Err(e) => tracing::warn!(error = ?e, "sending a response failed"),
             }
         }
     }
@@ -1016,7 +1372,7 @@ impl IpcLoop<'_> {
             pid: std::process::id(),
             mode: self.config.serve.mode.code(),
             workers: self.config.serve.workers as u32,
-            reserved: 0,
+            last_error: c.last_error.load(Ordering::Relaxed),
             model_id: self.engine.model_id,
             scenes_received: c.scenes_received.load(Ordering::Relaxed),
             sets_published: c.sets_published.load(Ordering::Relaxed),
@@ -1026,9 +1382,300 @@ impl IpcLoop<'_> {
             requests_answered: c.requests_answered.load(Ordering::Relaxed),
             last_sequence: c.last_sequence.load(Ordering::Relaxed),
             serve_latency: self.shared.latency(),
+            worker_restarts: c.worker_restarts.load(Ordering::Relaxed),
+            requests_refused: c.requests_refused.load(Ordering::Relaxed),
+            last_error_time_ns: c.last_error_time_ns.load(Ordering::Relaxed),
         };
         if let Err(e) = self.services.status.send_copy(status) {
             tracing::warn!(error = ?e, "publishing the heartbeat failed");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lamp_client::{Attachment, synthetic};
+    use lamp_predict::PredictError;
+    use lamp_shared::{FUTURE_STEPS, Scene, zeroed_box};
+
+    /// A snapshot of `n` synthetic agents, every one a target.
+    fn snapshot(n: usize, sequence: u64) -> Box<SceneSnapshot> {
+        let mut b = zeroed_box::<SceneSnapshot>();
+        b.header.sequence = sequence;
+        b.header.capture_time_ns = 1_000_000_000;
+        b.header.agent_count = n as u32;
+        for (i, a) in b.agents[..n].iter_mut().enumerate() {
+            a.track_id = synthetic::track_id(i);
+            a.predict = 1;
+            synthetic::fill_history(i, 5.0, &mut a.history);
+        }
+        b
+    }
+
+    fn validated(s: &SceneSnapshot) -> Validated {
+        let mut v = Validated::default();
+        Validator::independent(Default::default())
+            .validate_into(s, &mut v)
+            .unwrap();
+        v
+    }
+
+    /// Answers every target with all points at `value`; `bad` gets NaN points, `boom`
+    /// makes it panic.
+    struct Fake {
+        value: f32,
+        bad: Option<u64>,
+        boom: Option<u64>,
+    }
+
+    impl Predictor for Fake {
+        fn model_id(&self) -> &str {
+            "fake"
+        }
+        fn predict(
+            &mut self,
+            scene: &Scene,
+            out: &mut Vec<AgentPrediction>,
+        ) -> Result<(), PredictError> {
+            for a in scene.agents.iter().filter(|a| a.predict) {
+                if Some(a.track_id) == self.boom {
+                    panic!("fake predictor: boom on track {}", a.track_id);
+                }
+                let mut p = AgentPrediction::empty(a.track_id, AgentStatus::Ok);
+                p.probs = UNIFORM_PROBS;
+                let v = if Some(a.track_id) == self.bad {
+                    f32::NAN
+                } else {
+                    self.value
+                };
+                p.modes = [[[v; 2]; FUTURE_STEPS]; MODES];
+                out.push(p);
+            }
+            Ok(())
+        }
+    }
+
+    fn answer(engine: &mut Engine, dst: &mut PredictionSet, v: &Validated) {
+        let outcome = engine.predict(v);
+        engine.write(dst, 1, v, outcome);
+    }
+
+    fn all_modes_zero(p: &lamp_shared::WireAgentPrediction) -> bool {
+        p.modes.iter().flatten().all(|q| *q == [0.0, 0.0])
+    }
+
+    #[test]
+    fn a_non_finite_output_fails_only_its_target() {
+        let mut engine = Engine::new(Box::new(Fake {
+            value: 1.0,
+            bad: Some(synthetic::track_id(1)),
+            boom: None,
+        }));
+        let mut dst = zeroed_box::<PredictionSet>();
+        answer(&mut engine, &mut dst, &validated(&snapshot(3, 1)));
+        assert_eq!(dst.scene_status(), Some(SceneStatus::Ok));
+        let statuses: Vec<_> = dst.predictions().iter().map(|p| p.agent_status()).collect();
+        assert_eq!(
+            statuses,
+            [
+                Some(AgentStatus::Ok),
+                Some(AgentStatus::PredictorError),
+                Some(AgentStatus::Ok)
+            ]
+        );
+        let p = dst.predictions();
+        assert!(all_modes_zero(&p[1]) && p[1].probs == [0.0; MODES]);
+        assert!(p[0].modes.iter().flatten().all(|q| *q == [1.0, 1.0]));
+    }
+
+    #[test]
+    fn rejected_and_noop_entries_are_written_whole() {
+        let mut dst = zeroed_box::<PredictionSet>();
+        let mut engine = Engine::new(Box::new(Fake {
+            value: 7.0,
+            bad: None,
+            boom: None,
+        }));
+        answer(&mut engine, &mut dst, &validated(&snapshot(3, 1)));
+        assert!(dst.agents[0].modes[0][0] == [7.0, 7.0]);
+        // The same slots, now with target 0 rejected by validation: nothing of the
+        // earlier set stays in its entry.
+        let mut bad = snapshot(3, 2);
+        bad.agents[0].history[40].x = f32::NAN;
+        answer(&mut engine, &mut dst, &validated(&bad));
+        let p = dst.predictions();
+        assert_eq!(p[0].agent_status(), Some(AgentStatus::NonFinite));
+        assert!(all_modes_zero(&p[0]) && p[0].probs == [0.0; MODES]);
+        assert_eq!(p[1].agent_status(), Some(AgentStatus::Ok));
+        // The no-op predictor says it carries no trajectory, and carries none.
+        answer(&mut engine, &mut dst, &validated(&snapshot(3, 3)));
+        let mut noop = Engine::new(Box::new(NoopPredictor));
+        answer(&mut noop, &mut dst, &validated(&snapshot(3, 4)));
+        for p in dst.predictions() {
+            assert_eq!(p.agent_status(), Some(AgentStatus::NoTrajectory));
+            assert!(!AgentStatus::NoTrajectory.has_prediction());
+            assert!(all_modes_zero(p));
+            assert!((p.probs.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+        // A predictor that fails the whole scene: every entry written, none stale.
+        answer(&mut engine, &mut dst, &validated(&snapshot(3, 5)));
+        engine.write(&mut dst, 1, &validated(&snapshot(3, 6)), Outcome::Failed);
+        assert_eq!(dst.scene_status(), Some(SceneStatus::PredictorFailed));
+        for p in dst.predictions() {
+            assert_eq!(p.agent_status(), Some(AgentStatus::PredictorError));
+            assert!(all_modes_zero(p));
+        }
+    }
+
+    /// A config isolated in `dir`, with `workers` workers and a fast heartbeat.
+    fn isolated(dir: &tempfile::TempDir, tag: &str, workers: usize) -> ServeConfig {
+        let mut c = ServeConfig::builtin();
+        let pid = std::process::id();
+        c.ipc.namespace = format!("unit/{tag}_{pid}");
+        c.ipc.iceoryx_prefix = format!("lu{tag}{pid}_");
+        c.ipc.iceoryx_root = format!("{}/", dir.path().display());
+        c.serve.workers = workers;
+        c.serve.heartbeat_ms = 20;
+        c
+    }
+
+    /// Removes what iceoryx2 left in /dev/shm under `config`'s prefix.
+    fn remove_shm(config: &ServeConfig) {
+        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+            for e in entries.flatten() {
+                if e.file_name()
+                    .to_string_lossy()
+                    .starts_with(&config.ipc.iceoryx_prefix)
+                {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+    }
+
+    /// Serves `config` with `factory` on a thread until the returned flag is set.
+    fn start(
+        config: &ServeConfig,
+        factory: PredictorFactory,
+    ) -> (
+        Arc<AtomicBool>,
+        std::thread::JoinHandle<anyhow::Result<ServeSummary>>,
+    ) {
+        let stop = Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready_rx) = crossbeam_channel::bounded(1);
+        let (c, s) = (config.clone(), stop.clone());
+        let handle =
+            std::thread::spawn(move || serve_with(&c, factory, &s, Some(&ready_tx)));
+        ready_rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("the daemon came up");
+        (stop, handle)
+    }
+
+    const WAIT: Duration = Duration::from_secs(20);
+    const BOOM: u64 = 666;
+
+    /// Publishes a scene of three synthetic agents (and the BOOM track when `boom`).
+    fn publish(p: &lamp_client::ScenePublisher, seq: u64, boom: bool) -> u64 {
+        let mut w = p.loan().unwrap();
+        w.set_header(seq, monotonic_ns(), 0);
+        synthetic::push_agents(&mut w, 3, 1, 5.0 + seq as f64 * 0.1).unwrap();
+        if boom {
+            w.push_agent(BOOM, lamp_shared::AgentType::Vehicle, true, |h| {
+                synthetic::fill_history(9, 5.0, h)
+            })
+            .unwrap();
+        }
+        w.publish().unwrap()
+    }
+
+    #[test]
+    fn a_panicking_worker_is_reported_its_scene_answered_and_a_fresh_one_takes_over() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, "panic", 1);
+        let factory: PredictorFactory = Arc::new(|| {
+            Ok(Box::new(Fake {
+                value: 1.0,
+                bad: None,
+                boom: Some(BOOM),
+            }) as Box<dyn Predictor>)
+        });
+        let (stop, handle) = start(&config, factory);
+        let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
+        let publisher = lamp.scene_publisher().unwrap();
+        let reader = lamp.prediction_reader().unwrap();
+        let seq = publish(&publisher, 1, false);
+        let set = reader.wait_for(seq, WAIT).unwrap();
+        assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+        drop(set);
+        // The worker panics on this scene: it is answered, PredictorFailed, every target
+        // listed.
+        let seq = publish(&publisher, 2, true);
+        let set = reader.wait_for(seq, WAIT).unwrap();
+        assert_eq!(set.scene_status(), Some(SceneStatus::PredictorFailed));
+        assert_eq!(set.predictions().len(), 4);
+        assert!(
+            set.predictions()
+                .iter()
+                .all(|p| p.agent_status() == Some(AgentStatus::PredictorError) && all_modes_zero(p))
+        );
+        drop(set);
+        // A fresh worker answers the next scenes.
+        let mut answered = false;
+        for seq in 3..200 {
+            let seq = publish(&publisher, seq, false);
+            if let Ok(set) = reader.wait_for(seq, Duration::from_millis(100))
+                && set.scene_status() == Some(SceneStatus::Ok)
+            {
+                answered = true;
+                break;
+            }
+        }
+        assert!(answered, "no scene answered after the worker failed");
+        // The heartbeat says so.
+        let mut status = lamp.status_reader().unwrap();
+        let s = status.wait_newer(0, WAIT).unwrap();
+        let s = status.wait_newer(s.heartbeat, WAIT).unwrap();
+        assert_eq!(s.worker_restarts, 1, "{s:?}");
+        assert_eq!(s.last_error(), Some(DaemonErrorCode::WorkerFailed), "{s:?}");
+        assert!(s.last_error_time_ns > 0);
+        drop((status, reader, publisher, lamp));
+        stop.store(true, Ordering::SeqCst);
+        let summary = handle.join().unwrap().unwrap();
+        assert_eq!(summary.worker_restarts, 1);
+        remove_shm(&config);
+    }
+
+    #[test]
+    fn a_second_daemon_on_a_served_namespace_refuses_to_start() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, "second", 0);
+        let factory: PredictorFactory = Arc::new(|| {
+            Ok(Box::new(Fake {
+                value: 1.0,
+                bad: None,
+                boom: None,
+            }) as Box<dyn Predictor>)
+        });
+        let (stop, handle) = start(&config, factory.clone());
+        let never = AtomicBool::new(true);
+        let e = serve_with(&config, factory, &never, None).unwrap_err();
+        let text = format!("{e:#}");
+        assert!(text.contains("already served by lampd pid"), "{text}");
+        assert!(text.contains(&std::process::id().to_string()), "{text}");
+        // The first keeps serving.
+        let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
+        let publisher = lamp.scene_publisher().unwrap();
+        let reader = lamp.prediction_reader().unwrap();
+        let seq = publish(&publisher, 1, false);
+        assert_eq!(
+            reader.wait_for(seq, WAIT).unwrap().scene_status(),
+            Some(SceneStatus::Ok)
+        );
+        drop((reader, publisher, lamp));
+        stop.store(true, Ordering::SeqCst);
+        handle.join().unwrap().unwrap();
+        remove_shm(&config);
     }
 }

@@ -455,6 +455,12 @@ impl Predictor for LampPredictor {
             match outcome {
                 TargetOutcome::Predicted(p) => out.push(*p),
                 TargetOutcome::NotFeaturised { index, .. } => out.push(self.fallback(scene, index)),
+                // The model's output for this target alone was not finite: it fails
+                // alone, the other targets keep their predictions.
+                TargetOutcome::Failed { index, .. } => out.push(AgentPrediction::empty(
+                    scene.agents[index].track_id,
+                    AgentStatus::PredictorError,
+                )),
             }
         }
         Ok(())

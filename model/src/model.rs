@@ -511,8 +511,17 @@ pub enum OutputError {
 }
 
 impl ModelOutput {
-    /// The final layer's modes of every target, metres in the agent frame.
+    /// The final layer's modes of every target, metres in the agent frame; the first
+    /// target with a non-finite output fails them all (training wants that). Serving
+    /// uses [`ModelOutput::final_modes_each`].
     pub fn final_modes(&self) -> Result<Vec<TargetModes>, OutputError> {
+        self.final_modes_each()?.into_iter().collect()
+    }
+
+    /// The final layer's modes of each target on its own: a target whose output holds a
+    /// non-finite number is an error for that target alone. The outer error is an output
+    /// that could not be read at all.
+    pub fn final_modes_each(&self) -> Result<Vec<Result<TargetModes, OutputError>>, OutputError> {
         let Some(last) = self.layers.last() else {
             return Ok(Vec::new());
         };
@@ -535,29 +544,40 @@ impl ModelOutput {
             })?;
         let mut out = Vec::with_capacity(b);
         for target in 0..b {
-            let mut paths = Vec::with_capacity(l);
-            for mode in 0..l {
-                let mut path = [[0.0f32; 2]; FUTURE_STEPS];
-                for (step, p) in path.iter_mut().enumerate().take(t) {
-                    let i = ((target * l + mode) * t + step) * 2;
-                    *p = [mu[i] / POSITION_SCALE, mu[i + 1] / POSITION_SCALE];
-                }
-                if path.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
-                    return Err(OutputError::NonFinite { what: "mu", target });
-                }
-                paths.push(path);
-            }
-            let p = probs[target * l..(target + 1) * l].to_vec();
-            if p.iter().any(|v| !v.is_finite()) {
-                return Err(OutputError::NonFinite {
-                    what: "scores",
-                    target,
-                });
-            }
-            out.push(TargetModes { paths, probs: p });
+            out.push(read_target(&mu, &probs, target, l, t));
         }
         Ok(out)
     }
+}
+
+/// The modes of one target from the read-back `mu` `[B, L, T, 2]` and `probs` `[B, L]`.
+fn read_target(
+    mu: &[f32],
+    probs: &[f32],
+    target: usize,
+    l: usize,
+    t: usize,
+) -> Result<TargetModes, OutputError> {
+    let mut paths = Vec::with_capacity(l);
+    for mode in 0..l {
+        let mut path = [[0.0f32; 2]; FUTURE_STEPS];
+        for (step, p) in path.iter_mut().enumerate().take(t) {
+            let i = ((target * l + mode) * t + step) * 2;
+            *p = [mu[i] / POSITION_SCALE, mu[i + 1] / POSITION_SCALE];
+        }
+        if path.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
+            return Err(OutputError::NonFinite { what: "mu", target });
+        }
+        paths.push(path);
+    }
+    let p = probs[target * l..(target + 1) * l].to_vec();
+    if p.iter().any(|v| !v.is_finite()) {
+        return Err(OutputError::NonFinite {
+            what: "scores",
+            target,
+        });
+    }
+    Ok(TargetModes { paths, probs: p })
 }
 
 /// The selector's top `l` intentions of each row of `logits` `[B, K]`, taken greedily by
@@ -671,6 +691,35 @@ mod tests {
             let sum: f32 = m.probs.iter().sum();
             assert!((sum - 1.0).abs() < 1e-4, "{sum}");
         }
+    }
+
+    #[test]
+    fn a_non_finite_output_fails_only_its_target() {
+        let config = ModelConfig::lamp_s();
+        let device = Device::flex();
+        let model = LampModel::new(&config, &device);
+        let (scene, map) = straight_road_scene(3);
+        let feats: Vec<_> = (0..3)
+            .map(|i| featurise_target(&config, &scene, i, &map).unwrap())
+            .collect();
+        let mut out = model.forward(&batch_tensors(&config, &feats, &device));
+        let last = out.layers.last_mut().unwrap();
+        let dims = last.mu.dims();
+        let mut mu = last.mu.clone().into_data().try_to_vec::<f32>().unwrap();
+        // One point of target 1's third mode is NaN.
+        mu[((config.l + 2) * FUTURE_STEPS + 30) * 2] = f32::NAN;
+        last.mu = Tensor::<4>::from_data(TensorData::new(mu, dims), &device);
+        let each = out.final_modes_each().unwrap();
+        assert_eq!(each.len(), 3);
+        assert!(each[0].is_ok() && each[2].is_ok());
+        assert!(matches!(
+            each[1],
+            Err(OutputError::NonFinite {
+                what: "mu",
+                target: 1
+            })
+        ));
+        assert!(out.final_modes().is_err());
     }
 
     #[test]

@@ -50,6 +50,14 @@ pub enum TargetOutcome {
         /// Why.
         reason: FeatureError,
     },
+    /// The model's output for this target alone was unusable (a non-finite number);
+    /// the other targets of the scene keep theirs.
+    Failed {
+        /// Index of the agent in the scene.
+        index: usize,
+        /// Why.
+        reason: OutputError,
+    },
 }
 
 impl ScenePredictor {
@@ -199,11 +207,12 @@ impl ScenePredictor {
             .collect();
         let mut outcomes: Vec<Option<TargetOutcome>> = Vec::with_capacity(prepared.len());
         let mut features: Vec<TargetFeatures> = Vec::with_capacity(prepared.len());
-        let mut slots: Vec<usize> = Vec::with_capacity(prepared.len());
+        // (slot in `outcomes`, index in the scene) of each featurised target.
+        let mut slots: Vec<(usize, usize)> = Vec::with_capacity(prepared.len());
         for (index, prepared) in prepared {
             match prepared {
                 Ok(f) => {
-                    slots.push(outcomes.len());
+                    slots.push((outcomes.len(), index));
                     outcomes.push(None);
                     features.push(f);
                 }
@@ -213,9 +222,16 @@ impl ScenePredictor {
         let mut modes = Vec::with_capacity(features.len());
         for chunk in features.chunks(self.max_batch) {
             let batch = batch_tensors(config, chunk, &self.device);
-            modes.extend(self.model.forward(&batch).final_modes()?);
+            modes.extend(self.model.forward(&batch).final_modes_each()?);
         }
-        for ((slot, f), m) in slots.iter().zip(&features).zip(modes) {
+        for ((&(slot, index), f), m) in slots.iter().zip(&features).zip(modes) {
+            let m = match m {
+                Ok(m) => m,
+                Err(reason) => {
+                    outcomes[slot] = Some(TargetOutcome::Failed { index, reason });
+                    continue;
+                }
+            };
             let endpoints: Vec<[f32; 2]> = m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
             let (chosen, probs) = nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
             let mut prediction = AgentPrediction::empty(f.track_id, AgentStatus::Ok);
@@ -223,7 +239,7 @@ impl ScenePredictor {
                 prediction.modes[mode] = to_world_path(&f.frame, &m.paths[i]);
                 prediction.probs[mode] = p;
             }
-            outcomes[*slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
+            outcomes[slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
         }
         Ok(outcomes.into_iter().flatten().collect())
     }
@@ -300,6 +316,7 @@ mod tests {
                 .map(|o| match o {
                     TargetOutcome::Predicted(p) => (**p).clone(),
                     TargetOutcome::NotFeaturised { reason, .. } => panic!("{reason}"),
+                    TargetOutcome::Failed { reason, .. } => panic!("{reason}"),
                 })
                 .collect()
         };
@@ -343,6 +360,7 @@ mod tests {
                     assert_eq!((*at, index), (7, 7), "{reason}");
                     assert!(matches!(reason, FeatureError::HistoryLength { .. }));
                 }
+                TargetOutcome::Failed { reason, .. } => panic!("{reason}"),
             }
         }
         // The same answers one target at a time.
@@ -360,6 +378,7 @@ mod tests {
             let pick = |o: &TargetOutcome| match o {
                 TargetOutcome::Predicted(p) => (**p).clone(),
                 TargetOutcome::NotFeaturised { reason, .. } => panic!("{reason}"),
+                TargetOutcome::Failed { reason, .. } => panic!("{reason}"),
             };
             let in_scene = outcomes
                 .iter()

@@ -160,12 +160,17 @@ pub enum AgentStatus {
     DuplicateTrackId = 6,
     /// The agent type code was unknown.
     BadAgentType = 7,
-    /// The predictor failed on this agent.
+    /// The predictor failed on this agent (an error, a non-finite output, a failed
+    /// worker): no prediction; the modes are all zero.
     PredictorError = 8,
+    /// The predictor answers with probabilities only and carries no trajectory (the
+    /// no-op predictor of `lampd bench ipc`): the modes are all zero and mean nothing.
+    NoTrajectory = 9,
 }
 
 impl AgentStatus {
-    /// Whether the agent's modes hold a usable prediction.
+    /// Whether the agent's modes hold a usable prediction ([`AgentStatus::NoTrajectory`]
+    /// does not).
     pub fn has_prediction(self) -> bool {
         matches!(
             self,

@@ -3,9 +3,15 @@
 //!
 //! Rules, in the order they are applied:
 //! 1. The header is copied out first; `agent_count` over [`MAX_AGENTS`] is
-//!    [`SceneError::TooManyAgents`], a capture time of zero is [`SceneError::BadHeader`], a
-//!    capture time earlier than the last accepted scene's (stream validators only) is
-//!    [`SceneError::TimeWentBackwards`].
+//!    [`SceneError::TooManyAgents`], a capture time of zero is [`SceneError::BadHeader`].
+//!    Stream validators then check time: a capture time more than
+//!    [`ValidationLimits::max_capture_lead_ns`] ahead of the validator's clock
+//!    (`CLOCK_MONOTONIC`, [`crate::monotonic_ns`]) is [`SceneError::CaptureAhead`]
+//!    (answered as a bad header), and a capture time earlier than the last accepted
+//!    scene *of the same source* (publisher) is [`SceneError::TimeWentBackwards`].
+//!    A refused scene never becomes the reference, so no scene, however stamped, can
+//!    make the later scenes of another publisher be refused, nor those of its own
+//!    publisher for longer than the lead margin.
 //! 2. Two filled agents with one track id: both are [`AgentStatus::DuplicateTrackId`].
 //! 3. An unknown type code: [`AgentStatus::BadAgentType`].
 //! 4. An observed step with a non-finite number, or a position beyond
@@ -54,6 +60,23 @@ pub enum SceneError {
         /// The last accepted capture time.
         last_ns: u64,
     },
+    /// The capture time was further ahead of the validator's clock than the margin
+    /// allows: a clock or unit error of the publisher, never taken as the reference.
+    #[error(
+        "scene {sequence}: capture time {capture_time_ns} ns is {lead_ns} ns ahead of the daemon's CLOCK_MONOTONIC ({now_ns} ns), more than the {max_lead_ns} ns allowed"
+    )]
+    CaptureAhead {
+        /// The scene's sequence number.
+        sequence: u64,
+        /// Its capture time.
+        capture_time_ns: u64,
+        /// The validator's clock when it checked.
+        now_ns: u64,
+        /// How far ahead the capture time was.
+        lead_ns: u64,
+        /// [`ValidationLimits::max_capture_lead_ns`].
+        max_lead_ns: u64,
+    },
     /// A header field was out of range.
     #[error("scene {sequence}: header field {field} = {value} is out of range")]
     BadHeader {
@@ -72,7 +95,9 @@ impl SceneError {
         match self {
             SceneError::TooManyAgents { .. } => SceneStatus::TooManyAgents,
             SceneError::TimeWentBackwards { .. } => SceneStatus::TimeWentBackwards,
-            SceneError::BadHeader { .. } => SceneStatus::BadHeader,
+            SceneError::BadHeader { .. } | SceneError::CaptureAhead { .. } => {
+                SceneStatus::BadHeader
+            }
         }
     }
 }
@@ -84,15 +109,58 @@ pub struct ValidationLimits {
     pub max_speed_mps: f32,
     /// Largest plausible |x| or |y|, metres (default 1e7).
     pub max_coordinate_m: f32,
+    /// How far a capture time may be ahead of the validator's `CLOCK_MONOTONIC`, ns
+    /// (stream validators; default [`DEFAULT_MAX_CAPTURE_LEAD_NS`]). A scene is captured
+    /// before it is published, so on one host its capture time is never ahead of the
+    /// daemon's clock; the margin only absorbs rounding of a publisher's own timestamps.
+    pub max_capture_lead_ns: u64,
 }
+
+/// Default of [`ValidationLimits::max_capture_lead_ns`]: 100 ms.
+pub const DEFAULT_MAX_CAPTURE_LEAD_NS: u64 = 100_000_000;
+
+/// Most publishers whose last capture time a stream validator remembers; the one heard
+/// from least recently is forgotten first (so a publisher restarted with a new id, or
+/// gone, costs nothing).
+pub const MAX_TIME_SOURCES: usize = 64;
 
 impl Default for ValidationLimits {
     fn default() -> Self {
         ValidationLimits {
             max_speed_mps: 100.0,
             max_coordinate_m: 1.0e7,
+            max_capture_lead_ns: DEFAULT_MAX_CAPTURE_LEAD_NS,
         }
     }
+}
+
+/// Where a scene of a stream came from and when it is checked: time order is kept per
+/// `source`, and the capture time is held to `now_ns`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamStamp {
+    /// The publisher (for the daemon: iceoryx2's unique id of the sending publisher).
+    pub source: u128,
+    /// The validator's clock, `CLOCK_MONOTONIC` ns ([`crate::monotonic_ns`]).
+    pub now_ns: u64,
+}
+
+impl StreamStamp {
+    /// A scene of `source`, checked now.
+    pub fn now(source: u128) -> StreamStamp {
+        StreamStamp {
+            source,
+            now_ns: crate::monotonic_ns(),
+        }
+    }
+}
+
+/// The last accepted capture time of one publisher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct TimeSource {
+    source: u128,
+    last_capture_time_ns: u64,
+    /// The validator's scene counter when this source was last accepted (for eviction).
+    last_seen: u64,
 }
 
 /// One target agent of the snapshot (its `predict` flag set), in snapshot order.
@@ -121,6 +189,9 @@ pub enum Histories {
 /// What validation produces; reusable, so the serve loop allocates nothing per scene.
 #[derive(Debug, Clone, Default)]
 pub struct Validated {
+    /// The snapshot's header as validation copied it (once) from shared memory: what
+    /// an answer echoes, whatever the writer changes afterwards.
+    pub header: SceneHeader,
     /// The checked scene: every accepted agent, in snapshot order (no agents when
     /// validated with [`Histories::Skip`]).
     pub scene: Scene,
@@ -131,25 +202,33 @@ pub struct Validated {
     pub agents_rejected: u32,
 }
 
-/// A validator; a stream validator also checks that capture times never go backwards.
+/// A validator; a stream validator also checks capture times: not ahead of its clock by
+/// more than the margin, and never going backwards within one publisher.
 #[derive(Debug, Clone)]
 pub struct Validator {
     bounds: Bounds,
     check_time_order: bool,
-    last_capture_time_ns: u64,
+    max_capture_lead_ns: u64,
+    sources: Vec<TimeSource>,
+    accepted: u64,
     ids: Vec<(u64, u16)>,
-    duplicate: Vec<bool>,
+    /// Each filled agent's track id as read (once) from the snapshot, and whether
+    /// another agent shares it.
+    track_ids: Vec<(u64, bool)>,
 }
 
 impl Validator {
-    /// A validator for one stream of scenes (capture times must not decrease).
+    /// A validator for a stream of scenes from one or more publishers (capture times of
+    /// each must not decrease, nor lead the clock by more than the margin).
     pub fn stream(limits: ValidationLimits) -> Validator {
         Validator {
             bounds: Bounds::new(&limits),
             check_time_order: true,
-            last_capture_time_ns: 0,
+            max_capture_lead_ns: limits.max_capture_lead_ns,
+            sources: Vec::with_capacity(MAX_TIME_SOURCES),
+            accepted: 0,
             ids: Vec::with_capacity(MAX_AGENTS),
-            duplicate: vec![false; MAX_AGENTS],
+            track_ids: Vec::with_capacity(MAX_AGENTS),
         }
     }
 
@@ -161,13 +240,22 @@ impl Validator {
         }
     }
 
-    /// Forgets the last capture time (a publisher restarted its clock).
+    /// Forgets the last capture time of every publisher.
     pub fn reset_time_order(&mut self) {
-        self.last_capture_time_ns = 0;
+        self.sources.clear();
+    }
+
+    /// The last accepted capture time of `source`, if the validator remembers one.
+    pub fn last_capture_time_ns(&self, source: u128) -> Option<u64> {
+        self.sources
+            .iter()
+            .find(|s| s.source == source)
+            .map(|s| s.last_capture_time_ns)
     }
 
     /// Validates `snapshot` into `out` (overwritten, its buffers reused), copying the
-    /// accepted agents' histories into `out.scene`.
+    /// accepted agents' histories into `out.scene`. Stream validators take it as a scene
+    /// of source 0, checked now ([`Validator::validate_stamped`] names the source).
     pub fn validate_into(
         &mut self,
         snapshot: &SceneSnapshot,
@@ -178,15 +266,38 @@ impl Validator {
 
     /// Validates `snapshot` into `out` (overwritten, its buffers reused); `histories`
     /// says whether the accepted agents' histories are copied into `out.scene`. The
-    /// checks, statuses and targets are the same either way.
+    /// checks, statuses and targets are the same either way. Stream validators take it
+    /// as a scene of source 0, checked now.
     pub fn validate_with(
         &mut self,
         snapshot: &SceneSnapshot,
         out: &mut Validated,
         histories: Histories,
     ) -> Result<(), SceneError> {
+        let stamp = if self.check_time_order {
+            StreamStamp::now(0)
+        } else {
+            StreamStamp {
+                source: 0,
+                now_ns: 0,
+            }
+        };
+        self.validate_stamped(snapshot, out, histories, stamp)
+    }
+
+    /// Validates `snapshot` like [`Validator::validate_with`], as a scene of
+    /// `stamp.source` checked at `stamp.now_ns` (stream validators; independent ones
+    /// ignore the stamp).
+    pub fn validate_stamped(
+        &mut self,
+        snapshot: &SceneSnapshot,
+        out: &mut Validated,
+        histories: Histories,
+        stamp: StreamStamp,
+    ) -> Result<(), SceneError> {
         // Copy the header out before trusting anything in it.
         let header: SceneHeader = snapshot.header;
+        out.header = header;
         out.targets.clear();
         out.agents_rejected = 0;
         out.scene.sequence = header.sequence;
@@ -209,39 +320,78 @@ impl Validator {
                 value: 0,
             });
         }
-        if self.check_time_order && header.capture_time_ns < self.last_capture_time_ns {
-            out.scene.agents.clear();
-            return Err(SceneError::TimeWentBackwards {
-                sequence: header.sequence,
-                capture_time_ns: header.capture_time_ns,
-                last_ns: self.last_capture_time_ns,
-            });
+        if self.check_time_order {
+            let lead_ns = header.capture_time_ns.saturating_sub(stamp.now_ns);
+            if lead_ns > self.max_capture_lead_ns {
+                out.scene.agents.clear();
+                return Err(SceneError::CaptureAhead {
+                    sequence: header.sequence,
+                    capture_time_ns: header.capture_time_ns,
+                    now_ns: stamp.now_ns,
+                    lead_ns,
+                    max_lead_ns: self.max_capture_lead_ns,
+                });
+            }
+            if let Some(last_ns) = self.last_capture_time_ns(stamp.source)
+                && header.capture_time_ns < last_ns
+            {
+                out.scene.agents.clear();
+                return Err(SceneError::TimeWentBackwards {
+                    sequence: header.sequence,
+                    capture_time_ns: header.capture_time_ns,
+                    last_ns,
+                });
+            }
         }
         let wire_agents = &snapshot.agents[..count];
         self.mark_duplicates(wire_agents);
-        check_agents(wire_agents, &self.duplicate, &self.bounds, histories, out);
+        check_agents(wire_agents, &self.track_ids, &self.bounds, histories, out);
         if self.check_time_order {
-            self.last_capture_time_ns = header.capture_time_ns;
+            self.accept_time(stamp.source, header.capture_time_ns);
         }
         Ok(())
     }
 
-    /// Sets `self.duplicate[i]` for every agent whose track id another agent shares.
+    /// Makes `capture_time_ns` the reference of `source`; a new source beyond
+    /// [`MAX_TIME_SOURCES`] takes the place of the one accepted least recently.
+    fn accept_time(&mut self, source: u128, capture_time_ns: u64) {
+        self.accepted += 1;
+        let seen = self.accepted;
+        if let Some(s) = self.sources.iter_mut().find(|s| s.source == source) {
+            s.last_capture_time_ns = capture_time_ns;
+            s.last_seen = seen;
+            return;
+        }
+        let entry = TimeSource {
+            source,
+            last_capture_time_ns: capture_time_ns,
+            last_seen: seen,
+        };
+        if self.sources.len() < MAX_TIME_SOURCES {
+            self.sources.push(entry);
+        } else if let Some(oldest) = self.sources.iter_mut().min_by_key(|s| s.last_seen) {
+            *oldest = entry;
+        }
+    }
+
+    /// Reads every filled agent's track id once into `self.track_ids`, marking those
+    /// another agent shares; validation uses these copies from then on.
     fn mark_duplicates(&mut self, agents: &[WireAgent]) {
+        self.track_ids.clear();
+        self.track_ids
+            .extend(agents.iter().map(|a| (a.track_id, false)));
         self.ids.clear();
         self.ids.extend(
-            agents
+            self.track_ids
                 .iter()
                 .enumerate()
-                .map(|(i, a)| (a.track_id, i as u16)),
+                .map(|(i, &(id, _))| (id, i as u16)),
         );
         self.ids.sort_unstable();
-        self.duplicate.clear();
-        self.duplicate.resize(agents.len(), false);
         for pair in self.ids.windows(2) {
             if pair[0].0 == pair[1].0 {
-                self.duplicate[pair[0].1 as usize] = true;
-                self.duplicate[pair[1].1 as usize] = true;
+                self.track_ids[pair[0].1 as usize].1 = true;
+                self.track_ids[pair[1].1 as usize].1 = true;
             }
         }
     }
@@ -382,7 +532,7 @@ fn history_status(history: &[WireState; HISTORY_STEPS], b: &Bounds) -> AgentStat
 /// CPU has) and fills `out`'s agents, targets and rejection count.
 fn check_agents(
     agents: &[WireAgent],
-    duplicate: &[bool],
+    track_ids: &[(u64, bool)],
     b: &Bounds,
     histories: Histories,
     out: &mut Validated,
@@ -397,47 +547,47 @@ fn check_agents(
         {
             // SAFETY: the CPU has every feature the function is compiled for (checked
             // just above); the code is the same safe Rust as `check_agents_body`.
-            unsafe { check_agents_avx512(agents, duplicate, b, histories, out) };
+            unsafe { check_agents_avx512(agents, track_ids, b, histories, out) };
             return;
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: as above, for AVX2.
-            unsafe { check_agents_avx2(agents, duplicate, b, histories, out) };
+            unsafe { check_agents_avx2(agents, track_ids, b, histories, out) };
             return;
         }
     }
-    check_agents_body(agents, duplicate, b, histories, out);
+    check_agents_body(agents, track_ids, b, histories, out);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2")]
 fn check_agents_avx512(
     agents: &[WireAgent],
-    duplicate: &[bool],
+    track_ids: &[(u64, bool)],
     b: &Bounds,
     histories: Histories,
     out: &mut Validated,
 ) {
-    check_agents_body(agents, duplicate, b, histories, out);
+    check_agents_body(agents, track_ids, b, histories, out);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn check_agents_avx2(
     agents: &[WireAgent],
-    duplicate: &[bool],
+    track_ids: &[(u64, bool)],
     b: &Bounds,
     histories: Histories,
     out: &mut Validated,
 ) {
-    check_agents_body(agents, duplicate, b, histories, out);
+    check_agents_body(agents, track_ids, b, histories, out);
 }
 
 /// The loop of [`check_agents`], inlined into each instruction-set variant.
 #[inline(always)]
 fn check_agents_body(
     agents: &[WireAgent],
-    duplicate: &[bool],
+    track_ids: &[(u64, bool)],
     b: &Bounds,
     histories: Histories,
     out: &mut Validated,
@@ -446,12 +596,12 @@ fn check_agents_body(
         out.scene.agents.clear();
     }
     let mut accepted = 0usize;
-    for (index, wire) in agents.iter().enumerate() {
-        // Copy the small per-agent fields out once: another process may change them.
-        let track_id = wire.track_id;
+    for (index, (wire, &(track_id, duplicate))) in agents.iter().zip(track_ids).enumerate() {
+        // Copy the small per-agent fields out once: another process may change them
+        // (the track id was read once by the duplicate check).
         let type_code = wire.agent_type;
         let predict = wire.predict != 0;
-        let status = if duplicate.get(index).copied().unwrap_or(false) {
+        let status = if duplicate {
             AgentStatus::DuplicateTrackId
         } else if let Some(agent_type) = AgentType::from_code(type_code) {
             match histories {
@@ -645,15 +795,125 @@ mod tests {
         let mut val = Validator::stream(ValidationLimits::default());
         let mut out = Validated::default();
         let mut b = good(2);
-        val.validate_into(&b, &mut out).unwrap();
+        let at = |now_ns| StreamStamp { source: 1, now_ns };
+        val.validate_stamped(&b, &mut out, Histories::Copy, at(5_000_000_000))
+            .unwrap();
         b.header.capture_time_ns = 500;
-        let e = val.validate_into(&b, &mut out).unwrap_err();
+        let e = val
+            .validate_stamped(&b, &mut out, Histories::Copy, at(5_000_000_000))
+            .unwrap_err();
         assert_eq!(e.status(), SceneStatus::TimeWentBackwards);
         b.header.capture_time_ns = 2_000_000_000;
-        val.validate_into(&b, &mut out).unwrap();
+        val.validate_stamped(&b, &mut out, Histories::Copy, at(5_000_000_000))
+            .unwrap();
         b.header.capture_time_ns = 0;
-        let e = val.validate_into(&b, &mut out).unwrap_err();
+        let e = val
+            .validate_stamped(&b, &mut out, Histories::Copy, at(5_000_000_000))
+            .unwrap_err();
         assert_eq!(e.status(), SceneStatus::BadHeader);
+    }
+
+    const SECOND: u64 = 1_000_000_000;
+
+    /// Validates `b` stamped with capture time `capture`, from `source`, at `now`.
+    fn stamped(
+        val: &mut Validator,
+        b: &mut SceneSnapshot,
+        capture: u64,
+        source: u128,
+        now: u64,
+    ) -> Result<(), SceneError> {
+        b.header.capture_time_ns = capture;
+        let mut out = Validated::default();
+        val.validate_stamped(
+            b,
+            &mut out,
+            Histories::Copy,
+            StreamStamp {
+                source,
+                now_ns: now,
+            },
+        )
+    }
+
+    #[test]
+    fn a_capture_time_far_ahead_is_a_bad_header_and_never_the_reference() {
+        let mut val = Validator::stream(ValidationLimits::default());
+        let mut b = good(2);
+        let now = 100 * SECOND;
+        stamped(&mut val, &mut b, now - SECOND / 10, 7, now).unwrap();
+        // One scene an hour in the future (a clock step), then one with milliseconds
+        // read as nanoseconds times a million (a unit slip): both refused as bad headers.
+        for ahead in [now + 3600 * SECOND, now * 1_000_000] {
+            let e = stamped(&mut val, &mut b, ahead, 7, now).unwrap_err();
+            assert!(matches!(e, SceneError::CaptureAhead { .. }), "{e}");
+            assert_eq!(e.status(), SceneStatus::BadHeader);
+        }
+        assert_eq!(val.last_capture_time_ns(7), Some(now - SECOND / 10));
+        // The real scenes that follow are served, not refused as going backwards.
+        for k in 1..=5 {
+            stamped(&mut val, &mut b, now + k * SECOND / 10, 7, now + k * SECOND / 10).unwrap();
+        }
+        // Within the margin is accepted; just past it is not.
+        let later = now + SECOND;
+        stamped(&mut val, &mut b, later + DEFAULT_MAX_CAPTURE_LEAD_NS, 7, later).unwrap();
+        let e = stamped(&mut val, &mut b, later + DEFAULT_MAX_CAPTURE_LEAD_NS + 1, 7, later)
+            .unwrap_err();
+        assert!(
+            matches!(e, SceneError::CaptureAhead { lead_ns, .. } if lead_ns == DEFAULT_MAX_CAPTURE_LEAD_NS + 1),
+            "{e}"
+        );
+        // Independent validators (requests) keep no reference and check no lead.
+        let mut requests = Validator::independent(ValidationLimits::default());
+        stamped(&mut requests, &mut b, u64::MAX, 7, now).unwrap();
+        stamped(&mut requests, &mut b, 1, 7, now).unwrap();
+    }
+
+    #[test]
+    fn time_order_is_kept_per_publisher() {
+        let mut val = Validator::stream(ValidationLimits::default());
+        let mut b = good(2);
+        let now = 1000 * SECOND;
+        // Publisher 1 runs ahead of publisher 2 (another clock base, a restart): both
+        // are served.
+        stamped(&mut val, &mut b, 900 * SECOND, 1, now).unwrap();
+        stamped(&mut val, &mut b, 10 * SECOND, 2, now).unwrap();
+        stamped(&mut val, &mut b, 11 * SECOND, 2, now).unwrap();
+        stamped(&mut val, &mut b, 901 * SECOND, 1, now).unwrap();
+        // Each one's own order is still kept.
+        let e = stamped(&mut val, &mut b, 900 * SECOND, 1, now).unwrap_err();
+        assert_eq!(
+            e,
+            SceneError::TimeWentBackwards {
+                sequence: 7,
+                capture_time_ns: 900 * SECOND,
+                last_ns: 901 * SECOND
+            }
+        );
+        // A unit slip (microseconds for nanoseconds) refuses that scene alone.
+        let e = stamped(&mut val, &mut b, 12 * SECOND / 1000, 2, now).unwrap_err();
+        assert_eq!(e.status(), SceneStatus::TimeWentBackwards);
+        stamped(&mut val, &mut b, 12 * SECOND, 2, now).unwrap();
+        stamped(&mut val, &mut b, 902 * SECOND, 1, now).unwrap();
+    }
+
+    #[test]
+    fn the_least_recent_publisher_is_forgotten_first() {
+        let mut val = Validator::stream(ValidationLimits::default());
+        let mut b = good(1);
+        let now = 1000 * SECOND;
+        for source in 0..MAX_TIME_SOURCES as u128 {
+            stamped(&mut val, &mut b, 500 * SECOND, source, now).unwrap();
+        }
+        // Source 0 is heard from again, so source 1 is now the least recent.
+        stamped(&mut val, &mut b, 501 * SECOND, 0, now).unwrap();
+        stamped(&mut val, &mut b, 1, 9999, now).unwrap();
+        assert_eq!(val.last_capture_time_ns(1), None);
+        assert_eq!(val.last_capture_time_ns(0), Some(501 * SECOND));
+        assert_eq!(val.last_capture_time_ns(9999), Some(1));
+        assert_eq!(val.last_capture_time_ns(2), Some(500 * SECOND));
+        // A forgotten publisher starts afresh.
+        stamped(&mut val, &mut b, 2, 1, now).unwrap();
     }
 
     #[test]

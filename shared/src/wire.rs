@@ -84,7 +84,7 @@ impl SceneStatus {
 
 impl AgentStatus {
     /// All statuses, in wire-code order.
-    pub const ALL: [AgentStatus; 9] = [
+    pub const ALL: [AgentStatus; 10] = [
         AgentStatus::Ok,
         AgentStatus::FallbackLane,
         AgentStatus::FallbackKinematic,
@@ -94,6 +94,7 @@ impl AgentStatus {
         AgentStatus::DuplicateTrackId,
         AgentStatus::BadAgentType,
         AgentStatus::PredictorError,
+        AgentStatus::NoTrajectory,
     ];
 
     /// The status for a wire code, or `None` for an unknown code.
@@ -239,18 +240,25 @@ pub struct WireAgentPrediction {
 impl WireAgentPrediction {
     /// Writes a checked prediction into this entry (every byte of it).
     pub fn write(&mut self, agent_index: u16, p: &AgentPrediction) {
-        self.write_header(p.track_id, agent_index, p.status, &p.probs);
+        self.write_ids(p.track_id, agent_index, p.status, &p.probs);
         self.modes = p.modes;
     }
 
-    /// Writes the track id, index, status and probabilities, leaving the points as they are.
-    pub fn write_header(
+    /// Writes an entry without a trajectory (every byte of it: the points are zeroed, so
+    /// nothing of an earlier set stays in the slot): a rejected agent, a failed
+    /// prediction, or the no-op predictor's [`AgentStatus::NoTrajectory`].
+    pub fn write_without_trajectory(
         &mut self,
         track_id: u64,
         agent_index: u16,
         status: AgentStatus,
         probs: &[f32; MODES],
     ) {
+        self.write_ids(track_id, agent_index, status, probs);
+        self.modes = [[[0.0; 2]; FUTURE_STEPS]; MODES];
+    }
+
+    fn write_ids(&mut self, track_id: u64, agent_index: u16, status: AgentStatus, probs: &[f32; MODES]) {
         self.track_id = track_id;
         self.agent_index = agent_index;
         self.status = status.code();
@@ -354,10 +362,54 @@ pub struct LatencySummary {
     pub count: u64,
 }
 
+/// The last failure of the daemon itself, carried in [`DaemonStatus::last_error`].
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum DaemonErrorCode {
+    /// Nothing failed since start.
+    #[default]
+    None = 0,
+    /// An inference worker panicked or ended; it was replaced.
+    WorkerFailed = 1,
+    /// The predictor failed on a whole scene.
+    PredictorFailed = 2,
+    /// A prediction set or a heartbeat could not be loaned, sent or notified.
+    PublishFailed = 3,
+    /// Receiving scenes or requests failed.
+    ReceiveFailed = 4,
+    /// A response to a request could not be loaned or sent.
+    ResponseFailed = 5,
+    /// A replacement worker could not be started (node, publisher or predictor).
+    WorkerStartFailed = 6,
+}
+
+impl DaemonErrorCode {
+    /// All codes, in wire-code order.
+    pub const ALL: [DaemonErrorCode; 7] = [
+        DaemonErrorCode::None,
+        DaemonErrorCode::WorkerFailed,
+        DaemonErrorCode::PredictorFailed,
+        DaemonErrorCode::PublishFailed,
+        DaemonErrorCode::ReceiveFailed,
+        DaemonErrorCode::ResponseFailed,
+        DaemonErrorCode::WorkerStartFailed,
+    ];
+
+    /// The code for a wire value, or `None` for an unknown one.
+    pub fn from_code(code: u32) -> Option<DaemonErrorCode> {
+        Self::ALL.get(code as usize).copied()
+    }
+
+    /// The wire value of this code.
+    pub fn code(self) -> u32 {
+        self as u32
+    }
+}
+
 /// The daemon's heartbeat on `<namespace>/status`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("lamp.status.v1")]
+#[type_name("lamp.status.v2")]
 pub struct DaemonStatus {
     /// Heartbeat counter, from 1.
     pub heartbeat: u64,
@@ -369,8 +421,8 @@ pub struct DaemonStatus {
     pub mode: u32,
     /// Inference workers (0: the IPC thread predicts inline).
     pub workers: u32,
-    /// Padding, written as zero.
-    pub reserved: u32,
+    /// [`DaemonErrorCode`] of the daemon's last failure (0: none since start).
+    pub last_error: u32,
     /// What is served.
     pub model_id: ModelId,
     /// Scenes taken from `<namespace>/scene`.
@@ -389,4 +441,17 @@ pub struct DaemonStatus {
     pub last_sequence: u64,
     /// Time from receiving a scene to publishing its set, since start.
     pub serve_latency: LatencySummary,
+    /// Workers that panicked or ended and were replaced, since start.
+    pub worker_restarts: u64,
+    /// Requests answered with a scene status other than Ok (refused).
+    pub requests_refused: u64,
+    /// When the last failure happened, `CLOCK_MONOTONIC` ns (0: none since start).
+    pub last_error_time_ns: u64,
+}
+
+impl DaemonStatus {
+    /// The last failure, or `None` for a code this build does not know.
+    pub fn last_error(&self) -> Option<DaemonErrorCode> {
+        DaemonErrorCode::from_code(self.last_error)
+    }
 }

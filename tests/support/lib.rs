@@ -234,6 +234,73 @@ impl Drop for Child {
     }
 }
 
+/// What a process that ran to its end left: its exit status, stdout and stderr.
+#[derive(Debug)]
+pub struct Finished {
+    /// Exit status.
+    pub status: std::process::ExitStatus,
+    /// Everything it printed on stdout.
+    pub stdout: String,
+    /// Everything it printed on stderr.
+    pub stderr: String,
+}
+
+/// Runs `name` (a workspace binary) with `args` to its end, capturing stdout and stderr;
+/// kills it and fails when it runs longer than `timeout`.
+pub fn run_to_end(name: &str, args: &[String], timeout: Duration) -> anyhow::Result<Finished> {
+    use std::io::Read;
+    let path = bin_path(name)?;
+    let mut child = Command::new(&path)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .with_context(|| format!("starting {}", path.display()))?;
+    let mut out = child.stdout.take().context("child stdout")?;
+    let mut err = child.stderr.take().context("child stderr")?;
+    let out_reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = out.read_to_string(&mut s);
+        s
+    });
+    let err_reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = err.read_to_string(&mut s);
+        s
+    });
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait()? {
+            break status;
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            let _ = child.wait();
+            bail!("{name} did not exit within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    Ok(Finished {
+        status,
+        stdout: out_reader.join().unwrap_or_default(),
+        stderr: err_reader.join().unwrap_or_default(),
+    })
+}
+
+/// Runs `lampd <subcommand>` in `ns` with extra flags to its end (see [`run_to_end`]).
+pub fn run_lampd(
+    ns: &Namespace,
+    subcommand: &str,
+    extra: &[&str],
+    timeout: Duration,
+) -> anyhow::Result<Finished> {
+    let mut args = vec![subcommand.to_string()];
+    args.extend(ns.args());
+    args.extend(extra.iter().map(|s| s.to_string()));
+    run_to_end("lampd", &args, timeout)
+}
+
 /// Starts the real `lampd serve` in `ns`, with extra flags.
 pub fn spawn_lampd(ns: &Namespace, extra: &[&str]) -> anyhow::Result<Child> {
     let mut args = vec!["serve".to_string()];

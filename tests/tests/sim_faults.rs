@@ -84,7 +84,9 @@ fn fault_then_clean(tag: &str, faults: &[&str], rate: f64) -> Value {
     let faulty = run_stream(&ns, faults, 40, rate, 1, &[]);
     assert!(faulty["count"].as_u64().unwrap_or(0) > 0, "{faulty}");
     // The daemon keeps serving: a clean stream afterwards is answered, all Ok.
-    let clean = run_stream(&ns, &[], 10, 20.0, 1000, &["--time-offset-s", "3600"]);
+    // A new publisher: time order is kept per publisher, so it needs no clock offset to
+    // follow a stream that ran ahead.
+    let clean = run_stream(&ns, &[], 10, 20.0, 1000, &[]);
     assert!(clean["count"].as_u64().unwrap_or(0) > 0, "{clean}");
     assert_eq!(scene_status(&clean, "Ok"), clean["count"].as_u64().unwrap());
     assert!(lampd.terminate(Duration::from_secs(10)).unwrap().success());

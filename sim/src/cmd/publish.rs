@@ -27,8 +27,9 @@ pub struct PublishArgs {
     /// How long to wait for the daemon to come up, seconds.
     #[arg(long, default_value_t = 30.0)]
     wait_s: f64,
-    /// Capture times start this many seconds after now (to follow a stream that ran
-    /// ahead of the clock, with gaps say).
+    /// Capture times start this many seconds later (a fault of its own: lampd refuses
+    /// capture times ahead of its clock by more than `[validation] max_capture_lead_ms`
+    /// as bad headers).
     #[arg(long, default_value_t = 0.0)]
     time_offset_s: f64,
     /// Print `published <seq>` after each scene.
@@ -37,6 +38,27 @@ pub struct PublishArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
+}
+
+/// Scenes over which the capture lead of an unbounded stream is planned (an hour at
+/// 10 Hz); a faster or gappy stream that runs longer may get ahead of the clock.
+const LEAD_HORIZON_SCENES: u64 = 36_000;
+
+/// How far ahead of its earliest send time (from the first scene's) the capture time
+/// of the first `scenes` scenes runs at most, ns: the capture offset of each scene less
+/// the tick it waits for (scenes in a burst wait for none).
+fn capture_lead_ns(replay: &Replay, scenes: u64, period: Option<Duration>) -> u64 {
+    let period_ns = period.map_or(0, |p| p.as_nanos() as i64);
+    let start = replay.start_sequence();
+    let (mut next_tick, mut sent_at, mut lead) = (0i64, 0i64, 0i64);
+    for seq in start..start.saturating_add(scenes) {
+        if !replay.in_burst(seq) {
+            sent_at = next_tick;
+            next_tick = next_tick.saturating_add(period_ns);
+        }
+        lead = lead.max(replay.capture_offset_ns(seq).saturating_sub(sent_at));
+    }
+    lead.max(0) as u64
 }
 
 /// Runs the publisher.
@@ -55,7 +77,18 @@ pub fn run(args: PublishArgs) -> anyhow::Result<()> {
         Ok((lamp, publisher))
     })?;
     let period = (args.rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / args.rate_hz));
-    let time_base = monotonic_ns() + (args.time_offset_s.max(0.0) * 1e9) as u64;
+    // Frames are 100 ms apart in capture time whatever the publishing rate, and gaps
+    // skip frames: start the capture clock far enough back that no planned scene is
+    // stamped ahead of the moment it is sent (lampd refuses scenes from the future).
+    let planned = if args.count > 0 {
+        args.count
+    } else if args.duration_s > 0.0 && args.rate_hz > 0.0 {
+        (args.duration_s * args.rate_hz).ceil() as u64 + 1
+    } else {
+        LEAD_HORIZON_SCENES
+    };
+    let lead = capture_lead_ns(&replay, planned, period);
+    let time_base = monotonic_ns().saturating_sub(lead).max(1) + (args.time_offset_s.max(0.0) * 1e9) as u64;
     let start = Instant::now();
     let mut next_tick = Duration::ZERO;
     let (mut published, mut non_finite, mut over_capacity, mut burst, mut first, mut last) =

@@ -1,0 +1,180 @@
+//! End-to-end tests of the daemon's robustness (issue 16): the real `lampd` and client
+//! processes, each test in its own namespace and iceoryx2 root.
+
+use std::time::Duration;
+
+use lamp_client::{Attachment, synthetic};
+use lamp_shared::{AgentStatus, SceneStatus, monotonic_ns};
+use lamp_tests::{Namespace, run_lampd, spawn_lampd, wait_for_daemon};
+
+const UP: Duration = Duration::from_secs(30);
+const LONG: Duration = Duration::from_secs(30);
+const SECOND: u64 = 1_000_000_000;
+
+/// Publishes three synthetic agents (all targets) stamped `capture_ns`; its sequence.
+fn publish(p: &lamp_client::ScenePublisher, seq: u64, capture_ns: u64) -> u64 {
+    let mut w = p.loan().unwrap();
+    w.set_header(seq, capture_ns, 0);
+    synthetic::push_agents(&mut w, 3, 1, 5.0 + seq as f64 * 0.1).unwrap();
+    w.publish().unwrap()
+}
+
+#[test]
+fn a_scene_stamped_in_the_future_is_refused_and_poisons_nothing() {
+    let ns = Namespace::new("future");
+    let _lampd = spawn_lampd(&ns, &["--predictor", "kinematic", "--workers", "1"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    let lamp = Attachment::attach(&ns.settings).unwrap();
+    let first = lamp.scene_publisher().unwrap();
+    let reader = lamp.prediction_reader().unwrap();
+    let status_of = |seq: u64| reader.wait_for(seq, LONG).unwrap().scene_status();
+
+    assert_eq!(status_of(publish(&first, 1, monotonic_ns())), Some(SceneStatus::Ok));
+    // An hour ahead (a clock step), and nanoseconds read from a millisecond clock times a
+    // million (a unit slip): bad headers.
+    let now = monotonic_ns();
+    for (seq, capture) in [(2, now + 3600 * SECOND), (3, now.saturating_mul(1000))] {
+        assert_eq!(
+            status_of(publish(&first, seq, capture)),
+            Some(SceneStatus::BadHeader),
+            "capture {capture} at {now}"
+        );
+    }
+    // The real scenes that follow are served, not refused as going backwards.
+    for seq in 4..8 {
+        assert_eq!(
+            status_of(publish(&first, seq, monotonic_ns())),
+            Some(SceneStatus::Ok),
+            "scene {seq}"
+        );
+    }
+
+    // A second perception process whose clock reads earlier (stamped 10 s back): its
+    // own stream is in order, so it is served, and the first one's is too.
+    let other = Attachment::attach(&ns.settings).unwrap();
+    let second = other.scene_publisher().unwrap();
+    let base = monotonic_ns() - 10 * SECOND;
+    assert_eq!(status_of(publish(&second, 100, base)), Some(SceneStatus::Ok));
+    assert_eq!(
+        status_of(publish(&first, 8, monotonic_ns())),
+        Some(SceneStatus::Ok)
+    );
+    assert_eq!(
+        status_of(publish(&second, 101, base + SECOND / 10)),
+        Some(SceneStatus::Ok)
+    );
+    // Its own order is still kept.
+    assert_eq!(
+        status_of(publish(&second, 102, base)),
+        Some(SceneStatus::TimeWentBackwards)
+    );
+    let set = reader
+        .wait_for(publish(&second, 103, base + SECOND / 5), LONG)
+        .unwrap();
+    assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+    assert!(
+        set.predictions()
+            .iter()
+            .all(|p| p.agent_status() == Some(AgentStatus::Ok))
+    );
+}
+
+#[test]
+fn a_second_daemon_on_the_same_namespace_refuses_to_start_and_the_first_keeps_serving() {
+    let ns = Namespace::new("second");
+    let first = spawn_lampd(&ns, &["--predictor", "kinematic"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    let second = run_lampd(&ns, "serve", &["--predictor", "kinematic"], LONG).unwrap();
+    assert!(!second.status.success(), "{second:?}");
+    assert!(
+        second
+            .stderr
+            .contains(&format!("already served by lampd pid {}", first.pid())),
+        "{}",
+        second.stderr
+    );
+    assert!(second.stderr.contains(&ns.settings.namespace), "{}", second.stderr);
+    // The first still answers.
+    let lamp = Attachment::attach(&ns.settings).unwrap();
+    let publisher = lamp.scene_publisher().unwrap();
+    let reader = lamp.prediction_reader().unwrap();
+    let seq = publish(&publisher, 1, monotonic_ns());
+    let set = reader.wait_for(seq, LONG).unwrap();
+    assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+    assert_eq!(set.predictions().len(), 3);
+}
+
+#[test]
+fn lampd_status_prints_the_live_heartbeat_and_fails_without_a_daemon() {
+    let ns = Namespace::new("status");
+    let lampd = spawn_lampd(&ns, &["--predictor", "kinematic", "--workers", "1"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    let out = run_lampd(&ns, "status", &[], LONG).unwrap();
+    assert!(out.status.success(), "{out:?}");
+    assert!(out.stdout.contains("alive"), "{}", out.stdout);
+    assert!(
+        out.stdout.contains(&format!("pid {}", lampd.pid())),
+        "{}",
+        out.stdout
+    );
+    assert!(out.stdout.contains("kinematic-v1"), "{}", out.stdout);
+    assert!(out.stdout.contains("workers restarted 0"), "{}", out.stdout);
+    let json = run_lampd(&ns, "status", &["--json"], LONG).unwrap();
+    assert!(json.status.success(), "{json:?}");
+    let v: serde_json::Value = serde_json::from_str(json.stdout.trim()).unwrap();
+    assert_eq!(v["pid"].as_u64(), Some(u64::from(lampd.pid())));
+    assert_eq!(v["last_error"].as_str(), Some("None"));
+
+    // No daemon in another namespace: a non-zero exit that says so.
+    let empty = Namespace::new("status_none");
+    let out = run_lampd(&empty, "status", &["--timeout-ms", "300"], LONG).unwrap();
+    assert!(!out.status.success(), "{out:?}");
+    assert!(out.stderr.contains("no lampd answers"), "{}", out.stderr);
+}
+
+#[test]
+fn lampd_status_fails_once_the_daemon_died_while_clients_hold_its_services() {
+    let ns = Namespace::new("status_dead");
+    let mut lampd = spawn_lampd(&ns, &["--predictor", "kinematic"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    // A client holds the services (and the last heartbeat stays in the history).
+    let lamp = Attachment::attach(&ns.settings).unwrap();
+    let _reader = lamp.prediction_reader().unwrap();
+    let _status = lamp.status_reader().unwrap();
+    lampd.kill9();
+    let out = run_lampd(&ns, "status", &["--timeout-ms", "500"], LONG).unwrap();
+    assert!(!out.status.success(), "{out:?}");
+    assert!(out.stderr.contains("no lampd answers"), "{}", out.stderr);
+}
+
+#[test]
+fn a_planner_holding_a_view_still_gets_the_newest_set() {
+    let ns = Namespace::new("hold_view");
+    let _lampd = spawn_lampd(&ns, &["--predictor", "kinematic", "--workers", "1"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    let lamp = Attachment::attach(&ns.settings).unwrap();
+    let publisher = lamp.scene_publisher().unwrap();
+    let reader = lamp.prediction_reader().unwrap();
+    let mut status = lamp.status_reader().unwrap();
+    let base = status.wait_newer(0, LONG).unwrap().sets_published;
+    let held = reader
+        .wait_for(publish(&publisher, 1, monotonic_ns()), LONG)
+        .unwrap();
+    // Two more sets queue up while the planner holds the first.
+    let published = |status: &mut lamp_client::StatusReader, n: u64| {
+        let deadline = std::time::Instant::now() + LONG;
+        while status.wait_newer(0, LONG).unwrap().sets_published < base + n {
+            assert!(std::time::Instant::now() < deadline, "the daemon did not answer");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    };
+    publish(&publisher, 2, monotonic_ns());
+    published(&mut status, 2);
+    publish(&publisher, 3, monotonic_ns());
+    published(&mut status, 3);
+    let newest = reader.wait_newest(LONG).unwrap();
+    assert_eq!(newest.header.sequence, 3);
+    // The held view is still good.
+    assert_eq!(held.header.sequence, 1);
+    assert_eq!(held.predictions().len(), 3);
+}
