@@ -524,6 +524,26 @@ struct Listeners {
     request: Listener<ipc::Service>,
 }
 
+/// The error of creating (or opening) `service`. A service that exists with other
+/// settings than this daemon's (left by clients still attached from a daemon started
+/// with another config, or by another version of lampd) says so plainly.
+fn creating_failed(kind: &str, service: &str, e: &dyn std::fmt::Debug) -> anyhow::Error {
+    let detail = format!("{e:?}");
+    let other_settings = ["DoesNotSupport", "Incompatible", "VersionMismatch"]
+        .iter()
+        .any(|k| detail.contains(k));
+    if other_settings {
+        anyhow!(
+            "{kind} service {service} already exists with other settings than this lampd's ({detail}): \
+             clients attached since an earlier daemon with another [ipc] config (or another \
+             lampd version) still hold it; restart them, or start lampd with the settings \
+             it was created with"
+        )
+    } else {
+        anyhow!("creating {kind} service {service}: {detail}")
+    }
+}
+
 fn create_services(
     node: &Node<ipc::Service>,
     config: &ServeConfig,
@@ -543,7 +563,7 @@ fn create_services(
         .enable_safe_overflow(true)
         .max_nodes(ipc.max_nodes)
         .open_or_create()
-        .map_err(|e| anyhow!("creating {}: {e:?}", names.scene))?;
+        .map_err(|e| creating_failed("publish-subscribe", &names.scene, &e))?;
     let scene = scene_factory
         .subscriber_builder()
         .buffer_size(ipc.scene_queue)
@@ -556,7 +576,7 @@ fn create_services(
         .max_listeners(2)
         .max_nodes(ipc.max_nodes)
         .open_or_create()
-        .map_err(|e| anyhow!("creating event {}: {e:?}", names.scene))?;
+        .map_err(|e| creating_failed("event", &names.scene, &e))?;
     let scene_listener = scene_event
         .listener_builder()
         .create()
@@ -576,7 +596,7 @@ fn create_services(
         .enable_safe_overflow(true)
         .max_nodes(ipc.max_nodes)
         .open_or_create()
-        .map_err(|e| anyhow!("creating {}: {e:?}", names.predictions))?;
+        .map_err(|e| creating_failed("publish-subscribe", &names.predictions, &e))?;
     let pred_event = node
         .service_builder(&pred_name)
         .event()
@@ -584,7 +604,7 @@ fn create_services(
         .max_listeners(ipc.max_prediction_readers)
         .max_nodes(ipc.max_nodes)
         .open_or_create()
-        .map_err(|e| anyhow!("creating event {}: {e:?}", names.predictions))?;
+        .map_err(|e| creating_failed("event", &names.predictions, &e))?;
 
     let clients = ipc.max_prediction_readers + ipc.max_scene_publishers;
     let req_name = service_name(&names.predict)?;
@@ -597,7 +617,7 @@ fn create_services(
         .max_response_buffer_size(2)
         .max_nodes(ipc.max_nodes)
         .open_or_create()
-        .map_err(|e| anyhow!("creating {}: {e:?}", names.predict))?;
+        .map_err(|e| creating_failed("request-response", &names.predict, &e))?;
     let server = req_factory
         .server_builder()
         .create()
@@ -609,7 +629,7 @@ fn create_services(
         .max_listeners(2)
         .max_nodes(ipc.max_nodes)
         .open_or_create()
-        .map_err(|e| anyhow!("creating event {}: {e:?}", names.predict))?;
+        .map_err(|e| creating_failed("event", &names.predict, &e))?;
     let request_listener = req_event
         .listener_builder()
         .create()
@@ -626,7 +646,7 @@ fn create_services(
         .enable_safe_overflow(true)
         .max_nodes(ipc.max_nodes)
         .open_or_create()
-        .map_err(|e| anyhow!("creating {}: {e:?}", names.status))?;
+        .map_err(|e| creating_failed("publish-subscribe", &names.status, &e))?;
     let status = status_factory
         .publisher_builder()
         .create()

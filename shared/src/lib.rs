@@ -11,6 +11,8 @@
 //! - [`scene`]: the checked plain types every crate past validation works with: the
 //!   model, the baselines, the metrics and the simulator. [`limits`]: the capacities.
 //! - [`plain`]: zeroed heap values and byte views of the wire types.
+//! - [`fuzzing`]: the checks of the `cargo fuzz` targets in `fuzz/`, replayed on stable
+//!   over the committed corpus by `cargo test`.
 //!
 //! ```
 //! use lamp_shared::{SceneSnapshot, ServiceNames, validate, zeroed_box};
@@ -32,6 +34,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod fuzzing;
 pub mod limits;
 pub mod plain;
 pub mod report;

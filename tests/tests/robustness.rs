@@ -178,3 +178,23 @@ fn a_planner_holding_a_view_still_gets_the_newest_set() {
     assert_eq!(held.header.sequence, 1);
     assert_eq!(held.predictions().len(), 3);
 }
+
+#[test]
+fn a_daemon_restarted_with_other_service_settings_says_so() {
+    let ns = Namespace::new("other_settings");
+    let mut lampd = spawn_lampd(&ns, &["--predictor", "kinematic", "--workers", "1"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    // A planner holds the services past the daemon's death.
+    let lamp = Attachment::attach(&ns.settings).unwrap();
+    let _reader = lamp.prediction_reader().unwrap();
+    lampd.kill9();
+    // More workers need more publishers on <ns>/predictions than the service has.
+    let out = run_lampd(&ns, "serve", &["--predictor", "kinematic", "--workers", "4"], LONG).unwrap();
+    assert!(!out.status.success(), "{out:?}");
+    assert!(
+        out.stderr.contains("already exists with other settings"),
+        "{}",
+        out.stderr
+    );
+    assert!(out.stderr.contains("/predictions"), "{}", out.stderr);
+}

@@ -1,0 +1,10 @@
+//! Patches of a good snapshot: the input is a list of (offset, byte) patches laid over
+//! a snapshot of 128 plausible agents, so the fuzzer reaches the per-agent checks.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+use lamp_shared::fuzzing::check_patched_snapshot;
+
+fuzz_target!(|data: &[u8]| {
+    check_patched_snapshot(data);
+});
