@@ -247,7 +247,10 @@ impl ServeConfig {
         lamp_shared::ValidationLimits {
             max_speed_mps: self.validation.max_speed_mps,
             max_coordinate_m: self.validation.max_coordinate_m,
-            max_capture_lead_ns: self.validation.max_capture_lead_ms.saturating_mul(1_000_000),
+            max_capture_lead_ns: self
+                .validation
+                .max_capture_lead_ms
+                .saturating_mul(1_000_000),
         }
     }
 }

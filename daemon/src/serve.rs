@@ -42,8 +42,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use lamp_predict::Predictor;
 use lamp_shared::{
-    AgentPrediction, AgentStatus, DaemonErrorCode, DaemonStatus, Histories, LatencySummary,
-    MODES, ModelId, PredictionHeader, PredictionSet, SceneHeader, SceneSnapshot, SceneStatus,
+    AgentPrediction, AgentStatus, DaemonErrorCode, DaemonStatus, Histories, LatencySummary, MODES,
+    ModelId, PredictionHeader, PredictionSet, SceneHeader, SceneSnapshot, SceneStatus,
     ServiceNames, StreamStamp, TargetSlot, Validated, Validator, model_id_bytes, monotonic_ns,
 };
 
@@ -344,12 +344,18 @@ impl Engine {
                 continue;
             }
             match outcome {
-                Outcome::NoTrajectory => {
-                    slot.write_without_trajectory(id, index, AgentStatus::NoTrajectory, &UNIFORM_PROBS)
-                }
-                Outcome::Failed => {
-                    slot.write_without_trajectory(id, index, AgentStatus::PredictorError, &[0.0; MODES])
-                }
+                Outcome::NoTrajectory => slot.write_without_trajectory(
+                    id,
+                    index,
+                    AgentStatus::NoTrajectory,
+                    &UNIFORM_PROBS,
+                ),
+                Outcome::Failed => slot.write_without_trajectory(
+                    id,
+                    index,
+                    AgentStatus::PredictorError,
+                    &[0.0; MODES],
+                ),
                 Outcome::Predicted => {
                     // One prediction per accepted target, in order; tolerate a predictor
                     // that skipped or reordered by looking the track up.
@@ -362,11 +368,24 @@ impl Engine {
                     match found {
                         Some(p) if is_finite_prediction(p) => slot.write(index, p),
                         Some(_) => {
-                            tracing::warn!(sequence = header.sequence, track_id = id,
-                                "the predictor's output for this target is not finite");
-                            slot.write_without_trajectory(id, index, AgentStatus::PredictorError, &[0.0; MODES])
+                            tracing::warn!(
+                                sequence = header.sequence,
+                                track_id = id,
+                                "the predictor's output for this target is not finite"
+                            );
+                            slot.write_without_trajectory(
+                                id,
+                                index,
+                                AgentStatus::PredictorError,
+                                &[0.0; MODES],
+                            )
                         }
-                        None => slot.write_without_trajectory(id, index, AgentStatus::PredictorError, &[0.0; MODES]),
+                        None => slot.write_without_trajectory(
+                            id,
+                            index,
+                            AgentStatus::PredictorError,
+                            &[0.0; MODES],
+                        ),
                     }
                 }
             }
@@ -824,9 +843,7 @@ fn worker(index: usize, kit: WorkerKit, held: Arc<Mutex<Held>>, ready: Sender<an
                 shared.record_latency(monotonic_ns().saturating_sub(job.received_ns));
             }
             Err(e) => {
-                shared
-                    .counters
-                    .report_error(DaemonErrorCode::PublishFailed);
+                shared.counters.report_error(DaemonErrorCode::PublishFailed);
                 tracing::warn!(worker = index, error = %e, "publishing a prediction set failed")
             }
         }
@@ -1585,8 +1602,7 @@ mod tests {
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = crossbeam_channel::bounded(1);
         let (c, s) = (config.clone(), stop.clone());
-        let handle =
-            std::thread::spawn(move || serve_with(&c, factory, &s, Some(&ready_tx)));
+        let handle = std::thread::spawn(move || serve_with(&c, factory, &s, Some(&ready_tx)));
         ready_rx
             .recv_timeout(Duration::from_secs(30))
             .expect("the daemon came up");

@@ -33,7 +33,10 @@ fn check(snapshot: &SceneSnapshot) {
                 Ok(()) => {
                     let n = snapshot.header.agent_count as usize;
                     assert!(n <= MAX_AGENTS, "accepted agent_count {n}");
-                    let targets = snapshot.agents[..n].iter().filter(|a| a.predict != 0).count();
+                    let targets = snapshot.agents[..n]
+                        .iter()
+                        .filter(|a| a.predict != 0)
+                        .count();
                     assert_eq!(out.targets.len(), targets, "one slot per target");
                     assert_eq!(out.header, snapshot.header, "the header echoed");
                     if histories == Histories::Copy {

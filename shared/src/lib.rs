@@ -49,7 +49,7 @@ pub use report::{error_report, exit_code};
 pub use scene::*;
 pub use service::{DEFAULT_NAMESPACE, NamespaceError, ServiceNames, monotonic_ns};
 pub use validate::{
-    DEFAULT_MAX_CAPTURE_LEAD_NS, Histories, MAX_TIME_SOURCES, SceneError, StreamStamp,
-    TargetSlot, Validated, ValidationLimits, Validator, validate,
+    DEFAULT_MAX_CAPTURE_LEAD_NS, Histories, MAX_TIME_SOURCES, SceneError, StreamStamp, TargetSlot,
+    Validated, ValidationLimits, Validator, validate,
 };
 pub use wire::*;

@@ -852,13 +852,33 @@ mod tests {
         assert_eq!(val.last_capture_time_ns(7), Some(now - SECOND / 10));
         // The real scenes that follow are served, not refused as going backwards.
         for k in 1..=5 {
-            stamped(&mut val, &mut b, now + k * SECOND / 10, 7, now + k * SECOND / 10).unwrap();
+            stamped(
+                &mut val,
+                &mut b,
+                now + k * SECOND / 10,
+                7,
+                now + k * SECOND / 10,
+            )
+            .unwrap();
         }
         // Within the margin is accepted; just past it is not.
         let later = now + SECOND;
-        stamped(&mut val, &mut b, later + DEFAULT_MAX_CAPTURE_LEAD_NS, 7, later).unwrap();
-        let e = stamped(&mut val, &mut b, later + DEFAULT_MAX_CAPTURE_LEAD_NS + 1, 7, later)
-            .unwrap_err();
+        stamped(
+            &mut val,
+            &mut b,
+            later + DEFAULT_MAX_CAPTURE_LEAD_NS,
+            7,
+            later,
+        )
+        .unwrap();
+        let e = stamped(
+            &mut val,
+            &mut b,
+            later + DEFAULT_MAX_CAPTURE_LEAD_NS + 1,
+            7,
+            later,
+        )
+        .unwrap_err();
         assert!(
             matches!(e, SceneError::CaptureAhead { lead_ns, .. } if lead_ns == DEFAULT_MAX_CAPTURE_LEAD_NS + 1),
             "{e}"

@@ -258,7 +258,13 @@ impl WireAgentPrediction {
         self.modes = [[[0.0; 2]; FUTURE_STEPS]; MODES];
     }
 
-    fn write_ids(&mut self, track_id: u64, agent_index: u16, status: AgentStatus, probs: &[f32; MODES]) {
+    fn write_ids(
+        &mut self,
+        track_id: u64,
+        agent_index: u16,
+        status: AgentStatus,
+        probs: &[f32; MODES],
+    ) {
         self.track_id = track_id;
         self.agent_index = agent_index;
         self.status = status.code();

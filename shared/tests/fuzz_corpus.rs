@@ -27,5 +27,8 @@ fn the_validator_corpus_and_regressions_pass() {
         "validate_mutations",
         lamp_shared::fuzzing::check_patched_snapshot,
     );
-    assert!(bytes > 0 && patches > 0, "no corpus found ({bytes}, {patches})");
+    assert!(
+        bytes > 0 && patches > 0,
+        "no corpus found ({bytes}, {patches})"
+    );
 }

@@ -29,7 +29,10 @@ fn a_scene_stamped_in_the_future_is_refused_and_poisons_nothing() {
     let reader = lamp.prediction_reader().unwrap();
     let status_of = |seq: u64| reader.wait_for(seq, LONG).unwrap().scene_status();
 
-    assert_eq!(status_of(publish(&first, 1, monotonic_ns())), Some(SceneStatus::Ok));
+    assert_eq!(
+        status_of(publish(&first, 1, monotonic_ns())),
+        Some(SceneStatus::Ok)
+    );
     // An hour ahead (a clock step), and nanoseconds read from a millisecond clock times a
     // million (a unit slip): bad headers.
     let now = monotonic_ns();
@@ -54,7 +57,10 @@ fn a_scene_stamped_in_the_future_is_refused_and_poisons_nothing() {
     let other = Attachment::attach(&ns.settings).unwrap();
     let second = other.scene_publisher().unwrap();
     let base = monotonic_ns() - 10 * SECOND;
-    assert_eq!(status_of(publish(&second, 100, base)), Some(SceneStatus::Ok));
+    assert_eq!(
+        status_of(publish(&second, 100, base)),
+        Some(SceneStatus::Ok)
+    );
     assert_eq!(
         status_of(publish(&first, 8, monotonic_ns())),
         Some(SceneStatus::Ok)
@@ -93,7 +99,11 @@ fn a_second_daemon_on_the_same_namespace_refuses_to_start_and_the_first_keeps_se
         "{}",
         second.stderr
     );
-    assert!(second.stderr.contains(&ns.settings.namespace), "{}", second.stderr);
+    assert!(
+        second.stderr.contains(&ns.settings.namespace),
+        "{}",
+        second.stderr
+    );
     // The first still answers.
     let lamp = Attachment::attach(&ns.settings).unwrap();
     let publisher = lamp.scene_publisher().unwrap();
@@ -164,7 +174,10 @@ fn a_planner_holding_a_view_still_gets_the_newest_set() {
     let published = |status: &mut lamp_client::StatusReader, n: u64| {
         let deadline = std::time::Instant::now() + LONG;
         while status.wait_newer(0, LONG).unwrap().sets_published < base + n {
-            assert!(std::time::Instant::now() < deadline, "the daemon did not answer");
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the daemon did not answer"
+            );
             std::thread::sleep(Duration::from_millis(10));
         }
     };
@@ -189,7 +202,13 @@ fn a_daemon_restarted_with_other_service_settings_says_so() {
     let _reader = lamp.prediction_reader().unwrap();
     lampd.kill9();
     // More workers need more publishers on <ns>/predictions than the service has.
-    let out = run_lampd(&ns, "serve", &["--predictor", "kinematic", "--workers", "4"], LONG).unwrap();
+    let out = run_lampd(
+        &ns,
+        "serve",
+        &["--predictor", "kinematic", "--workers", "4"],
+        LONG,
+    )
+    .unwrap();
     assert!(!out.status.success(), "{out:?}");
     assert!(
         out.stderr.contains("already exists with other settings"),

@@ -88,7 +88,8 @@ pub fn run(args: PublishArgs) -> anyhow::Result<()> {
         LEAD_HORIZON_SCENES
     };
     let lead = capture_lead_ns(&replay, planned, period);
-    let time_base = monotonic_ns().saturating_sub(lead).max(1) + (args.time_offset_s.max(0.0) * 1e9) as u64;
+    let time_base =
+        monotonic_ns().saturating_sub(lead).max(1) + (args.time_offset_s.max(0.0) * 1e9) as u64;
     let start = Instant::now();
     let mut next_tick = Duration::ZERO;
     let (mut published, mut non_finite, mut over_capacity, mut burst, mut first, mut last) =
