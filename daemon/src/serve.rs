@@ -1024,6 +1024,43 @@ fn refuse_if_served(
     )
 }
 
+/// Predicts on the IPC thread (scenes with `workers = 0`, and requests), so that a
+/// predictor that panics fails only its scene: the panic is logged and counted like a
+/// failed worker's, the scene is answered `PredictorFailed`, and a fresh predictor from
+/// `factory` replaces the one that panicked.
+fn predict_guarded(
+    engine: &mut Engine,
+    v: &Validated,
+    factory: &PredictorFactory,
+    shared: &Shared,
+) -> Outcome {
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| engine.predict(v)));
+    let outcome = match result {
+        Ok(outcome) => outcome,
+        Err(payload) => {
+            let counters = &shared.counters;
+            counters.worker_restarts.fetch_add(1, Ordering::Relaxed);
+            counters.report_error(DaemonErrorCode::WorkerFailed);
+            tracing::error!(sequence = v.header.sequence, reason = %panic_message(&*payload),
+                "the predictor of the IPC thread panicked; starting a fresh one");
+            match factory() {
+                Ok(predictor) => *engine = Engine::new(predictor),
+                Err(e) => {
+                    counters.report_error(DaemonErrorCode::WorkerStartFailed);
+                    tracing::error!(error = %format!("{e:#}"), "a fresh predictor could not be built; keeping the old one");
+                }
+            }
+            return Outcome::Failed;
+        }
+    };
+    if outcome == Outcome::Failed {
+        shared
+            .counters
+            .report_error(DaemonErrorCode::PredictorFailed);
+    }
+    outcome
+}
+
 struct IpcLoop<'c> {
     config: &'c ServeConfig,
     services: Services,
@@ -1257,12 +1294,12 @@ impl IpcLoop<'_> {
                 self.spare_job = Some(job);
             }
             Ok(()) if self.config.serve.workers == 0 => {
-                let outcome = self.engine.predict(&job.validated);
-                if outcome == Outcome::Failed {
-                    self.shared
-                        .counters
-                        .report_error(DaemonErrorCode::PredictorFailed);
-                }
+                let outcome = predict_guarded(
+                    &mut self.engine,
+                    &job.validated,
+                    &self.kit.factory,
+                    &self.shared,
+                );
                 let engine = &self.engine;
                 let result = self
                     .own_publisher
@@ -1342,7 +1379,12 @@ impl IpcLoop<'_> {
             );
             let header = self.request_buffer.header;
             let outcome = match &validation {
-                Ok(()) => Some(self.engine.predict(&self.request_buffer)),
+                Ok(()) => Some(predict_guarded(
+                    &mut self.engine,
+                    &self.request_buffer,
+                    &self.kit.factory,
+                    &self.shared,
+                )),
                 Err(_) => None,
             };
             let refused = !matches!(outcome, Some(Outcome::Predicted | Outcome::NoTrajectory));
@@ -1680,6 +1722,69 @@ mod tests {
         stop.store(true, Ordering::SeqCst);
         let summary = handle.join().unwrap().unwrap();
         assert_eq!(summary.worker_restarts, 1);
+        remove_shm(&config);
+    }
+
+    #[test]
+    fn a_predictor_panicking_on_the_ipc_thread_fails_only_its_scene_and_request() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, "inline_panic", 0);
+        let factory: PredictorFactory = Arc::new(|| {
+            Ok(Box::new(Fake {
+                value: 1.0,
+                bad: None,
+                boom: Some(BOOM),
+            }) as Box<dyn Predictor>)
+        });
+        let (stop, handle) = start(&config, factory);
+        let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
+        let publisher = lamp.scene_publisher().unwrap();
+        let reader = lamp.prediction_reader().unwrap();
+        let seq = publish(&publisher, 1, true);
+        let set = reader.wait_for(seq, WAIT).unwrap();
+        assert_eq!(set.scene_status(), Some(SceneStatus::PredictorFailed));
+        drop(set);
+        let seq = publish(&publisher, 2, false);
+        let set = reader.wait_for(seq, WAIT).unwrap();
+        assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+        drop(set);
+        // A request that makes the predictor panic is answered, and counted refused.
+        let client = lamp.predict_client().unwrap();
+        let mut scene = Scene {
+            sequence: 77,
+            capture_time_ns: monotonic_ns(),
+            ..Scene::default()
+        };
+        let mut history = [lamp_shared::WireState::default(); lamp_shared::HISTORY_STEPS];
+        synthetic::fill_history(0, 5.0, &mut history);
+        scene.agents.push(lamp_shared::Agent {
+            track_id: BOOM,
+            agent_type: lamp_shared::AgentType::Vehicle,
+            predict: true,
+            history: history
+                .iter()
+                .map(|w| lamp_shared::AgentState {
+                    x: w.x,
+                    y: w.y,
+                    heading: w.heading,
+                    vx: w.vx,
+                    vy: w.vy,
+                    valid: true,
+                })
+                .collect(),
+        });
+        let answer = client.predict_once(&scene, WAIT).unwrap();
+        assert_eq!(answer.scene_status(), Some(SceneStatus::PredictorFailed));
+        drop(answer);
+        let mut status = lamp.status_reader().unwrap();
+        let s = status.wait_newer(0, WAIT).unwrap();
+        let s = status.wait_newer(s.heartbeat, WAIT).unwrap();
+        assert_eq!(s.worker_restarts, 2, "{s:?}");
+        assert_eq!(s.requests_refused, 1, "{s:?}");
+        assert_eq!(s.last_error(), Some(DaemonErrorCode::WorkerFailed), "{s:?}");
+        drop((status, client, reader, publisher, lamp));
+        stop.store(true, Ordering::SeqCst);
+        handle.join().unwrap().unwrap();
         remove_shm(&config);
     }
 
