@@ -54,6 +54,14 @@ pub enum TargetOutcome {
         /// Why.
         reason: FeatureError,
     },
+    /// The model's output for this target alone was unusable (a non-finite number);
+    /// the other targets of the scene keep theirs.
+    Failed {
+        /// Index of the agent in the scene.
+        index: usize,
+        /// Why.
+        reason: OutputError,
+    },
 }
 
 impl ScenePredictor {
@@ -210,11 +218,12 @@ impl ScenePredictor {
         let mut outcomes: Vec<Option<TargetOutcome>> = Vec::with_capacity(prepared.len());
         let mut features: Vec<TargetFeatures> = Vec::with_capacity(prepared.len());
         let mut agent_types: Vec<AgentType> = Vec::with_capacity(prepared.len());
-        let mut slots: Vec<usize> = Vec::with_capacity(prepared.len());
+        // (slot in `outcomes`, index in the scene) of each featurised target.
+        let mut slots: Vec<(usize, usize)> = Vec::with_capacity(prepared.len());
         for (index, prepared) in prepared {
             match prepared {
                 Ok(f) => {
-                    slots.push(outcomes.len());
+                    slots.push((outcomes.len(), index));
                     outcomes.push(None);
                     features.push(f);
                     agent_types.push(scene.agents[index].agent_type);
@@ -267,10 +276,17 @@ impl ScenePredictor {
                 self.model
                     .decode_selected(memory, invalid, &self.queries, selection, own.as_ref());
             lap(&mut times.decode);
-            modes.extend(out.final_modes()?);
+            modes.extend(out.final_modes_each()?);
             lap(&mut times.output);
         }
-        for ((slot, f), m) in slots.iter().zip(&features).zip(modes) {
+        for ((&(slot, index), f), m) in slots.iter().zip(&features).zip(modes) {
+            let m = match m {
+                Ok(m) => m,
+                Err(reason) => {
+                    outcomes[slot] = Some(TargetOutcome::Failed { index, reason });
+                    continue;
+                }
+            };
             let endpoints: Vec<[f32; 2]> = m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
             let (chosen, probs) = nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
             let mut prediction = AgentPrediction::empty(f.track_id, AgentStatus::Ok);
@@ -278,7 +294,7 @@ impl ScenePredictor {
                 prediction.modes[mode] = to_world_path(&f.frame, &m.paths[i]);
                 prediction.probs[mode] = p;
             }
-            outcomes[*slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
+            outcomes[slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
         }
         let outcomes = outcomes.into_iter().flatten().collect();
         lap(&mut times.output);
@@ -392,6 +408,7 @@ mod tests {
                 .map(|o| match o {
                     TargetOutcome::Predicted(p) => (**p).clone(),
                     TargetOutcome::NotFeaturised { reason, .. } => panic!("{reason}"),
+                    TargetOutcome::Failed { reason, .. } => panic!("{reason}"),
                 })
                 .collect()
         };
@@ -435,6 +452,7 @@ mod tests {
                     assert_eq!((*at, index), (7, 7), "{reason}");
                     assert!(matches!(reason, FeatureError::HistoryLength { .. }));
                 }
+                TargetOutcome::Failed { reason, .. } => panic!("{reason}"),
             }
         }
         // The same answers one target at a time.
@@ -452,6 +470,7 @@ mod tests {
             let pick = |o: &TargetOutcome| match o {
                 TargetOutcome::Predicted(p) => (**p).clone(),
                 TargetOutcome::NotFeaturised { reason, .. } => panic!("{reason}"),
+                TargetOutcome::Failed { reason, .. } => panic!("{reason}"),
             };
             let in_scene = outcomes
                 .iter()

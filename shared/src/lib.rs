@@ -11,6 +11,8 @@
 //! - [`scene`]: the checked plain types every crate past validation works with: the
 //!   model, the baselines, the metrics and the simulator. [`limits`]: the capacities.
 //! - [`plain`]: zeroed heap values and byte views of the wire types.
+//! - [`fuzzing`]: the checks of the `cargo fuzz` targets in `fuzz/`, replayed on stable
+//!   over the committed corpus by `cargo test`.
 //!
 //! ```
 //! use lamp_shared::{SceneSnapshot, ServiceNames, validate, zeroed_box};
@@ -32,6 +34,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod fuzzing;
 pub mod limits;
 pub mod plain;
 pub mod report;
@@ -46,6 +49,7 @@ pub use report::{error_report, exit_code};
 pub use scene::*;
 pub use service::{DEFAULT_NAMESPACE, NamespaceError, ServiceNames, monotonic_ns};
 pub use validate::{
-    Histories, SceneError, TargetSlot, Validated, ValidationLimits, Validator, validate,
+    DEFAULT_MAX_CAPTURE_LEAD_NS, Histories, MAX_TIME_SOURCES, SceneError, StreamStamp, TargetSlot,
+    Validated, ValidationLimits, Validator, validate,
 };
 pub use wire::*;
