@@ -548,6 +548,7 @@ mod tests {
             .map(|o| match o {
                 TargetOutcome::Predicted(p) => *p,
                 TargetOutcome::NotFeaturised { reason, .. } => panic!("{reason}"),
+                TargetOutcome::Failed { reason, .. } => panic!("{reason}"),
             })
             .collect()
     }
