@@ -390,7 +390,11 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
         rows: evaluated
             .iter()
             .flat_map(|e| e.aggregator.rows(&e.name))
-            .chain(evaluated.iter().flat_map(|e| e.aggregator.bucket_rows(&e.name)))
+            .chain(
+                evaluated
+                    .iter()
+                    .flat_map(|e| e.aggregator.bucket_rows(&e.name)),
+            )
             .collect(),
     };
     Ok(EvalOutcome {
@@ -414,7 +418,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     println!();
     let buckets = outcome.report.buckets_markdown();
     if !buckets.is_empty() {
-        println!("By future travel (straight line, current position to the last valid point) and by agent type:\n");
+        println!(
+            "By future travel (straight line, current position to the last valid point) and by agent type:\n"
+        );
         print!("{buckets}");
         println!();
     }

@@ -215,7 +215,10 @@ impl MixedData {
         };
         let include = self.include.clone();
         let dataset = dataset.filtered(|e| {
-            include.is_empty() || include.iter().any(|p| e.scenario_id.starts_with(p.as_str()))
+            include.is_empty()
+                || include
+                    .iter()
+                    .any(|p| e.scenario_id.starts_with(p.as_str()))
         });
         anyhow::ensure!(
             !dataset.is_empty(),
@@ -975,12 +978,22 @@ mod tests {
             .map(|e| e.scenario_id.clone())
             .collect();
         assert_eq!(ids.len(), 4, "{ids:?}");
-        assert!(ids.iter().all(|i| i.starts_with("scene-0061") || i == "scene-0103_w000"));
-        let err = write(&format!("{base}{}{stages}", mix.replace("repeat = 3", "repeat = 0")))
-            .unwrap_err();
+        assert!(
+            ids.iter()
+                .all(|i| i.starts_with("scene-0061") || i == "scene-0103_w000")
+        );
+        let err = write(&format!(
+            "{base}{}{stages}",
+            mix.replace("repeat = 3", "repeat = 0")
+        ))
+        .unwrap_err();
         assert!(format!("{err:#}").contains("repeat >= 1"), "{err:#}");
-        let none = write(&format!("{base}{}{stages}", mix.replace("scene-0061", "nothing-").replace("scene-0103_w000", "nothing-")))
-            .unwrap();
+        let none = write(&format!(
+            "{base}{}{stages}",
+            mix.replace("scene-0061", "nothing-")
+                .replace("scene-0103_w000", "nothing-")
+        ))
+        .unwrap();
         assert!(none.mix[0].dataset().is_err());
     }
 

@@ -93,7 +93,10 @@ fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
             }
         }
     }
-    assert!(stdout.contains("| predictor | subset | bucket | count |"), "{stdout}");
+    assert!(
+        stdout.contains("| predictor | subset | bucket | count |"),
+        "{stdout}"
+    );
     let mut all_count = None;
     for (i, row) in rows.iter().enumerate() {
         assert_eq!(row["predictor"], predictors[i / 2]);

@@ -428,7 +428,11 @@ impl Aggregator {
         for t in AgentType::ALL {
             let sums = &self.by_type[t.code() as usize];
             if sums.count > 0 {
-                rows.push(sums.row(predictor, Subset::All, Some(format!("type {}", t.av2_name()))));
+                rows.push(sums.row(
+                    predictor,
+                    Subset::All,
+                    Some(format!("type {}", t.av2_name())),
+                ));
             }
         }
         rows
@@ -615,7 +619,14 @@ impl EvalReport {
                 row.bucket.as_deref().unwrap_or(""),
                 row.count
             ));
-            for v in [row.min_ade, row.min_fde, row.miss_rate, row.dac, row.fr, row.dwf] {
+            for v in [
+                row.min_ade,
+                row.min_fde,
+                row.miss_rate,
+                row.dac,
+                row.fr,
+                row.dwf,
+            ] {
                 match v {
                     Some(v) => out.push_str(&format!(" {v:.3} |")),
                     None => out.push_str(" - |"),
@@ -684,13 +695,21 @@ mod tests {
         let half = [true, true, true, false, false, false];
         let none = [false; MODES];
         let mut agg = Aggregator::new();
-        agg.add(AgentType::Vehicle, Some(40.0), &metrics(1.0, 3.0, 0.5, Some((t, half))));
+        agg.add(
+            AgentType::Vehicle,
+            Some(40.0),
+            &metrics(1.0, 3.0, 0.5, Some((t, half))),
+        );
         agg.add(
             AgentType::Vehicle,
             Some(12.0),
             &metrics(2.0, 1.0, 1.0, Some((half, none))),
         );
-        agg.add(AgentType::Pedestrian, Some(1.0), &metrics(0.5, 0.5, 0.0, None));
+        agg.add(
+            AgentType::Pedestrian,
+            Some(1.0),
+            &metrics(0.5, 0.5, 0.0, None),
+        );
         let v = agg.row("x", Subset::Vehicles);
         assert_eq!(v.count, 2);
         let eq = |a: Option<f64>, b: f64| (a.unwrap() - b).abs() < 1e-12;
@@ -853,10 +872,22 @@ mod tests {
     fn buckets_split_by_travel_and_type() {
         let t = [true; MODES];
         let mut agg = Aggregator::new();
-        agg.add(AgentType::Vehicle, Some(40.0), &metrics(1.0, 3.0, 0.5, Some((t, t))));
-        agg.add(AgentType::Vehicle, Some(30.0), &metrics(2.0, 5.0, 0.5, Some((t, t))));
+        agg.add(
+            AgentType::Vehicle,
+            Some(40.0),
+            &metrics(1.0, 3.0, 0.5, Some((t, t))),
+        );
+        agg.add(
+            AgentType::Vehicle,
+            Some(30.0),
+            &metrics(2.0, 5.0, 0.5, Some((t, t))),
+        );
         agg.add(AgentType::Vehicle, Some(1.9), &metrics(0.2, 0.4, 0.5, None));
-        agg.add(AgentType::Pedestrian, Some(1.0), &metrics(0.5, 0.5, 0.0, None));
+        agg.add(
+            AgentType::Pedestrian,
+            Some(1.0),
+            &metrics(0.5, 0.5, 0.0, None),
+        );
         // Not in a travel band, but in its type and its subsets.
         agg.add(AgentType::Cyclist, None, &metrics(0.5, 1.5, 0.0, None));
         let rows = agg.bucket_rows("x");
@@ -886,7 +917,11 @@ mod tests {
         assert_eq!(json["rows"][2]["bucket"], "travel <2m");
         // The main table lists the whole subsets only; the bucket table the rest.
         assert_eq!(report.to_markdown().lines().count(), 4);
-        assert!(report.buckets_markdown().contains("| x | vehicles | travel >=30m | 2 | 1.500 | 4.000 |"));
+        assert!(
+            report
+                .buckets_markdown()
+                .contains("| x | vehicles | travel >=30m | 2 | 1.500 | 4.000 |")
+        );
     }
 
     #[test]

@@ -43,8 +43,7 @@ pub mod forecast;
 pub use accuracy::{Accuracy, MISS_THRESHOLD_M, accuracy};
 pub use aggregate::{
     AgentMetrics, Aggregator, EvalReport, EvalRow, Feasibility, FrFailure, FrFailureShares, Subset,
-    TravelBucket, future_travel,
-    TABLE_COLUMNS, agent_metrics,
+    TABLE_COLUMNS, TravelBucket, agent_metrics, future_travel,
 };
 pub use diversity::{
     Diversity, diversity, diversity_within_feasible, mean_pairwise_endpoint_distance,

@@ -438,8 +438,7 @@ impl ScenarioGenerator {
             let rng = &mut self.rng;
             let sp = self.obs.position_noise * noise_scale * walker;
             let speed = s.vx.hypot(s.vy);
-            let sh =
-                self.obs.heading_noise
+            let sh = self.obs.heading_noise
                 * noise_scale
                 * if speed < 0.5 {
                     self.obs.standing_heading_scale
@@ -513,7 +512,10 @@ mod tests {
                 .collect();
             assert_eq!(focal.len(), 1);
             assert_eq!(focal[0].track_id, s.focal_track_id);
-            let scored = s.tracks.iter().any(|t| t.category == TrackCategory::ScoredTrack)
+            let scored = s
+                .tracks
+                .iter()
+                .any(|t| t.category == TrackCategory::ScoredTrack)
                 || focal[0].object_states.len() == SCENARIO_STEPS;
             if scored {
                 with_scored += 1;
@@ -550,7 +552,10 @@ mod tests {
                 assert!(!s.ground_truth(NOW_STEP).is_empty());
             }
         }
-        assert!(with_scored >= 5, "{with_scored} of 8 windows have a scored track");
+        assert!(
+            with_scored >= 5,
+            "{with_scored} of 8 windows have a scored track"
+        );
         assert!(fragments > 0 && partial > fragments, "tracks start and end");
     }
 

@@ -19,9 +19,9 @@
 use std::collections::BTreeMap;
 
 use lamp_map::geometry::wrap_angle;
+use lamp_map::{Isometry2, Vector2};
 use lamp_map::{LaneGraph, LaneType};
 use lamp_shared::AgentType;
-use lamp_map::{Isometry2, Vector2};
 
 use crate::dataset::{Dataset, DatasetError};
 use crate::scenario::{NOW_STEP, ObjectState, SCENARIO_STEPS, Scenario, Track, TrackCategory};
@@ -321,7 +321,9 @@ impl DatasetStats {
         }
         if track.category.is_scored() || track.category == TrackCategory::FocalTrack {
             let now = at(states, NOW_STEP);
-            let last = (NOW_STEP + 1..states.len()).rev().find_map(|t| at(states, t));
+            let last = (NOW_STEP + 1..states.len())
+                .rev()
+                .find_map(|t| at(states, t));
             if let (Some(now), Some(last)) = (now, last) {
                 self.push(
                     Quantity::ScoredVehicleTravel,
@@ -363,9 +365,9 @@ impl DatasetStats {
                 self.moving_seconds += MAP_STRIDE as f64 * DT;
                 if let Some(prev) = previous_lane
                     && prev != m.lane_id
-                    && map
-                        .lane(prev)
-                        .is_some_and(|p| p.left_neighbor == Some(m.lane_id) || p.right_neighbor == Some(m.lane_id))
+                    && map.lane(prev).is_some_and(|p| {
+                        p.left_neighbor == Some(m.lane_id) || p.right_neighbor == Some(m.lane_id)
+                    })
                 {
                     self.lane_changes += 1;
                 }
@@ -402,7 +404,10 @@ impl DatasetStats {
                     self.push(Quantity::Headway, (gap - 4.5).max(0.0) / v);
                 }
             }
-            if !lane.is_intersection && ahead.is_none_or(|g| g > FREE_FLOW_GAP_M) && v >= STANDING_MPS {
+            if !lane.is_intersection
+                && ahead.is_none_or(|g| g > FREE_FLOW_GAP_M)
+                && v >= STANDING_MPS
+            {
                 let q = match lane.lane_type {
                     LaneType::Vehicle => Quantity::FreeFlowVehicleLane,
                     LaneType::Bus => Quantity::FreeFlowBusLane,
@@ -433,7 +438,10 @@ impl DatasetStats {
             standing_step_share: share(self.standing_steps, self.vehicle_steps),
             standing_track_share: share(self.standing_full_tracks, self.full_vehicle_tracks),
             scored_under_2m_share: share(travel.iter().filter(|&&d| d < 2.0).count(), travel.len()),
-            scored_over_30m_share: share(travel.iter().filter(|&&d| d >= 30.0).count(), travel.len()),
+            scored_over_30m_share: share(
+                travel.iter().filter(|&&d| d >= 30.0).count(),
+                travel.len(),
+            ),
             lane_changes_per_minute: if self.moving_seconds > 0.0 {
                 self.lane_changes as f64 / (self.moving_seconds / 60.0)
             } else {
@@ -458,8 +466,8 @@ fn lane_agent(track: &Track) -> bool {
 fn dense(track: &Track) -> Vec<Option<&ObjectState>> {
     let mut out = vec![None; SCENARIO_STEPS];
     for s in &track.object_states {
-        let finite = s.position.iter().chain(&s.velocity).all(|v| v.is_finite())
-            && s.heading.is_finite();
+        let finite =
+            s.position.iter().chain(&s.velocity).all(|v| v.is_finite()) && s.heading.is_finite();
         if s.timestep < SCENARIO_STEPS && finite {
             out[s.timestep] = Some(s);
         }
@@ -509,16 +517,41 @@ pub fn compare_markdown(names: [&str; 2], stats: [&mut DatasetStats; 2]) -> Stri
         names[0], names[1]
     ));
     let rows: [(&str, f64, f64); 5] = [
-        ("vehicle steps standing (< 0.5 m/s)", ra.standing_step_share, rb.standing_step_share),
-        ("full vehicle tracks standing (< 1 m in 11 s)", ra.standing_track_share, rb.standing_track_share),
-        ("scored vehicles travelling < 2 m in 6 s", ra.scored_under_2m_share, rb.scored_under_2m_share),
-        ("scored vehicles travelling >= 30 m in 6 s", ra.scored_over_30m_share, rb.scored_over_30m_share),
-        ("lane changes per moving vehicle-minute", ra.lane_changes_per_minute, rb.lane_changes_per_minute),
+        (
+            "vehicle steps standing (< 0.5 m/s)",
+            ra.standing_step_share,
+            rb.standing_step_share,
+        ),
+        (
+            "full vehicle tracks standing (< 1 m in 11 s)",
+            ra.standing_track_share,
+            rb.standing_track_share,
+        ),
+        (
+            "scored vehicles travelling < 2 m in 6 s",
+            ra.scored_under_2m_share,
+            rb.scored_under_2m_share,
+        ),
+        (
+            "scored vehicles travelling >= 30 m in 6 s",
+            ra.scored_over_30m_share,
+            rb.scored_over_30m_share,
+        ),
+        (
+            "lane changes per moving vehicle-minute",
+            ra.lane_changes_per_minute,
+            rb.lane_changes_per_minute,
+        ),
     ];
     for (name, x, y) in rows {
         out.push_str(&format!("| {name} | {x:.3} | {y:.3} |\n"));
     }
-    let mut types: Vec<&str> = ra.type_shares.keys().chain(rb.type_shares.keys()).copied().collect();
+    let mut types: Vec<&str> = ra
+        .type_shares
+        .keys()
+        .chain(rb.type_shares.keys())
+        .copied()
+        .collect();
     types.sort_unstable();
     types.dedup();
     for t in types {
@@ -592,6 +625,9 @@ mod tests {
         assert!((rates.scored_over_30m_share - 0.5).abs() < 1e-9);
         assert!((rates.scored_under_2m_share - 0.5).abs() < 1e-9);
         let text = compare_markdown(["x", "y"], [&mut stats.clone(), &mut stats]);
-        assert!(text.contains("| scored vehicle 6 s travel | m | 2 |"), "{text}");
+        assert!(
+            text.contains("| scored vehicle 6 s travel | m | 2 |"),
+            "{text}"
+        );
     }
 }

@@ -519,7 +519,10 @@ impl Traffic {
             ("motorcyclist_share", config.motorcyclist_share),
             ("stop_share", config.stop_share),
             ("priority_share", config.priority_share),
-            ("stop_share + priority_share", config.stop_share + config.priority_share),
+            (
+                "stop_share + priority_share",
+                config.stop_share + config.priority_share,
+            ),
         ] {
             if !(0.0..=1.0).contains(&value) {
                 return Err(TrafficError::BadConfig { field, value });
@@ -1404,7 +1407,10 @@ mod tests {
             priority_share: 1.0,
             ..TrafficConfig::default()
         };
-        let (a, b) = (mean_vehicle_speed(stops, 400), mean_vehicle_speed(priority, 400));
+        let (a, b) = (
+            mean_vehicle_speed(stops, 400),
+            mean_vehicle_speed(priority, 400),
+        );
         assert!(b > 1.2 * a, "all stops {a:.2} m/s, all priority {b:.2} m/s");
     }
 
@@ -1429,7 +1435,10 @@ mod tests {
             };
             assert!(matches!(
                 Traffic::new(m.clone(), config, 1),
-                Err(TrafficError::BadConfig { field: "speed_spread", .. })
+                Err(TrafficError::BadConfig {
+                    field: "speed_spread",
+                    ..
+                })
             ));
         }
         let over = TrafficConfig {

@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use lamp_sim::stats::{DatasetStats, Quantity, compare_markdown};
 use lamp_sim::Dataset;
+use lamp_sim::stats::{DatasetStats, Quantity, compare_markdown};
 use plotters::prelude::*;
 
 /// The font embedded for labels (DejaVu Sans, Bitstream Vera licence, see
@@ -52,10 +52,16 @@ pub fn run(args: StatsArgs) -> anyhow::Result<()> {
         None => (DatasetStats::default(), "-".to_string()),
     };
     let names = [
-        args.names.first().cloned().unwrap_or_else(|| folder_name(&args.data)),
+        args.names
+            .first()
+            .cloned()
+            .unwrap_or_else(|| folder_name(&args.data)),
         args.names.get(1).cloned().unwrap_or(b_name),
     ];
-    print!("{}", compare_markdown([&names[0], &names[1]], [&mut a, &mut b]));
+    print!(
+        "{}",
+        compare_markdown([&names[0], &names[1]], [&mut a, &mut b])
+    );
     if let Some(out) = &args.plot {
         plot(out, [&names[0], &names[1]], [&a, &b])?;
         println!("wrote {}", out.display());
