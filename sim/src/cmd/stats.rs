@@ -1,7 +1,7 @@
 //! `lamp-sim stats`: motion statistics of one data set, or of two side by side, with a
 //! plot of their distributions.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use lamp_sim::Dataset;
@@ -32,13 +32,13 @@ pub struct StatsArgs {
     pub plot: Option<PathBuf>,
 }
 
-fn open(path: &PathBuf, limit: Option<usize>) -> anyhow::Result<DatasetStats> {
+fn open(path: &Path, limit: Option<usize>) -> anyhow::Result<DatasetStats> {
     let ds = Dataset::open(path).with_context(|| format!("opening {}", path.display()))?;
     anyhow::ensure!(!ds.is_empty(), "{} holds no scenario", path.display());
     DatasetStats::collect(&ds, limit).with_context(|| format!("reading {}", path.display()))
 }
 
-fn folder_name(p: &std::path::Path) -> String {
+fn folder_name(p: &Path) -> String {
     p.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| p.display().to_string())
@@ -71,7 +71,7 @@ pub fn run(args: StatsArgs) -> anyhow::Result<()> {
 
 /// Histograms of every quantity with samples, the two data sets overlaid (shares of
 /// each one's samples per bin, so sets of different sizes compare).
-fn plot(out: &PathBuf, names: [&str; 2], stats: [&DatasetStats; 2]) -> anyhow::Result<()> {
+fn plot(out: &Path, names: [&str; 2], stats: [&DatasetStats; 2]) -> anyhow::Result<()> {
     let err = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("drawing {}: {e}", out.display());
     plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
         .map_err(|_| anyhow::anyhow!("the embedded font is not a valid TrueType font"))?;
