@@ -1668,17 +1668,22 @@ mod tests {
         w.publish().unwrap()
     }
 
-    #[test]
-    fn a_panicking_worker_is_reported_its_scene_answered_and_a_fresh_one_takes_over() {
-        let dir = tempfile::tempdir().unwrap();
-        let config = isolated(&dir, "panic", 1);
-        let factory: PredictorFactory = Arc::new(|| {
+    /// Predictors that panic on the scenes `publish` marks bad.
+    fn booming_factory() -> PredictorFactory {
+        Arc::new(|| {
             Ok(Box::new(Fake {
                 value: 1.0,
                 bad: None,
                 boom: Some(BOOM),
             }) as Box<dyn Predictor>)
-        });
+        })
+    }
+
+    #[test]
+    fn a_panicking_worker_is_reported_its_scene_answered_and_a_fresh_one_takes_over() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, "panic", 1);
+        let factory = booming_factory();
         let (stop, handle) = start(&config, factory);
         let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
         let publisher = lamp.scene_publisher().unwrap();
@@ -1729,13 +1734,7 @@ mod tests {
     fn a_predictor_panicking_on_the_ipc_thread_fails_only_its_scene_and_request() {
         let dir = tempfile::tempdir().unwrap();
         let config = isolated(&dir, "inline_panic", 0);
-        let factory: PredictorFactory = Arc::new(|| {
-            Ok(Box::new(Fake {
-                value: 1.0,
-                bad: None,
-                boom: Some(BOOM),
-            }) as Box<dyn Predictor>)
-        });
+        let factory = booming_factory();
         let (stop, handle) = start(&config, factory);
         let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
         let publisher = lamp.scene_publisher().unwrap();

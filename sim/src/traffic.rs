@@ -1558,20 +1558,7 @@ mod tests {
                     t.step();
                 }
             }
-            let candidates: Vec<(u64, u32)> = t
-                .agents
-                .iter()
-                .filter_map(|a| match &a.motion {
-                    Motion::Lane(mm)
-                        if mm.route.is_empty()
-                            && m.lanes[mm.lane as usize].successors.len() >= 2
-                            && m.lanes[mm.lane as usize].length - mm.station > 10.0 =>
-                    {
-                        Some((a.id, mm.lane))
-                    }
-                    _ => None,
-                })
-                .collect();
+            let candidates = candidates_at(&t);
             assert!(!candidates.is_empty(), "some agent approaches a fork");
             let mut diverged = 0;
             for &(id, lane) in &candidates {
