@@ -53,18 +53,9 @@ use crate::predictors::{NoopPredictor, PredictorFactory, UNIFORM_PROBS, predicto
 /// Arguments of `lampd serve`; flags override the config file.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ServeArgs {
-    /// Config file (else $LAMP_CONFIG, else ./lampd.toml, else built-in defaults).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Service namespace ([ipc] namespace).
-    #[arg(long)]
-    pub namespace: Option<String>,
-    /// iceoryx2 file prefix ([ipc] iceoryx_prefix).
-    #[arg(long)]
-    pub iceoryx_prefix: Option<String>,
-    /// iceoryx2 root folder ([ipc] iceoryx_root).
-    #[arg(long)]
-    pub iceoryx_root: Option<String>,
+    /// The config file and the namespace flags.
+    #[command(flatten)]
+    pub ipc: IpcFlags,
     /// "event" or "busy-poll" ([serve] mode).
     #[arg(long)]
     pub mode: Option<LoopMode>,
@@ -79,9 +70,28 @@ pub struct ServeArgs {
     pub heartbeat_ms: Option<u64>,
 }
 
-impl ServeArgs {
-    /// The config by the lookup order, with these flags laid over it.
-    pub fn resolve(&self) -> anyhow::Result<(ServeConfig, String)> {
+/// The config file and namespace flags of every subcommand that talks to a daemon
+/// (`lampd serve`, `lampd status`).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct IpcFlags {
+    /// Config file (else $LAMP_CONFIG, else ./lampd.toml, else built-in defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Service namespace ([ipc] namespace).
+    #[arg(long)]
+    pub namespace: Option<String>,
+    /// iceoryx2 file prefix ([ipc] iceoryx_prefix).
+    #[arg(long)]
+    pub iceoryx_prefix: Option<String>,
+    /// iceoryx2 root folder ([ipc] iceoryx_root).
+    #[arg(long)]
+    pub iceoryx_root: Option<String>,
+}
+
+impl IpcFlags {
+    /// The config by the lookup order with these flags laid over its `[ipc]`, and where
+    /// it came from.
+    pub fn load(&self) -> anyhow::Result<(ServeConfig, String)> {
         let (mut config, origin) = ServeConfig::load(self.config.as_deref())?;
         if let Some(v) = &self.namespace {
             config.ipc.namespace = v.clone();
@@ -92,6 +102,14 @@ impl ServeArgs {
         if let Some(v) = &self.iceoryx_root {
             config.ipc.iceoryx_root = v.clone();
         }
+        Ok((config, origin))
+    }
+}
+
+impl ServeArgs {
+    /// The config by the lookup order, with these flags laid over it.
+    pub fn resolve(&self) -> anyhow::Result<(ServeConfig, String)> {
+        let (mut config, origin) = self.ipc.load()?;
         if let Some(v) = self.mode {
             config.serve.mode = v;
         }

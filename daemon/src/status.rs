@@ -6,30 +6,18 @@
 //! the last heartbeat of a daemon that died while clients still hold the service). Prints
 //! it and exits 0; exits non-zero, saying why, when no daemon answers in time.
 
-use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, anyhow};
 use lamp_client::{AttachError, Attachment, WaitError};
 use lamp_shared::{DaemonErrorCode, DaemonStatus, model_id_str, monotonic_ns};
 
-use crate::config::ServeConfig;
-
 /// Arguments of `lampd status`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct StatusArgs {
-    /// Config file (else $LAMP_CONFIG, else ./lampd.toml, else built-in defaults).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Service namespace ([ipc] namespace).
-    #[arg(long)]
-    pub namespace: Option<String>,
-    /// iceoryx2 file prefix ([ipc] iceoryx_prefix).
-    #[arg(long)]
-    pub iceoryx_prefix: Option<String>,
-    /// iceoryx2 root folder ([ipc] iceoryx_root).
-    #[arg(long)]
-    pub iceoryx_root: Option<String>,
+    /// The config file and the namespace flags.
+    #[command(flatten)]
+    pub ipc: crate::serve::IpcFlags,
     /// How long to wait for a fresh heartbeat, ms.
     #[arg(long, default_value_t = 2000)]
     pub timeout_ms: u64,
@@ -40,16 +28,7 @@ pub struct StatusArgs {
 
 /// Runs `lampd status`: prints the live heartbeat, or fails when no daemon answers.
 pub fn run(args: StatusArgs) -> anyhow::Result<()> {
-    let (mut config, _) = ServeConfig::load(args.config.as_deref())?;
-    if let Some(v) = &args.namespace {
-        config.ipc.namespace = v.clone();
-    }
-    if let Some(v) = &args.iceoryx_prefix {
-        config.ipc.iceoryx_prefix = v.clone();
-    }
-    if let Some(v) = &args.iceoryx_root {
-        config.ipc.iceoryx_root = v.clone();
-    }
+    let (config, _) = args.ipc.load()?;
     let settings = config.ipc_settings();
     let namespace = settings.namespace.clone();
     let timeout = Duration::from_millis(args.timeout_ms.max(1));
