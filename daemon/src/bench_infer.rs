@@ -45,6 +45,11 @@ pub struct BenchInferArgs {
     /// Most targets per forward pass (larger scenes run in several passes).
     #[arg(long, default_value_t = lamp_model::predictor::DEFAULT_MAX_BATCH)]
     pub max_batch: usize,
+    /// Agents in each scene (0: as many as its targets); the first of them are the
+    /// targets, so a scene of 128 agents with 8 to 128 targets shows what a target costs
+    /// in a dense scene.
+    #[arg(long, default_value_t = 0)]
+    pub scene_agents: usize,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -127,6 +132,11 @@ struct TargetRow {
     /// p50 of each stage of the scene.
     stages: StageRow,
     gflop_per_scene: f64,
+    /// Agent tokens encoded (the scene's for the scene backbone; every target's context
+    /// slots summed for the per-target backbone).
+    agent_tokens: usize,
+    /// Map tokens encoded, counted the same way.
+    map_tokens: usize,
     /// GFLOP per scene over the p50 of the forward pass (encode and decode stages).
     forward_gflops: f64,
     /// `forward_gflops` as a share of the 512^3 matmul of the same run.
@@ -327,6 +337,8 @@ struct Report {
     build: BuildProfile,
     backend: String,
     model_id: String,
+    /// Agents per scene (0: as many as its targets).
+    scene_agents: usize,
     parameters: usize,
     matmul_gflops: f64,
     /// The intention queries all targets share, computed once per model (median of 20), ms.
@@ -347,6 +359,10 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 /// Measured figures of one target count before the derived columns.
 struct Measured {
     n: usize,
+    /// GFLOP of the scene's forward pass.
+    gflop: f64,
+    /// Agent and map tokens encoded.
+    tokens: [usize; 2],
     p50: f64,
     p99: f64,
     stages: StageRow,
@@ -361,7 +377,6 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
         .context("loading the model")?
         .with_max_batch(args.max_batch);
     let config = predictor.config().clone();
-    let flops_per_target = config.flops_per_target() as f64;
     let matmul = matmul_gflops(&Device::flex(), 512, 20);
     let queries_ms = {
         let mut times: Vec<f64> = (0..20)
@@ -385,7 +400,16 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
             (1..=MAX_AGENTS).contains(&n),
             "--targets {n}: must be 1..={MAX_AGENTS}"
         );
-        let scene = lane_graph_scene(&map, n);
+        anyhow::ensure!(
+            args.scene_agents <= MAX_AGENTS,
+            "--scene-agents {}: must be at most {MAX_AGENTS}",
+            args.scene_agents
+        );
+        let mut scene = lane_graph_scene(&map, n.max(args.scene_agents));
+        for (i, agent) in scene.agents.iter_mut().enumerate() {
+            agent.predict = i < n;
+        }
+        let mut tokens = [0usize; 2];
         let mut timed = Vec::with_capacity(args.iterations);
         let mut stages = Vec::with_capacity(args.iterations);
         for i in 0..args.warmup + args.iterations {
@@ -399,6 +423,7 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
                 "{} outcomes for {n} targets",
                 outcomes.len()
             );
+            tokens = times.tokens;
             if i >= args.warmup {
                 timed.push((elapsed, counters));
                 stages.push(times);
@@ -409,6 +434,8 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
         let p50 = percentile(&times, 0.5);
         measured.push(Measured {
             n,
+            gflop: config.flops_per_scene(tokens[0], tokens[1], n) as f64 / 1e9,
+            tokens,
             p50,
             p99: percentile(&times, 0.99),
             stages: StageRow::of(&stages),
@@ -420,7 +447,7 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
         .into_iter()
         .enumerate()
         .map(|(i, m)| {
-            let gflop = flops_per_target * m.n as f64 / 1e9;
+            let gflop = m.gflop;
             let marginal = marginal_at(&points, i);
             let p50_ms = m.p50 * 1e3;
             let forward_gflops = gflop / (m.stages.forward_ms * 1e-3);
@@ -434,6 +461,8 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
                 marginal_share: marginal / p50_ms,
                 stages: m.stages,
                 gflop_per_scene: gflop,
+                agent_tokens: m.tokens[0],
+                map_tokens: m.tokens[1],
                 forward_gflops,
                 forward_matmul_share: forward_gflops / matmul,
                 achieved_gflops: gflop / m.p50,
@@ -445,6 +474,7 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
         build,
         backend: BACKEND.to_string(),
         model_id: predictor.model_id().to_string(),
+        scene_agents: args.scene_agents,
         parameters: predictor.model().parameter_count(),
         matmul_gflops: matmul,
         queries_ms,
@@ -472,6 +502,10 @@ fn print_text(report: &Report) {
          target: {:.2} ms, once per model",
         report.matmul_gflops, report.queries_ms
     );
+    match report.scene_agents {
+        0 => println!("scenes: every agent a target"),
+        n => println!("scenes: {n} agents (or as many as the targets), the first ones targets"),
+    }
     println!(
         "{:>7} {:>8} {:>8} {:>9} {:>10} {:>9} {:>7} {:>7} {:>9} {:>7} {:>9} {:>7}",
         "targets",
@@ -515,20 +549,28 @@ fn print_text(report: &Report) {
          decoder, read-back and NMS):"
     );
     println!(
-        "{:>7} {:>9} {:>10} {:>8} {:>8} {:>8} {:>8}",
-        "targets", "features", "intentions", "tensors", "encode", "decode", "output"
+        "{:>7} {:>9} {:>10} {:>8} {:>8} {:>8} {:>8} {:>13}",
+        "targets",
+        "features",
+        "intentions",
+        "tensors",
+        "encode",
+        "decode",
+        "output",
+        "tokens a+map"
     );
     for r in &report.targets {
         let s = &r.stages;
         println!(
-            "{:>7} {:>9.2} {:>10.2} {:>8.2} {:>8.2} {:>8.2} {:>8.2}",
+            "{:>7} {:>9.2} {:>10.2} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>13}",
             r.n,
             s.features_ms,
             s.intentions_ms,
             s.tensors_ms,
             s.encode_ms,
             s.decode_ms,
-            s.output_ms
+            s.output_ms,
+            format!("{}+{}", r.agent_tokens, r.map_tokens)
         );
     }
     println!(

@@ -22,14 +22,14 @@ use burn::module::Param;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use indicatif::{ProgressBar, ProgressStyle};
-use rand::SeedableRng;
 use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use lamp_metrics::{GroundTruth, Modes, accuracy};
 use lamp_model::checkpoint;
-use lamp_model::config::{IntentionKind, ModelConfig};
+use lamp_model::config::{Backbone, IntentionKind, ModelConfig};
 use lamp_model::features::{POSITION_SCALE, SharedIntentions};
 use lamp_model::loss::{intention_path_points, intention_prior_points, stage1_loss, stage2_loss};
 use lamp_model::model::LampModel;
@@ -357,6 +357,12 @@ pub fn load_scenes(dataset: &Dataset, max: usize) -> Vec<SceneSample> {
 /// Targets of a scene list that featurise (the rest are dropped).
 fn target_refs(config: &ModelConfig, scenes: &[SceneSample]) -> Vec<TargetRef> {
     let device = Device::flex();
+    // Whether a target featurises is the per-target features' answer (the scene backbone
+    // builds those too); the scene's own tokens never refuse a target that has them.
+    let config = &ModelConfig {
+        backbone: Backbone::Target,
+        ..config.clone()
+    };
     let mut refs = Vec::new();
     for (i, s) in scenes.iter().enumerate() {
         for agent in s.targets() {
@@ -367,6 +373,31 @@ fn target_refs(config: &ModelConfig, scenes: &[SceneSample]) -> Vec<TargetRef> {
         }
     }
     refs
+}
+
+/// Reorders shuffled targets so that the targets of one scene come together (the scene
+/// backbone encodes each scene of a batch once): scenes in a random order, each copy of a
+/// repeated target (a `[[mix]]` data set's `repeat`) in a scene group of its own, so the
+/// copies of a target spread over the epoch instead of filling one batch.
+fn group_by_scene(order: &mut [TargetRef], rng: &mut ChaCha8Rng) {
+    use std::collections::HashMap;
+    let mut copies: HashMap<TargetRef, u64> = HashMap::new();
+    let mut groups: HashMap<(usize, u64), u64> = HashMap::new();
+    let mut keyed: Vec<(u64, usize, TargetRef)> = order
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let copy = copies.entry(*r).or_insert(0);
+            let group = (r.scene, *copy);
+            *copy += 1;
+            let key = *groups.entry(group).or_insert_with(|| rng.random());
+            (key, i, *r)
+        })
+        .collect();
+    keyed.sort_unstable_by_key(|&(key, i, _)| (key, i));
+    for (slot, (_, _, r)) in order.iter_mut().zip(keyed) {
+        *slot = r;
+    }
 }
 
 fn progress(len: u64, prefix: String) -> ProgressBar {
@@ -814,9 +845,11 @@ fn stage2(
     while state.epoch < s.epochs {
         let epoch = state.epoch;
         let mut order: Vec<TargetRef> = train_refs.to_vec();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
-            config.seed ^ (2 << 40) ^ epoch as u64,
-        ));
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ (2 << 40) ^ epoch as u64);
+        order.shuffle(&mut rng);
+        if model.config.backbone == Backbone::Scene {
+            group_by_scene(&mut order, &mut rng);
+        }
         let bar = progress(
             steps as u64,
             format!("stage 2 epoch {}/{}", epoch + 1, s.epochs),

@@ -9,6 +9,9 @@ use lamp_shared::limits::{FUTURE_STEPS, HISTORY_STEPS, MODES};
 pub const AGENT_STEP_FEATURES: usize = 16;
 /// Features per map polyline point (see [`crate::features`]).
 pub const MAP_POINT_FEATURES: usize = 8;
+/// Features of the pose of one token in another's frame: x, y (scaled), cos and sin of
+/// the heading difference, distance (scaled) (see [`crate::scene`]).
+pub const RELPOSE_FEATURES: usize = 5;
 /// Parameters of the GMM head per future step: mu_x, mu_y, log sigma_x, log sigma_y, rho.
 pub const GMM_PARAMS: usize = 5;
 
@@ -71,6 +74,21 @@ pub enum IntentionKind {
     Lamp,
     /// MTR-style: one query per k-means endpoint, all of them decoded, no selector.
     Mtr,
+}
+
+/// How the backbone encodes a scene for its targets.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backbone {
+    /// Each target encodes its own agent-centric copy of the scene (MTR, lamp-s): the
+    /// cost of the encoder grows with the number of targets.
+    #[default]
+    Target,
+    /// The scene is encoded once for all targets (HPTR, SIMPL, QCNet): every agent and
+    /// map polyline in its own local frame, attention between the `scene_neighbours`
+    /// nearest tokens through their relative pose; each target's decoder reads its
+    /// context tokens with their pose in the target's frame ([`crate::scene`]).
+    Scene,
 }
 
 /// Every size and weight of the model; see DESIGN.md section 6.
@@ -181,6 +199,31 @@ pub struct ModelConfig {
     /// Which mode the stage-2 loss trains towards the ground truth.
     #[serde(default)]
     pub positive_mode: PositiveMode,
+    /// How the scene is encoded (`target`: per target, the default; `scene`: once).
+    #[serde(default)]
+    pub backbone: Backbone,
+    /// Scene backbone: tokens each token attends to in the scene encoder (itself and its
+    /// nearest others by position).
+    #[serde(default = "default_scene_neighbours")]
+    pub scene_neighbours: usize,
+    /// Scene backbone: width of the relative-pose embedding of a pair of tokens.
+    #[serde(default = "default_relpose_hidden")]
+    pub relpose_hidden: usize,
+    /// Scene backbone: most map polylines of a scene (those nearest a target first).
+    #[serde(default = "default_scene_polylines")]
+    pub scene_polylines: usize,
+}
+
+fn default_scene_neighbours() -> usize {
+    16
+}
+
+fn default_relpose_hidden() -> usize {
+    32
+}
+
+fn default_scene_polylines() -> usize {
+    384
 }
 
 fn default_vq_beta() -> f32 {
@@ -299,6 +342,9 @@ impl ModelConfig {
             ("d_e", self.d_e),
             ("primitive_hidden", self.primitive_hidden),
             ("k", self.k),
+            ("scene_neighbours", self.scene_neighbours),
+            ("relpose_hidden", self.relpose_hidden),
+            ("scene_polylines", self.scene_polylines),
         ] {
             if value == 0 {
                 return invalid(field, "must be at least 1".to_string());
@@ -505,7 +551,48 @@ impl ModelConfig {
             + mm(l, d, self.head_output_dim() as u64)
             + basis;
         let decoder = self.decoder_layers as u64 * dec_layer;
-        agents + map + pos + encoder + dense + selector + decoder
+        match self.backbone {
+            Backbone::Target => agents + map + pos + encoder + dense + selector + decoder,
+            // The encoders run once per scene ([`ModelConfig::flops_per_scene`]); each
+            // target embeds the pose of its context tokens and decodes.
+            Backbone::Scene => {
+                let dr = self.relpose_hidden as u64;
+                let context = mm(n, RELPOSE_FEATURES as u64, dr) + mm(n, dr, dr) + mm(n, dr, d);
+                context + dense + selector + decoder
+            }
+        }
+    }
+
+    /// Multiply-add FLOPs (2 per multiply-add) of one forward pass over a scene of
+    /// `agents` agent tokens and `polylines` map tokens with `targets` targets.
+    pub fn flops_per_scene(&self, agents: usize, polylines: usize, targets: usize) -> u64 {
+        let per_target = self.flops_per_target() * targets as u64;
+        if self.backbone == Backbone::Target {
+            return per_target;
+        }
+        let mm = |m: u64, kk: u64, nn: u64| 2 * m * kk * nn;
+        let (d, h, ffn) = (
+            self.d_model as u64,
+            self.polyline_hidden as u64,
+            self.ffn_dim as u64,
+        );
+        let (a, p, t) = (agents as u64, polylines as u64, self.history_len() as u64);
+        let n = a + p;
+        let kn = self.scene_neighbours as u64;
+        let dr = self.relpose_hidden as u64;
+        let agent_enc = mm(a * t, AGENT_STEP_FEATURES as u64, h) + mm(a * t, h, h) + mm(a, h, d);
+        let points = p * self.n_points as u64;
+        let map_enc = mm(points, MAP_POINT_FEATURES as u64, h) + mm(points, h, h) + mm(p, h, d);
+        let relpose = mm(n * kn, RELPOSE_FEATURES as u64, dr) + mm(n * kn, dr, dr);
+        // Scene encoder layer: q, kv and out projections of every token, the pose of each
+        // neighbour into keys and values, scores and weighted sum, feed-forward.
+        let layer = mm(n, d, 3 * d)
+            + mm(n, d, d)
+            + mm(n * kn, dr, 2 * d)
+            + 2 * mm(n, d, kn)
+            + mm(n, d, ffn)
+            + mm(n, ffn, d);
+        agent_enc + map_enc + relpose + self.encoder_layers as u64 * layer + per_target
     }
 }
 

@@ -13,7 +13,7 @@
 use burn::prelude::*;
 
 use lamp_shared::limits::{FUTURE_STEPS, HISTORY_STEPS};
-use lamp_shared::{AgentType, Scene};
+use lamp_shared::{Agent, AgentType, Scene};
 
 use crate::config::{AGENT_STEP_FEATURES, MAP_POINT_FEATURES, ModelConfig};
 use crate::frame::AgentFrame;
@@ -462,25 +462,10 @@ pub fn featurise_target(
         });
     }
 
-    // Neighbours: nearest first by their last observed position, within the radius.
-    let mut neighbours: Vec<(f32, usize)> = scene
-        .agents
-        .iter()
-        .enumerate()
-        .filter(|(j, a)| *j != index && a.history.len() == HISTORY_STEPS)
-        .filter_map(|(j, a)| {
-            let (_, s) = a.last_valid()?;
-            let d = ((s.x - last.x).powi(2) + (s.y - last.y).powi(2)).sqrt();
-            (d <= config.agent_radius).then_some((d, j))
-        })
-        .collect();
-    // Nearest first (to the centimetre), then scene order: independent of the world frame.
-    neighbours.sort_by_key(|&(d, j)| ((d * 100.0).round() as i64, j));
-    neighbours.truncate(config.n_agents_ctx - 1);
+    let neighbours = context_agents(config, scene, index, [last.x, last.y]);
 
     let a_slots = config.n_agents_ctx;
     let steps = config.history_len();
-    let stride = config.history_stride.max(1);
     let mut f = TargetFeatures {
         track_id: target.track_id,
         frame,
@@ -495,71 +480,159 @@ pub fn featurise_target(
         map_pos: vec![0.0; config.n_polylines * 2],
         intentions: None,
     };
-    let slots = std::iter::once(index).chain(neighbours.iter().map(|(_, j)| *j));
-    for (slot, j) in slots.enumerate() {
-        let agent = &scene.agents[j];
+    let row = steps * AGENT_STEP_FEATURES;
+    for (slot, &j) in neighbours.iter().enumerate() {
         f.agent_indices.push(j);
-        let type_code = agent.agent_type.code() as usize;
-        for j in 0..steps {
-            // Step j of the model is history step t; the last model step is "now".
-            let t = HISTORY_STEPS - 1 - (steps - 1 - j) * stride;
-            let s = &agent.history[t];
-            if !s.valid {
-                continue;
-            }
-            let p = frame.to_local([s.x, s.y]);
-            let v = frame.vector_to_local([s.vx, s.vy]);
-            let h = frame.heading_to_local(s.heading);
-            let base = (slot * steps + j) * AGENT_STEP_FEATURES;
-            let row = &mut f.agents[base..base + AGENT_STEP_FEATURES];
-            row[0] = p[0] * POSITION_SCALE;
-            row[1] = p[1] * POSITION_SCALE;
-            row[2] = h.cos();
-            row[3] = h.sin();
-            row[4] = v[0] * POSITION_SCALE;
-            row[5] = v[1] * POSITION_SCALE;
-            row[6] = 1.0;
-            row[7] = (t as f32 + 1.0 - HISTORY_STEPS as f32) / HISTORY_STEPS as f32;
-            row[8] = if slot == 0 { 1.0 } else { 0.0 };
-            row[9 + type_code.min(AgentType::ALL.len() - 1)] = 1.0;
-            f.agent_step_valid[slot * steps + j] = true;
-            f.agent_pos[slot * 2] = row[0];
-            f.agent_pos[slot * 2 + 1] = row[1];
+        let observed = write_agent_steps(
+            config,
+            &scene.agents[j],
+            &frame,
+            slot == 0,
+            &mut f.agents[slot * row..(slot + 1) * row],
+            &mut f.agent_step_valid[slot * steps..(slot + 1) * steps],
+        );
+        if let Some(p) = observed {
+            f.agent_pos[slot * 2] = p[0];
+            f.agent_pos[slot * 2 + 1] = p[1];
+            f.agent_valid[slot] = true;
         }
-        f.agent_valid[slot] = f.agent_step_valid[slot * steps..(slot + 1) * steps]
-            .iter()
-            .any(|v| *v);
     }
 
+    let row = config.n_points * MAP_POINT_FEATURES;
     for (slot, line) in polylines.iter().take(config.n_polylines).enumerate() {
-        let n = line.points.len().min(config.n_points);
-        if n < 2 {
-            continue;
+        let written = write_polyline_points(
+            config,
+            &line.points,
+            line.kind,
+            &mut f.map[slot * row..(slot + 1) * row],
+            &mut f.map_point_valid[slot * config.n_points..(slot + 1) * config.n_points],
+        );
+        if let Some(mid) = written {
+            f.map_pos[slot * 2] = mid[0] * POSITION_SCALE;
+            f.map_pos[slot * 2 + 1] = mid[1] * POSITION_SCALE;
+            f.map_valid[slot] = true;
         }
-        for i in 0..n {
-            let p = line.points[i];
-            let (a, b) = if i + 1 < n {
-                (p, line.points[i + 1])
-            } else {
-                (line.points[i - 1], p)
-            };
-            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-            let norm = (dx * dx + dy * dy).sqrt().max(1e-6);
-            let base = (slot * config.n_points + i) * MAP_POINT_FEATURES;
-            let row = &mut f.map[base..base + MAP_POINT_FEATURES];
-            row[0] = p[0] * POSITION_SCALE;
-            row[1] = p[1] * POSITION_SCALE;
-            row[2] = dx / norm;
-            row[3] = dy / norm;
-            row[4 + line.kind as usize] = 1.0;
-            f.map_point_valid[slot * config.n_points + i] = true;
-        }
-        let mid = line.points[n / 2];
-        f.map_pos[slot * 2] = mid[0] * POSITION_SCALE;
-        f.map_pos[slot * 2 + 1] = mid[1] * POSITION_SCALE;
-        f.map_valid[slot] = true;
     }
     Ok(f)
+}
+
+/// The agents of target `index`'s context (scene indices): the target itself, then up to
+/// `n_agents_ctx - 1` others with a full history whose last observed position lies within
+/// `agent_radius` of the target's (`at`), nearest first (to the centimetre), then in
+/// scene order, so the order does not depend on the world frame. The one rule of both
+/// backbones: the dense future's slots are these agents.
+pub fn context_agents(
+    config: &ModelConfig,
+    scene: &Scene,
+    index: usize,
+    at: [f32; 2],
+) -> Vec<usize> {
+    let mut neighbours: Vec<(i64, usize)> = scene
+        .agents
+        .iter()
+        .enumerate()
+        .filter(|(j, a)| *j != index && a.history.len() == HISTORY_STEPS)
+        .filter_map(|(j, a)| {
+            let (_, s) = a.last_valid()?;
+            let d = ((s.x - at[0]).powi(2) + (s.y - at[1]).powi(2)).sqrt();
+            (d <= config.agent_radius).then_some(((d * 100.0).round() as i64, j))
+        })
+        .collect();
+    neighbours.sort_unstable();
+    neighbours.truncate(config.n_agents_ctx.saturating_sub(1));
+    std::iter::once(index)
+        .chain(neighbours.into_iter().map(|(_, j)| j))
+        .collect()
+}
+
+/// Writes the history steps the model sees of `agent` in `frame` into `rows`
+/// (`[config.history_len(), AGENT_STEP_FEATURES]`) and `valid` (`[history_len]`), with the
+/// is-target flag `is_target`; returns the position (scaled, in `frame`) of its last
+/// observed step the model sees, `None` when it sees none.
+pub fn write_agent_steps(
+    config: &ModelConfig,
+    agent: &Agent,
+    frame: &AgentFrame,
+    is_target: bool,
+    rows: &mut [f32],
+    valid: &mut [bool],
+) -> Option<[f32; 2]> {
+    let steps = config.history_len();
+    let stride = config.history_stride.max(1);
+    let type_code = agent.agent_type.code() as usize;
+    let mut last = None;
+    for j in 0..steps {
+        // Step j of the model is history step t; the last model step is "now".
+        let Some(t) = (HISTORY_STEPS - 1).checked_sub((steps - 1 - j) * stride) else {
+            continue;
+        };
+        let Some(s) = agent.history.get(t) else {
+            continue;
+        };
+        if !s.valid {
+            continue;
+        }
+        let Some(row) = rows.get_mut(j * AGENT_STEP_FEATURES..(j + 1) * AGENT_STEP_FEATURES) else {
+            continue;
+        };
+        let p = frame.to_local([s.x, s.y]);
+        let v = frame.vector_to_local([s.vx, s.vy]);
+        let h = frame.heading_to_local(s.heading);
+        row[0] = p[0] * POSITION_SCALE;
+        row[1] = p[1] * POSITION_SCALE;
+        row[2] = h.cos();
+        row[3] = h.sin();
+        row[4] = v[0] * POSITION_SCALE;
+        row[5] = v[1] * POSITION_SCALE;
+        row[6] = 1.0;
+        row[7] = (t as f32 + 1.0 - HISTORY_STEPS as f32) / HISTORY_STEPS as f32;
+        row[8] = if is_target { 1.0 } else { 0.0 };
+        row[9 + type_code.min(AgentType::ALL.len() - 1)] = 1.0;
+        if let Some(v) = valid.get_mut(j) {
+            *v = true;
+        }
+        last = Some([row[0], row[1]]);
+    }
+    last
+}
+
+/// Writes the first `n_points` of a polyline's `points` (metres, in the frame the model
+/// sees them in) of kind `kind` into `rows` (`[n_points, MAP_POINT_FEATURES]`) and `valid`
+/// (`[n_points]`); returns its middle point (metres), `None` (nothing written) for a
+/// polyline of fewer than 2 points.
+pub fn write_polyline_points(
+    config: &ModelConfig,
+    points: &[[f32; 2]],
+    kind: PolylineKind,
+    rows: &mut [f32],
+    valid: &mut [bool],
+) -> Option<[f32; 2]> {
+    let n = points.len().min(config.n_points);
+    if n < 2 {
+        return None;
+    }
+    for i in 0..n {
+        let p = points[i];
+        let (a, b) = if i + 1 < n {
+            (p, points[i + 1])
+        } else {
+            (points[i - 1], p)
+        };
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let norm = (dx * dx + dy * dy).sqrt().max(1e-6);
+        let Some(row) = rows.get_mut(i * MAP_POINT_FEATURES..(i + 1) * MAP_POINT_FEATURES) else {
+            break;
+        };
+        row[0] = p[0] * POSITION_SCALE;
+        row[1] = p[1] * POSITION_SCALE;
+        row[2] = dx / norm;
+        row[3] = dy / norm;
+        row[4 + kind as usize] = 1.0;
+        if let Some(v) = valid.get_mut(i) {
+            *v = true;
+        }
+    }
+    Some(points[n / 2])
 }
 
 /// The features of several targets as tensors, targets along the batch dimension B.
@@ -584,6 +657,9 @@ pub struct BatchTensors {
     /// Each target's own intentions, where every target of the batch has them (as many
     /// of them); `None`: every target starts from the model's shared paths.
     pub intentions: Option<IntentionTensors>,
+    /// The scenes of the targets, for the scene backbone ([`crate::scene`]); `None` for
+    /// the per-target backbone, which reads the fields above.
+    pub scene: Option<crate::scene::SceneTensors>,
 }
 
 /// Stacks the features of `targets` (at least one) into tensors on `device`.
@@ -631,6 +707,7 @@ pub fn batch_tensors(
         map_valid: Tensor::from_data(TensorData::new(bools(|f| &f.map_valid), [b, p]), device),
         map_pos: Tensor::from_data(TensorData::new(floats(|f| &f.map_pos), [b, p, 2]), device),
         intentions: own_intentions(targets, device),
+        scene: None,
     }
 }
 

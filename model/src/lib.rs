@@ -53,11 +53,12 @@ pub mod nms;
 pub mod nn;
 pub mod predictor;
 pub mod primitives;
+pub mod scene;
 pub mod synthetic;
 pub mod train;
 
 pub use checkpoint::{CheckpointError, default_model, model_id};
-pub use config::{IntentionKind, ModelConfig, QuantizerKind};
+pub use config::{Backbone, IntentionKind, ModelConfig, QuantizerKind};
 pub use frame::AgentFrame;
 pub use lane_graph::LampPredictor;
 pub use model::LampModel;

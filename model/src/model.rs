@@ -13,11 +13,13 @@ use burn::tensor::activation::relu;
 use lamp_shared::limits::FUTURE_STEPS;
 
 use crate::config::{
-    AGENT_STEP_FEATURES, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig, PathForm,
+    AGENT_STEP_FEATURES, Backbone, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig,
+    PathForm, RELPOSE_FEATURES,
 };
 use crate::features::{BatchTensors, IntentionTensors, POSITION_SCALE, REFERENCE_SPACING_M};
 use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
 use crate::primitives::PrimitiveAutoencoder;
+use crate::scene::{SceneEncoderLayer, SceneTensors};
 
 /// Frequency bands of the sinusoidal endpoint encoding.
 const PE_BANDS: usize = 8;
@@ -58,6 +60,14 @@ pub struct LampModel {
     /// GMM head of each decoder layer: the path (see [`PathForm`]), log sigma and rho per
     /// future step, and a score.
     pub heads: Vec<Linear>,
+    /// Scene backbone: the embedding of a token's pose in another's frame (shared by the
+    /// scene encoder and the targets' contexts); `None` for the per-target backbone.
+    pub relpose: Option<Mlp>,
+    /// Scene backbone: the scene encoder layers (empty for the per-target backbone).
+    pub scene_encoder: Vec<SceneEncoderLayer>,
+    /// Scene backbone: the embedded pose of a context token in the target's frame, added
+    /// to the token.
+    pub context_pose: Option<Linear>,
     /// The configuration it was built with.
     #[module(skip)]
     pub config: ModelConfig,
@@ -169,6 +179,8 @@ impl LampModel {
     pub fn new(config: &ModelConfig, device: &Device) -> LampModel {
         let d = config.d_model;
         let lamp = config.intention == IntentionKind::Lamp;
+        let scene = config.backbone == Backbone::Scene;
+        let dr = config.relpose_hidden;
         LampModel {
             agent_encoder: PolylineEncoder::new(
                 AGENT_STEP_FEATURES,
@@ -183,7 +195,7 @@ impl LampModel {
                 device,
             ),
             token_pos: LinearConfig::new(2, d).init(device),
-            encoder: (0..config.encoder_layers)
+            encoder: (0..if scene { 0 } else { config.encoder_layers })
                 .map(|_| EncoderLayer::new(d, config.heads, config.ffn_dim, device))
                 .collect(),
             encoder_norm: LayerNormConfig::new(d).init(device),
@@ -206,6 +218,11 @@ impl LampModel {
             heads: (0..config.decoder_layers)
                 .map(|_| LinearConfig::new(d, config.head_output_dim()).init(device))
                 .collect(),
+            relpose: scene.then(|| Mlp::new(RELPOSE_FEATURES, dr, dr, device)),
+            scene_encoder: (0..if scene { config.encoder_layers } else { 0 })
+                .map(|_| SceneEncoderLayer::new(d, config.heads, config.ffn_dim, dr, device))
+                .collect(),
+            context_pose: scene.then(|| LinearConfig::new(dr, d).init(device)),
             config: config.clone(),
         }
     }
@@ -257,8 +274,21 @@ impl LampModel {
     }
 
     /// Encodes the tokens: `(memory [B, S, d], invalid [B, S])`, agents first (slot 0 is the
-    /// target), then map polylines.
+    /// target), then map polylines. The scene backbone reads `batch.scene` alone
+    /// ([`LampModel::encode_scene`]).
+    ///
+    /// # Panics
+    /// For a scene-backbone model given a batch without its scene tensors (a batch built
+    /// by [`crate::features::batch_tensors`] alone): the callers of this crate always
+    /// build them ([`crate::train::collate`], [`crate::predictor::ScenePredictor`]).
     pub fn encode(&self, batch: &BatchTensors) -> (Tensor<3>, Tensor<2, Bool>) {
+        if self.config.backbone == Backbone::Scene {
+            let scene = batch
+                .scene
+                .as_ref()
+                .expect("a scene-backbone model is given its batch's scene tensors");
+            return self.encode_scene(scene);
+        }
         let agents = self
             .agent_encoder
             .forward(batch.agents.clone(), batch.agent_step_valid.clone());
@@ -274,6 +304,44 @@ impl LampModel {
             x = layer.forward(x, invalid.clone());
         }
         (self.encoder_norm.forward(x), invalid)
+    }
+
+    /// The scene backbone's encoding ([`crate::scene`]): every token of the scenes once,
+    /// then each target's context tokens with their pose in its frame, as
+    /// `(memory [B, M, d], invalid [B, M])` in the slots [`LampModel::encode`] gives.
+    pub fn encode_scene(&self, scene: &SceneTensors) -> (Tensor<3>, Tensor<2, Bool>) {
+        let d = self.config.d_model;
+        let agents = self
+            .agent_encoder
+            .forward(scene.agents.clone(), scene.agent_step_valid.clone());
+        let map = self
+            .map_encoder
+            .forward(scene.map.clone(), scene.map_point_valid.clone());
+        let [_, a, _] = agents.dims();
+        let [_, p, _] = map.dims();
+        // The empty piece of a scene without map tokens is left out.
+        let map = map.reshape([p, d]).narrow(0, 0, scene.map_tokens);
+        let mut x = Tensor::cat(vec![agents.reshape([a, d]), map], 0);
+        let embed = |pose: Tensor<3>| match &self.relpose {
+            Some(mlp) => relu(mlp.forward(pose)),
+            None => pose,
+        };
+        let neighbour_pose = embed(scene.neighbour_pose.clone());
+        for layer in &self.scene_encoder {
+            x = layer.forward(
+                x,
+                scene.neighbours.clone(),
+                neighbour_pose.clone(),
+                scene.neighbour_invalid.clone(),
+            );
+        }
+        let x = self.encoder_norm.forward(x);
+        let [b, m] = scene.context_invalid.dims();
+        let mut memory = x.select(0, scene.context.clone()).reshape([b, m, d]);
+        if let Some(proj) = &self.context_pose {
+            memory = memory + linear_rows(proj, embed(scene.context_pose.clone()));
+        }
+        (memory, scene.context_invalid.clone())
     }
 
     /// What every target of a forward pass shares: the intention queries, their paths

@@ -10,18 +10,19 @@ use rayon::prelude::*;
 /// The burn device type, re-exported for crates that do not depend on burn.
 pub use burn::tensor::Device;
 
-use lamp_shared::limits::{FUTURE_STEPS, MODES};
+use lamp_shared::limits::{FUTURE_STEPS, HISTORY_STEPS, MODES};
 use lamp_shared::{AgentPrediction, AgentStatus, AgentType, Scene};
 
 use crate::checkpoint::{self, CheckpointError};
-use crate::config::ModelConfig;
+use crate::config::{Backbone, ModelConfig};
 use crate::features::{
     FeatureError, MapContext, SharedIntentions, TargetFeatures, TargetIntentions, batch_tensors,
     featurise_target, stack_intentions,
 };
 use crate::frame::AgentFrame;
-use crate::model::{LampModel, OutputError, SharedQueries};
+use crate::model::{LampModel, OutputError, SharedQueries, TargetModes};
 use crate::nms::nms_endpoints;
+use crate::scene::{featurise_scene, scene_tensors};
 
 /// Targets per forward pass by default: every target of a scene in one pass. Measured
 /// with `lampd bench infer --max-batch 8|16|32|128` on 2 CPU cores, one pass was the
@@ -198,14 +199,20 @@ impl ScenePredictor {
         scene: &Scene,
         map: &(dyn MapContext + Sync),
     ) -> Result<(Vec<TargetOutcome>, StageTimes), OutputError> {
+        match self.model.config.backbone {
+            Backbone::Target => self.predict_per_target(scene, map),
+            Backbone::Scene => self.predict_scene(scene, map),
+        }
+    }
+
+    /// The per-target backbone: each target's own features, encoded target by target.
+    fn predict_per_target(
+        &self,
+        scene: &Scene,
+        map: &(dyn MapContext + Sync),
+    ) -> Result<(Vec<TargetOutcome>, StageTimes), OutputError> {
         let config = &self.model.config;
-        let mut times = StageTimes::default();
-        let mut clock = Instant::now();
-        let mut lap = |stage: &mut Duration| {
-            let now = Instant::now();
-            *stage += now - clock;
-            clock = now;
-        };
+        let mut clock = StageClock::default();
         // Each target's features, built in parallel on the rayon pool (the one the
         // model's forward pass runs on), in scene order.
         let prepared: Vec<(usize, Result<TargetFeatures, FeatureError>)> = scene
@@ -217,88 +224,244 @@ impl ScenePredictor {
             .collect();
         let mut outcomes: Vec<Option<TargetOutcome>> = Vec::with_capacity(prepared.len());
         let mut features: Vec<TargetFeatures> = Vec::with_capacity(prepared.len());
-        let mut agent_types: Vec<AgentType> = Vec::with_capacity(prepared.len());
-        // (slot in `outcomes`, index in the scene) of each featurised target.
-        let mut slots: Vec<(usize, usize)> = Vec::with_capacity(prepared.len());
+        let mut decoded: Vec<DecodedTarget> = Vec::with_capacity(prepared.len());
         for (index, prepared) in prepared {
             match prepared {
                 Ok(f) => {
-                    slots.push((outcomes.len(), index));
+                    decoded.push(DecodedTarget {
+                        slot: outcomes.len(),
+                        index,
+                        frame: f.frame,
+                        track_id: f.track_id,
+                        agent_type: scene.agents[index].agent_type,
+                    });
                     outcomes.push(None);
                     features.push(f);
-                    agent_types.push(scene.agents[index].agent_type);
                 }
                 Err(reason) => outcomes.push(Some(TargetOutcome::NotFeaturised { index, reason })),
             }
         }
-        lap(&mut times.features);
+        clock.lap(|t| &mut t.features);
         let mut modes = Vec::with_capacity(features.len());
-        for (chunk, types) in features
+        for (chunk, targets) in features
             .chunks(self.max_batch)
-            .zip(agent_types.chunks(self.max_batch))
+            .zip(decoded.chunks(self.max_batch))
         {
             let batch = batch_tensors(config, chunk, &self.device);
-            lap(&mut times.tensors);
+            clock.lap(|t| &mut t.tensors);
             let (memory, invalid) = self.model.encode(&batch);
-            lap(&mut times.encode);
-            let selection = self.model.select(&memory, &self.queries);
-            lap(&mut times.decode);
-            // Lane-aligned intentions only for the intentions the selector kept: the
-            // decoder reads no other (each is aligned on its own, as all of them were).
-            let own = match self.intentions.as_ref() {
-                Some(shared) => {
-                    let kept = selection
-                        .selected
-                        .clone()
-                        .into_data()
-                        .iter::<i64>()
-                        .map(|i| i as usize)
-                        .collect::<Vec<usize>>();
-                    let per_target = kept.len() / chunk.len().max(1);
-                    let aligned: Vec<TargetIntentions> = chunk
-                        .par_iter()
-                        .zip(types)
-                        .zip(kept.par_chunks(per_target.max(1)))
-                        .map(|((f, agent_type), which)| {
-                            map.lane_aligned_selection(&f.frame, *agent_type, shared, which)
-                                .unwrap_or_else(|| shared.unaligned.subset(which))
-                        })
-                        .collect();
-                    lap(&mut times.intentions);
-                    let aligned: Vec<&TargetIntentions> = aligned.iter().collect();
-                    let stacked = stack_intentions(&aligned, &self.device);
-                    lap(&mut times.tensors);
-                    stacked
-                }
-                None => None,
-            };
-            let out =
-                self.model
-                    .decode_selected(memory, invalid, &self.queries, selection, own.as_ref());
-            lap(&mut times.decode);
-            modes.extend(out.final_modes_each()?);
-            lap(&mut times.output);
+            clock.lap(|t| &mut t.encode);
+            clock.times.tokens[0] += chunk.len() * config.n_agents_ctx;
+            clock.times.tokens[1] += chunk.len() * config.n_polylines;
+            modes.extend(self.decode_targets(memory, invalid, targets, map, &mut clock)?);
         }
-        for ((&(slot, index), f), m) in slots.iter().zip(&features).zip(modes) {
+        Ok(self.finish(outcomes, &decoded, modes, clock))
+    }
+
+    /// The scene backbone: the scene's tokens encoded once, each target decoding its
+    /// context of them ([`crate::scene`]).
+    fn predict_scene(
+        &self,
+        scene: &Scene,
+        map: &(dyn MapContext + Sync),
+    ) -> Result<(Vec<TargetOutcome>, StageTimes), OutputError> {
+        let config = &self.model.config;
+        let mut clock = StageClock::default();
+        let mut outcomes: Vec<Option<TargetOutcome>> = Vec::new();
+        let mut candidates: Vec<(usize, usize)> = Vec::new();
+        for (index, agent) in scene.agents.iter().enumerate().filter(|(_, a)| a.predict) {
+            let refused = if agent.history.len() != HISTORY_STEPS {
+                Some(FeatureError::HistoryLength {
+                    track_id: agent.track_id,
+                    steps: agent.history.len(),
+                })
+            } else if agent.last_valid().is_none() {
+                Some(FeatureError::NoValidHistory {
+                    track_id: agent.track_id,
+                })
+            } else {
+                None
+            };
+            match refused {
+                Some(reason) => outcomes.push(Some(TargetOutcome::NotFeaturised { index, reason })),
+                None => {
+                    candidates.push((outcomes.len(), index));
+                    outcomes.push(None);
+                }
+            }
+        }
+        let indices: Vec<usize> = candidates.iter().map(|&(_, index)| index).collect();
+        let features = match featurise_scene(config, scene, &indices, map) {
+            Ok(f) => f,
+            // Every candidate was checked above; should the scene still be refused, each
+            // of them says why.
+            Err(reason) => {
+                for &(slot, index) in &candidates {
+                    outcomes[slot] = Some(TargetOutcome::NotFeaturised {
+                        index,
+                        reason: reason.clone(),
+                    });
+                }
+                return Ok(self.finish(outcomes, &[], Vec::new(), clock));
+            }
+        };
+        let mut decoded: Vec<DecodedTarget> = Vec::with_capacity(candidates.len());
+        for (t, &(slot, index)) in candidates.iter().enumerate() {
+            decoded.push(DecodedTarget {
+                slot,
+                index,
+                frame: features.frames[t],
+                track_id: features.track_ids[t],
+                agent_type: scene.agents[index].agent_type,
+            });
+        }
+        clock.lap(|t| &mut t.features);
+        let mut modes = Vec::with_capacity(decoded.len());
+        if !decoded.is_empty() {
+            let rows: Vec<(usize, usize)> = (0..decoded.len()).map(|t| (0, t)).collect();
+            let tensors = scene_tensors(config, &[&features], &rows, &self.device);
+            clock.times.tokens = [tensors.agent_tokens, tensors.map_tokens];
+            clock.lap(|t| &mut t.tensors);
+            let (memory, invalid) = self.model.encode_scene(&tensors);
+            clock.lap(|t| &mut t.encode);
+            modes = self.decode_targets(memory, invalid, &decoded, map, &mut clock)?;
+        }
+        // A target with no map piece near is off the map, as the per-target backbone
+        // says (its modes, decoded with the others, are not used).
+        for (t, target) in decoded.iter().enumerate() {
+            if features.map_context[t] == 0 {
+                outcomes[target.slot] = Some(TargetOutcome::NotFeaturised {
+                    index: target.index,
+                    reason: FeatureError::OffMap {
+                        track_id: target.track_id,
+                        radius: config.map_radius,
+                    },
+                });
+            }
+        }
+        Ok(self.finish(outcomes, &decoded, modes, clock))
+    }
+
+    /// The selector, each target's lane-aligned intentions (only those the selector
+    /// kept: the decoder reads no other) and the decoder, for the encoded `memory` of
+    /// `targets`; the modes of each target.
+    fn decode_targets(
+        &self,
+        memory: Tensor<3>,
+        invalid: Tensor<2, Bool>,
+        targets: &[DecodedTarget],
+        map: &(dyn MapContext + Sync),
+        clock: &mut StageClock,
+    ) -> Result<Vec<Result<TargetModes, OutputError>>, OutputError> {
+        let selection = self.model.select(&memory, &self.queries);
+        clock.lap(|t| &mut t.decode);
+        let own = match self.intentions.as_ref() {
+            Some(shared) => {
+                let kept = selection
+                    .selected
+                    .clone()
+                    .into_data()
+                    .iter::<i64>()
+                    .map(|i| i as usize)
+                    .collect::<Vec<usize>>();
+                let per_target = kept.len() / targets.len().max(1);
+                let aligned: Vec<TargetIntentions> = targets
+                    .par_iter()
+                    .zip(kept.par_chunks(per_target.max(1)))
+                    .map(|(target, which)| {
+                        map.lane_aligned_selection(&target.frame, target.agent_type, shared, which)
+                            .unwrap_or_else(|| shared.unaligned.subset(which))
+                    })
+                    .collect();
+                clock.lap(|t| &mut t.intentions);
+                let aligned: Vec<&TargetIntentions> = aligned.iter().collect();
+                let stacked = stack_intentions(&aligned, &self.device);
+                clock.lap(|t| &mut t.tensors);
+                stacked
+            }
+            None => None,
+        };
+        let out =
+            self.model
+                .decode_selected(memory, invalid, &self.queries, selection, own.as_ref());
+        clock.lap(|t| &mut t.decode);
+        let modes = out.final_modes_each()?;
+        clock.lap(|t| &mut t.output);
+        Ok(modes)
+    }
+
+    /// NMS down to the served modes and the world frame, for the decoded `targets` and
+    /// their `modes`, into `outcomes` (the targets' slots).
+    fn finish(
+        &self,
+        mut outcomes: Vec<Option<TargetOutcome>>,
+        targets: &[DecodedTarget],
+        modes: Vec<Result<TargetModes, OutputError>>,
+        mut clock: StageClock,
+    ) -> (Vec<TargetOutcome>, StageTimes) {
+        let config = &self.model.config;
+        for (target, m) in targets.iter().zip(modes) {
+            if outcomes[target.slot].is_some() {
+                continue;
+            }
             let m = match m {
                 Ok(m) => m,
                 Err(reason) => {
-                    outcomes[slot] = Some(TargetOutcome::Failed { index, reason });
+                    outcomes[target.slot] = Some(TargetOutcome::Failed {
+                        index: target.index,
+                        reason,
+                    });
                     continue;
                 }
             };
             let endpoints: Vec<[f32; 2]> = m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
             let (chosen, probs) = nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
-            let mut prediction = AgentPrediction::empty(f.track_id, AgentStatus::Ok);
+            let mut prediction = AgentPrediction::empty(target.track_id, AgentStatus::Ok);
             for (mode, (&i, &p)) in chosen.iter().zip(&probs).enumerate() {
-                prediction.modes[mode] = to_world_path(&f.frame, &m.paths[i]);
+                prediction.modes[mode] = to_world_path(&target.frame, &m.paths[i]);
                 prediction.probs[mode] = p;
             }
-            outcomes[slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
+            outcomes[target.slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
         }
         let outcomes = outcomes.into_iter().flatten().collect();
-        lap(&mut times.output);
-        Ok((outcomes, times))
+        clock.lap(|t| &mut t.output);
+        (outcomes, clock.times)
+    }
+}
+
+/// A target that goes through the model: its slot among a scene's outcomes, its index
+/// in the scene, its frame, track id and type.
+#[derive(Debug, Clone, Copy)]
+struct DecodedTarget {
+    slot: usize,
+    index: usize,
+    frame: AgentFrame,
+    track_id: u64,
+    agent_type: AgentType,
+}
+
+/// The stages' wall times of one scene, lapped as they end.
+#[derive(Debug)]
+struct StageClock {
+    times: StageTimes,
+    last: Instant,
+}
+
+impl Default for StageClock {
+    fn default() -> Self {
+        StageClock {
+            times: StageTimes::default(),
+            last: Instant::now(),
+        }
+    }
+}
+
+impl StageClock {
+    /// Adds the time since the last lap to the stage `stage` picks.
+    fn lap(&mut self, stage: impl FnOnce(&mut StageTimes) -> &mut Duration) {
+        let now = Instant::now();
+        *stage(&mut self.times) += now - self.last;
+        self.last = now;
     }
 }
 
@@ -323,6 +486,9 @@ pub struct StageTimes {
     pub decode: Duration,
     /// Reading the modes back, NMS, and the world frame.
     pub output: Duration,
+    /// Agent and map tokens encoded: the scene's (scene backbone), or every target's
+    /// own context slots summed (per-target backbone).
+    pub tokens: [usize; 2],
 }
 
 impl StageTimes {

@@ -7,7 +7,8 @@
 //! [`TargetRef`]s, puts every future in its target's agent frame, and (LAMP) computes the
 //! lane-prior distances d_k of the intentions to the target's reachable lanes, those it
 //! can reach in 6 s between braking at `reach_brake` and speed x 6 s + `reach_margin`
-//! ([`crate::lane_graph`], [`min_travel`]).
+//! ([`crate::lane_graph`], [`min_travel`]). For the scene backbone it also builds the
+//! tokens of each scene of the batch once, with its targets' contexts ([`crate::scene`]).
 
 use std::sync::Arc;
 
@@ -17,7 +18,7 @@ use lamp_shared::Scene;
 use lamp_shared::limits::FUTURE_STEPS;
 use rand::Rng;
 
-use crate::config::ModelConfig;
+use crate::config::{Backbone, ModelConfig};
 use crate::features::{
     BatchTensors, FeatureError, POSITION_SCALE, SharedIntentions, TargetFeatures, batch_tensors,
     featurise_target,
@@ -25,6 +26,7 @@ use crate::features::{
 use crate::frame::AgentFrame;
 use crate::lane_graph::{lane_aligned_intentions, reachable_lane_distances, reachable_lane_points};
 use crate::loss::{LanePoints, TrainingTargets};
+use crate::scene::{SceneFeatures, featurise_scene, scene_tensors};
 
 /// Horizon of the reachable-lane search, seconds: budget = speed x horizon, plus the
 /// model config's `reach_margin`.
@@ -77,7 +79,7 @@ pub struct SceneSample {
 }
 
 /// One target of a [`SceneSample`] list: scene index and agent index in that scene.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct TargetRef {
     /// Index of the scene.
     pub scene: usize,
@@ -281,7 +283,35 @@ pub fn collate(
         features.push(f);
     }
     let n = refs.len();
-    let inputs = batch_tensors(config, &features, device);
+    let mut inputs = batch_tensors(config, &features, device);
+    if config.backbone == Backbone::Scene {
+        // Each scene of the batch once, with its targets in batch order.
+        let mut scene_of: Vec<usize> = Vec::new();
+        let mut targets_of: Vec<Vec<usize>> = Vec::new();
+        let mut rows: Vec<(usize, usize)> = Vec::with_capacity(n);
+        for r in refs {
+            let part = match scene_of.iter().position(|&s| s == r.scene) {
+                Some(p) => p,
+                None => {
+                    scene_of.push(r.scene);
+                    targets_of.push(Vec::new());
+                    scene_of.len() - 1
+                }
+            };
+            rows.push((part, targets_of[part].len()));
+            targets_of[part].push(r.agent);
+        }
+        let mut parts = Vec::with_capacity(scene_of.len());
+        for (&scene, targets) in scene_of.iter().zip(&targets_of) {
+            let sample = &scenes[scene];
+            parts.push(
+                featurise_scene(config, &sample.scene, targets, sample.map.as_ref())
+                    .map_err(|source| CollateError::Feature { scene, source })?,
+            );
+        }
+        let parts: Vec<&SceneFeatures> = parts.iter().collect();
+        inputs.scene = Some(scene_tensors(config, &parts, &rows, device));
+    }
     let lane_distances = prior_points.map(|points| {
         let k = points.len() / config.prior_points.max(1);
         Tensor::from_data(TensorData::new(distances, [n, k]), device)
