@@ -71,6 +71,11 @@ pub struct LampModel {
     /// The configuration it was built with.
     #[module(skip)]
     pub config: ModelConfig,
+    /// Serving ([`crate::predictor::ScenePredictor`] sets it): the decoder's heads give the
+    /// means and scores alone (log sigma and rho are zero) and the dense future is
+    /// zero, as serving reads nothing else; training leaves it off.
+    #[module(skip)]
+    pub serving: bool,
 }
 
 /// What one decoder layer predicts, scaled agent frame.
@@ -224,6 +229,7 @@ impl LampModel {
                 .collect(),
             context_pose: scene.then(|| LinearConfig::new(dr, d).init(device)),
             config: config.clone(),
+            serving: false,
         }
     }
 
@@ -448,15 +454,19 @@ impl LampModel {
         let [b, _, d] = memory.dims();
         let a = config.n_agents_ctx;
 
-        // Dense future of every context agent.
-        let agent_tokens = memory.clone().narrow(1, 0, a);
-        let dense_future = linear_rows(&self.dense_head.hidden, agent_tokens);
-        let dense_future = linear_rows(&self.dense_head.output, relu(dense_future)).reshape([
-            b,
-            a,
-            FUTURE_STEPS,
-            2,
-        ]);
+        // Dense future of every context agent (a training loss only).
+        let dense_future = if self.serving {
+            Tensor::zeros([b, a, FUTURE_STEPS, 2], &memory.device())
+        } else {
+            let agent_tokens = memory.clone().narrow(1, 0, a);
+            let dense_future = linear_rows(&self.dense_head.hidden, agent_tokens);
+            linear_rows(&self.dense_head.output, relu(dense_future)).reshape([
+                b,
+                a,
+                FUTURE_STEPS,
+                2,
+            ])
+        };
 
         let l = config.l;
         let Selection {
@@ -505,8 +515,12 @@ impl LampModel {
                 .query_pos
                 .forward(sine_encoding(endpoint, PE_BANDS, PE_MAX_WAVELENGTH));
             x = layer.forward(x, qpos, memory.clone(), invalid.clone());
-            let out = linear_rows(head, x.clone());
             let path_dim = config.head_path_dim();
+            let out = if self.serving {
+                path_and_score(head, x.clone(), path_dim)
+            } else {
+                linear_rows(head, x.clone())
+            };
             let head_path = out
                 .clone()
                 .narrow(2, 0, path_dim)
@@ -553,19 +567,29 @@ impl LampModel {
                     ])
                 }
             };
-            let spread = out
-                .clone()
-                .narrow(2, path_dim, (GMM_PARAMS - 2) * FUTURE_STEPS)
-                .reshape([b, l, FUTURE_STEPS, GMM_PARAMS - 2]);
-            let scores = out
-                .narrow(2, path_dim + (GMM_PARAMS - 2) * FUTURE_STEPS, 1)
-                .reshape([b, l]);
-            let log_sigma = spread.clone().narrow(3, 0, 2).clamp(-6.0, 3.0);
-            let rho = spread
-                .narrow(3, 2, 1)
-                .reshape([b, l, FUTURE_STEPS])
-                .tanh()
-                .mul_scalar(0.95);
+            let (log_sigma, rho, scores) = if self.serving {
+                let device = out.device();
+                (
+                    Tensor::zeros([b, l, FUTURE_STEPS, 2], &device),
+                    Tensor::zeros([b, l, FUTURE_STEPS], &device),
+                    out.narrow(2, path_dim, 1).reshape([b, l]),
+                )
+            } else {
+                let spread = out
+                    .clone()
+                    .narrow(2, path_dim, (GMM_PARAMS - 2) * FUTURE_STEPS)
+                    .reshape([b, l, FUTURE_STEPS, GMM_PARAMS - 2]);
+                let scores = out
+                    .narrow(2, path_dim + (GMM_PARAMS - 2) * FUTURE_STEPS, 1)
+                    .reshape([b, l]);
+                let log_sigma = spread.clone().narrow(3, 0, 2).clamp(-6.0, 3.0);
+                let rho = spread
+                    .narrow(3, 2, 1)
+                    .reshape([b, l, FUTURE_STEPS])
+                    .tanh()
+                    .mul_scalar(0.95);
+                (log_sigma, rho, scores)
+            };
             path = mu.clone().detach();
             layers.push(LayerPrediction {
                 mu,
@@ -582,6 +606,35 @@ impl LampModel {
             dense_future,
         }
     }
+}
+
+/// The path part (`path_dim` wide) and the score (its last output) of a decoder head
+/// over `x [B, L, d]`, as `[B, L, path_dim + 1]`: the head's other outputs (log sigma and
+/// rho of the GMM) are not computed.
+fn path_and_score(head: &Linear, x: Tensor<3>, path_dim: usize) -> Tensor<3> {
+    let [b, l, d] = x.dims();
+    let weight = head.weight.val();
+    let outputs = weight.dims()[1];
+    let weight = Tensor::cat(
+        vec![
+            weight.clone().narrow(1, 0, path_dim),
+            weight.narrow(1, outputs - 1, 1),
+        ],
+        1,
+    );
+    let mut y = x.reshape([b * l, d]).matmul(weight);
+    if let Some(bias) = &head.bias {
+        let bias = bias.val();
+        let bias = Tensor::cat(
+            vec![
+                bias.clone().narrow(0, 0, path_dim),
+                bias.narrow(0, outputs - 1, 1),
+            ],
+            0,
+        );
+        y = y + bias.reshape([1, path_dim + 1]);
+    }
+    y.reshape([b, l, path_dim + 1])
 }
 
 /// k-means (k-means++ seeding, then `iterations` Lloyd steps) of ground-truth endpoints

@@ -30,6 +30,10 @@ use crate::scene::{featurise_scene, scene_tensors};
 /// smaller passes keep the working set smaller for CPUs with small caches.
 pub const DEFAULT_MAX_BATCH: usize = lamp_shared::limits::MAX_AGENTS;
 
+/// Targets per thread below which a scene's targets are decoded in one part
+/// ([`ScenePredictor::decode_targets`]).
+const PARALLEL_DECODE_TARGETS: usize = 16;
+
 /// A loaded model ready to predict scenes on the CPU.
 #[derive(Debug)]
 pub struct ScenePredictor {
@@ -71,6 +75,7 @@ impl ScenePredictor {
     pub fn new(model: LampModel, model_id: String, device: Device) -> ScenePredictor {
         let mut model = model.valid();
         model.config = model.config.for_serving();
+        model.serving = true;
         let intentions = model
             .config
             .align_intentions
@@ -344,8 +349,59 @@ impl ScenePredictor {
 
     /// The selector, each target's lane-aligned intentions (only those the selector
     /// kept: the decoder reads no other) and the decoder, for the encoded `memory` of
-    /// `targets`; the modes of each target.
+    /// `targets`; the modes of each target. Many targets are split into one part per
+    /// thread of rayon's pool, decoded side by side: most of the decoder's tensor ops are
+    /// too small for burn to spread over the threads itself.
     fn decode_targets(
+        &self,
+        memory: Tensor<3>,
+        invalid: Tensor<2, Bool>,
+        targets: &[DecodedTarget],
+        map: &(dyn MapContext + Sync),
+        clock: &mut StageClock,
+    ) -> Result<Vec<Result<TargetModes, OutputError>>, OutputError> {
+        let b = targets.len();
+        let parts = rayon::current_num_threads()
+            .min(b / PARALLEL_DECODE_TARGETS)
+            .max(1);
+        if parts == 1 {
+            return self.decode_part(memory, invalid, targets, map, clock);
+        }
+        let per = b.div_ceil(parts);
+        let start = Instant::now();
+        let decoded: Vec<Result<(Vec<Result<TargetModes, OutputError>>, StageTimes), OutputError>> =
+            (0..parts)
+                .into_par_iter()
+                .map(|part| {
+                    let first = part * per;
+                    let len = per.min(b - first);
+                    let mut own = StageClock::default();
+                    let modes = self.decode_part(
+                        memory.clone().narrow(0, first, len),
+                        invalid.clone().narrow(0, first, len),
+                        &targets[first..first + len],
+                        map,
+                        &mut own,
+                    )?;
+                    Ok((modes, own.times))
+                })
+                .collect();
+        let mut modes = Vec::with_capacity(b);
+        let mut busy = StageTimes::default();
+        for part in decoded {
+            let (part_modes, times) = part?;
+            modes.extend(part_modes);
+            busy = busy.plus(&times);
+        }
+        // The parts ran side by side: their wall time goes to the stages in the shares
+        // of the time the parts spent in each.
+        clock.times = clock.times.plus(&busy.share_of(start.elapsed()));
+        clock.last = Instant::now();
+        Ok(modes)
+    }
+
+    /// [`ScenePredictor::decode_targets`] of one part of the targets, on this thread.
+    fn decode_part(
         &self,
         memory: Tensor<3>,
         invalid: Tensor<2, Bool>,
@@ -492,6 +548,43 @@ pub struct StageTimes {
 }
 
 impl StageTimes {
+    /// Each stage's time added to `other`'s (tokens added too).
+    fn plus(&self, other: &StageTimes) -> StageTimes {
+        StageTimes {
+            features: self.features + other.features,
+            intentions: self.intentions + other.intentions,
+            tensors: self.tensors + other.tensors,
+            encode: self.encode + other.encode,
+            decode: self.decode + other.decode,
+            output: self.output + other.output,
+            tokens: [
+                self.tokens[0] + other.tokens[0],
+                self.tokens[1] + other.tokens[1],
+            ],
+        }
+    }
+
+    /// `wall` split over the stages in the shares of these times (no tokens).
+    fn share_of(&self, wall: Duration) -> StageTimes {
+        let total = self.total().as_secs_f64();
+        let part = |d: Duration| {
+            if total > 0.0 {
+                wall.mul_f64(d.as_secs_f64() / total)
+            } else {
+                Duration::ZERO
+            }
+        };
+        StageTimes {
+            features: part(self.features),
+            intentions: part(self.intentions),
+            tensors: part(self.tensors),
+            encode: part(self.encode),
+            decode: part(self.decode) + if total > 0.0 { Duration::ZERO } else { wall },
+            output: part(self.output),
+            tokens: [0, 0],
+        }
+    }
+
     /// The forward pass: encoder and decoder.
     pub fn forward(&self) -> Duration {
         self.encode + self.decode
@@ -648,6 +741,47 @@ mod tests {
                 })
                 .unwrap();
             assert_eq!(pick(&single[0]), in_scene);
+        }
+    }
+
+    #[test]
+    fn targets_decoded_in_parts_side_by_side_match_one_part() {
+        let graph = lamp_map::LaneGraph::default_map();
+        let scene = crate::synthetic::lane_graph_scene(&graph, 48);
+        for predictor in [
+            ScenePredictor::default_flex().unwrap(),
+            ScenePredictor::fresh(
+                &ModelConfig::from_file(std::path::Path::new(concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/../configs/lamp-scene.toml"
+                )))
+                .unwrap(),
+                5,
+            )
+            .unwrap(),
+        ] {
+            let in_pool = |threads: usize| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap()
+                    .install(|| predictor.predict_targets(&scene, &graph).unwrap())
+            };
+            // One thread: one part; three: three parts of 16 targets.
+            let (one, three) = (in_pool(1), in_pool(3));
+            assert_eq!(one.len(), 48);
+            for (a, b) in one.iter().zip(&three) {
+                let (TargetOutcome::Predicted(a), TargetOutcome::Predicted(b)) = (a, b) else {
+                    panic!("{}: {a:?} {b:?}", predictor.model_id());
+                };
+                assert_eq!(a.track_id, b.track_id);
+                for (p, q) in a.probs.iter().zip(&b.probs) {
+                    assert!((p - q).abs() < 1e-4, "{p} vs {q}");
+                }
+                for (p, q) in a.modes.iter().flatten().zip(b.modes.iter().flatten()) {
+                    assert!((p[0] - q[0]).abs() < 1e-3 && (p[1] - q[1]).abs() < 1e-3);
+                }
+            }
         }
     }
 
