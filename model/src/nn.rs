@@ -90,6 +90,82 @@ impl PolylineEncoder {
     }
 }
 
+/// Scaled dot-product attention of `q [B, h, Sq, dk]` over `k` and `v` `[B, h, Sk, dk]`,
+/// ignoring the keys where `key_invalid [B, Sk]` is true. On an autodiff device (training)
+/// burn's fused attention op; otherwise (serving) two batched matmuls around a masked
+/// softmax computed on the CPU in one pass per row, which for the many small attentions of
+/// a scene (a batch row per target, a few dozen keys) is several times faster than the op.
+/// A row with every key ignored attends to nothing (zeros).
+pub fn scaled_attention(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    key_invalid: Option<Tensor<2, Bool>>,
+) -> Tensor<4> {
+    let [b, h, sq, dk] = q.dims();
+    let sk = k.dims()[2];
+    if q.is_autodiff() {
+        let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
+        return attention(q, k, v, mask, None, AttentionModuleOptions::default());
+    }
+    let device = q.device();
+    let fused = |q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, key_invalid: Option<Tensor<2, Bool>>| {
+        let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
+        attention(q, k, v, mask, None, AttentionModuleOptions::default())
+    };
+    let scores = q
+        .clone()
+        .reshape([b * h, sq, dk])
+        .matmul(k.clone().swap_dims(2, 3).reshape([b * h, dk, sk]));
+    let invalid = match key_invalid
+        .clone()
+        .map(|m| m.into_data().try_into_vec::<bool>())
+    {
+        None => None,
+        Some(Ok(mask)) => Some(mask),
+        Some(Err(_)) => return fused(q, k, v, key_invalid),
+    };
+    let Ok(mut weights) = scores.into_data().try_into_vec::<f32>() else {
+        return fused(q, k, v, key_invalid);
+    };
+    let scale = 1.0 / (dk as f32).sqrt();
+    let rows_per_batch = h * sq;
+    let softmax = |(row, values): (usize, &mut [f32])| {
+        let mask = invalid
+            .as_deref()
+            .and_then(|m| m.get((row / rows_per_batch) * sk..(row / rows_per_batch + 1) * sk));
+        let ignored = |j: usize| mask.is_some_and(|m| m[j]);
+        let mut max = f32::NEG_INFINITY;
+        for (j, x) in values.iter_mut().enumerate() {
+            *x *= scale;
+            if !ignored(j) && *x > max {
+                max = *x;
+            }
+        }
+        let mut sum = 0.0f32;
+        for (j, x) in values.iter_mut().enumerate() {
+            *x = if ignored(j) { 0.0 } else { (*x - max).exp() };
+            sum += *x;
+        }
+        let norm = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+        for x in values.iter_mut() {
+            *x *= norm;
+        }
+    };
+    {
+        use rayon::prelude::*;
+        weights
+            .par_chunks_mut(sk.max(1))
+            .enumerate()
+            .with_min_len(256)
+            .for_each(softmax);
+    }
+    let weights = Tensor::<3>::from_data(TensorData::new(weights, [b * h, sq, sk]), &device);
+    weights
+        .matmul(v.reshape([b * h, sk, dk]))
+        .reshape([b, h, sq, dk])
+}
+
 /// Multi-head attention on burn's fused attention op, with a key padding mask.
 #[derive(Module, Debug)]
 pub struct Attention {
@@ -137,8 +213,7 @@ impl Attention {
             .swap_dims(1, 2);
         let k = kv.clone().narrow(1, 0, h);
         let v = kv.narrow(1, h, h);
-        let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
-        let ctx = attention(q, k, v, mask, None, AttentionModuleOptions::default());
+        let ctx = scaled_attention(q, k, v, key_invalid);
         let ctx = ctx.swap_dims(1, 2).reshape([b, sq, d]);
         linear_rows(&self.output, ctx)
     }
@@ -251,4 +326,43 @@ pub fn sine_encoding<const D: usize>(
         vec![ax.clone().sin(), ax.cos(), ay.clone().sin(), ay.cos()],
         D - 1,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn the_serving_attention_is_burns_fused_attention() {
+        let device = Device::flex();
+        let (b, h, sq, sk, dk) = (5, 4, 7, 11, 16);
+        let draw =
+            |shape: [usize; 4]| Tensor::<4>::random(shape, Distribution::Normal(0.0, 2.0), &device);
+        let (q, k, v) = (
+            draw([b, h, sq, dk]),
+            draw([b, h, sk, dk]),
+            draw([b, h, sk, dk]),
+        );
+        // Row 2 ignores its first five keys, row 4 all but its last.
+        let invalid: Vec<bool> = (0..b * sk)
+            .map(|i| (i / sk == 2 && i % sk < 5) || (i / sk == 4 && i % sk != sk - 1))
+            .collect();
+        let invalid = Tensor::<2, Bool>::from_data(TensorData::new(invalid, [b, sk]), &device);
+        for mask in [None, Some(invalid)] {
+            let fused = attention(
+                q.clone(),
+                k.clone(),
+                v.clone(),
+                mask.clone()
+                    .map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk])),
+                None,
+                AttentionModuleOptions::default(),
+            );
+            let ours = scaled_attention(q.clone(), k.clone(), v.clone(), mask);
+            assert_eq!(ours.dims(), [b, h, sq, dk]);
+            let worst = (ours - fused).abs().max().into_scalar::<f32>();
+            assert!(worst < 1e-4, "{worst}");
+        }
+    }
 }

@@ -21,8 +21,6 @@
 
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
 
 use lamp_shared::Scene;
 use lamp_shared::limits::HISTORY_STEPS;
@@ -33,7 +31,7 @@ use crate::features::{
     write_polyline_points,
 };
 use crate::frame::AgentFrame;
-use crate::nn::{Attention, Mlp, linear_rows};
+use crate::nn::{Attention, Mlp, linear_rows, scaled_attention};
 
 /// A token's pose: position (metres, world frame) and heading (radians).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -538,8 +536,7 @@ pub fn relative_attention(
         .swap_dims(1, 2);
     let k = kv.clone().narrow(1, 0, h);
     let v = kv.narrow(1, h, h);
-    let mask = invalid.reshape([b, 1, 1, m]).expand([b, h, sq, m]);
-    let ctx = attention(q, k, v, Some(mask), None, AttentionModuleOptions::default());
+    let ctx = scaled_attention(q, k, v, Some(invalid));
     let ctx = ctx.swap_dims(1, 2).reshape([b, sq, d]);
     linear_rows(&attn.output, ctx)
 }
