@@ -185,6 +185,7 @@ pub fn featurise_scene(
             .map(|p| (p[0] - centre[0]).hypot(p[1] - centre[1]))
             .fold(0.0f32, f32::max);
         let frame = AgentFrame::new(centre[0], centre[1], 0.0);
+        let reach = config.map_radius + config.n_points as f32 * config.polyline_spacing;
         for piece in map.polylines_near(
             &frame,
             spread + config.map_radius,
@@ -196,8 +197,11 @@ pub fn featurise_scene(
                 continue;
             }
             let world: Vec<[f32; 2]> = piece.points.iter().map(|p| frame.to_world(*p)).collect();
+            // Its points lie within its length of its middle point.
+            let mid = world[world.len() / 2];
             let nearest = target_at
                 .iter()
+                .filter(|t| (mid[0] - t[0]).powi(2) + (mid[1] - t[1]).powi(2) <= reach * reach)
                 .map(|t| nearest_point_distance(&world, *t))
                 .fold(f32::INFINITY, f32::min);
             if nearest <= config.map_radius {
@@ -252,7 +256,7 @@ pub fn featurise_scene(
     for (i, pose) in f.poses.iter().enumerate() {
         order.clear();
         order.extend(f.poses.iter().enumerate().map(|(j, q)| {
-            let d = (q.at[0] - pose.at[0]).hypot(q.at[1] - pose.at[1]);
+            let d = ((q.at[0] - pose.at[0]).powi(2) + (q.at[1] - pose.at[1]).powi(2)).sqrt();
             // Itself always first.
             (
                 if j == i {
@@ -296,10 +300,16 @@ pub fn featurise_scene(
             .map(|j| agent_token.get(j).copied().filter(|&i| i != usize::MAX))
             .collect();
         slots.resize(config.n_agents_ctx, None);
-        // Nearest first, to the centimetre, then in token order.
+        // Nearest first, to the centimetre, then in token order. A piece's points lie
+        // within its length of its middle point: farther pieces are skipped unmeasured.
+        let reach = config.map_radius + config.n_points as f32 * config.polyline_spacing;
         let mut near: Vec<(i64, usize)> = pieces
             .iter()
             .enumerate()
+            .filter(|(p, _)| {
+                let mid = map_tokens[*p].at;
+                (mid[0] - at[0]).powi(2) + (mid[1] - at[1]).powi(2) <= reach * reach
+            })
             .map(|(p, (_, world, _))| (nearest_point_distance(world, at), p))
             .filter(|(d, _)| *d <= config.map_radius)
             .map(|(d, p)| ((d * 100.0).round() as i64, p))
@@ -346,8 +356,9 @@ fn centre_of(points: &[[f32; 2]]) -> [f32; 2] {
 fn nearest_point_distance(points: &[[f32; 2]], at: [f32; 2]) -> f32 {
     points
         .iter()
-        .map(|p| (p[0] - at[0]).hypot(p[1] - at[1]))
+        .map(|p| (p[0] - at[0]).powi(2) + (p[1] - at[1]).powi(2))
         .fold(f32::INFINITY, f32::min)
+        .sqrt()
 }
 
 /// The tokens of one or more scenes and the context of each target of a batch, as
