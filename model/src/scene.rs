@@ -21,6 +21,7 @@
 
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
+use rayon::prelude::*;
 
 use lamp_shared::Scene;
 use lamp_shared::limits::HISTORY_STEPS;
@@ -252,85 +253,99 @@ pub fn featurise_scene(
     let k = config.scene_neighbours;
     let count = f.poses.len();
     // Nearest first to the centimetre, then in token order: independent of the world frame.
-    let mut order: Vec<(i64, usize)> = Vec::with_capacity(count);
-    for (i, pose) in f.poses.iter().enumerate() {
-        order.clear();
-        order.extend(f.poses.iter().enumerate().map(|(j, q)| {
-            let d = ((q.at[0] - pose.at[0]).powi(2) + (q.at[1] - pose.at[1]).powi(2)).sqrt();
-            // Itself always first.
-            (
-                if j == i {
-                    -1
-                } else {
-                    (d * 100.0).round() as i64
-                },
-                j,
-            )
-        }));
-        let take = k.min(order.len());
-        if take < order.len() {
-            order.select_nth_unstable(take);
-        }
-        order.truncate(take);
-        order.sort_unstable();
+    // Rows in parallel on rayon's pool (the one the forward pass runs on).
+    let poses = &f.poses;
+    let rows: Vec<Vec<usize>> = poses
+        .par_iter()
+        .enumerate()
+        .map(|(i, pose)| {
+            let mut order: Vec<(i64, usize)> = poses
+                .iter()
+                .enumerate()
+                .map(|(j, q)| {
+                    let d =
+                        ((q.at[0] - pose.at[0]).powi(2) + (q.at[1] - pose.at[1]).powi(2)).sqrt();
+                    // Itself always first.
+                    (
+                        if j == i {
+                            -1
+                        } else {
+                            (d * 100.0).round() as i64
+                        },
+                        j,
+                    )
+                })
+                .collect();
+            let take = k.min(order.len());
+            if take < order.len() {
+                order.select_nth_unstable(take);
+            }
+            order.truncate(take);
+            order.sort_unstable();
+            order.into_iter().map(|(_, j)| j).collect()
+        })
+        .collect();
+    for (i, row) in rows.iter().enumerate() {
         for slot in 0..k {
-            let (j, invalid) = match order.get(slot) {
-                Some(&(_, j)) => (j, false),
+            let (j, invalid) = match row.get(slot) {
+                Some(&j) => (j, false),
                 None => (i, true),
             };
             f.neighbours.push(j);
             f.neighbour_invalid.push(invalid);
             f.neighbour_pose
-                .extend_from_slice(&relative_pose(pose, &f.poses[j]));
+                .extend_from_slice(&relative_pose(&f.poses[i], &f.poses[j]));
         }
     }
 
-    // Each target's context: its context agents, then its nearest map pieces.
+    // Each target's context: its context agents, then its nearest map pieces; targets in
+    // parallel.
     let a_tokens = f.agent_indices.len();
     let map_tokens = &f.poses[a_tokens..];
-    for (t, &index) in targets.iter().enumerate() {
-        let at = target_at[t];
-        let frame = &f.frames[t];
+    let reach = config.map_radius + config.n_points as f32 * config.polyline_spacing;
+    let contexts: Vec<(Vec<Option<usize>>, usize)> = targets
+        .par_iter()
+        .zip(target_at.par_iter())
+        .map(|(&index, &at)| {
+            let mut slots: Vec<Option<usize>> = context_agents(config, scene, index, at)
+                .into_iter()
+                .map(|j| agent_token.get(j).copied().filter(|&i| i != usize::MAX))
+                .collect();
+            slots.resize(config.n_agents_ctx, None);
+            // Nearest first, to the centimetre, then in token order. A piece's points lie
+            // within its length of its middle point: farther pieces are skipped unmeasured.
+            let mut near: Vec<(i64, usize)> = pieces
+                .iter()
+                .enumerate()
+                .filter(|(p, _)| {
+                    let mid = map_tokens[*p].at;
+                    (mid[0] - at[0]).powi(2) + (mid[1] - at[1]).powi(2) <= reach * reach
+                })
+                .map(|(p, (_, world, _))| (nearest_point_distance(world, at), p))
+                .filter(|(d, _)| *d <= config.map_radius)
+                .map(|(d, p)| ((d * 100.0).round() as i64, p))
+                .collect();
+            near.sort_unstable();
+            near.truncate(config.n_polylines);
+            let count = near.len();
+            slots.extend(near.iter().map(|&(_, p)| Some(a_tokens + p)));
+            slots.resize(config.n_agents_ctx + config.n_polylines, None);
+            (slots, count)
+        })
+        .collect();
+    for (t, (slots, count)) in contexts.into_iter().enumerate() {
         let own = TokenPose {
-            at,
-            heading: frame.heading(),
+            at: target_at[t],
+            heading: f.frames[t].heading(),
         };
-        let mut slots: Vec<Option<usize>> = context_agents(config, scene, index, at)
-            .into_iter()
-            .map(|j| agent_token.get(j).copied().filter(|&i| i != usize::MAX))
-            .collect();
-        slots.resize(config.n_agents_ctx, None);
-        // Nearest first, to the centimetre, then in token order. A piece's points lie
-        // within its length of its middle point: farther pieces are skipped unmeasured.
-        let reach = config.map_radius + config.n_points as f32 * config.polyline_spacing;
-        let mut near: Vec<(i64, usize)> = pieces
-            .iter()
-            .enumerate()
-            .filter(|(p, _)| {
-                let mid = map_tokens[*p].at;
-                (mid[0] - at[0]).powi(2) + (mid[1] - at[1]).powi(2) <= reach * reach
-            })
-            .map(|(p, (_, world, _))| (nearest_point_distance(world, at), p))
-            .filter(|(d, _)| *d <= config.map_radius)
-            .map(|(d, p)| ((d * 100.0).round() as i64, p))
-            .collect();
-        near.sort_unstable();
-        near.truncate(config.n_polylines);
-        f.map_context.push(near.len());
-        slots.extend(near.iter().map(|&(_, p)| Some(a_tokens + p)));
-        slots.resize(config.n_agents_ctx + config.n_polylines, None);
+        f.map_context.push(count);
         for slot in slots {
             match slot {
                 Some(i) => {
-                    let pose = if i < a_tokens {
-                        f.poses[i]
-                    } else {
-                        map_tokens[i - a_tokens]
-                    };
                     f.context.push(i);
                     f.context_invalid.push(false);
                     f.context_pose
-                        .extend_from_slice(&relative_pose(&own, &pose));
+                        .extend_from_slice(&relative_pose(&own, &f.poses[i]));
                 }
                 None => {
                     f.context.push(0);
