@@ -243,9 +243,151 @@ pub fn frenet_points(
     start + segment * fraction + normal * lateral.reshape([rows, FUTURE_STEPS, 1])
 }
 
+/// The Frenet state of every mode of a forward pass, on the CPU: what serving refines
+/// layer by layer ([`FrenetRows::refine`]) instead of [`frenet_refine`] and
+/// [`frenet_points`], whose thirty-odd small tensor ops per layer cost far more than the
+/// arithmetic. The same formulas, row by row; the values agree to float rounding (tested).
+#[derive(Debug, Clone)]
+pub struct FrenetRows {
+    /// `[rows, M, 2]`: each row's reference line (scaled).
+    pub reference: Vec<f32>,
+    /// Points per reference line M.
+    pub points: usize,
+    /// Spacing of the points along the line (scaled).
+    pub spacing: f32,
+    /// `[rows, 60]`: travel along the line (scaled).
+    pub travel: Vec<f32>,
+    /// `[rows, 60]`: offset from the line (scaled).
+    pub lateral: Vec<f32>,
+}
+
+impl FrenetRows {
+    /// The state of `reference [rows, M, 2]`, `travel` and `lateral` `[rows, 60]`, read
+    /// back; `None` where a tensor does not read back as f32.
+    pub fn read(
+        reference: Tensor<3>,
+        spacing: f32,
+        travel: Tensor<2>,
+        lateral: Tensor<2>,
+    ) -> Option<FrenetRows> {
+        let points = reference.dims()[1];
+        Some(FrenetRows {
+            reference: reference.into_data().try_into_vec::<f32>().ok()?,
+            points,
+            spacing,
+            travel: travel.into_data().try_into_vec::<f32>().ok()?,
+            lateral: lateral.into_data().try_into_vec::<f32>().ok()?,
+        })
+    }
+
+    /// Refines every row with the kinematic coefficients `coefficients [rows, 2 * degree
+    /// + 1]` as [`frenet_refine`] does, and returns the points `[rows, 60, 2]` as
+    /// [`frenet_points`] places them; `None` where the profiles do not read back.
+    pub fn refine(&mut self, coefficients: Tensor<2>, degree: usize) -> Option<Tensor<3>> {
+        use rayon::prelude::*;
+        let device = coefficients.device();
+        let rows = coefficients.dims()[0];
+        let (speed_logit, offset) = speed_and_heading_profiles(coefficients, degree);
+        let speed_logit = speed_logit.into_data().try_into_vec::<f32>().ok()?;
+        let offset = offset.into_data().try_into_vec::<f32>().ok()?;
+        let (m, spacing) = (self.points, self.spacing);
+        let mut mu = vec![0.0f32; rows * FUTURE_STEPS * 2];
+        mu.par_chunks_mut(FUTURE_STEPS * 2)
+            .zip(self.travel.par_chunks_mut(FUTURE_STEPS))
+            .zip(self.lateral.par_chunks_mut(FUTURE_STEPS))
+            .zip(speed_logit.par_chunks(FUTURE_STEPS))
+            .zip(offset.par_chunks(FUTURE_STEPS))
+            .zip(self.reference.par_chunks(m * 2))
+            .for_each(|(((((mu, travel), lateral), logit), offset), line)| {
+                let mut previous = 0.0f32;
+                let mut travelled = 0.0f32;
+                for s in 0..FUTURE_STEPS {
+                    // softplus⁻¹ of the base step, kept off 0.
+                    let base = ((travel[s] - previous).max(0.0) / SPEED_UNIT).max(1e-3);
+                    previous = travel[s];
+                    let base_logit = (base.exp() - 1.0).ln();
+                    travelled += softplus(logit[s] + base_logit) * SPEED_UNIT;
+                    travel[s] = travelled;
+                    lateral[s] += offset[s] * LATERAL_UNIT;
+                    let at = travelled / spacing;
+                    let i = at.floor().clamp(0.0, (m - 2) as f32) as usize;
+                    let fraction = at - i as f32;
+                    let (ax, ay) = (line[2 * i], line[2 * i + 1]);
+                    let (sx, sy) = (line[2 * i + 2] - ax, line[2 * i + 3] - ay);
+                    let length = (sx * sx + sy * sy).sqrt().max(1e-6);
+                    mu[2 * s] = ax + sx * fraction - sy / length * lateral[s];
+                    mu[2 * s + 1] = ay + sy * fraction + sx / length * lateral[s];
+                }
+            });
+        Some(Tensor::from_data(
+            TensorData::new(mu, [rows, FUTURE_STEPS, 2]),
+            &device,
+        ))
+    }
+}
+
+/// softplus(x) = ln(1 + e^x), x itself past 20 (burn's threshold).
+fn softplus(x: f32) -> f32 {
+    if x > 20.0 { x } else { x.exp().ln_1p() }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn frenet_rows_refine_as_the_tensor_ops_do() {
+        use burn::tensor::Distribution;
+        let device = Device::flex();
+        let (rows, m, degree) = (37, 128, 10);
+        let spacing = 2.0 * crate::features::POSITION_SCALE;
+        // Curving reference lines, travel that stands, crawls and speeds, offsets.
+        let mut reference = Vec::with_capacity(rows * m * 2);
+        for r in 0..rows {
+            let bend = (r as f32 - 18.0) * 0.004;
+            let (mut x, mut y, mut h) = (0.0f32, 0.0f32, 0.0f32);
+            for _ in 0..m {
+                reference.extend_from_slice(&[x, y]);
+                x += spacing * h.cos();
+                y += spacing * h.sin();
+                h += bend;
+            }
+        }
+        let travel: Vec<f32> = (0..rows * FUTURE_STEPS)
+            .map(|i| {
+                let (r, s) = (i / FUTURE_STEPS, i % FUTURE_STEPS + 1);
+                (r % 5) as f32 * 0.02 * s as f32
+            })
+            .collect();
+        let lateral: Vec<f32> = (0..rows * FUTURE_STEPS)
+            .map(|i| ((i % 7) as f32 - 3.0) * 0.01)
+            .collect();
+        let reference = Tensor::<3>::from_data(TensorData::new(reference, [rows, m, 2]), &device);
+        let travel = Tensor::<2>::from_data(TensorData::new(travel, [rows, FUTURE_STEPS]), &device);
+        let lateral =
+            Tensor::<2>::from_data(TensorData::new(lateral, [rows, FUTURE_STEPS]), &device);
+        let coefficients = Tensor::<2>::random(
+            [rows, kinematic_coefficients(degree)],
+            Distribution::Normal(0.0, 2.0),
+            &device,
+        );
+        let (t, d) = frenet_refine(
+            coefficients.clone(),
+            degree,
+            travel.clone(),
+            lateral.clone(),
+        );
+        let expected = frenet_points(reference.clone(), spacing, t.clone(), d.clone());
+        let mut state = FrenetRows::read(reference, spacing, travel, lateral).unwrap();
+        let got = state.refine(coefficients, degree).unwrap();
+        let worst = |a: Tensor<3>, b: Tensor<3>| (a - b).abs().max().into_scalar::<f32>();
+        assert!(worst(got, expected) < 1e-5);
+        let travel_now = Tensor::<2>::from_data(
+            TensorData::new(state.travel.clone(), [rows, FUTURE_STEPS]),
+            &device,
+        );
+        assert!((travel_now - t).abs().max().into_scalar::<f32>() < 1e-5);
+    }
 
     #[test]
     fn bernstein_rows_with_the_constant_term_sum_to_one() {

@@ -504,6 +504,16 @@ impl LampModel {
             ),
         };
         let mut path = intention_paths.clone();
+        // Serving refines the Frenet modes on the CPU (the same formulas).
+        let mut frenet_rows = match (self.serving, &frenet) {
+            (true, Some((reference, travel, lateral))) => crate::basis::FrenetRows::read(
+                reference.clone(),
+                REFERENCE_SPACING_M * POSITION_SCALE,
+                travel.clone(),
+                lateral.clone(),
+            ),
+            _ => None,
+        };
 
         let mut layers = Vec::with_capacity(self.decoder.len());
         for (layer, head) in self.decoder.iter().zip(&self.heads) {
@@ -525,9 +535,17 @@ impl LampModel {
                 .clone()
                 .narrow(2, 0, path_dim)
                 .reshape([b * l, path_dim]);
+            let refined = match frenet_rows.as_mut() {
+                Some(rows) => rows.refine(head_path.clone(), config.path_basis),
+                None => None,
+            };
             // `frenet` is only ever set for Frenet modes.
-            let mu = match (config.path_form, config.path_basis, frenet.take()) {
-                (PathForm::Kinematic, degree, _) => {
+            let mu = match (config.path_form, config.path_basis, frenet.take(), refined) {
+                (PathForm::Frenet, _, Some(state), Some(mu)) => {
+                    frenet = Some(state);
+                    mu.reshape([b, l, FUTURE_STEPS, 2])
+                }
+                (PathForm::Kinematic, degree, _, _) => {
                     crate::basis::kinematic_paths(head_path, degree).reshape([
                         b,
                         l,
@@ -535,7 +553,7 @@ impl LampModel {
                         2,
                     ])
                 }
-                (PathForm::Frenet, degree, Some((reference, travel, lateral))) => {
+                (PathForm::Frenet, degree, Some((reference, travel, lateral)), _) => {
                     let (travel, lateral) =
                         crate::basis::frenet_refine(head_path, degree, travel, lateral);
                     let mu = crate::basis::frenet_points(
@@ -549,7 +567,7 @@ impl LampModel {
                 }
                 // Without reference lines (a batch built without intentions), Frenet
                 // modes refine the path as kinematic residuals do.
-                (PathForm::KinematicResidual | PathForm::Frenet, degree, _) => {
+                (PathForm::KinematicResidual | PathForm::Frenet, degree, _, _) => {
                     crate::basis::kinematic_residual_paths(
                         head_path,
                         degree,
@@ -557,8 +575,8 @@ impl LampModel {
                     )
                     .reshape([b, l, FUTURE_STEPS, 2])
                 }
-                (PathForm::Residual, 0, _) => path + head_path.reshape([b, l, FUTURE_STEPS, 2]),
-                (PathForm::Residual, degree, _) => {
+                (PathForm::Residual, 0, _, _) => path + head_path.reshape([b, l, FUTURE_STEPS, 2]),
+                (PathForm::Residual, degree, _, _) => {
                     path + crate::basis::paths_from_coefficients(head_path, degree).reshape([
                         b,
                         l,

@@ -251,7 +251,6 @@ pub fn featurise_scene(
 
     // Each token's nearest tokens, itself first.
     let k = config.scene_neighbours;
-    let count = f.poses.len();
     // Nearest first to the centimetre, then in token order: independent of the world frame.
     // Rows in parallel on rayon's pool (the one the forward pass runs on).
     let poses = &f.poses;
