@@ -19,7 +19,9 @@ use std::time::Instant;
 
 use anyhow::Context;
 use lamp_map::LaneGraph;
-use lamp_model::predictor::{BACKEND, Device, ScenePredictor, StageTimes, matmul_gflops};
+use lamp_model::predictor::{
+    ScenePredictor, StageTimes, cpu_backend_device, cpu_backends, matmul_gflops,
+};
 use lamp_model::synthetic::lane_graph_scene;
 use lamp_shared::limits::MAX_AGENTS;
 
@@ -50,6 +52,10 @@ pub struct BenchInferArgs {
     /// in a dense scene.
     #[arg(long, default_value_t = 0)]
     pub scene_agents: usize,
+    /// burn CPU backend: `flex` (what lampd serves with), or `ndarray` in a build with
+    /// lamp-daemon's `ndarray` feature.
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -373,11 +379,22 @@ struct Measured {
 pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
     let build = BuildProfile::current();
     build.warn_if_unoptimised("infer");
-    let predictor = ScenePredictor::load(args.config.as_deref(), args.checkpoint.as_deref())
-        .context("loading the model")?
-        .with_max_batch(args.max_batch);
+    let Some((device, backend)) = cpu_backend_device(&args.backend) else {
+        anyhow::bail!(
+            "--backend {}: this build has {}",
+            args.backend,
+            cpu_backends().join(", ")
+        );
+    };
+    let predictor = ScenePredictor::load_on(
+        args.config.as_deref(),
+        args.checkpoint.as_deref(),
+        device.clone(),
+    )
+    .context("loading the model")?
+    .with_max_batch(args.max_batch);
     let config = predictor.config().clone();
-    let matmul = matmul_gflops(&Device::flex(), 512, 20);
+    let matmul = matmul_gflops(&device, 512, 20);
     let queries_ms = {
         let mut times: Vec<f64> = (0..20)
             .map(|_| {
@@ -472,7 +489,7 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
         .collect();
     let report = Report {
         build,
-        backend: BACKEND.to_string(),
+        backend: backend.to_string(),
         model_id: predictor.model_id().to_string(),
         scene_agents: args.scene_agents,
         parameters: predictor.model().parameter_count(),

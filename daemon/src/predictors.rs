@@ -22,7 +22,15 @@ use lamp_shared::{AgentPrediction, AgentStatus, MODES, Scene};
 use crate::config::ServeConfig;
 
 /// The predictor names [`build_predictor`] knows.
-pub const NAMES: &[&str] = &["kinematic", "noop", "lamp", "mtr", "lane"];
+pub const NAMES: &[&str] = &[
+    "kinematic",
+    "noop",
+    "lamp",
+    "mtr",
+    "lamp-scene",
+    "mtr-scene",
+    "lane",
+];
 
 /// Builds the predictor called `name`.
 pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<dyn Predictor>> {
@@ -39,6 +47,15 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
         ))),
         "mtr" => Ok(Box::new(LampPredictor::new(
             learned(ModelConfig::mtr_s(), IntentionKind::Mtr, config)?,
+            lane_graph(config)?,
+        ))),
+        // The same two on the scene backbone: the scene encoded once for all targets.
+        "lamp-scene" => Ok(Box::new(LampPredictor::new(
+            learned(ModelConfig::lamp_scene(), IntentionKind::Lamp, config)?,
+            lane_graph(config)?,
+        ))),
+        "mtr-scene" => Ok(Box::new(LampPredictor::new(
+            learned(ModelConfig::mtr_scene(), IntentionKind::Mtr, config)?,
             lane_graph(config)?,
         ))),
         other => bail!(
@@ -73,11 +90,10 @@ fn learned(
         c
     };
     if config.predictor.model.is_empty() {
-        let bytes = if model_config == ModelConfig::mtr_s() {
-            lamp_model::checkpoint::mtr_checkpoint_bytes()
-        } else if model_config == ModelConfig::lamp_s() {
+        if model_config == ModelConfig::lamp_s() {
             return Ok(ScenePredictor::default_flex()?);
-        } else {
+        }
+        let Some(bytes) = lamp_model::checkpoint::builtin_checkpoint_bytes(&model_config) else {
             bail!(
                 "model config {} has no checkpoint built into lampd: set [predictor] model",
                 config.predictor.model_config

@@ -49,6 +49,28 @@ pub fn mtr_checkpoint_bytes() -> &'static [u8] {
     &MTR_CHECKPOINT.0
 }
 
+static LAMP_SCENE_CHECKPOINT: &Aligned<[u8]> =
+    &Aligned(*include_bytes!("../checkpoints/lamp-scene.bpk"));
+static MTR_SCENE_CHECKPOINT: &Aligned<[u8]> =
+    &Aligned(*include_bytes!("../checkpoints/mtr-scene.bpk"));
+
+/// The trained checkpoint built into the crate for `config`, where it is one of the
+/// built-in configs (lamp-s, mtr-s, lamp-scene, mtr-scene; compared whole, so a config
+/// that differs in any field has none).
+pub fn builtin_checkpoint_bytes(config: &ModelConfig) -> Option<&'static [u8]> {
+    if *config == ModelConfig::lamp_s() {
+        Some(default_checkpoint_bytes())
+    } else if *config == ModelConfig::mtr_s() {
+        Some(mtr_checkpoint_bytes())
+    } else if *config == ModelConfig::lamp_scene() {
+        Some(&LAMP_SCENE_CHECKPOINT.0)
+    } else if *config == ModelConfig::mtr_scene() {
+        Some(&MTR_SCENE_CHECKPOINT.0)
+    } else {
+        None
+    }
+}
+
 /// The model id of a checkpoint: `<config name>@<first 8 hex digits of its FNV-1a hash>`,
 /// at most 25 ASCII bytes.
 pub fn model_id(config: &ModelConfig, bytes: &[u8]) -> String {

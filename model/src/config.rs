@@ -314,6 +314,18 @@ impl ModelConfig {
             .unwrap_or_else(|e| unreachable!("the built-in mtr-s config is valid: {e}"))
     }
 
+    /// LAMP on the scene backbone (`configs/lamp-scene.toml`).
+    pub fn lamp_scene() -> ModelConfig {
+        Self::from_toml_str(LAMP_SCENE_TOML, "configs/lamp-scene.toml")
+            .unwrap_or_else(|e| unreachable!("the built-in lamp-scene config is valid: {e}"))
+    }
+
+    /// The MTR-style baseline on the scene backbone (`configs/mtr-scene.toml`).
+    pub fn mtr_scene() -> ModelConfig {
+        Self::from_toml_str(MTR_SCENE_TOML, "configs/mtr-scene.toml")
+            .unwrap_or_else(|e| unreachable!("the built-in mtr-scene config is valid: {e}"))
+    }
+
     /// The paper's sizes (`configs/paper.toml`).
     pub fn paper() -> ModelConfig {
         Self::from_toml_str(PAPER_TOML, "configs/paper.toml")
@@ -600,6 +612,10 @@ impl ModelConfig {
 pub const LAMP_S_TOML: &str = include_str!("../../configs/lamp-s.toml");
 /// The text of `configs/mtr-s.toml`, built in.
 pub const MTR_S_TOML: &str = include_str!("../../configs/mtr-s.toml");
+/// The text of `configs/lamp-scene.toml`, built in.
+pub const LAMP_SCENE_TOML: &str = include_str!("../../configs/lamp-scene.toml");
+/// The text of `configs/mtr-scene.toml`, built in.
+pub const MTR_SCENE_TOML: &str = include_str!("../../configs/mtr-scene.toml");
 /// The text of `configs/paper.toml`, built in.
 pub const PAPER_TOML: &str = include_str!("../../configs/paper.toml");
 

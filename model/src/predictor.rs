@@ -134,13 +134,23 @@ impl ScenePredictor {
     }
 
     /// Loads a model on the flex CPU backend: `config` (TOML) or lamp-s, and `checkpoint`
-    /// (`.bpk`) or, without one, the built-in checkpoint for lamp-s and mtr-s and a fresh
+    /// (`.bpk`) or, without one, the built-in checkpoint of a built-in config
+    /// ([`checkpoint::builtin_checkpoint_bytes`]) and a fresh
     /// initialisation (id `<name>@fresh`) for other configs.
     pub fn load(
         config: Option<&std::path::Path>,
         checkpoint: Option<&std::path::Path>,
     ) -> Result<ScenePredictor, LoadError> {
-        let device = Device::flex();
+        ScenePredictor::load_on(config, checkpoint, Device::flex())
+    }
+
+    /// [`ScenePredictor::load`] on the burn device `device` (a backend of its own, such
+    /// as [`cpu_backend_device`]'s).
+    pub fn load_on(
+        config: Option<&std::path::Path>,
+        checkpoint: Option<&std::path::Path>,
+        device: Device,
+    ) -> Result<ScenePredictor, LoadError> {
         let config = match config {
             Some(path) => ModelConfig::from_file(path)?,
             None => ModelConfig::lamp_s(),
@@ -154,12 +164,9 @@ impl ScenePredictor {
                     device,
                 ))
             }
-            None if config == ModelConfig::lamp_s() => Ok(ScenePredictor::default_flex()?),
-            None if config == ModelConfig::mtr_s() => Ok(ScenePredictor::from_checkpoint_bytes(
-                &config,
-                checkpoint::mtr_checkpoint_bytes(),
-                device,
-            )?),
+            None if let Some(bytes) = checkpoint::builtin_checkpoint_bytes(&config) => Ok(
+                ScenePredictor::from_checkpoint_bytes(&config, bytes, device)?,
+            ),
             None => {
                 let id = format!("{}@fresh", config.name);
                 Ok(ScenePredictor::new(
@@ -369,23 +376,22 @@ impl ScenePredictor {
         }
         let per = b.div_ceil(parts);
         let start = Instant::now();
-        let decoded: Vec<Result<(Vec<Result<TargetModes, OutputError>>, StageTimes), OutputError>> =
-            (0..parts)
-                .into_par_iter()
-                .map(|part| {
-                    let first = part * per;
-                    let len = per.min(b - first);
-                    let mut own = StageClock::default();
-                    let modes = self.decode_part(
-                        memory.clone().narrow(0, first, len),
-                        invalid.clone().narrow(0, first, len),
-                        &targets[first..first + len],
-                        map,
-                        &mut own,
-                    )?;
-                    Ok((modes, own.times))
-                })
-                .collect();
+        let decoded: Vec<Result<(Vec<EachModes>, StageTimes), OutputError>> = (0..parts)
+            .into_par_iter()
+            .map(|part| {
+                let first = part * per;
+                let len = per.min(b - first);
+                let mut own = StageClock::default();
+                let modes = self.decode_part(
+                    memory.clone().narrow(0, first, len),
+                    invalid.clone().narrow(0, first, len),
+                    &targets[first..first + len],
+                    map,
+                    &mut own,
+                )?;
+                Ok((modes, own.times))
+            })
+            .collect();
         let mut modes = Vec::with_capacity(b);
         let mut busy = StageTimes::default();
         for part in decoded {
@@ -484,6 +490,9 @@ impl ScenePredictor {
         (outcomes, clock.times)
     }
 }
+
+/// The modes of one target, or why its output was unusable.
+type EachModes = Result<TargetModes, OutputError>;
 
 /// A target that goes through the model: its slot among a scene's outcomes, its index
 /// in the scene, its frame, track id and type.
@@ -641,6 +650,31 @@ pub fn matmul_gflops(device: &Device, n: usize, repeats: usize) -> f64 {
 /// The burn backend the predictors run on, in words.
 pub const BACKEND: &str = "flex (burn 0.22.1: std, simd, rayon)";
 
+/// The CPU backends this build of lamp-model can run on: `flex` always, `ndarray` with the
+/// crate's `ndarray` feature.
+pub fn cpu_backends() -> &'static [&'static str] {
+    if cfg!(feature = "ndarray") {
+        &["flex", "ndarray"]
+    } else {
+        &["flex"]
+    }
+}
+
+/// The burn device of the CPU backend `name` (one of [`cpu_backends`]), with its
+/// description; `None` for a backend this build lacks.
+pub fn cpu_backend_device(name: &str) -> Option<(Device, &'static str)> {
+    match name {
+        "flex" => Some((Device::flex(), BACKEND)),
+        #[cfg(feature = "ndarray")]
+        #[allow(deprecated)]
+        "ndarray" => Some((
+            Device::ndarray(),
+            "ndarray (burn 0.22.1: matrixmultiply, no BLAS)",
+        )),
+        _ => None,
+    }
+}
+
 /// A map shared between predictors on several worker threads.
 pub type SharedMap = Arc<dyn MapContext + Send + Sync>;
 
@@ -750,13 +784,12 @@ mod tests {
         let scene = crate::synthetic::lane_graph_scene(&graph, 48);
         for predictor in [
             ScenePredictor::default_flex().unwrap(),
-            ScenePredictor::fresh(
-                &ModelConfig::from_file(std::path::Path::new(concat!(
+            ScenePredictor::load(
+                Some(std::path::Path::new(concat!(
                     env!("CARGO_MANIFEST_DIR"),
                     "/../configs/lamp-scene.toml"
-                )))
-                .unwrap(),
-                5,
+                ))),
+                None,
             )
             .unwrap(),
         ] {
@@ -811,9 +844,15 @@ mod tests {
             Device::flex(),
         )
         .unwrap();
+        let builtin = |config: ModelConfig| {
+            let bytes = checkpoint::builtin_checkpoint_bytes(&config).unwrap();
+            ScenePredictor::from_checkpoint_bytes(&config, bytes, Device::flex()).unwrap()
+        };
         vec![
             ("lamp-s", ScenePredictor::default_flex().unwrap()),
             ("mtr-s", mtr),
+            ("lamp-scene", builtin(ModelConfig::lamp_scene())),
+            ("mtr-scene", builtin(ModelConfig::mtr_scene())),
         ]
     }
 
