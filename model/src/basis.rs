@@ -302,15 +302,24 @@ impl FrenetRows {
                 let mut previous = 0.0f32;
                 let mut travelled = 0.0f32;
                 for s in 0..FUTURE_STEPS {
-                    // softplus⁻¹ of the base step, kept off 0.
+                    // The base step b (kept off 0) and softplus(logit + softplus⁻¹(b)) =
+                    // ln(1 + e^logit (e^b - 1)): three transcendentals, not four; past
+                    // burn's softplus threshold the argument itself.
                     let base = ((travel[s] - previous).max(0.0) / SPEED_UNIT).max(1e-3);
                     previous = travel[s];
-                    let base_logit = (base.exp() - 1.0).ln();
-                    travelled += softplus(logit[s] + base_logit) * SPEED_UNIT;
+                    let base_minus_one = base.exp() - 1.0;
+                    let product = logit[s].exp() * base_minus_one;
+                    let step = if product > SOFTPLUS_LINEAR_ABOVE {
+                        logit[s] + base_minus_one.ln()
+                    } else {
+                        product.ln_1p()
+                    };
+                    travelled += step * SPEED_UNIT;
                     travel[s] = travelled;
                     lateral[s] += offset[s] * LATERAL_UNIT;
+                    // Travel never falls below 0, so truncation is the floor.
                     let at = travelled / spacing;
-                    let i = at.floor().clamp(0.0, (m - 2) as f32) as usize;
+                    let i = (at as usize).min(m - 2);
                     let fraction = at - i as f32;
                     let (ax, ay) = (line[2 * i], line[2 * i + 1]);
                     let (sx, sy) = (line[2 * i + 2] - ax, line[2 * i + 3] - ay);
@@ -326,10 +335,8 @@ impl FrenetRows {
     }
 }
 
-/// softplus(x) = ln(1 + e^x), x itself past 20 (burn's threshold).
-fn softplus(x: f32) -> f32 {
-    if x > 20.0 { x } else { x.exp().ln_1p() }
-}
+/// e^20: past it softplus(x) is x (burn's threshold of 20 on x).
+const SOFTPLUS_LINEAR_ABOVE: f32 = 4.851_652e8;
 
 #[cfg(test)]
 mod tests {
