@@ -9,6 +9,7 @@ use crate::graph::{DrivableArea, LaneGraph, LaneSegmentSpec, LaneType, Pedestria
 use nalgebra::Point2;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+use std::io::Read;
 use std::path::Path;
 
 #[derive(Debug, Deserialize, Serialize, Clone, Copy)]
@@ -103,6 +104,19 @@ fn section_entries(
     section: &'static str,
     required: bool,
 ) -> Result<Vec<(String, Value)>, MapError> {
+    let count = match root.get(section) {
+        Some(Value::Object(map)) => map.len(),
+        Some(Value::Array(items)) => items.len(),
+        _ => 0,
+    };
+    if count > crate::bounds::MAX_SECTION_ELEMENTS {
+        return Err(MapError::TooManyElements {
+            file: file.to_string(),
+            section,
+            count,
+            max: crate::bounds::MAX_SECTION_ELEMENTS,
+        });
+    }
     match root.remove(section) {
         Some(Value::Object(map)) => Ok(map.into_iter().collect()),
         Some(Value::Array(items)) => Ok(items
@@ -127,8 +141,12 @@ fn section_entries(
 /// The key of the lane segment (or other element) whose text encloses byte `offset`:
 /// the last `"<digits>": {` before it. Used to name the element in a syntax error.
 fn enclosing_key(text: &str, offset: usize) -> Option<String> {
-    let bytes = text.as_bytes();
-    let mut end = offset.min(bytes.len());
+    // The offset comes from a parser's line and column and may fall inside a
+    // multi-byte character: step back to the character's start before slicing.
+    let mut end = offset.min(text.len());
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
     while let Some(pos) = text[..end].rfind("\":") {
         // Look for `"digits":` followed by optional spaces and `{`.
         let after = text[pos + 2..].trim_start();
@@ -163,11 +181,37 @@ impl LaneGraph {
     pub fn load_av2(path: impl AsRef<Path>) -> Result<LaneGraph, MapError> {
         let path = path.as_ref();
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| MapError::Io {
+        let io = |source| MapError::Io {
             file: file.clone(),
             source,
-        })?;
-        Self::parse_av2(&file, &text)
+        };
+        let f = std::fs::File::open(path).map_err(io)?;
+        let max = crate::bounds::MAX_MAP_FILE_BYTES;
+        let mut bytes = Vec::new();
+        // Read one byte past the bound, so a file that grows while read is caught too.
+        f.take(max + 1).read_to_end(&mut bytes).map_err(io)?;
+        if bytes.len() as u64 > max {
+            let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(max + 1);
+            return Err(MapError::FileTooLarge {
+                file,
+                bytes: len,
+                max,
+            });
+        }
+        let text = match std::str::from_utf8(&bytes) {
+            Ok(text) => text,
+            Err(e) => {
+                let valid = e.valid_up_to();
+                // The prefix before the first invalid byte is valid UTF-8.
+                let prefix = std::str::from_utf8(&bytes[..valid]).unwrap_or_default();
+                return Err(MapError::NotUtf8 {
+                    file,
+                    offset: valid,
+                    element: enclosing_key(prefix, valid).unwrap_or_else(|| "?".to_string()),
+                });
+            }
+        };
+        Self::parse_av2(&file, text)
     }
 
     /// Reads Argoverse 2 map JSON from a string; errors name the file as `<string>`.

@@ -99,4 +99,97 @@ pub enum MapError {
         /// The value found.
         value: String,
     },
+    /// The file is larger than [`crate::bounds::MAX_MAP_FILE_BYTES`].
+    #[error("map {file}: {bytes} bytes, more than the {max} a map may have")]
+    FileTooLarge {
+        /// The map file.
+        file: String,
+        /// Its size.
+        bytes: u64,
+        /// The bound.
+        max: u64,
+    },
+    /// The file is not valid UTF-8 (cut inside a multi-byte character, say).
+    #[error("map {file}: not valid UTF-8 at byte {offset} (in element {element})")]
+    NotUtf8 {
+        /// The map file.
+        file: String,
+        /// Byte offset of the first invalid byte.
+        offset: usize,
+        /// The key of the element whose text encloses it (`?` when none).
+        element: String,
+    },
+    /// A section holds more elements than [`crate::bounds::MAX_SECTION_ELEMENTS`].
+    #[error("map {file}: section `{section}` has {count} elements, more than {max}")]
+    TooManyElements {
+        /// The map file.
+        file: String,
+        /// The section's name.
+        section: &'static str,
+        /// How many it has.
+        count: usize,
+        /// The bound.
+        max: usize,
+    },
+    /// A polyline has more points than [`crate::bounds::MAX_POLYLINE_POINTS`].
+    #[error("map {file}: {element} {id}: `{field}` has {points} points, more than {max}")]
+    TooManyPoints {
+        /// The map file.
+        file: String,
+        /// What kind of element.
+        element: &'static str,
+        /// The element's id.
+        id: u64,
+        /// Which polyline.
+        field: &'static str,
+        /// How many points it has.
+        points: usize,
+        /// The bound.
+        max: usize,
+    },
+    /// A coordinate is finite but beyond [`crate::bounds::MAX_COORDINATE_M`].
+    #[error("map {file}: {element} {id}: `{field}` holds coordinate {value:e}, beyond +-{max:e} m")]
+    CoordinateOutOfRange {
+        /// The map file.
+        file: String,
+        /// What kind of element.
+        element: &'static str,
+        /// The element's id.
+        id: u64,
+        /// Which polyline.
+        field: &'static str,
+        /// The coordinate found.
+        value: f64,
+        /// The bound.
+        max: f64,
+    },
+    /// A lane boundary or centerline is longer than [`crate::bounds::MAX_LANE_LENGTH_M`].
+    #[error("map {file}: lane segment {id}: `{field}` is {length:.0} m long, more than {max} m")]
+    LaneTooLong {
+        /// The map file.
+        file: String,
+        /// The lane segment.
+        id: u64,
+        /// Which polyline.
+        field: &'static str,
+        /// Its length, metres.
+        length: f64,
+        /// The bound.
+        max: f64,
+    },
+    /// A lane lists more successors or predecessors than
+    /// [`crate::bounds::MAX_LINKS_PER_LANE`].
+    #[error("map {file}: lane segment {id}: `{field}` lists {count} ids, more than {max}")]
+    TooManyLinks {
+        /// The map file.
+        file: String,
+        /// The lane segment.
+        id: u64,
+        /// `successors` or `predecessors`.
+        field: &'static str,
+        /// How many it lists.
+        count: usize,
+        /// The bound.
+        max: usize,
+    },
 }

@@ -96,14 +96,31 @@ pub fn resample_count(points: &[Point2<f64>], count: usize) -> Vec<Point2<f64>> 
 
 /// Resamples a polyline at a fixed `spacing` from its start; the last point is the
 /// polyline's end (so the last gap may be shorter). `spacing` must be positive.
+///
+/// Bounded whatever the input: at most [`crate::bounds::MAX_RESAMPLED_POINTS`] points
+/// (a spacing finer than that allows is widened to the length over that many gaps), and
+/// a non-finite length or spacing gives the polyline's two ends.
 pub fn resample_spacing(points: &[Point2<f64>], spacing: f64) -> Vec<Point2<f64>> {
     let stations = cumulative_lengths(points);
     let total = stations.last().copied().unwrap_or(0.0);
-    let mut out = Vec::with_capacity((total / spacing) as usize + 2);
-    let mut s = 0.0;
-    while s < total - 1e-9 {
-        out.push(point_at_station(points, &stations, s).0);
-        s += spacing;
+    let most = crate::bounds::MAX_RESAMPLED_POINTS;
+    let mut out = Vec::new();
+    if total.is_finite() && spacing.is_finite() && spacing > 0.0 {
+        let max_gaps = (most - 1) as f64;
+        let spacing = if total / spacing > max_gaps {
+            total / max_gaps
+        } else {
+            spacing
+        };
+        out.reserve((total / spacing) as usize + 2);
+        let mut s = 0.0;
+        // The count bound also ends the loop where `s + spacing` no longer grows.
+        while s < total - 1e-9 && out.len() < most - 1 {
+            out.push(point_at_station(points, &stations, s).0);
+            s += spacing;
+        }
+    } else if let Some(first) = points.first() {
+        out.push(*first);
     }
     if let Some(last) = points.last() {
         out.push(*last);

@@ -2,6 +2,7 @@
 //! indices built over them once at load.
 
 use crate::MapError;
+use crate::bounds;
 use crate::geometry::{
     bounding_box, cumulative_lengths, heading_difference, point_at_station, project_on_polyline,
     resample_count, segment_heading,
@@ -317,12 +318,70 @@ fn check_points(
             needed,
         });
     }
+    if points.len() > bounds::MAX_POLYLINE_POINTS {
+        return Err(MapError::TooManyPoints {
+            file: file.to_string(),
+            element,
+            id,
+            field,
+            points: points.len(),
+            max: bounds::MAX_POLYLINE_POINTS,
+        });
+    }
     if points.iter().any(|p| !p.x.is_finite() || !p.y.is_finite()) {
         return Err(MapError::NonFinite {
             file: file.to_string(),
             element,
             id,
             field,
+        });
+    }
+    if let Some(value) = points
+        .iter()
+        .flat_map(|p| [p.x, p.y])
+        .find(|v| v.abs() > bounds::MAX_COORDINATE_M)
+    {
+        return Err(MapError::CoordinateOutOfRange {
+            file: file.to_string(),
+            element,
+            id,
+            field,
+            value,
+            max: bounds::MAX_COORDINATE_M,
+        });
+    }
+    Ok(())
+}
+
+/// Checks a checked lane polyline's length against [`bounds::MAX_LANE_LENGTH_M`].
+fn check_lane_length(
+    file: &str,
+    id: u64,
+    field: &'static str,
+    points: &[Point2<f64>],
+) -> Result<(), MapError> {
+    let length = crate::geometry::polyline_length(points);
+    if length > bounds::MAX_LANE_LENGTH_M {
+        return Err(MapError::LaneTooLong {
+            file: file.to_string(),
+            id,
+            field,
+            length,
+            max: bounds::MAX_LANE_LENGTH_M,
+        });
+    }
+    Ok(())
+}
+
+/// Checks a lane's link list against [`bounds::MAX_LINKS_PER_LANE`].
+fn check_links(file: &str, id: u64, field: &'static str, ids: &[LaneId]) -> Result<(), MapError> {
+    if ids.len() > bounds::MAX_LINKS_PER_LANE {
+        return Err(MapError::TooManyLinks {
+            file: file.to_string(),
+            id,
+            field,
+            count: ids.len(),
+            max: bounds::MAX_LINKS_PER_LANE,
         });
     }
     Ok(())
@@ -333,10 +392,14 @@ fn check_points(
 pub(crate) fn derive_centerline(left: &[Point2<f64>], right: &[Point2<f64>]) -> Vec<Point2<f64>> {
     let len =
         0.5 * (crate::geometry::polyline_length(left) + crate::geometry::polyline_length(right));
-    let n = ((len / DERIVED_SPACING).ceil() as usize + 1)
-        .max(left.len())
-        .max(right.len())
-        .clamp(2, DERIVED_MAX_POINTS);
+    // `len` is bounded for a checked lane; the `min` keeps the cast exact for any input.
+    let n = ((len / DERIVED_SPACING)
+        .ceil()
+        .min(DERIVED_MAX_POINTS as f64) as usize
+        + 1)
+    .max(left.len())
+    .max(right.len())
+    .clamp(2, DERIVED_MAX_POINTS);
     let l = resample_count(left, n);
     let r = resample_count(right, n);
     l.iter()
@@ -381,9 +444,14 @@ impl LaneGraph {
                 &spec.right_boundary,
                 2,
             )?;
+            check_lane_length(file, spec.id, "left_lane_boundary", &spec.left_boundary)?;
+            check_lane_length(file, spec.id, "right_lane_boundary", &spec.right_boundary)?;
+            check_links(file, spec.id, "successors", &spec.successors)?;
+            check_links(file, spec.id, "predecessors", &spec.predecessors)?;
             let centerline = match spec.centerline {
                 Some(c) => {
                     check_points(file, E, spec.id, "centerline", &c, 2)?;
+                    check_lane_length(file, spec.id, "centerline", &c)?;
                     c
                 }
                 None => {

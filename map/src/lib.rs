@@ -45,6 +45,7 @@
 #![warn(missing_docs)]
 
 mod av2;
+pub mod bounds;
 mod error;
 pub mod geometry;
 mod graph;
