@@ -17,6 +17,27 @@ pub const LOCAL_CONFIG: &str = "lampd.toml";
 
 /// Largest `[validation] max_capture_lead_ms` accepted: 10 s.
 pub const MAX_CAPTURE_LEAD_MS: u64 = 10_000;
+/// Largest config file read, bytes (the commented default is under 4 KB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+/// Most scene publishers, prediction readers, queued scenes, buffered or borrowed sets
+/// per reader, and nodes a config may ask for (each sizes shared memory: a scene is
+/// 155 KB, a set 360 KB, so these keep the daemon's segments under a few GB).
+pub const MAX_IPC_CAPACITY: [(&str, usize); 6] = [
+    ("max_scene_publishers", 64),
+    ("max_prediction_readers", 64),
+    ("scene_queue", 64),
+    ("reader_buffer", 16),
+    ("reader_max_borrowed", 16),
+    ("max_nodes", 1024),
+];
+/// Longest `[serve] heartbeat_ms` accepted: one minute.
+pub const MAX_HEARTBEAT_MS: u64 = 60_000;
+/// Largest `[validation] max_speed_mps` accepted.
+pub const MAX_SPEED_BOUND_MPS: f32 = 1.0e4;
+/// Largest `[validation] max_coordinate_m` accepted (the map's bound).
+pub const MAX_COORDINATE_BOUND_M: f32 = 1.0e7;
+/// Longest config string (namespace, prefix, paths, predictor name), bytes.
+pub const MAX_CONFIG_STRING: usize = 4096;
 
 /// The whole serve configuration.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -169,8 +190,27 @@ impl ServeConfig {
 
     /// Reads a config file laid over the built-in defaults.
     pub fn from_file(path: &Path) -> anyhow::Result<ServeConfig> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config file {}", path.display()))?;
+        use std::io::Read;
+        let reading = || format!("reading config file {}", path.display());
+        let mut bytes = Vec::new();
+        std::fs::File::open(path)
+            .with_context(reading)?
+            .take(MAX_CONFIG_BYTES + 1)
+            .read_to_end(&mut bytes)
+            .with_context(reading)?;
+        if bytes.len() as u64 > MAX_CONFIG_BYTES {
+            bail!(
+                "config file {} is larger than {MAX_CONFIG_BYTES} bytes",
+                path.display()
+            );
+        }
+        let text = String::from_utf8(bytes).map_err(|e| {
+            anyhow::anyhow!(
+                "config file {} is not UTF-8 (byte {})",
+                path.display(),
+                e.utf8_error().valid_up_to()
+            )
+        })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
@@ -212,6 +252,49 @@ impl ServeConfig {
                 "[ipc] max_nodes = {} is too small for {} workers",
                 self.ipc.max_nodes,
                 self.serve.workers
+            );
+        }
+        let ipc = &self.ipc;
+        for ((key, max), value) in MAX_IPC_CAPACITY.iter().zip([
+            ipc.max_scene_publishers,
+            ipc.max_prediction_readers,
+            ipc.scene_queue,
+            ipc.reader_buffer,
+            ipc.reader_max_borrowed,
+            ipc.max_nodes,
+        ]) {
+            if value > *max {
+                bail!("[ipc] {key} = {value} is over {max}");
+            }
+        }
+        for (key, value) in [
+            ("[ipc] namespace", &ipc.namespace),
+            ("[ipc] iceoryx_prefix", &ipc.iceoryx_prefix),
+            ("[ipc] iceoryx_root", &ipc.iceoryx_root),
+            ("[predictor] name", &self.predictor.name),
+            ("[predictor] model", &self.predictor.model),
+            ("[predictor] model_config", &self.predictor.model_config),
+            ("[map] file", &self.map.file),
+        ] {
+            if value.len() > MAX_CONFIG_STRING {
+                bail!(
+                    "{key} is {} bytes long, over {MAX_CONFIG_STRING}",
+                    value.len()
+                );
+            }
+        }
+        if self.serve.heartbeat_ms > MAX_HEARTBEAT_MS {
+            bail!(
+                "[serve] heartbeat_ms = {} is over {MAX_HEARTBEAT_MS}",
+                self.serve.heartbeat_ms
+            );
+        }
+        let v = &self.validation;
+        if v.max_speed_mps > MAX_SPEED_BOUND_MPS || v.max_coordinate_m > MAX_COORDINATE_BOUND_M {
+            bail!(
+                "[validation] max_speed_mps = {} or max_coordinate_m = {} is over {MAX_SPEED_BOUND_MPS} or {MAX_COORDINATE_BOUND_M}",
+                v.max_speed_mps,
+                v.max_coordinate_m
             );
         }
         if self.serve.workers > 64 {
@@ -300,6 +383,57 @@ mod tests {
         assert!(format!("{e:#}").contains("max_capture_lead_ms"), "{e:#}");
         let e = ServeConfig::from_toml_str("[ipc]\nscene_queue = 1\n", "test").unwrap_err();
         assert!(format!("{e:#}").contains("scene_queue"), "{e:#}");
+    }
+
+    #[test]
+    fn absurd_capacities_and_bounds_are_refused_naming_the_key() {
+        for (text, key) in [
+            ("[ipc]\nscene_queue = 1000000000000\n", "scene_queue"),
+            (
+                "[ipc]\nmax_scene_publishers = 100000\n",
+                "max_scene_publishers",
+            ),
+            (
+                "[ipc]\nmax_prediction_readers = 100000\n",
+                "max_prediction_readers",
+            ),
+            ("[ipc]\nreader_buffer = 1000000\n", "reader_buffer"),
+            (
+                "[ipc]\nreader_max_borrowed = 1000000\n",
+                "reader_max_borrowed",
+            ),
+            ("[ipc]\nmax_nodes = 18446744073709551615\n", "max_nodes"),
+            (
+                "[serve]\nheartbeat_ms = 18446744073709551615\n",
+                "heartbeat_ms",
+            ),
+            ("[validation]\nmax_coordinate_m = inf\n", "max_coordinate_m"),
+            ("[validation]\nmax_speed_mps = 1e30\n", "max_speed_mps"),
+            ("[validation]\nmax_speed_mps = nan\n", "[validation]"),
+        ] {
+            let e = ServeConfig::from_toml_str(text, "test").unwrap_err();
+            assert!(format!("{e:#}").contains(key), "{text}: {e:#}");
+        }
+        let long = format!("[map]\nfile = \"{}\"\n", "m".repeat(MAX_CONFIG_STRING + 1));
+        let e = ServeConfig::from_toml_str(&long, "test").unwrap_err();
+        assert!(format!("{e:#}").contains("[map] file"), "{e:#}");
+    }
+
+    #[test]
+    fn huge_or_cut_config_files_are_errors_naming_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let big = dir.path().join("big.toml");
+        let mut text = "[serve]\nworkers = 1\n".to_string();
+        text.push_str(&"# padding\n".repeat((MAX_CONFIG_BYTES / 10) as usize + 1));
+        std::fs::write(&big, &text).unwrap();
+        let e = ServeConfig::from_file(&big).unwrap_err();
+        assert!(format!("{e:#}").contains("big.toml"), "{e:#}");
+        let cut = dir.path().join("cut.toml");
+        let text = "[predictor]\nname = \"lamp\" # Straße\n";
+        let at = text.find('ß').unwrap() + 1;
+        std::fs::write(&cut, &text.as_bytes()[..at]).unwrap();
+        let e = ServeConfig::from_file(&cut).unwrap_err();
+        assert!(format!("{e:#}").contains("cut.toml"), "{e:#}");
     }
 
     #[test]

@@ -174,6 +174,93 @@ pub enum ReadScenarioError {
         /// The file.
         path: PathBuf,
     },
+    /// The file is larger than [`ScenarioBounds::max_file_bytes`].
+    #[error("scenario file {path}: {bytes} bytes, more than the {max} a scenario may have")]
+    TooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Its size.
+        bytes: u64,
+        /// The bound.
+        max: u64,
+    },
+    /// The file has more rows than [`ScenarioBounds::max_rows`].
+    #[error("scenario file {path}: {rows} rows or more, more than {max}")]
+    TooManyRows {
+        /// The file.
+        path: PathBuf,
+        /// The rows it has (or claims), at least.
+        rows: u64,
+        /// The bound.
+        max: usize,
+    },
+    /// The file has more tracks than [`ScenarioBounds::max_tracks`].
+    #[error(
+        "scenario file {path}: track {track_id} at row {row} is one more than the {max} tracks a scenario may have"
+    )]
+    TooManyTracks {
+        /// The file.
+        path: PathBuf,
+        /// Row of the first state of the track past the bound.
+        row: usize,
+        /// That track's id.
+        track_id: String,
+        /// The bound.
+        max: usize,
+    },
+    /// A track has two rows for one step.
+    #[error("scenario file {path}: track {track_id} has step {timestep} twice")]
+    RepeatedStep {
+        /// The file.
+        path: PathBuf,
+        /// The track.
+        track_id: String,
+        /// The repeated step.
+        timestep: usize,
+    },
+}
+
+/// Most bytes of a scenario file read by [`read_scenario`] (AV2's are under 1 MB).
+pub const MAX_SCENARIO_FILE_BYTES: u64 = 256 << 20;
+/// Most rows of a scenario file (an AV2 scenario has some ten thousand).
+pub const MAX_SCENARIO_ROWS: usize = 2_000_000;
+/// Most tracks of a scenario (AV2's have a few hundred at most).
+pub const MAX_SCENARIO_TRACKS: usize = 20_000;
+/// Most steps of a scenario (`num_timestamps`; 110 in AV2).
+pub const MAX_SCENARIO_STEPS: usize = 100_000;
+/// Longest span from the first step to the last, nanoseconds (one day; AV2's is 10.9 s).
+pub const MAX_SCENARIO_SPAN_NS: i64 = 86_400 * 1_000_000_000;
+/// Latest time a step may have, nanoseconds (2^62, the year 2116 in Unix time), so a
+/// time plus any span still fits an `i64`.
+pub const MAX_SCENARIO_TIME_NS: i64 = 1 << 62;
+
+/// The bounds a scenario file is read within; [`read_scenario`] uses the default, the
+/// `MAX_SCENARIO_*` constants. Timestamps must lie in `0..=MAX_SCENARIO_TIME_NS` with
+/// the end not before the start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ScenarioBounds {
+    /// Most bytes of the file.
+    pub max_file_bytes: u64,
+    /// Most rows.
+    pub max_rows: usize,
+    /// Most tracks.
+    pub max_tracks: usize,
+    /// Most steps (`num_timestamps`).
+    pub max_steps: usize,
+    /// Longest span from start to end, nanoseconds.
+    pub max_span_ns: i64,
+}
+
+impl Default for ScenarioBounds {
+    fn default() -> Self {
+        ScenarioBounds {
+            max_file_bytes: MAX_SCENARIO_FILE_BYTES,
+            max_rows: MAX_SCENARIO_ROWS,
+            max_tracks: MAX_SCENARIO_TRACKS,
+            max_steps: MAX_SCENARIO_STEPS,
+            max_span_ns: MAX_SCENARIO_SPAN_NS,
+        }
+    }
 }
 
 /// What went wrong writing a scenario parquet file.
@@ -383,11 +470,16 @@ impl RowReader<'_> {
         column: &'static str,
     ) -> Result<i64, ReadScenarioError> {
         let value = self.float(array, row, column)?;
-        // 2^63 as a double: the first value past i64's range.
-        if !value.is_finite() || value.fract() != 0.0 || value.abs() >= 9.223_372_036_854_776e18 {
+        if !value.is_finite() || value.fract() != 0.0 {
             return Err(self.bad(
                 column,
                 format!("{value} is not a time in integer nanoseconds"),
+            ));
+        }
+        if !(0.0..=MAX_SCENARIO_TIME_NS as f64).contains(&value) {
+            return Err(self.bad(
+                column,
+                format!("{value} ns is outside 0..={MAX_SCENARIO_TIME_NS} ns"),
             ));
         }
         Ok(value as i64)
@@ -412,17 +504,57 @@ impl RowReader<'_> {
 /// checked for nulls, known object types and categories, and steps within
 /// `num_timestamps`; positions are not checked for finiteness here (that is
 /// [`Scenario::to_scene`]'s job), so a file round-trips whatever it holds.
+///
+/// Within the default [`ScenarioBounds`]; [`ScenarioBounds::read`] takes others.
 pub fn read_scenario(path: &Path) -> Result<Scenario, ReadScenarioError> {
-    let file = File::open(path).map_err(|source| ReadScenarioError::Open {
+    ScenarioBounds::default().read(path)
+}
+
+impl ScenarioBounds {
+    /// Reads an AV2 scenario parquet file as [`read_scenario`] does, within these bounds.
+    pub fn read(&self, path: &Path) -> Result<Scenario, ReadScenarioError> {
+        read_bounded(path, self)
+    }
+}
+
+fn read_bounded(path: &Path, bounds: &ScenarioBounds) -> Result<Scenario, ReadScenarioError> {
+    let open = |source| ReadScenarioError::Open {
         path: path.to_path_buf(),
         source,
-    })?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.with_batch_size(8192).build())
-        .map_err(|source| ReadScenarioError::Parquet {
+    };
+    let file = File::open(path).map_err(open)?;
+    let bytes = file.metadata().map_err(open)?.len();
+    if bytes > bounds.max_file_bytes {
+        return Err(ReadScenarioError::TooLarge {
+            path: path.to_path_buf(),
+            bytes,
+            max: bounds.max_file_bytes,
+        });
+    }
+    let too_many_rows = |rows: u64| ReadScenarioError::TooManyRows {
+        path: path.to_path_buf(),
+        rows,
+        max: bounds.max_rows,
+    };
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|source| {
+        ReadScenarioError::Parquet {
             path: path.to_path_buf(),
             source,
-        })?;
+        }
+    })?;
+    // What the footer claims first (nothing decoded yet), what is decoded below.
+    let claimed = builder.metadata().file_metadata().num_rows();
+    if u64::try_from(claimed).is_ok_and(|n| n > bounds.max_rows as u64) {
+        return Err(too_many_rows(claimed as u64));
+    }
+    let reader =
+        builder
+            .with_batch_size(8192)
+            .build()
+            .map_err(|source| ReadScenarioError::Parquet {
+                path: path.to_path_buf(),
+                source,
+            })?;
     let mut header: Option<Scenario> = None;
     let mut tracks: Vec<Track> = Vec::new();
     let mut index: HashMap<String, usize> = HashMap::new();
@@ -432,6 +564,9 @@ pub fn read_scenario(path: &Path) -> Result<Scenario, ReadScenarioError> {
             path: path.to_path_buf(),
             source,
         })?;
+        if base_row + batch.num_rows() > bounds.max_rows {
+            return Err(too_many_rows((base_row + batch.num_rows()) as u64));
+        }
         let c = Columns::new(&batch, path)?;
         for row in 0..batch.num_rows() {
             let r = RowReader {
@@ -441,15 +576,35 @@ pub fn read_scenario(path: &Path) -> Result<Scenario, ReadScenarioError> {
             if header.is_none() {
                 let num = r.int(c.num_timestamps, row, "num_timestamps")?;
                 let num = usize::try_from(num)
-                    .map_err(|_| r.bad("num_timestamps", format!("{num} is negative")))?;
+                    .ok()
+                    .filter(|n| *n <= bounds.max_steps)
+                    .ok_or_else(|| {
+                        r.bad(
+                            "num_timestamps",
+                            format!("{num} is outside 0..={}", bounds.max_steps),
+                        )
+                    })?;
+                let start_timestamp = r.timestamp(c.start_timestamp, row, "start_timestamp")?;
+                let end_timestamp = r.timestamp(c.end_timestamp, row, "end_timestamp")?;
+                // Both lie in 0..=2^62: the difference cannot overflow.
+                let span = end_timestamp - start_timestamp;
+                if !(0..=bounds.max_span_ns).contains(&span) {
+                    return Err(r.bad(
+                        "end_timestamp",
+                        format!(
+                            "{end_timestamp} ns is {span} ns after start_timestamp, outside 0..={} ns",
+                            bounds.max_span_ns
+                        ),
+                    ));
+                }
                 header = Some(Scenario {
                     scenario_id: r.string(&c.scenario_id, row, "scenario_id")?.to_string(),
                     city: r.string(&c.city, row, "city")?.to_string(),
                     focal_track_id: r
                         .string(&c.focal_track_id, row, "focal_track_id")?
                         .to_string(),
-                    start_timestamp: r.timestamp(c.start_timestamp, row, "start_timestamp")?,
-                    end_timestamp: r.timestamp(c.end_timestamp, row, "end_timestamp")?,
+                    start_timestamp,
+                    end_timestamp,
                     num_timestamps: num,
                     map_id: c
                         .map_id
@@ -494,6 +649,14 @@ pub fn read_scenario(path: &Path) -> Result<Scenario, ReadScenarioError> {
             match index.get(track_id) {
                 Some(&i) => tracks[i].object_states.push(state),
                 None => {
+                    if tracks.len() >= bounds.max_tracks {
+                        return Err(ReadScenarioError::TooManyTracks {
+                            path: path.to_path_buf(),
+                            row: base_row + row,
+                            track_id: track_id.to_string(),
+                            max: bounds.max_tracks,
+                        });
+                    }
                     let type_name = r.string(&c.object_type, row, "object_type")?;
                     let object_type = ObjectType::parse(type_name).ok_or_else(|| {
                         r.bad(
@@ -527,6 +690,17 @@ pub fn read_scenario(path: &Path) -> Result<Scenario, ReadScenarioError> {
     };
     for track in &mut tracks {
         track.object_states.sort_by_key(|s| s.timestep);
+        if let Some(w) = track
+            .object_states
+            .windows(2)
+            .find(|w| w[0].timestep == w[1].timestep)
+        {
+            return Err(ReadScenarioError::RepeatedStep {
+                path: path.to_path_buf(),
+                track_id: track.track_id.clone(),
+                timestep: w[0].timestep,
+            });
+        }
     }
     scenario.tracks = tracks;
     Ok(scenario)

@@ -212,9 +212,26 @@ fn find_manifest(dir: &Path) -> Option<PathBuf> {
     None
 }
 
+/// Largest manifest read, bytes (a million scenarios' entries).
+pub const MAX_MANIFEST_BYTES: u64 = 512 << 20;
+
 /// Reads and checks a manifest file.
 pub fn read_manifest(path: &Path) -> Result<Manifest, DatasetError> {
-    let text = std::fs::read_to_string(path).map_err(io_error(path))?;
+    use std::io::Read;
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_MANIFEST_BYTES + 1).read_to_end(&mut bytes))
+        .map_err(io_error(path))?;
+    if bytes.len() as u64 > MAX_MANIFEST_BYTES {
+        return Err(DatasetError::Manifest {
+            path: path.to_path_buf(),
+            message: format!("larger than {MAX_MANIFEST_BYTES} bytes"),
+        });
+    }
+    let text = String::from_utf8(bytes).map_err(|e| DatasetError::Manifest {
+        path: path.to_path_buf(),
+        message: format!("not UTF-8 at byte {}", e.utf8_error().valid_up_to()),
+    })?;
     let manifest: Manifest = serde_json::from_str(&text).map_err(|e| DatasetError::Manifest {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -656,5 +673,17 @@ mod tests {
             Dataset::open(tmp.path()),
             Err(DatasetError::Manifest { .. })
         ));
+    }
+
+    #[test]
+    fn a_manifest_cut_inside_a_character_names_the_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join(MANIFEST_FILE);
+        let text = r#"{"format": "Straße"#;
+        let at = text.find('ß').unwrap() + 1;
+        std::fs::write(&path, &text.as_bytes()[..at]).unwrap();
+        let e = read_manifest(&path).unwrap_err();
+        assert!(matches!(e, DatasetError::Manifest { .. }), "{e}");
+        assert!(e.to_string().contains(MANIFEST_FILE), "{e}");
     }
 }

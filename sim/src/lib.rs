@@ -38,8 +38,8 @@ pub mod synth_dataset;
 pub mod traffic;
 
 pub use av2_parquet::{
-    ReadScenarioError, ScenarioWriter, WriteScenarioError, read_scenario, scenario_schema,
-    write_scenario,
+    ReadScenarioError, ScenarioBounds, ScenarioWriter, WriteScenarioError, read_scenario,
+    scenario_schema, write_scenario,
 };
 pub use dataset::{
     Dataset, DatasetEntry, DatasetError, LoadedScenario, MANIFEST_FILE, Manifest, Split,

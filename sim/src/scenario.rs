@@ -19,6 +19,13 @@ pub const SCENARIO_STEPS: usize = 110;
 pub const OBSERVED_STEPS: usize = 50;
 /// The default "now" step: the last observed one.
 pub const NOW_STEP: usize = OBSERVED_STEPS - 1;
+/// Largest absolute coordinate of a state that becomes part of a [`Scene`], metres (the
+/// map's bound, `lamp_map::bounds::MAX_COORDINATE_M`).
+pub const MAX_STATE_COORDINATE_M: f64 = 1.0e7;
+/// Largest absolute velocity component of a state that becomes part of a [`Scene`], m/s.
+pub const MAX_STATE_SPEED_MPS: f64 = 1.0e3;
+/// Largest absolute heading of a state that becomes part of a [`Scene`], radians.
+pub const MAX_STATE_HEADING_RAD: f64 = 1.0e3;
 
 /// Argoverse 2 object types (`object_type` column).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -226,6 +233,25 @@ pub enum SceneConversionError {
         /// Step of the bad state.
         timestep: usize,
     },
+    /// A state of a track holds a finite number beyond the bounds
+    /// ([`MAX_STATE_COORDINATE_M`], [`MAX_STATE_SPEED_MPS`], [`MAX_STATE_HEADING_RAD`]).
+    #[error(
+        "scenario {scenario_id}: track {track_id} at step {timestep}: {field} {value:e} is beyond +-{max:e}"
+    )]
+    OutOfRange {
+        /// Scenario id.
+        scenario_id: String,
+        /// Track id string.
+        track_id: String,
+        /// Step of the bad state.
+        timestep: usize,
+        /// Which value: `position`, `velocity`, `heading`.
+        field: &'static str,
+        /// The value.
+        value: f64,
+        /// The bound.
+        max: f64,
+    },
     /// Two tracks map to the same numeric track id.
     #[error("scenario {scenario_id}: tracks {first} and {second} map to the same numeric id {id}")]
     DuplicateTrackId {
@@ -338,6 +364,27 @@ impl Scenario {
                         timestep: state.timestep,
                     });
                 }
+                const LIMITS: [(&str, f64); 5] = [
+                    ("position", MAX_STATE_COORDINATE_M),
+                    ("position", MAX_STATE_COORDINATE_M),
+                    ("heading", MAX_STATE_HEADING_RAD),
+                    ("velocity", MAX_STATE_SPEED_MPS),
+                    ("velocity", MAX_STATE_SPEED_MPS),
+                ];
+                if let Some(((field, max), value)) = LIMITS
+                    .iter()
+                    .zip(values)
+                    .find(|((_, max), v)| v.abs() > *max)
+                {
+                    return Err(SceneConversionError::OutOfRange {
+                        scenario_id: self.scenario_id.clone(),
+                        track_id: track.track_id.clone(),
+                        timestep: state.timestep,
+                        field,
+                        value,
+                        max: *max,
+                    });
+                }
                 let slot = state.timestep + HISTORY_STEPS - 1 - now;
                 history[slot] = AgentState {
                     x: narrow[0],
@@ -417,7 +464,9 @@ impl Scenario {
                 }
                 let i = state.timestep - now - 1;
                 let p = [state.position[0] as f32, state.position[1] as f32];
-                if p.iter().all(|v| v.is_finite()) {
+                if p.iter()
+                    .all(|v| v.is_finite() && f64::from(v.abs()) <= MAX_STATE_COORDINATE_M)
+                {
                     points[i] = p;
                     valid[i] = true;
                 }
