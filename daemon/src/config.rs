@@ -338,6 +338,37 @@ impl ServeConfig {
     }
 }
 
+/// The check behind the `cargo fuzz` target `serve_config` of `fuzz/` (libFuzzer,
+/// nightly), replayed over the committed corpus by `cargo test -p lamp-daemon`: `data`
+/// as a config file's text must give a config or an error, never a panic, and a config
+/// accepted must hold every bound [`ServeConfig::check`] promises.
+pub fn fuzz_check_config(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    let Ok(config) = ServeConfig::from_toml_str(text, "<fuzz>") else {
+        return;
+    };
+    assert!(config.check().is_ok());
+    let ipc = &config.ipc;
+    for ((key, max), value) in MAX_IPC_CAPACITY.iter().zip([
+        ipc.max_scene_publishers,
+        ipc.max_prediction_readers,
+        ipc.scene_queue,
+        ipc.reader_buffer,
+        ipc.reader_max_borrowed,
+        ipc.max_nodes,
+    ]) {
+        assert!(value >= 1 && value <= *max, "{key} = {value}");
+    }
+    assert!((1..=MAX_HEARTBEAT_MS).contains(&config.serve.heartbeat_ms));
+    let limits = config.validation_limits();
+    assert!(limits.max_speed_mps > 0.0 && limits.max_speed_mps <= MAX_SPEED_BOUND_MPS);
+    assert!(limits.max_coordinate_m > 0.0 && limits.max_coordinate_m <= MAX_COORDINATE_BOUND_M);
+    assert!(limits.max_capture_lead_ns <= MAX_CAPTURE_LEAD_MS * 1_000_000);
+    let _ = config.ipc_settings();
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -198,20 +198,25 @@ impl LaneGraph {
                 max,
             });
         }
-        let text = match std::str::from_utf8(&bytes) {
-            Ok(text) => text,
+        Self::from_av2_json_bytes(&file, &bytes)
+    }
+
+    /// Reads Argoverse 2 map JSON from bytes (a file's content); `file` names it in
+    /// errors. Bytes that are not UTF-8 are [`MapError::NotUtf8`], naming the element.
+    pub fn from_av2_json_bytes(file: &str, bytes: &[u8]) -> Result<LaneGraph, MapError> {
+        match std::str::from_utf8(bytes) {
+            Ok(text) => Self::parse_av2(file, text),
             Err(e) => {
                 let valid = e.valid_up_to();
                 // The prefix before the first invalid byte is valid UTF-8.
                 let prefix = std::str::from_utf8(&bytes[..valid]).unwrap_or_default();
-                return Err(MapError::NotUtf8 {
-                    file,
+                Err(MapError::NotUtf8 {
+                    file: file.to_string(),
                     offset: valid,
                     element: enclosing_key(prefix, valid).unwrap_or_else(|| "?".to_string()),
-                });
+                })
             }
-        };
-        Self::parse_av2(&file, text)
+        }
     }
 
     /// Reads Argoverse 2 map JSON from a string; errors name the file as `<string>`.

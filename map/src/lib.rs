@@ -47,6 +47,7 @@
 mod av2;
 pub mod bounds;
 mod error;
+pub mod fuzzing;
 pub mod geometry;
 mod graph;
 mod matching;

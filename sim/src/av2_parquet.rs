@@ -513,17 +513,29 @@ pub fn read_scenario(path: &Path) -> Result<Scenario, ReadScenarioError> {
 impl ScenarioBounds {
     /// Reads an AV2 scenario parquet file as [`read_scenario`] does, within these bounds.
     pub fn read(&self, path: &Path) -> Result<Scenario, ReadScenarioError> {
-        read_bounded(path, self)
+        let open = |source| ReadScenarioError::Open {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = File::open(path).map_err(open)?;
+        let bytes = file.metadata().map_err(open)?.len();
+        read_bounded(path, file, bytes, self)
+    }
+
+    /// Reads a scenario parquet file's content, held in memory, within these bounds;
+    /// `path` names it in errors.
+    pub fn read_bytes(&self, path: &Path, data: Bytes) -> Result<Scenario, ReadScenarioError> {
+        let bytes = data.len() as u64;
+        read_bounded(path, data, bytes, self)
     }
 }
 
-fn read_bounded(path: &Path, bounds: &ScenarioBounds) -> Result<Scenario, ReadScenarioError> {
-    let open = |source| ReadScenarioError::Open {
-        path: path.to_path_buf(),
-        source,
-    };
-    let file = File::open(path).map_err(open)?;
-    let bytes = file.metadata().map_err(open)?.len();
+fn read_bounded<R: parquet::file::reader::ChunkReader + 'static>(
+    path: &Path,
+    file: R,
+    bytes: u64,
+    bounds: &ScenarioBounds,
+) -> Result<Scenario, ReadScenarioError> {
     if bytes > bounds.max_file_bytes {
         return Err(ReadScenarioError::TooLarge {
             path: path.to_path_buf(),

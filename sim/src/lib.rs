@@ -29,6 +29,7 @@
 
 pub mod av2_parquet;
 pub mod dataset;
+pub mod fuzzing;
 pub mod generate;
 mod ipc_args;
 pub mod replay;
