@@ -33,9 +33,9 @@
 //!         *state = WireState { x: t as f32, vx: 10.0, valid: 1, ..WireState::default() };
 //!     }
 //! })?;
-//! let sequence = scene.publish()?;
+//! let scene_id = scene.publish()?;
 //!
-//! let set = reader.wait_for(sequence, Duration::from_millis(100))?;
+//! let set = reader.wait_for(scene_id, Duration::from_millis(100))?;
 //! for p in set.predictions() {
 //!     println!("track {} status {} p0 {}", p.track_id, p.status, p.probs[0]);
 //! }
@@ -60,8 +60,38 @@ use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use lamp_shared::{
     Agent, AgentType, DaemonStatus, HISTORY_STEPS, MAX_AGENTS, NamespaceError, PredictionSet,
-    Scene, SceneHeader, SceneSnapshot, ServiceNames, WireAgent, WireState, monotonic_ns,
+    Scene, SceneHeader, SceneId, SceneSnapshot, ServiceNames, WireAgent, WireState, monotonic_ns,
 };
+
+/// A fresh publisher id: never 0, and different for every publisher of this process
+/// (a counter) and of every other process or restart (the pid, both clocks and the
+/// address space's layout, mixed by splitmix64), so two publishers that number their
+/// scenes alike still name them apart.
+fn new_publisher_id() -> u64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    fn mix(mut z: u64) -> u64 {
+        z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    let wall = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let local = 0u8;
+    let mut id = 0;
+    for part in [
+        u64::from(std::process::id()),
+        monotonic_ns(),
+        wall,
+        COUNTER.fetch_add(1, Ordering::Relaxed),
+        &local as *const u8 as u64,
+    ] {
+        id = mix(id ^ part);
+    }
+    id.max(1)
+}
 
 /// Where to attach: the LAMP namespace and the iceoryx2 file prefix and root folder.
 ///
@@ -371,6 +401,7 @@ impl Attachment {
         Ok(ScenePublisher {
             publisher,
             notifier,
+            id: new_publisher_id(),
             next_sequence: std::cell::Cell::new(1),
         })
     }
@@ -476,12 +507,14 @@ type PortFactoryPubSub<T> =
 pub struct ScenePublisher {
     publisher: Publisher<ipc::Service, SceneSnapshot, ()>,
     notifier: Notifier<ipc::Service>,
+    id: u64,
     next_sequence: std::cell::Cell<u64>,
 }
 
 impl ScenePublisher {
-    /// Loans a snapshot in shared memory. Its header starts with the next sequence number
-    /// (1, 2, ...), the current [`monotonic_ns`] as capture time, map 0 and no agents.
+    /// Loans a snapshot in shared memory. Its header starts with this publisher's id
+    /// ([`ScenePublisher::id`]), the next sequence number (1, 2, ...), the current
+    /// [`monotonic_ns`] as capture time, map 0 and no agents.
     pub fn loan(&self) -> Result<SceneWriter<'_>, PublishError> {
         let mut sample = self
             .publisher
@@ -493,6 +526,7 @@ impl ScenePublisher {
         unsafe {
             core::ptr::addr_of_mut!((*ptr).header).write(SceneHeader {
                 sequence: self.next_sequence.get(),
+                publisher_id: self.id,
                 capture_time_ns: monotonic_ns(),
                 ..SceneHeader::default()
             });
@@ -507,7 +541,7 @@ impl ScenePublisher {
 
     /// Publishes a checked scene (copied into a loaned sample; its own sequence number,
     /// capture time and map id are kept). At most [`MAX_AGENTS`] agents.
-    pub fn publish_scene(&self, scene: &Scene) -> Result<u64, PublishError> {
+    pub fn publish_scene(&self, scene: &Scene) -> Result<SceneId, PublishError> {
         if scene.agents.len() > MAX_AGENTS {
             return Err(PublishError::Full);
         }
@@ -522,6 +556,12 @@ impl ScenePublisher {
     /// The sequence number the next [`ScenePublisher::loan`] starts with.
     pub fn next_sequence(&self) -> u64 {
         self.next_sequence.get()
+    }
+
+    /// This publisher's id, drawn when it was created and written into every scene it
+    /// loans ([`SceneHeader::publisher_id`]): unique across publishers and restarts.
+    pub fn id(&self) -> u64 {
+        self.id
     }
 }
 
@@ -557,7 +597,8 @@ impl SceneWriter<'_> {
     }
 
     /// The header, writable. `agent_count` and `publish_time_ns` are overwritten by
-    /// [`SceneWriter::publish`] (see [`SceneWriter::force_agent_count`]).
+    /// [`SceneWriter::publish`] (see [`SceneWriter::force_agent_count`]);
+    /// `publisher_id` holds the publisher's id, which a test may overwrite.
     pub fn header_mut(&mut self) -> &mut SceneHeader {
         // SAFETY: the header was written whole in `loan`; the sample is ours until sent.
         unsafe { &mut (*self.ptr()).header }
@@ -627,13 +668,15 @@ impl SceneWriter<'_> {
         self.forced_count = Some(count);
     }
 
-    /// Sends the snapshot and notifies the daemon; returns its sequence number.
-    pub fn publish(mut self) -> Result<u64, PublishError> {
+    /// Sends the snapshot and notifies the daemon; returns its identity (publisher id and
+    /// sequence number), what [`PredictionReader::wait_for`] waits for.
+    pub fn publish(mut self) -> Result<SceneId, PublishError> {
         let count = self.forced_count.unwrap_or(self.count as u32);
         let header = self.header_mut();
         header.agent_count = count;
         header.publish_time_ns = monotonic_ns();
-        let sequence = header.sequence;
+        let id = header.id();
+        let sequence = id.sequence;
         // SAFETY: the header and the first `count` agents were written whole; the entries
         // after them are never read as meaningful (the count bounds every reader) and,
         // like all shared memory, hold bytes a valid `SceneSnapshot` can hold (every
@@ -648,7 +691,7 @@ impl SceneWriter<'_> {
             .notifier
             .notify()
             .map_err(|e| PublishError::Notify(format!("{e:?}")))?;
-        Ok(sequence)
+        Ok(id)
     }
 }
 
@@ -725,11 +768,13 @@ impl PredictionReader {
         self.wait_until(timeout, "at all", |_| true)
     }
 
-    /// Waits up to `timeout` for the set answering scene `sequence`; other sets that
-    /// arrive meanwhile are released.
-    pub fn wait_for(&self, sequence: u64, timeout: Duration) -> Result<PredictionView, WaitError> {
-        self.wait_until(timeout, &format!("for scene {sequence}"), |set| {
-            set.header.sequence == sequence
+    /// Waits up to `timeout` for the set answering scene `scene` (what
+    /// [`SceneWriter::publish`] returned: the publisher's id and the sequence, so a set
+    /// answering another publisher's scene of the same sequence is never taken for it);
+    /// other sets that arrive meanwhile are released.
+    pub fn wait_for(&self, scene: SceneId, timeout: Duration) -> Result<PredictionView, WaitError> {
+        self.wait_until(timeout, &format!("for scene {scene}"), |set| {
+            set.header.scene_id() == scene
         })
     }
 
@@ -832,6 +877,7 @@ impl PredictClient {
         self.request_with(timeout, |snapshot_header, agents| {
             *snapshot_header = SceneHeader {
                 sequence: scene.sequence,
+                publisher_id: 0,
                 capture_time_ns: scene.capture_time_ns,
                 publish_time_ns: 0,
                 map_id: scene.map_id,

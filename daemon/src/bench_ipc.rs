@@ -176,7 +176,7 @@ fn run_mode(
                 let start = Instant::now();
                 loop {
                     if let Some(set) = reader.try_newest()?
-                        && set.header.sequence == seq
+                        && set.header.scene_id() == seq
                     {
                         break set;
                     }

@@ -11,8 +11,13 @@
 //!    good one to the inference workers over a crossbeam slot of one: a scene still
 //!    waiting there when a newer one comes is dropped and counted (newest wins). With
 //!    `workers = 0` it predicts inline;
-//! 3. answers requests on `<ns>/predict` itself, writing the answer into the response
-//!    sample in place;
+//! 3. validates requests on `<ns>/predict` and hands them to the workers over a bounded
+//!    queue ([`REQUEST_QUEUE`]); a request that finds the queue full is answered at once
+//!    with `Overloaded` (counted in `requests_refused`), so a large request never holds
+//!    up scene intake. A worker predicts it and gives the answer back; the IPC thread,
+//!    woken by the worker's notification on the request event, writes it into the
+//!    response sample in place (iceoryx2's active requests stay on the thread that
+//!    received them). With `workers = 0` it predicts requests inline;
 //! 4. publishes the heartbeat on `<ns>/status`;
 //! 5. supervises the workers: one that ended (a panic) is logged and counted, the scene
 //!    it held is answered with `PredictorFailed`, and a fresh one takes its place.
@@ -283,6 +288,34 @@ struct Job {
     validated: Validated,
 }
 
+/// A request as the IPC thread holds it until its answer is sent.
+type ActiveRequest =
+    iceoryx2::active_request::ActiveRequest<ipc::Service, SceneSnapshot, (), PredictionSet, ()>;
+
+/// What a worker takes next.
+enum Work {
+    Scene(Box<Job>),
+    Request(Box<RequestJob>),
+}
+
+/// Most validated requests waiting for a worker; one more is answered `Overloaded`.
+pub const REQUEST_QUEUE: usize = 4;
+
+/// A request on its way through a worker and back: the validated copy, then the answer.
+#[derive(Default)]
+struct RequestJob {
+    /// Which pending request of the IPC thread it answers.
+    token: u64,
+    received_ns: u64,
+    validated: Validated,
+    /// What the worker's predictor did (set by the worker).
+    outcome: Option<Outcome>,
+    /// The predictions when the outcome is `Predicted`.
+    out: Vec<AgentPrediction>,
+    /// The model id of the worker's predictor.
+    model_id: ModelId,
+}
+
 /// One predictor and what answering with it needs.
 struct Engine {
     predictor: Box<dyn Predictor>,
@@ -352,6 +385,21 @@ impl Engine {
     /// Writes the whole answer of `outcome` into `dst` (in place): the header and every
     /// byte of each entry it counts.
     fn write(&self, dst: &mut PredictionSet, received_ns: u64, v: &Validated, outcome: Outcome) {
+        write_answer(dst, received_ns, v, outcome, &self.out, &self.model_id);
+    }
+}
+
+/// Writes the whole answer of `outcome` (with the predictions `preds` when it is
+/// `Predicted`) into `dst` (in place): the header and every byte of each entry it counts.
+fn write_answer(
+    dst: &mut PredictionSet,
+    received_ns: u64,
+    v: &Validated,
+    outcome: Outcome,
+    preds: &[AgentPrediction],
+    model_id: &ModelId,
+) {
+    {
         let header = &v.header;
         let mut next = 0usize;
         let count = v.targets.len().min(lamp_shared::MAX_AGENTS);
@@ -377,7 +425,6 @@ impl Engine {
                 Outcome::Predicted => {
                     // One prediction per accepted target, in order; tolerate a predictor
                     // that skipped or reordered by looking the track up.
-                    let preds = &self.out;
                     let found = match preds.get(next) {
                         Some(p) if p.track_id == id => Some(p),
                         _ => preds.iter().find(|p| p.track_id == id),
@@ -415,11 +462,12 @@ impl Engine {
         };
         dst.header = PredictionHeader {
             sequence: header.sequence,
+            publisher_id: header.publisher_id,
             capture_time_ns: header.capture_time_ns,
             scene_publish_time_ns: header.publish_time_ns,
             received_time_ns: received_ns,
             finished_time_ns: monotonic_ns(),
-            model_id: self.model_id,
+            model_id: *model_id,
             scene_status: scene_status.code(),
             agent_count: count as u32,
             map_id: header.map_id,
@@ -438,6 +486,7 @@ fn answer_rejected(
 ) {
     dst.header = PredictionHeader {
         sequence: header.sequence,
+        publisher_id: header.publisher_id,
         capture_time_ns: header.capture_time_ns,
         scene_publish_time_ns: header.publish_time_ns,
         received_time_ns: received_ns,
@@ -662,7 +711,9 @@ fn create_services(
     let req_event = node
         .service_builder(&req_name)
         .event()
-        .max_notifiers(clients + 1)
+        // The clients, the daemon, and each worker (it wakes the IPC thread when the
+        // answer to a request is ready).
+        .max_notifiers(clients + 1 + config.serve.workers)
         .max_listeners(2)
         .max_nodes(ipc.max_nodes)
         .open_or_create()
@@ -716,8 +767,10 @@ fn create_services(
 /// when the worker fails, the IPC thread answers this scene with `PredictorFailed`.
 #[derive(Debug, Default)]
 struct Held {
-    /// Whether a scene is held now.
+    /// Whether a scene (or a request) is held now.
     active: bool,
+    /// The pending request held, when it is a request (its token), not a scene.
+    request: Option<u64>,
     header: SceneHeader,
     received_ns: u64,
     /// The scene's targets (buffer reused from scene to scene).
@@ -736,6 +789,8 @@ struct WorkerKit {
     factory: PredictorFactory,
     jobs: Receiver<Box<Job>>,
     recycle: Sender<Box<Job>>,
+    requests: Receiver<Box<RequestJob>>,
+    answers: Sender<Box<RequestJob>>,
     shared: Arc<Shared>,
 }
 
@@ -790,16 +845,27 @@ fn worker(index: usize, kit: WorkerKit, held: Arc<Mutex<Held>>, ready: Sender<an
         factory,
         jobs,
         recycle,
+        requests,
+        answers,
         shared,
     } = kit;
     let setup = (|| {
         let names = ServiceNames::new(&config.ipc.namespace)?;
         let node = create_node(&config, &format!("lampd-worker-{index}"))?;
         let publisher = SetPublisher::open(&node, &names)?;
+        // Wakes the IPC thread when an answer to a request is ready.
+        let wake = node
+            .service_builder(&service_name(&names.predict)?)
+            .event()
+            .open()
+            .map_err(|e| anyhow!("opening event {}: {e:?}", names.predict))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow!("creating a notifier on {}: {e:?}", names.predict))?;
         let engine = Engine::new(factory()?);
-        anyhow::Ok((node, publisher, engine))
+        anyhow::Ok((node, publisher, wake, engine))
     })();
-    let (_node, publisher, mut engine) = match setup {
+    let (_node, publisher, wake, mut engine) = match setup {
         Ok(v) => {
             let _ = ready.send(Ok(()));
             v
@@ -816,24 +882,71 @@ fn worker(index: usize, kit: WorkerKit, held: Arc<Mutex<Held>>, ready: Sender<an
     };
     let busy = config.serve.mode == LoopMode::BusyPoll;
     loop {
-        let job = if busy {
+        // Scenes first; a request when no scene waits.
+        let work = if busy {
             match jobs.try_recv() {
-                Ok(job) => job,
-                Err(TryRecvError::Empty) => {
-                    std::hint::spin_loop();
-                    continue;
-                }
+                Ok(job) => Work::Scene(job),
                 Err(TryRecvError::Disconnected) => break,
+                Err(TryRecvError::Empty) => match requests.try_recv() {
+                    Ok(request) => Work::Request(request),
+                    Err(_) => {
+                        std::hint::spin_loop();
+                        continue;
+                    }
+                },
             }
         } else {
-            match jobs.recv() {
-                Ok(job) => job,
-                Err(_) => break,
+            crossbeam_channel::select_biased! {
+                recv(jobs) -> job => match job {
+                    Ok(job) => Work::Scene(job),
+                    Err(_) => break,
+                },
+                recv(requests) -> request => match request {
+                    Ok(request) => Work::Request(request),
+                    Err(_) => break,
+                },
+            }
+        };
+        let job = match work {
+            Work::Scene(job) => job,
+            Work::Request(mut request) => {
+                {
+                    let mut h = lock(&held);
+                    h.active = true;
+                    h.request = Some(request.token);
+                    h.header = request.validated.header;
+                    h.received_ns = request.received_ns;
+                    h.targets.clear();
+                    h.targets.extend_from_slice(&request.validated.targets);
+                }
+                let outcome = engine.predict(&request.validated);
+                if outcome == Outcome::Failed {
+                    shared
+                        .counters
+                        .report_error(DaemonErrorCode::PredictorFailed);
+                }
+                request.outcome = Some(outcome);
+                request.model_id = engine.model_id;
+                // The answer takes the predictions; the engine keeps a buffer as large.
+                std::mem::swap(&mut request.out, &mut engine.out);
+                {
+                    let mut h = lock(&held);
+                    h.active = false;
+                    h.request = None;
+                }
+                if answers.send(request).is_err() {
+                    break;
+                }
+                if let Err(e) = wake.notify() {
+                    tracing::warn!(worker = index, error = ?e, "waking the IPC thread failed");
+                }
+                continue;
             }
         };
         {
             let mut h = lock(&held);
             h.active = true;
+            h.request = None;
             h.header = job.validated.header;
             h.received_ns = job.received_ns;
             h.targets.clear();
@@ -913,12 +1026,17 @@ pub fn serve_with(
     // Workers.
     let (job_tx, job_rx) = crossbeam_channel::bounded::<Box<Job>>(1);
     let (recycle_tx, recycle_rx) = crossbeam_channel::unbounded::<Box<Job>>();
+    let (request_tx, request_rx) = crossbeam_channel::bounded::<Box<RequestJob>>(REQUEST_QUEUE);
+    // Unbounded, but never holds more than the requests handed over.
+    let (answer_tx, answer_rx) = crossbeam_channel::unbounded::<Box<RequestJob>>();
     let (ready_tx, ready_rx) = crossbeam_channel::unbounded();
     let kit = WorkerKit {
         config: config.clone(),
         factory: factory.clone(),
         jobs: job_rx.clone(),
         recycle: recycle_tx,
+        requests: request_rx,
+        answers: answer_tx,
         shared: shared.clone(),
     };
     let mut workers = Vec::new();
@@ -954,11 +1072,15 @@ pub fn serve_with(
         engine,
         stream: Validator::stream(config.validation_limits()),
         requests: Validator::independent(config.validation_limits()),
-        request_buffer: Validated::default(),
         job_tx,
         job_rx,
         recycle_rx,
         spare_job: None,
+        request_tx,
+        answer_rx,
+        pending: Vec::new(),
+        spare_requests: Vec::new(),
+        next_token: 0,
         shared: shared.clone(),
         heartbeat: 0,
         workers,
@@ -976,11 +1098,12 @@ pub fn serve_with(
     let IpcLoop {
         job_tx,
         job_rx,
+        request_tx,
         kit,
         mut workers,
         ..
     } = ipc;
-    drop((job_tx, job_rx, kit));
+    drop((job_tx, job_rx, request_tx, kit));
     for w in workers.iter_mut() {
         if let Some(h) = w.handle.take() {
             let _ = h.join();
@@ -1086,11 +1209,20 @@ struct IpcLoop<'c> {
     engine: Engine,
     stream: Validator,
     requests: Validator,
-    request_buffer: Validated,
     job_tx: Sender<Box<Job>>,
     job_rx: Receiver<Box<Job>>,
     recycle_rx: Receiver<Box<Job>>,
     spare_job: Option<Box<Job>>,
+    /// Requests handed to the workers.
+    request_tx: Sender<Box<RequestJob>>,
+    /// Their answers, back from the workers.
+    answer_rx: Receiver<Box<RequestJob>>,
+    /// Requests handed over and not yet answered, by token.
+    pending: Vec<(u64, ActiveRequest)>,
+    /// Request buffers to reuse (boxed: the same boxes travel to the workers and back).
+    #[allow(clippy::vec_box)]
+    spare_requests: Vec<Box<RequestJob>>,
+    next_token: u64,
     shared: Arc<Shared>,
     heartbeat: u64,
     workers: Vec<WorkerSlot>,
@@ -1145,8 +1277,10 @@ impl IpcLoop<'_> {
                 self.take_scenes();
             }
             if request_ready || tick {
+                self.take_answers();
                 self.take_requests();
                 let _ = listeners.request.try_wait(|_| {});
+                self.take_answers();
                 self.take_requests();
             }
             self.supervise();
@@ -1170,6 +1304,7 @@ impl IpcLoop<'_> {
             spins = spins.wrapping_add(1);
             if spins.is_multiple_of(64) {
                 let _ = listeners.request.try_wait(|_| {});
+                self.take_answers();
                 self.take_requests();
                 self.supervise();
                 if last_beat.elapsed() >= self.heartbeat_period() {
@@ -1203,7 +1338,12 @@ impl IpcLoop<'_> {
                 counters.report_error(DaemonErrorCode::WorkerFailed);
                 tracing::error!(worker = index, %reason, "worker failed; starting a fresh one");
                 let held = std::mem::take(&mut *lock(&self.workers[i].held));
-                if held.active {
+                if held.active
+                    && let Some(token) = held.request
+                {
+                    let model_id = self.engine.model_id;
+                    self.answer_pending(token, |set| answer_failed(set, &held, &model_id), true);
+                } else if held.active {
                     let model_id = self.engine.model_id;
                     self.counters_rejected();
                     self.publish_own(held.received_ns, held.header.sequence, |set| {
@@ -1374,7 +1514,9 @@ impl IpcLoop<'_> {
         self.count_published(result, received_ns, sequence);
     }
 
-    /// Answers every pending request in place.
+    /// Takes every delivered request: a bad one is answered at once with its status;
+    /// a good one goes to the workers (answered `Overloaded` when their queue is full),
+    /// or, with `workers = 0`, is predicted and answered inline.
     fn take_requests(&mut self) {
         loop {
             let active = match self.services.server.receive() {
@@ -1389,73 +1531,142 @@ impl IpcLoop<'_> {
                 }
             };
             let received_ns = monotonic_ns();
+            let mut job = self.spare_requests.pop().unwrap_or_default();
+            job.received_ns = received_ns;
+            job.outcome = None;
             let snapshot: &SceneSnapshot = active.payload();
-            let validation = self.requests.validate_with(
-                snapshot,
-                &mut self.request_buffer,
-                self.engine.histories(),
-            );
-            let header = self.request_buffer.header;
-            let outcome = match &validation {
-                Ok(()) => Some(predict_guarded(
-                    &mut self.engine,
-                    &self.request_buffer,
-                    &self.kit.factory,
-                    &self.shared,
-                )),
-                Err(_) => None,
-            };
-            let refused = !matches!(outcome, Some(Outcome::Predicted | Outcome::NoTrajectory));
-            let mut response = match active.loan_uninit() {
-                Ok(r) => r,
+            let validation =
+                self.requests
+                    .validate_with(snapshot, &mut job.validated, self.engine.histories());
+            let model_id = self.engine.model_id;
+            match validation {
                 Err(e) => {
-                    self.shared
-                        .counters
-                        .report_error(DaemonErrorCode::ResponseFailed);
-                    tracing::warn!(error = ?e, "loaning a response failed");
-                    continue;
+                    let header = job.validated.header;
+                    self.respond(
+                        active,
+                        |set| answer_rejected(set, &header, received_ns, &model_id, e.status()),
+                        true,
+                    );
+                    self.spare_requests.push(job);
                 }
-            };
-            // SAFETY: as in `SetPublisher::publish`: plain data in OS-zeroed shared
-            // memory, ours until sent; the header and counted entries are written whole.
-            let response = unsafe {
-                let set = &mut *response.payload_mut().as_mut_ptr();
-                match (&validation, outcome) {
-                    (Ok(()), Some(outcome)) => {
-                        self.engine
-                            .write(set, received_ns, &self.request_buffer, outcome)
-                    }
-                    (Ok(()), None) => answer_rejected(
-                        set,
-                        &header,
-                        received_ns,
-                        &self.engine.model_id,
-                        SceneStatus::PredictorFailed,
-                    ),
-                    (Err(e), _) => answer_rejected(
-                        set,
-                        &header,
-                        received_ns,
-                        &self.engine.model_id,
-                        e.status(),
-                    ),
+                Ok(()) if self.config.serve.workers == 0 => {
+                    let outcome = predict_guarded(
+                        &mut self.engine,
+                        &job.validated,
+                        &self.kit.factory,
+                        &self.shared,
+                    );
+                    let refused = !matches!(outcome, Outcome::Predicted | Outcome::NoTrajectory);
+                    let engine = &self.engine;
+                    let v = &job.validated;
+                    self.respond(
+                        active,
+                        |set| engine.write(set, received_ns, v, outcome),
+                        refused,
+                    );
+                    self.spare_requests.push(job);
                 }
-                response.assume_init()
-            };
-            match response.send() {
                 Ok(()) => {
-                    let c = &self.shared.counters;
-                    c.requests_answered.fetch_add(1, Ordering::Relaxed);
-                    if refused {
-                        c.requests_refused.fetch_add(1, Ordering::Relaxed);
+                    self.next_token = self.next_token.wrapping_add(1);
+                    job.token = self.next_token;
+                    match self.request_tx.try_send(job) {
+                        Ok(()) => self.pending.push((self.next_token, active)),
+                        Err(TrySendError::Full(job) | TrySendError::Disconnected(job)) => {
+                            tracing::debug!(
+                                sequence = job.validated.header.sequence,
+                                "request refused: the workers' queue is full"
+                            );
+                            let header = job.validated.header;
+                            self.respond(
+                                active,
+                                |set| {
+                                    answer_rejected(
+                                        set,
+                                        &header,
+                                        received_ns,
+                                        &model_id,
+                                        SceneStatus::Overloaded,
+                                    )
+                                },
+                                true,
+                            );
+                            self.spare_requests.push(job);
+                        }
                     }
                 }
-                Err(e) => {
-                    self.shared
-                        .counters
-                        .report_error(DaemonErrorCode::ResponseFailed);
-                    tracing::warn!(error = ?e, "sending a response failed")
+            }
+        }
+    }
+
+    /// Sends every answer the workers finished to its pending request.
+    fn take_answers(&mut self) {
+        while let Ok(job) = self.answer_rx.try_recv() {
+            let outcome = job.outcome.unwrap_or(Outcome::Failed);
+            let refused = !matches!(outcome, Outcome::Predicted | Outcome::NoTrajectory);
+            let (received_ns, v, preds, model_id) =
+                (job.received_ns, &job.validated, &job.out, &job.model_id);
+            if !self.answer_pending(
+                job.token,
+                |set| write_answer(set, received_ns, v, outcome, preds, model_id),
+                refused,
+            ) {
+                tracing::warn!(
+                    token = job.token,
+                    "an answer came back for no pending request"
+                );
+            }
+            self.spare_requests.push(job);
+        }
+    }
+
+    /// Answers the pending request `token` with what `fill` writes; false when no request
+    /// of that token is pending.
+    fn answer_pending(
+        &mut self,
+        token: u64,
+        fill: impl FnOnce(&mut PredictionSet),
+        refused: bool,
+    ) -> bool {
+        let Some(i) = self.pending.iter().position(|(t, _)| *t == token) else {
+            return false;
+        };
+        let (_, active) = self.pending.swap_remove(i);
+        self.respond(active, fill, refused);
+        true
+    }
+
+    /// Loans the response of `active`, lets `fill` write it in place and sends it;
+    /// counts it (`refused`: answered with a scene status other than Ok).
+    fn respond(&self, active: ActiveRequest, fill: impl FnOnce(&mut PredictionSet), refused: bool) {
+        let mut response = match active.loan_uninit() {
+            Ok(r) => r,
+            Err(e) => {
+                self.shared
+                    .counters
+                    .report_error(DaemonErrorCode::ResponseFailed);
+                tracing::warn!(error = ?e, "loaning a response failed");
+                return;
+            }
+        };
+        // SAFETY: as in `SetPublisher::publish`: plain data in OS-zeroed shared memory,
+        // ours until sent; `fill` writes the header and the counted entries whole.
+        let response = unsafe {
+            fill(&mut *response.payload_mut().as_mut_ptr());
+            response.assume_init()
+        };
+        match response.send() {
+            Ok(()) => {
+                let c = &self.shared.counters;
+                c.requests_answered.fetch_add(1, Ordering::Relaxed);
+                if refused {
+                    c.requests_refused.fetch_add(1, Ordering::Relaxed);
                 }
+            }
+            Err(e) => {
+                self.shared
+                    .counters
+                    .report_error(DaemonErrorCode::ResponseFailed);
+                tracing::warn!(error = ?e, "sending a response failed")
             }
         }
     }
@@ -1673,7 +1884,7 @@ mod tests {
     const BOOM: u64 = 666;
 
     /// Publishes a scene of three synthetic agents (and the BOOM track when `boom`).
-    fn publish(p: &lamp_client::ScenePublisher, seq: u64, boom: bool) -> u64 {
+    fn publish(p: &lamp_client::ScenePublisher, seq: u64, boom: bool) -> lamp_shared::SceneId {
         let mut w = p.loan().unwrap();
         w.set_header(seq, monotonic_ns(), 0);
         synthetic::push_agents(&mut w, 3, 1, 5.0 + seq as f64 * 0.1).unwrap();
@@ -1695,6 +1906,152 @@ mod tests {
                 boom: Some(BOOM),
             }) as Box<dyn Predictor>)
         })
+    }
+
+    const GATE: u64 = 777;
+
+    /// A gate the [`Gated`] predictor waits at on scenes with the GATE track: how many
+    /// wait there, and whether it is open.
+    #[derive(Default)]
+    struct Gate {
+        state: Mutex<(usize, bool)>,
+        changed: std::sync::Condvar,
+    }
+
+    /// Kinematic-like answers, but a scene with the GATE track waits for the gate.
+    struct Gated {
+        gate: Arc<Gate>,
+    }
+
+    impl Predictor for Gated {
+        fn model_id(&self) -> &str {
+            "gated"
+        }
+        fn predict(
+            &mut self,
+            scene: &Scene,
+            out: &mut Vec<AgentPrediction>,
+        ) -> Result<(), PredictError> {
+            if scene.agents.iter().any(|a| a.track_id == GATE) {
+                let mut state = lock(&self.gate.state);
+                state.0 += 1;
+                self.gate.changed.notify_all();
+                while !state.1 {
+                    state = self
+                        .gate
+                        .changed
+                        .wait(state)
+                        .unwrap_or_else(|p| p.into_inner());
+                }
+            }
+            Fake {
+                value: 1.0,
+                bad: None,
+                boom: None,
+            }
+            .predict(scene, out)
+        }
+    }
+
+    #[test]
+    fn requests_go_through_the_workers_and_a_full_queue_is_refused_overloaded() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, "reqq", 2);
+        let gate = Arc::new(Gate::default());
+        let g = gate.clone();
+        let factory: PredictorFactory =
+            Arc::new(move || Ok(Box::new(Gated { gate: g.clone() }) as Box<dyn Predictor>));
+        let (stop, handle) = start(&config, factory);
+        let settings = config.ipc_settings();
+        // Requests with the GATE track, each from its own thread and client, until one
+        // is refused: the two workers hold one each, REQUEST_QUEUE more wait.
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let mut threads = Vec::new();
+        let mut overloaded = 0;
+        for i in 0..10u64 {
+            let (settings, tx) = (settings.clone(), tx.clone());
+            threads.push(std::thread::spawn(move || {
+                let lamp = Attachment::attach(&settings).unwrap();
+                let client = lamp.predict_client().unwrap();
+                let scene = Scene {
+                    sequence: 100 + i,
+                    capture_time_ns: monotonic_ns(),
+                    map_id: 0,
+                    agents: vec![lamp_shared::Agent {
+                        track_id: GATE,
+                        agent_type: lamp_shared::AgentType::Vehicle,
+                        predict: true,
+                        history: (0..lamp_shared::HISTORY_STEPS)
+                            .map(|k| lamp_shared::AgentState {
+                                x: k as f32,
+                                y: 0.0,
+                                heading: 0.0,
+                                vx: 10.0,
+                                vy: 0.0,
+                                valid: true,
+                            })
+                            .collect(),
+                    }],
+                };
+                let answer = client.predict_once(&scene, WAIT).unwrap();
+                tx.send((answer.header.sequence, answer.scene_status()))
+                    .unwrap();
+            }));
+            if i == 1 {
+                // Both workers hold a request before more come (predicted inline by the
+                // IPC thread, only one would ever be held).
+                let state = lock(&gate.state);
+                let (state, _) = gate
+                    .changed
+                    .wait_timeout_while(state, WAIT, |s| s.0 < 2)
+                    .unwrap();
+                assert_eq!(state.0, 2, "the two workers do not both hold a request");
+            }
+            if let Ok((_, status)) = rx.recv_timeout(Duration::from_millis(200)) {
+                assert_eq!(status, Some(SceneStatus::Overloaded));
+                overloaded += 1;
+                break;
+            }
+        }
+        assert_eq!(
+            overloaded, 1,
+            "no request was refused while the workers were busy"
+        );
+        // Scenes are still taken in and answered at once (by the IPC thread: refused
+        // ones) while both workers are held.
+        let lamp = Attachment::attach(&settings).unwrap();
+        let publisher = lamp.scene_publisher().unwrap();
+        let reader = lamp.prediction_reader().unwrap();
+        let mut w = publisher.loan().unwrap();
+        w.set_header(1, monotonic_ns(), 0);
+        w.force_agent_count(lamp_shared::MAX_AGENTS as u32 + 1);
+        let refused = w.publish().unwrap();
+        assert_eq!(
+            reader.wait_for(refused, WAIT).unwrap().scene_status(),
+            Some(SceneStatus::TooManyAgents)
+        );
+        // Open the gate: every accepted request is answered by a worker.
+        {
+            let mut state = lock(&gate.state);
+            state.1 = true;
+            gate.changed.notify_all();
+        }
+        let accepted = threads.len() - overloaded;
+        assert_eq!(accepted, 2 + REQUEST_QUEUE);
+        for _ in 0..accepted {
+            let (_, status) = rx.recv_timeout(WAIT).unwrap();
+            assert_eq!(status, Some(SceneStatus::Ok));
+        }
+        for t in threads {
+            t.join().unwrap();
+        }
+        let mut status = lamp.status_reader().unwrap();
+        let beat = status.wait_newer(0, WAIT).unwrap();
+        assert_eq!(beat.requests_refused, 1);
+        assert_eq!(beat.requests_answered, (accepted + overloaded) as u64);
+        stop.store(true, Ordering::Relaxed);
+        handle.join().unwrap().unwrap();
+        remove_shm(&config);
     }
 
     #[test]

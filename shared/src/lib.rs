@@ -2,7 +2,7 @@
 //!
 //! - [`wire`]: the shared-memory message types [`SceneSnapshot`] (about 150 KB),
 //!   [`PredictionSet`] (about 370 KB) and [`DaemonStatus`], `#[repr(C)]` and
-//!   `ZeroCopySend` with versioned type names (`lamp.scene.v1`, ...), and the wire codes
+//!   `ZeroCopySend` with versioned type names (`lamp.scene.v2`, ...), and the wire codes
 //!   [`SceneStatus`], [`AgentStatus`], [`AgentType`].
 //! - [`service`]: the service names under a configurable namespace ([`ServiceNames`]) and
 //!   the cross-process clock [`monotonic_ns`].

@@ -36,19 +36,19 @@ unsafe impl Plain for DaemonStatus {}
 // No implicit padding: each size is the sum of its fields.
 const _: () = assert!(core::mem::size_of::<WireState>() == 24);
 const _: () = assert!(core::mem::size_of::<WireAgent>() == 16 + 24 * crate::HISTORY_STEPS);
-const _: () = assert!(core::mem::size_of::<SceneHeader>() == 32);
+const _: () = assert!(core::mem::size_of::<SceneHeader>() == 40);
 const _: () = assert!(
     core::mem::size_of::<SceneSnapshot>()
-        == 32 + crate::MAX_AGENTS * (16 + 24 * crate::HISTORY_STEPS)
+        == 40 + crate::MAX_AGENTS * (16 + 24 * crate::HISTORY_STEPS)
 );
-const _: () = assert!(core::mem::size_of::<PredictionHeader>() == 88);
+const _: () = assert!(core::mem::size_of::<PredictionHeader>() == 96);
 const _: () = assert!(
     core::mem::size_of::<WireAgentPrediction>()
         == 16 + 4 * crate::MODES + 8 * crate::MODES * crate::FUTURE_STEPS
 );
 const _: () = assert!(
     core::mem::size_of::<PredictionSet>()
-        == 88 + crate::MAX_AGENTS * core::mem::size_of::<WireAgentPrediction>()
+        == 96 + crate::MAX_AGENTS * core::mem::size_of::<WireAgentPrediction>()
 );
 const _: () = assert!(core::mem::size_of::<DaemonStatus>() == 168);
 

@@ -59,16 +59,20 @@ pub enum SceneStatus {
     BadHeader = 3,
     /// The predictor failed on the whole scene: no agent predicted.
     PredictorFailed = 4,
+    /// A request found the daemon's workers all busy and their queue full: refused,
+    /// nothing predicted (try again).
+    Overloaded = 5,
 }
 
 impl SceneStatus {
     /// All statuses, in code order.
-    pub const ALL: [SceneStatus; 5] = [
+    pub const ALL: [SceneStatus; 6] = [
         SceneStatus::Ok,
         SceneStatus::TooManyAgents,
         SceneStatus::TimeWentBackwards,
         SceneStatus::BadHeader,
         SceneStatus::PredictorFailed,
+        SceneStatus::Overloaded,
     ];
 
     /// The status for a wire code, or `None` for an unknown code.
@@ -161,13 +165,39 @@ pub struct WireAgent {
     pub history: [WireState; HISTORY_STEPS],
 }
 
+/// The identity of a scene: the id of the publisher that sent it and that publisher's
+/// sequence number. Unique across publishers and restarts (a publisher draws its id
+/// when it is created), where the sequence alone is not (every publisher counts from
+/// 1). A prediction set echoes both ([`PredictionHeader::scene_id`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, PartialOrd, Ord)]
+pub struct SceneId {
+    /// [`SceneHeader::publisher_id`]: 0 when the writer set none (a request, say).
+    pub publisher_id: u64,
+    /// [`SceneHeader::sequence`].
+    pub sequence: u64,
+}
+
+impl core::fmt::Display for SceneId {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "{} of publisher {:016x}",
+            self.sequence, self.publisher_id
+        )
+    }
+}
+
 /// Header of a [`SceneSnapshot`].
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("lamp.scene_header.v1")]
+#[type_name("lamp.scene_header.v2")]
 pub struct SceneHeader {
     /// The publisher's sequence number, echoed in the predictions.
     pub sequence: u64,
+    /// The publisher's id, drawn when it was created (lamp-client's `ScenePublisher`),
+    /// echoed in the predictions: with `sequence`, the scene's identity ([`SceneId`]).
+    /// Untrusted like every field; 0 means none.
+    pub publisher_id: u64,
     /// Capture time of the last history step, nanoseconds (the publisher's clock).
     pub capture_time_ns: u64,
     /// When the publisher sent the sample, `CLOCK_MONOTONIC` nanoseconds
@@ -182,7 +212,7 @@ pub struct SceneHeader {
 /// A perception snapshot: up to [`MAX_AGENTS`] agents with history, world frame.
 #[repr(C)]
 #[derive(Debug, ZeroCopySend)]
-#[type_name("lamp.scene.v1")]
+#[type_name("lamp.scene.v2")]
 pub struct SceneSnapshot {
     /// Sequence, times and counts.
     pub header: SceneHeader,
@@ -193,10 +223,12 @@ pub struct SceneSnapshot {
 /// Header of a [`PredictionSet`].
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("lamp.predictions_header.v1")]
+#[type_name("lamp.predictions_header.v2")]
 pub struct PredictionHeader {
     /// The answered scene's sequence number.
     pub sequence: u64,
+    /// The answered scene's publisher id ([`SceneHeader::publisher_id`]).
+    pub publisher_id: u64,
     /// The answered scene's capture time, nanoseconds.
     pub capture_time_ns: u64,
     /// The answered scene's `publish_time_ns`, echoed for latency figures.
@@ -292,7 +324,7 @@ impl WireAgentPrediction {
 /// The daemon's answer to one scene: per target agent, six modes with probabilities.
 #[repr(C)]
 #[derive(Debug, ZeroCopySend)]
-#[type_name("lamp.predictions.v1")]
+#[type_name("lamp.predictions.v2")]
 pub struct PredictionSet {
     /// Sequence echo, times, model id, scene status, count.
     pub header: PredictionHeader,
@@ -321,6 +353,26 @@ impl PredictionSet {
     /// The model id as text.
     pub fn model_id(&self) -> &str {
         model_id_str(&self.header.model_id)
+    }
+}
+
+impl SceneHeader {
+    /// The scene's identity: publisher id and sequence.
+    pub fn id(&self) -> SceneId {
+        SceneId {
+            publisher_id: self.publisher_id,
+            sequence: self.sequence,
+        }
+    }
+}
+
+impl PredictionHeader {
+    /// The identity of the scene this set answers.
+    pub fn scene_id(&self) -> SceneId {
+        SceneId {
+            publisher_id: self.publisher_id,
+            sequence: self.sequence,
+        }
     }
 }
 

@@ -4,15 +4,15 @@
 use std::time::Duration;
 
 use lamp_client::{Attachment, synthetic};
-use lamp_shared::{AgentStatus, SceneStatus, monotonic_ns};
+use lamp_shared::{AgentStatus, MAX_AGENTS, SceneHeader, SceneId, SceneStatus, monotonic_ns};
 use lamp_tests::{Namespace, run_lampd, spawn_lampd, wait_for_daemon};
 
 const UP: Duration = Duration::from_secs(30);
 const LONG: Duration = Duration::from_secs(30);
 const SECOND: u64 = 1_000_000_000;
 
-/// Publishes three synthetic agents (all targets) stamped `capture_ns`; its sequence.
-fn publish(p: &lamp_client::ScenePublisher, seq: u64, capture_ns: u64) -> u64 {
+/// Publishes three synthetic agents (all targets) stamped `capture_ns`; its identity.
+fn publish(p: &lamp_client::ScenePublisher, seq: u64, capture_ns: u64) -> SceneId {
     let mut w = p.loan().unwrap();
     w.set_header(seq, capture_ns, 0);
     synthetic::push_agents(&mut w, 3, 1, 5.0 + seq as f64 * 0.1).unwrap();
@@ -27,7 +27,7 @@ fn a_scene_stamped_in_the_future_is_refused_and_poisons_nothing() {
     let lamp = Attachment::attach(&ns.settings).unwrap();
     let first = lamp.scene_publisher().unwrap();
     let reader = lamp.prediction_reader().unwrap();
-    let status_of = |seq: u64| reader.wait_for(seq, LONG).unwrap().scene_status();
+    let status_of = |scene: SceneId| reader.wait_for(scene, LONG).unwrap().scene_status();
 
     assert_eq!(
         status_of(publish(&first, 1, monotonic_ns())),
@@ -216,4 +216,114 @@ fn a_daemon_restarted_with_other_service_settings_says_so() {
         out.stderr
     );
     assert!(out.stderr.contains("/predictions"), "{}", out.stderr);
+}
+
+#[test]
+fn two_publishers_numbering_alike_each_get_their_own_answer() {
+    let ns = Namespace::new("scene_identity");
+    let _lampd = spawn_lampd(&ns, &["--predictor", "kinematic", "--workers", "1"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    // Two perception processes, each with its own node, and two planners.
+    let perception_a = Attachment::attach(&ns.settings).unwrap();
+    let perception_b = Attachment::attach(&ns.settings).unwrap();
+    let a = perception_a.scene_publisher().unwrap();
+    let b = perception_b.scene_publisher().unwrap();
+    assert_ne!(a.id(), b.id());
+    let planner_a = perception_a.prediction_reader().unwrap();
+    let planner_b = perception_b.prediction_reader().unwrap();
+    let mut status = perception_a.status_reader().unwrap();
+    let base = status.wait_newer(0, LONG).unwrap().sets_published;
+    let answered = |status: &mut lamp_client::StatusReader, n: u64| {
+        let deadline = std::time::Instant::now() + LONG;
+        while status.wait_newer(0, LONG).unwrap().sets_published < base + n {
+            assert!(std::time::Instant::now() < deadline, "no answer");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    };
+    // Both number their first scene 1: B's (five agents) is answered first, then A's
+    // (three agents), so both sets wait in each planner's queue.
+    let send = |p: &lamp_client::ScenePublisher, agents: usize| {
+        let mut w = p.loan().unwrap();
+        w.set_header(1, monotonic_ns(), 0);
+        synthetic::push_agents(&mut w, agents, 1, 5.0).unwrap();
+        w.publish().unwrap()
+    };
+    let scene_b = send(&b, 5);
+    answered(&mut status, 1);
+    let scene_a = send(&a, 3);
+    answered(&mut status, 2);
+    assert_eq!(scene_a.sequence, scene_b.sequence);
+    let set_b = planner_b.wait_for(scene_b, LONG).unwrap();
+    assert_eq!(set_b.header.scene_id(), scene_b);
+    assert_eq!(set_b.header.publisher_id, b.id());
+    assert_eq!(set_b.predictions().len(), 5);
+    let set_a = planner_a.wait_for(scene_a, LONG).unwrap();
+    assert_eq!(set_a.header.scene_id(), scene_a);
+    assert_eq!(set_a.predictions().len(), 3);
+    // A restarted publisher (a new one on the same node) is a new identity too.
+    drop(b);
+    let b_again = perception_b.scene_publisher().unwrap();
+    assert_ne!(b_again.id(), scene_b.publisher_id);
+    let scene = send(&b_again, 2);
+    let set = planner_b.wait_for(scene, LONG).unwrap();
+    assert_eq!(set.predictions().len(), 2);
+}
+
+#[test]
+fn a_128_agent_request_goes_through_a_worker_while_scenes_are_answered() {
+    let ns = Namespace::new("request_worker");
+    let _lampd = spawn_lampd(&ns, &["--predictor", "lamp", "--workers", "2"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    // A request of 128 targets for the learned model, from its own thread (ports are
+    // not Send), while this thread streams scenes.
+    let settings = ns.settings.clone();
+    let requester = std::thread::spawn(move || {
+        let lamp = Attachment::attach(&settings).unwrap();
+        let client = lamp.predict_client().unwrap();
+        let answer = client
+            .request_with(LONG, |header, agents| {
+                *header = SceneHeader {
+                    sequence: 1,
+                    capture_time_ns: monotonic_ns(),
+                    agent_count: MAX_AGENTS as u32,
+                    ..SceneHeader::default()
+                };
+                for (i, a) in agents.iter_mut().enumerate() {
+                    a.track_id = synthetic::track_id(i);
+                    a.agent_type = synthetic::agent_type(i).code();
+                    a.predict = 1;
+                    a.reserved = [0; 6];
+                    synthetic::fill_history(i, 5.0, &mut a.history);
+                }
+            })
+            .unwrap();
+        (answer.header, answer.predictions().len())
+    });
+    let lamp = Attachment::attach(&ns.settings).unwrap();
+    let publisher = lamp.scene_publisher().unwrap();
+    let reader = lamp.prediction_reader().unwrap();
+    let mut scenes = Vec::new();
+    let mut seq = 1;
+    while !requester.is_finished() {
+        let set = reader
+            .wait_for(publish(&publisher, seq, monotonic_ns()), LONG)
+            .unwrap();
+        assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+        scenes.push((set.header.received_time_ns, set.header.finished_time_ns));
+        seq += 1;
+    }
+    let (request, answered) = requester.join().unwrap();
+    assert_eq!(request.scene_status, SceneStatus::Ok.code());
+    assert_eq!(answered, MAX_AGENTS);
+    // Scenes the daemon took in after the request and answered before it: the IPC
+    // thread was not predicting the request (inline, none would be).
+    let during = scenes
+        .iter()
+        .filter(|(r, f)| *r > request.received_time_ns && *f < request.finished_time_ns)
+        .count();
+    assert!(
+        during > 0,
+        "no scene was taken in while the request was predicted ({} scenes)",
+        scenes.len()
+    );
 }

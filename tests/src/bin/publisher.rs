@@ -51,7 +51,7 @@ fn run() -> anyhow::Result<()> {
             start.elapsed().as_secs_f64() + 5.0,
         )?;
         let published = w.publish()?;
-        println!("published {published}");
+        println!("published {}", published.sequence);
         seq += 1;
         sent += 1;
         let next = period * sent as u32;
