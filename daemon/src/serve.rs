@@ -5,7 +5,8 @@
 //! the namespace, and then loops (on a WaitSet in event mode, spinning in busy-poll
 //! mode):
 //! 1. takes every scene delivered on `<ns>/scene`, keeps the newest (the older ones are
-//!    counted as dropped), and validates it while it still borrows the sample (time
+//!    counted as dropped), and validates it while it still holds the sample, reading
+//!    each field once through raw pointers (time
 //!    order per publisher, capture times ahead of its clock refused);
 //! 2. answers a bad scene itself (a set with the scene status and no agents), and hands a
 //!    good one to the inference workers over a crossbeam slot of one: a scene still
@@ -1416,7 +1417,10 @@ impl IpcLoop<'_> {
             source: sample.header().publisher_id().value(),
             now_ns: received_ns,
         };
-        let snapshot: &SceneSnapshot = sample.payload();
+        // iceoryx2 hands out the payload as a reference only: it becomes a raw pointer
+        // at once, nothing is read through it, and validation reads each field of the
+        // sample exactly once through raw pointers (`Validator::validate_shared`).
+        let shared_snapshot: *const SceneSnapshot = sample.payload();
         // Reuse a job's buffers (the one kept from the last inline answer, or one a
         // worker gave back), so a scene allocates nothing.
         let mut job = self
@@ -1425,12 +1429,15 @@ impl IpcLoop<'_> {
             .or_else(|| self.recycle_rx.try_recv().ok())
             .unwrap_or_default();
         job.received_ns = received_ns;
-        let validation = self.stream.validate_stamped(
-            snapshot,
-            &mut job.validated,
-            self.engine.histories(),
-            stamp,
-        );
+        // SAFETY: the sample is held (mapped, not released) during validation.
+        let validation = unsafe {
+            self.stream.validate_shared(
+                shared_snapshot,
+                &mut job.validated,
+                self.engine.histories(),
+                stamp,
+            )
+        };
         // Everything from here on comes from validation's one copy of the header.
         drop(sample);
         self.shared
@@ -1534,10 +1541,20 @@ impl IpcLoop<'_> {
             let mut job = self.spare_requests.pop().unwrap_or_default();
             job.received_ns = received_ns;
             job.outcome = None;
-            let snapshot: &SceneSnapshot = active.payload();
-            let validation =
-                self.requests
-                    .validate_with(snapshot, &mut job.validated, self.engine.histories());
+            // As for scenes: a raw pointer, each field read once by validation.
+            let shared_snapshot: *const SceneSnapshot = active.payload();
+            // SAFETY: the active request is held (mapped) during validation.
+            let validation = unsafe {
+                self.requests.validate_shared(
+                    shared_snapshot,
+                    &mut job.validated,
+                    self.engine.histories(),
+                    StreamStamp {
+                        source: 0,
+                        now_ns: received_ns,
+                    },
+                )
+            };
             let model_id = self.engine.model_id;
             match validation {
                 Err(e) => {

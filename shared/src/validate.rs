@@ -1,4 +1,5 @@
-//! Validation: a borrowed [`SceneSnapshot`] (untrusted shared memory) into a checked
+//! Validation: a [`SceneSnapshot`] (untrusted shared memory, read once through raw
+//! pointers: [`Validator::validate_shared`]) into a checked
 //! [`Scene`] plus a status for every target agent, or a precise [`SceneError`].
 //!
 //! Rules, in the order they are applied:
@@ -215,6 +216,8 @@ pub struct Validator {
     /// Each filled agent's track id as read (once) from the snapshot, and whether
     /// another agent shares it.
     track_ids: Vec<(u64, bool)>,
+    /// Each filled agent's type code and predict flag as read (once).
+    small: Vec<(u8, u8)>,
 }
 
 impl Validator {
@@ -229,6 +232,7 @@ impl Validator {
             accepted: 0,
             ids: Vec::with_capacity(MAX_AGENTS),
             track_ids: Vec::with_capacity(MAX_AGENTS),
+            small: Vec::with_capacity(MAX_AGENTS),
         }
     }
 
@@ -295,8 +299,36 @@ impl Validator {
         histories: Histories,
         stamp: StreamStamp,
     ) -> Result<(), SceneError> {
-        // Copy the header out before trusting anything in it.
-        let header: SceneHeader = snapshot.header;
+        // SAFETY: a pointer from a reference to a whole, live snapshot.
+        unsafe { self.validate_shared(snapshot, out, histories, stamp) }
+    }
+
+    /// Validates the snapshot at `snapshot`, which may lie in shared memory another
+    /// process still writes, like [`Validator::validate_stamped`]: every field is read
+    /// exactly once, through raw pointers only (no reference to the snapshot is made),
+    /// into `out` and the validator's own buffers, and everything (the duplicate check,
+    /// the echoes, the checks and the histories of the scene) comes from those copies.
+    /// The header is one volatile read; each counted agent's track id, type code and
+    /// predict flag one volatile read each; its history one `copy_nonoverlapping` into
+    /// a local buffer, checked there (and not read at all for a duplicate or an unknown
+    /// type). Entries past the count and padding are never read.
+    ///
+    /// # Safety
+    /// `snapshot` must be aligned and point to the memory of a whole `SceneSnapshot`
+    /// that stays mapped and readable for the call (a received sample not yet
+    /// released). Another process may write it meanwhile: every byte pattern is a
+    /// valid `SceneSnapshot` (`crate::Plain`).
+    pub unsafe fn validate_shared(
+        &mut self,
+        snapshot: *const SceneSnapshot,
+        out: &mut Validated,
+        histories: Histories,
+        stamp: StreamStamp,
+    ) -> Result<(), SceneError> {
+        // Copy the header out (once) before trusting anything in it.
+        // SAFETY: the caller guarantees the snapshot is aligned, mapped and readable.
+        let header: SceneHeader =
+            unsafe { core::ptr::read_volatile(core::ptr::addr_of!((*snapshot).header)) };
         out.header = header;
         out.targets.clear();
         out.agents_rejected = 0;
@@ -343,9 +375,22 @@ impl Validator {
                 });
             }
         }
-        let wire_agents = &snapshot.agents[..count];
-        self.mark_duplicates(wire_agents);
-        check_agents(wire_agents, &self.track_ids, &self.bounds, histories, out);
+        // SAFETY: within the snapshot the caller guarantees; `count <= MAX_AGENTS`.
+        let agents = unsafe { core::ptr::addr_of!((*snapshot).agents).cast::<WireAgent>() };
+        // SAFETY: as above, for the first `count` agents.
+        unsafe { self.read_small_fields(agents, count) };
+        self.mark_duplicates();
+        // SAFETY: as above.
+        unsafe {
+            check_agents(
+                agents,
+                &self.track_ids,
+                &self.small,
+                &self.bounds,
+                histories,
+                out,
+            )
+        };
         if self.check_time_order {
             self.accept_time(stamp.source, header.capture_time_ns);
         }
@@ -374,12 +419,30 @@ impl Validator {
         }
     }
 
-    /// Reads every filled agent's track id once into `self.track_ids`, marking those
-    /// another agent shares; validation uses these copies from then on.
-    fn mark_duplicates(&mut self, agents: &[WireAgent]) {
+    /// Reads every filled agent's track id, type code and predict flag once (volatile
+    /// reads) into `self.track_ids` and `self.small`; validation uses these copies from
+    /// then on.
+    ///
+    /// # Safety
+    /// `agents` points to at least `count` aligned, readable `WireAgent`s.
+    unsafe fn read_small_fields(&mut self, agents: *const WireAgent, count: usize) {
         self.track_ids.clear();
-        self.track_ids
-            .extend(agents.iter().map(|a| (a.track_id, false)));
+        self.small.clear();
+        for i in 0..count {
+            // SAFETY: i < count, within what the caller guarantees.
+            unsafe {
+                let a = agents.add(i);
+                let id = core::ptr::read_volatile(core::ptr::addr_of!((*a).track_id));
+                let code = core::ptr::read_volatile(core::ptr::addr_of!((*a).agent_type));
+                let predict = core::ptr::read_volatile(core::ptr::addr_of!((*a).predict));
+                self.track_ids.push((id, false));
+                self.small.push((code, predict));
+            }
+        }
+    }
+
+    /// Marks the track ids (as read) that another agent shares.
+    fn mark_duplicates(&mut self) {
         self.ids.clear();
         self.ids.extend(
             self.track_ids
@@ -530,9 +593,13 @@ fn history_status(history: &[WireState; HISTORY_STEPS], b: &Bounds) -> AgentStat
 
 /// Checks every agent (the per-step checks compiled for the best instruction set this
 /// CPU has) and fills `out`'s agents, targets and rejection count.
-fn check_agents(
-    agents: &[WireAgent],
+///
+/// # Safety
+/// `agents` points to at least `track_ids.len()` aligned, readable `WireAgent`s.
+unsafe fn check_agents(
+    agents: *const WireAgent,
     track_ids: &[(u64, bool)],
+    small: &[(u8, u8)],
     b: &Bounds,
     histories: Histories,
     out: &mut Validated,
@@ -546,48 +613,64 @@ fn check_agents(
             && std::arch::is_x86_feature_detected!("avx2")
         {
             // SAFETY: the CPU has every feature the function is compiled for (checked
-            // just above); the code is the same safe Rust as `check_agents_body`.
-            unsafe { check_agents_avx512(agents, track_ids, b, histories, out) };
+            // just above); the code is `check_agents_body`, whose contract the caller
+            // keeps.
+            unsafe { check_agents_avx512(agents, track_ids, small, b, histories, out) };
             return;
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: as above, for AVX2.
-            unsafe { check_agents_avx2(agents, track_ids, b, histories, out) };
+            unsafe { check_agents_avx2(agents, track_ids, small, b, histories, out) };
             return;
         }
     }
-    check_agents_body(agents, track_ids, b, histories, out);
+    // SAFETY: the caller keeps the contract of `check_agents_body`.
+    unsafe { check_agents_body(agents, track_ids, small, b, histories, out) };
 }
 
+/// # Safety
+/// As [`check_agents_body`], on a CPU with these features.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2")]
-fn check_agents_avx512(
-    agents: &[WireAgent],
+unsafe fn check_agents_avx512(
+    agents: *const WireAgent,
     track_ids: &[(u64, bool)],
+    small: &[(u8, u8)],
     b: &Bounds,
     histories: Histories,
     out: &mut Validated,
 ) {
-    check_agents_body(agents, track_ids, b, histories, out);
+    // SAFETY: the caller keeps the contract.
+    unsafe { check_agents_body(agents, track_ids, small, b, histories, out) };
 }
 
+/// # Safety
+/// As [`check_agents_body`], on a CPU with AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn check_agents_avx2(
-    agents: &[WireAgent],
+unsafe fn check_agents_avx2(
+    agents: *const WireAgent,
     track_ids: &[(u64, bool)],
+    small: &[(u8, u8)],
     b: &Bounds,
     histories: Histories,
     out: &mut Validated,
 ) {
-    check_agents_body(agents, track_ids, b, histories, out);
+    // SAFETY: the caller keeps the contract.
+    unsafe { check_agents_body(agents, track_ids, small, b, histories, out) };
 }
 
-/// The loop of [`check_agents`], inlined into each instruction-set variant.
+/// The loop of [`check_agents`], inlined into each instruction-set variant. Each
+/// history checked is copied once into a local buffer and checked (and converted)
+/// there; duplicates and unknown types are not read further.
+///
+/// # Safety
+/// `agents` points to at least `track_ids.len()` aligned, readable `WireAgent`s.
 #[inline(always)]
-fn check_agents_body(
-    agents: &[WireAgent],
+unsafe fn check_agents_body(
+    agents: *const WireAgent,
     track_ids: &[(u64, bool)],
+    small: &[(u8, u8)],
     b: &Bounds,
     histories: Histories,
     out: &mut Validated,
@@ -596,23 +679,32 @@ fn check_agents_body(
         out.scene.agents.clear();
     }
     let mut accepted = 0usize;
-    for (index, (wire, &(track_id, duplicate))) in agents.iter().zip(track_ids).enumerate() {
-        // Copy the small per-agent fields out once: another process may change them
-        // (the track id was read once by the duplicate check).
-        let type_code = wire.agent_type;
-        let predict = wire.predict != 0;
+    let mut local = core::mem::MaybeUninit::<[WireState; HISTORY_STEPS]>::uninit();
+    for (index, (&(track_id, duplicate), &(type_code, predict))) in
+        track_ids.iter().zip(small).enumerate()
+    {
+        // The small fields were read once, before the duplicate check.
+        let predict = predict != 0;
         let status = if duplicate {
             AgentStatus::DuplicateTrackId
         } else if let Some(agent_type) = AgentType::from_code(type_code) {
+            // One copy of the history, checked (and converted) there: the values the
+            // scene gets are the values checked, whatever another process writes
+            // meanwhile.
+            // SAFETY: `index` is below the count the caller guarantees; every byte
+            // pattern is a valid `WireState` array, so the copy is initialised.
+            let local: &[WireState; HISTORY_STEPS] = unsafe {
+                core::ptr::copy_nonoverlapping(
+                    core::ptr::addr_of!((*agents.add(index)).history),
+                    local.as_mut_ptr(),
+                    1,
+                );
+                local.assume_init_ref()
+            };
             match histories {
-                // Nothing is copied out of the history: check it in place.
-                Histories::Skip => history_status(&wire.history, b),
+                Histories::Skip => history_status(local, b),
                 Histories::Copy => {
-                    // One copy of the history, checked and then converted: the values
-                    // the scene gets are the values checked, whatever another process
-                    // writes meanwhile.
-                    let local: [WireState; HISTORY_STEPS] = wire.history;
-                    let status = history_status(&local, b);
+                    let status = history_status(local, b);
                     if status == AgentStatus::Ok {
                         if accepted == out.scene.agents.len() {
                             out.scene.agents.push(Agent {
@@ -626,7 +718,7 @@ fn check_agents_body(
                         agent.track_id = track_id;
                         agent.agent_type = agent_type;
                         agent.predict = predict;
-                        copy_history(&local, &mut agent.history);
+                        copy_history(local, &mut agent.history);
                         accepted += 1;
                     }
                     status

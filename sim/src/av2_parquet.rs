@@ -208,6 +208,19 @@ pub enum ReadScenarioError {
         /// The bound.
         max: usize,
     },
+    /// The footer describes a column chunk outside the file (a negative or too large
+    /// offset or size), which the parquet crate would trip over.
+    #[error("scenario file {path}: row group {row_group} column {column}: {what}")]
+    BadColumnChunk {
+        /// The file.
+        path: PathBuf,
+        /// Row group index.
+        row_group: usize,
+        /// Column index.
+        column: usize,
+        /// What is wrong.
+        what: String,
+    },
     /// A track has two rows for one step.
     #[error("scenario file {path}: track {track_id} has step {timestep} twice")]
     RepeatedStep {
@@ -530,6 +543,39 @@ impl ScenarioBounds {
     }
 }
 
+/// Every column chunk the footer describes lies within the file: the parquet crate
+/// asserts (panics) on a negative start or length when it reads the pages.
+fn check_column_chunks(
+    path: &Path,
+    metadata: &parquet::file::metadata::ParquetMetaData,
+    file_bytes: u64,
+) -> Result<(), ReadScenarioError> {
+    for (g, group) in metadata.row_groups().iter().enumerate() {
+        for (c, column) in group.columns().iter().enumerate() {
+            let start = column
+                .dictionary_page_offset()
+                .unwrap_or_else(|| column.data_page_offset());
+            let len = column.compressed_size();
+            let inside = u64::try_from(start)
+                .ok()
+                .zip(u64::try_from(len).ok())
+                .and_then(|(s, l)| s.checked_add(l))
+                .is_some_and(|end| end <= file_bytes);
+            if !inside || column.data_page_offset() < 0 {
+                return Err(ReadScenarioError::BadColumnChunk {
+                    path: path.to_path_buf(),
+                    row_group: g,
+                    column: c,
+                    what: format!(
+                        "starts at {start} with {len} bytes, outside the file's {file_bytes} bytes"
+                    ),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
 fn read_bounded<R: parquet::file::reader::ChunkReader + 'static>(
     path: &Path,
     file: R,
@@ -555,6 +601,7 @@ fn read_bounded<R: parquet::file::reader::ChunkReader + 'static>(
         }
     })?;
     // What the footer claims first (nothing decoded yet), what is decoded below.
+    check_column_chunks(path, builder.metadata(), bytes)?;
     let claimed = builder.metadata().file_metadata().num_rows();
     if u64::try_from(claimed).is_ok_and(|n| n > bounds.max_rows as u64) {
         return Err(too_many_rows(claimed as u64));
