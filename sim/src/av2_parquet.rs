@@ -221,6 +221,16 @@ pub enum ReadScenarioError {
         /// What is wrong.
         what: String,
     },
+    /// The parquet decoder failed on a malformed file in a way it does not report as an
+    /// error (it panicked: a page that names a dictionary the column chunk lacks, say);
+    /// the panic is caught and reported as this error.
+    #[error("scenario file {path}: the parquet decoder failed: {message}")]
+    Decoder {
+        /// The file.
+        path: PathBuf,
+        /// What the decoder said.
+        message: String,
+    },
     /// A track has two rows for one step.
     #[error("scenario file {path}: track {track_id} has step {timestep} twice")]
     RepeatedStep {
@@ -532,15 +542,39 @@ impl ScenarioBounds {
         };
         let file = File::open(path).map_err(open)?;
         let bytes = file.metadata().map_err(open)?.len();
-        read_bounded(path, file, bytes, self)
+        read_guarded(path, file, bytes, self)
     }
 
     /// Reads a scenario parquet file's content, held in memory, within these bounds;
     /// `path` names it in errors.
     pub fn read_bytes(&self, path: &Path, data: Bytes) -> Result<Scenario, ReadScenarioError> {
         let bytes = data.len() as u64;
-        read_bounded(path, data, bytes, self)
+        read_guarded(path, data, bytes, self)
     }
+}
+
+/// [`read_bounded`] with the parquet crate's panics on malformed input (it asserts
+/// where it should return errors) caught and turned into [`ReadScenarioError::Decoder`].
+fn read_guarded<R: parquet::file::reader::ChunkReader + 'static>(
+    path: &Path,
+    file: R,
+    bytes: u64,
+    bounds: &ScenarioBounds,
+) -> Result<Scenario, ReadScenarioError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        read_bounded(path, file, bytes, bounds)
+    }))
+    .unwrap_or_else(|payload| {
+        let message = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic without a message".to_string());
+        Err(ReadScenarioError::Decoder {
+            path: path.to_path_buf(),
+            message,
+        })
+    })
 }
 
 /// Every column chunk the footer describes lies within the file: the parquet crate
