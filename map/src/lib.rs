@@ -45,7 +45,9 @@
 #![warn(missing_docs)]
 
 mod av2;
+pub mod bounds;
 mod error;
+pub mod fuzzing;
 pub mod geometry;
 mod graph;
 mod matching;

@@ -29,6 +29,7 @@
 
 pub mod av2_parquet;
 pub mod dataset;
+pub mod fuzzing;
 pub mod generate;
 mod ipc_args;
 pub mod replay;
@@ -38,8 +39,8 @@ pub mod synth_dataset;
 pub mod traffic;
 
 pub use av2_parquet::{
-    ReadScenarioError, ScenarioWriter, WriteScenarioError, read_scenario, scenario_schema,
-    write_scenario,
+    ReadScenarioError, ScenarioBounds, ScenarioWriter, WriteScenarioError, read_scenario,
+    scenario_schema, write_scenario,
 };
 pub use dataset::{
     Dataset, DatasetEntry, DatasetError, LoadedScenario, MANIFEST_FILE, Manifest, Split,
