@@ -362,6 +362,36 @@ impl ModelConfig {
                 return invalid(field, "must be at least 1".to_string());
             }
         }
+        // Upper bounds: a config is a file, so a value that would allocate without end
+        // (a width of a billion) is refused here, not found out by the allocator.
+        for (field, value, most) in [
+            ("d_model", self.d_model, 4096),
+            ("heads", self.heads, 64),
+            ("ffn_dim", self.ffn_dim, 16384),
+            ("encoder_layers", self.encoder_layers, 64),
+            ("decoder_layers", self.decoder_layers, 64),
+            ("polyline_hidden", self.polyline_hidden, 4096),
+            (
+                "n_agents_ctx",
+                self.n_agents_ctx,
+                lamp_shared::limits::MAX_AGENTS,
+            ),
+            ("history_stride", self.history_stride, HISTORY_STEPS),
+            ("n_polylines", self.n_polylines, 1024),
+            ("n_points", self.n_points, 256),
+            ("k", self.k, 4096),
+            ("l", self.l, 4096),
+            ("d_e", self.d_e, 4096),
+            ("primitive_hidden", self.primitive_hidden, 4096),
+            ("prior_points", self.prior_points, FUTURE_STEPS),
+            ("scene_neighbours", self.scene_neighbours, 256),
+            ("relpose_hidden", self.relpose_hidden, 1024),
+            ("scene_polylines", self.scene_polylines, 8192),
+        ] {
+            if value > most {
+                return invalid(field, format!("{value} must be at most {most}"));
+            }
+        }
         if self.path_basis > 24 {
             return invalid(
                 "path_basis",
@@ -666,6 +696,30 @@ mod tests {
         let intention = ModelConfig::from_file(&dir.join("lamp-s-intention.toml")).unwrap();
         assert_eq!(intention.positive_mode, PositiveMode::Intention);
         assert_eq!(ModelConfig::lamp_s().positive_mode, PositiveMode::Predicted);
+    }
+
+    #[test]
+    fn sizes_past_their_bound_are_refused_with_the_field() {
+        for (field, text) in [
+            ("d_model", "d_model = 1000000000"),
+            ("n_points", "n_points = 100000"),
+            ("scene_neighbours", "scene_neighbours = 1000000"),
+        ] {
+            let key = text.split(' ').next().unwrap_or_default();
+            let body: String = LAMP_SCENE_TOML
+                .lines()
+                .filter(|l| !l.starts_with(&format!("{key} =")))
+                .chain(std::iter::once(text))
+                .collect::<Vec<_>>()
+                .join("\n");
+            match ModelConfig::from_toml_str(&body, "test.toml") {
+                Err(ConfigError::Invalid { field: f, reason }) => {
+                    assert_eq!(f, field);
+                    assert!(reason.contains("at most"), "{reason}");
+                }
+                other => panic!("{field}: {other:?}"),
+            }
+        }
     }
 
     #[test]
