@@ -778,6 +778,30 @@ struct Held {
     targets: Vec<TargetSlot>,
 }
 
+impl Held {
+    /// Holds the scene `validated` (the request `request`, where it is one), received at
+    /// `received_ns`, while a worker predicts it.
+    fn hold(&mut self, request: Option<u64>, validated: &Validated, received_ns: u64) {
+        self.active = true;
+        self.request = request;
+        self.header = validated.header;
+        self.received_ns = received_ns;
+        self.targets.clear();
+        self.targets.extend_from_slice(&validated.targets);
+    }
+}
+
+/// The engine's prediction of `validated`, a failure counted as `PredictorFailed`.
+fn predict_counted(engine: &mut Engine, validated: &Validated, shared: &Shared) -> Outcome {
+    let outcome = engine.predict(validated);
+    if outcome == Outcome::Failed {
+        shared
+            .counters
+            .report_error(DaemonErrorCode::PredictorFailed);
+    }
+    outcome
+}
+
 /// Locks a mutex whose data stays consistent even when a holder panicked.
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
@@ -911,21 +935,8 @@ fn worker(index: usize, kit: WorkerKit, held: Arc<Mutex<Held>>, ready: Sender<an
         let job = match work {
             Work::Scene(job) => job,
             Work::Request(mut request) => {
-                {
-                    let mut h = lock(&held);
-                    h.active = true;
-                    h.request = Some(request.token);
-                    h.header = request.validated.header;
-                    h.received_ns = request.received_ns;
-                    h.targets.clear();
-                    h.targets.extend_from_slice(&request.validated.targets);
-                }
-                let outcome = engine.predict(&request.validated);
-                if outcome == Outcome::Failed {
-                    shared
-                        .counters
-                        .report_error(DaemonErrorCode::PredictorFailed);
-                }
+                lock(&held).hold(Some(request.token), &request.validated, request.received_ns);
+                let outcome = predict_counted(&mut engine, &request.validated, &shared);
                 request.outcome = Some(outcome);
                 request.model_id = engine.model_id;
                 // The answer takes the predictions; the engine keeps a buffer as large.
@@ -944,21 +955,8 @@ fn worker(index: usize, kit: WorkerKit, held: Arc<Mutex<Held>>, ready: Sender<an
                 continue;
             }
         };
-        {
-            let mut h = lock(&held);
-            h.active = true;
-            h.request = None;
-            h.header = job.validated.header;
-            h.received_ns = job.received_ns;
-            h.targets.clear();
-            h.targets.extend_from_slice(&job.validated.targets);
-        }
-        let outcome = engine.predict(&job.validated);
-        if outcome == Outcome::Failed {
-            shared
-                .counters
-                .report_error(DaemonErrorCode::PredictorFailed);
-        }
+        lock(&held).hold(None, &job.validated, job.received_ns);
+        let outcome = predict_counted(&mut engine, &job.validated, &shared);
         let result =
             publisher.publish(|set| engine.write(set, job.received_ns, &job.validated, outcome));
         lock(&held).active = false;

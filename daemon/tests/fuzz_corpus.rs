@@ -4,20 +4,9 @@
 use std::path::Path;
 
 fn replay(target: &str, check: fn(&[u8])) -> usize {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz");
-    let mut replayed = 0;
-    for dir in ["corpus", "regressions"] {
-        let Ok(entries) = std::fs::read_dir(root.join(dir).join(target)) else {
-            continue;
-        };
-        for entry in entries.flatten() {
-            let data = std::fs::read(entry.path())
-                .unwrap_or_else(|e| panic!("reading {}: {e}", entry.path().display()));
-            check(&data);
-            replayed += 1;
-        }
-    }
-    replayed
+    let fuzz = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz");
+    lamp_shared::fuzzing::replay_corpus(&fuzz, target, check)
+        .unwrap_or_else(|e| panic!("replaying {target}: {e}"))
 }
 
 #[test]

@@ -427,13 +427,11 @@ pub struct TargetFeatures {
     pub intentions: Option<TargetIntentions>,
 }
 
-/// Builds the features of agent `index` of `scene` with polylines from `map`.
-pub fn featurise_target(
-    config: &ModelConfig,
-    scene: &Scene,
-    index: usize,
-    map: &dyn MapContext,
-) -> Result<TargetFeatures, FeatureError> {
+/// Agent `index` of `scene` as a target, with its frame (its last observed pose): an error
+/// where it is no agent of the scene, or its history is not `HISTORY_STEPS` long or has
+/// no observed step. Both backbones refuse a target for these reasons alone (and the
+/// per-target one for being off the map).
+pub fn target_frame(scene: &Scene, index: usize) -> Result<(&Agent, AgentFrame), FeatureError> {
     let target = scene.agents.get(index).ok_or(FeatureError::NoSuchAgent {
         index,
         count: scene.agents.len(),
@@ -447,7 +445,17 @@ pub fn featurise_target(
     let (_, last) = target.last_valid().ok_or(FeatureError::NoValidHistory {
         track_id: target.track_id,
     })?;
-    let frame = AgentFrame::of_state(last);
+    Ok((target, AgentFrame::of_state(last)))
+}
+
+/// Builds the features of agent `index` of `scene` with polylines from `map`.
+pub fn featurise_target(
+    config: &ModelConfig,
+    scene: &Scene,
+    index: usize,
+    map: &dyn MapContext,
+) -> Result<TargetFeatures, FeatureError> {
+    let (target, frame) = target_frame(scene, index)?;
     let polylines = map.polylines_near(
         &frame,
         config.map_radius,
@@ -462,7 +470,7 @@ pub fn featurise_target(
         });
     }
 
-    let neighbours = context_agents(config, scene, index, [last.x, last.y]);
+    let neighbours = context_agents(config, scene, index, frame.origin());
 
     let a_slots = config.n_agents_ctx;
     let steps = config.history_len();

@@ -10,14 +10,14 @@ use rayon::prelude::*;
 /// The burn device type, re-exported for crates that do not depend on burn.
 pub use burn::tensor::Device;
 
-use lamp_shared::limits::{FUTURE_STEPS, HISTORY_STEPS, MODES};
+use lamp_shared::limits::{FUTURE_STEPS, MODES};
 use lamp_shared::{AgentPrediction, AgentStatus, AgentType, Scene};
 
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::{Backbone, ModelConfig};
 use crate::features::{
     FeatureError, MapContext, SharedIntentions, TargetFeatures, TargetIntentions, batch_tensors,
-    featurise_target, stack_intentions,
+    featurise_target, stack_intentions, target_frame,
 };
 use crate::frame::AgentFrame;
 use crate::model::{LampModel, OutputError, SharedQueries, TargetModes};
@@ -281,22 +281,10 @@ impl ScenePredictor {
         let mut clock = StageClock::default();
         let mut outcomes: Vec<Option<TargetOutcome>> = Vec::new();
         let mut candidates: Vec<(usize, usize)> = Vec::new();
-        for (index, agent) in scene.agents.iter().enumerate().filter(|(_, a)| a.predict) {
-            let refused = if agent.history.len() != HISTORY_STEPS {
-                Some(FeatureError::HistoryLength {
-                    track_id: agent.track_id,
-                    steps: agent.history.len(),
-                })
-            } else if agent.last_valid().is_none() {
-                Some(FeatureError::NoValidHistory {
-                    track_id: agent.track_id,
-                })
-            } else {
-                None
-            };
-            match refused {
-                Some(reason) => outcomes.push(Some(TargetOutcome::NotFeaturised { index, reason })),
-                None => {
+        for (index, _) in scene.agents.iter().enumerate().filter(|(_, a)| a.predict) {
+            match target_frame(scene, index) {
+                Err(reason) => outcomes.push(Some(TargetOutcome::NotFeaturised { index, reason })),
+                Ok(_) => {
                     candidates.push((outcomes.len(), index));
                     outcomes.push(None);
                 }

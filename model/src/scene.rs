@@ -28,7 +28,7 @@ use lamp_shared::limits::HISTORY_STEPS;
 
 use crate::config::{AGENT_STEP_FEATURES, MAP_POINT_FEATURES, ModelConfig, RELPOSE_FEATURES};
 use crate::features::{
-    FeatureError, MapContext, POSITION_SCALE, context_agents, write_agent_steps,
+    FeatureError, MapContext, POSITION_SCALE, context_agents, target_frame, write_agent_steps,
     write_polyline_points,
 };
 use crate::frame::AgentFrame;
@@ -117,20 +117,8 @@ pub fn featurise_scene(
     let mut frames = Vec::with_capacity(targets.len());
     let mut track_ids = Vec::with_capacity(targets.len());
     for &index in targets {
-        let agent = scene.agents.get(index).ok_or(FeatureError::NoSuchAgent {
-            index,
-            count: scene.agents.len(),
-        })?;
-        if agent.history.len() != HISTORY_STEPS {
-            return Err(FeatureError::HistoryLength {
-                track_id: agent.track_id,
-                steps: agent.history.len(),
-            });
-        }
-        let (_, last) = agent.last_valid().ok_or(FeatureError::NoValidHistory {
-            track_id: agent.track_id,
-        })?;
-        frames.push(AgentFrame::of_state(last));
+        let (agent, frame) = target_frame(scene, index)?;
+        frames.push(frame);
         track_ids.push(agent.track_id);
     }
     let target_at: Vec<[f32; 2]> = frames.iter().map(|f| f.origin()).collect();

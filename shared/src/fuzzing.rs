@@ -117,6 +117,29 @@ pub fn check_patched_snapshot(data: &[u8]) {
     check(&snapshot);
 }
 
+/// Runs `check` on every input of the fuzz target `target` under the fuzz folder `fuzz`
+/// (its committed corpus, `corpus/<target>/`, and the crashes kept as regressions,
+/// `regressions/<target>/`): how each crate's `cargo test` replays its targets on stable.
+/// Returns how many inputs were replayed; a folder that does not exist holds none.
+pub fn replay_corpus(
+    fuzz: &std::path::Path,
+    target: &str,
+    check: fn(&[u8]),
+) -> std::io::Result<usize> {
+    let mut replayed = 0;
+    for dir in ["corpus", "regressions"] {
+        let Ok(entries) = std::fs::read_dir(fuzz.join(dir).join(target)) else {
+            continue;
+        };
+        for entry in entries {
+            let data = std::fs::read(entry?.path())?;
+            check(&data);
+            replayed += 1;
+        }
+    }
+    Ok(replayed)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
