@@ -173,6 +173,16 @@ pub struct ModelConfig {
     /// decoder refines from there. Off: every target starts from the same paths.
     #[serde(default)]
     pub align_intentions: bool,
+    /// Intentions matched to each target's own speed (a departure from the paper; off by
+    /// default): every intention path (primitive or anchor line) is scaled, target by
+    /// target, by how the target's current speed compares with the path's own speed over
+    /// its first second ([`crate::features::speed_match_factor`]), before lane alignment
+    /// and in the lane prior. A primitive is then a pattern of motion relative to the
+    /// agent's speed, so one codebook serves a car at 3 m/s and one at 20 m/s, and the
+    /// fast traffic a training set holds little of still gets intentions that reach as far
+    /// as it goes. Off: every target starts from the same paths.
+    #[serde(default)]
+    pub match_speed: bool,
     /// Weight of the intention-selector KL loss.
     pub lambda_is: f32,
     /// Weight of the dense future prediction loss.
@@ -408,6 +418,12 @@ impl ModelConfig {
             return invalid(
                 "path_form",
                 "\"frenet\" needs align_intentions = true (reference lines)".to_string(),
+            );
+        }
+        if self.match_speed && !self.align_intentions {
+            return invalid(
+                "match_speed",
+                "needs align_intentions = true (each target's own intentions)".to_string(),
             );
         }
         if let Some(form) = kinematic_form
@@ -754,6 +770,9 @@ mod tests {
         assert_eq!((c.path_form, c.align_intentions), (PathForm::Frenet, true));
         c.align_intentions = false;
         assert!(refused(c, "path_form"));
+        let mut c = ModelConfig::mtr_s();
+        c.match_speed = true;
+        assert!(refused(c, "match_speed"));
         let mut c = ModelConfig::lamp_s();
         c.reach_margin = -1.0;
         assert!(refused(c, "reach_margin"));

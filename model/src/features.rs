@@ -10,9 +10,10 @@
 //! point: x, y (scaled), unit direction, and the polyline kind one-hot (8 values).
 //! Validity masks say which steps, points, agents and polylines are real.
 
-use burn::prelude::*;
+use std::borrow::Cow;
 
-use lamp_shared::limits::{FUTURE_STEPS, HISTORY_STEPS};
+use burn::prelude::*;
+use lamp_shared::limits::{FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS};
 use lamp_shared::{Agent, AgentType, Scene};
 
 use crate::config::{AGENT_STEP_FEATURES, MAP_POINT_FEATURES, ModelConfig};
@@ -245,20 +246,127 @@ impl TargetIntentions {
 }
 
 /// The model's K intention paths, the same for every target before alignment: built once
-/// per model (serving) or per training stage, not per target.
+/// per model (serving) or per training stage, not per target. Where the config matches
+/// them to each target's speed ([`crate::config::ModelConfig::match_speed`]),
+/// [`SharedIntentions::for_speed`] gives a target its own scaled copy.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SharedIntentions {
     /// K paths of 60 points, agent frame, metres, path by path.
     pub paths: Vec<[f32; 2]>,
     /// The same paths as intentions that keep them ([`TargetIntentions::unaligned`]).
     pub unaligned: TargetIntentions,
+    /// Each path's own speed over its first second (m/s), where the paths are matched to
+    /// each target's speed; `None`: every target gets the paths as they are.
+    start_speeds: Option<Vec<f32>>,
 }
+
+/// Speed (m/s) added to both speeds of [`speed_match_factor`]'s ratio, so that a path or
+/// an agent that barely moves does not make the factor explode or vanish.
+pub const SPEED_MATCH_SOFTENING_MPS: f32 = 1.0;
+
+/// Largest factor (and the inverse of the smallest) by which [`speed_match_factor`]
+/// scales a path.
+pub const SPEED_MATCH_MAX_FACTOR: f32 = 4.0;
+
+/// The factor by which an intention path whose own speed over its first second is
+/// `path_speed` (m/s) is scaled for an agent moving at `agent_speed` (m/s):
+/// `(agent + c) / (path + c)` with c = [`SPEED_MATCH_SOFTENING_MPS`], within
+/// [1 / [`SPEED_MATCH_MAX_FACTOR`], [`SPEED_MATCH_MAX_FACTOR`]]. A path that starts at
+/// the agent's speed keeps its shape; a standing one stays standing; one that keeps a
+/// constant speed, scaled, keeps the agent's. Non-finite speeds give 1.
+pub fn speed_match_factor(agent_speed: f32, path_speed: f32) -> f32 {
+    if !(agent_speed.is_finite() && path_speed.is_finite()) {
+        return 1.0;
+    }
+    let c = SPEED_MATCH_SOFTENING_MPS;
+    let f = (agent_speed.max(0.0) + c) / (path_speed.max(0.0) + c);
+    if f.is_finite() {
+        f.clamp(1.0 / SPEED_MATCH_MAX_FACTOR, SPEED_MATCH_MAX_FACTOR)
+    } else {
+        1.0
+    }
+}
+
+/// Future step at the end of a path's first second (the speed [`speed_match_factor`]
+/// reads off it).
+const FIRST_SECOND_STEP: usize = 9;
 
 impl SharedIntentions {
     /// The intentions of `paths` (K paths of 60 points, agent frame, metres).
     pub fn new(paths: Vec<[f32; 2]>) -> SharedIntentions {
         let unaligned = TargetIntentions::unaligned(&paths);
-        SharedIntentions { paths, unaligned }
+        SharedIntentions {
+            paths,
+            unaligned,
+            start_speeds: None,
+        }
+    }
+
+    /// The intentions of `paths`, matched to each target's speed by
+    /// [`SharedIntentions::for_speed`] where `match_speed` (the config's
+    /// [`crate::config::ModelConfig::match_speed`]).
+    pub fn for_config(paths: Vec<[f32; 2]>, match_speed: bool) -> SharedIntentions {
+        let mut shared = SharedIntentions::new(paths);
+        if match_speed {
+            let first = (FIRST_SECOND_STEP + 1) as f32 * STEP_SECONDS;
+            shared.start_speeds = Some(
+                shared
+                    .paths
+                    .chunks_exact(FUTURE_STEPS)
+                    .map(|p| travelled(p)[FIRST_SECOND_STEP] / first)
+                    .collect(),
+            );
+        }
+        shared
+    }
+
+    /// Each intention's scale factor for an agent moving at `speed` (m/s), where the
+    /// intentions are matched to the target's speed ([`speed_match_factor`]); `None`
+    /// where they are not.
+    pub fn speed_factors(&self, speed: f32) -> Option<Vec<f32>> {
+        self.start_speeds.as_ref().map(|starts| {
+            starts
+                .iter()
+                .map(|&u| speed_match_factor(speed, u))
+                .collect()
+        })
+    }
+
+    /// The intentions a target moving at `speed` (m/s) starts from: these, or where they
+    /// are matched to the target's speed, each path scaled by its
+    /// [`SharedIntentions::speed_factors`] (about the agent, its origin).
+    pub fn for_speed(&self, speed: f32) -> Cow<'_, SharedIntentions> {
+        let Some(factors) = self.speed_factors(speed) else {
+            return Cow::Borrowed(self);
+        };
+        let paths = self
+            .paths
+            .chunks_exact(FUTURE_STEPS)
+            .zip(&factors)
+            .flat_map(|(path, &f)| path.iter().map(move |p| [p[0] * f, p[1] * f]))
+            .collect();
+        Cow::Owned(SharedIntentions::new(paths))
+    }
+
+    /// `prior_points` (`per_intention` points of each intention, as
+    /// [`crate::loss::intention_prior_points`] gives them) for a target moving at `speed`:
+    /// scaled as [`SharedIntentions::for_speed`] scales the paths they lie on.
+    pub fn prior_points_for_speed<'a>(
+        &self,
+        prior_points: &'a [[f32; 2]],
+        per_intention: usize,
+        speed: f32,
+    ) -> Cow<'a, [[f32; 2]]> {
+        let Some(factors) = self.speed_factors(speed) else {
+            return Cow::Borrowed(prior_points);
+        };
+        Cow::Owned(
+            prior_points
+                .chunks(per_intention.max(1))
+                .zip(factors.iter().chain(std::iter::repeat(&1.0)))
+                .flat_map(|(points, &f)| points.iter().map(move |p| [p[0] * f, p[1] * f]))
+                .collect(),
+        )
     }
 }
 
@@ -872,5 +980,54 @@ pub(crate) mod tests {
             let d = ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt();
             assert!((d - 1.0).abs() < 1e-4, "{d}");
         }
+    }
+
+    /// A straight path along x at `speed` m/s.
+    fn straight(speed: f32) -> Vec<[f32; 2]> {
+        (1..=FUTURE_STEPS)
+            .map(|t| [speed * t as f32 * STEP_SECONDS, 0.0])
+            .collect()
+    }
+
+    #[test]
+    fn speed_match_factor_keeps_equal_speeds_and_stays_bounded() {
+        assert!((speed_match_factor(7.0, 7.0) - 1.0).abs() < 1e-6);
+        assert!((speed_match_factor(15.0, 5.0) - 16.0 / 6.0).abs() < 1e-5);
+        assert_eq!(speed_match_factor(40.0, 0.0), SPEED_MATCH_MAX_FACTOR);
+        assert_eq!(speed_match_factor(0.0, 40.0), 1.0 / SPEED_MATCH_MAX_FACTOR);
+        assert_eq!(speed_match_factor(f32::NAN, 3.0), 1.0);
+        assert_eq!(speed_match_factor(f32::INFINITY, 3.0), 1.0);
+        // Negative speeds count as standing.
+        assert_eq!(speed_match_factor(-5.0, 0.0), 1.0);
+    }
+
+    #[test]
+    fn speed_matched_intentions_scale_each_path_to_the_targets_speed() {
+        let paths = [straight(5.0), straight(0.0), straight(15.0)].concat();
+        // Not matched: every speed gets the same paths.
+        let plain = SharedIntentions::for_config(paths.clone(), false);
+        assert!(plain.speed_factors(20.0).is_none());
+        assert!(matches!(plain.for_speed(20.0), Cow::Borrowed(_)));
+        let matched = SharedIntentions::for_config(paths.clone(), true);
+        // A target at 15 m/s: the 5 m/s path is scaled by 16/6, the standing one stays
+        // standing, the 15 m/s one is kept.
+        let own = matched.for_speed(15.0);
+        let end = |k: usize| own.paths[(k + 1) * FUTURE_STEPS - 1];
+        assert!((end(0)[0] - 30.0 * 16.0 / 6.0).abs() < 1e-3, "{:?}", end(0));
+        assert_eq!(end(1), [0.0, 0.0]);
+        assert!((end(2)[0] - 90.0).abs() < 1e-3, "{:?}", end(2));
+        assert_eq!(own.unaligned.len(), 3);
+        // The unaligned intentions are the scaled paths' own.
+        assert_eq!(own.unaligned, TargetIntentions::unaligned(&own.paths));
+        // The prior points lie on the scaled paths.
+        let prior = [[5.0, 0.0], [30.0, 0.0], [0.0, 0.0], [0.0, 0.0], [15.0, 0.0], [90.0, 0.0]];
+        let scaled = matched.prior_points_for_speed(&prior, 2, 15.0);
+        assert!((scaled[1][0] - end(0)[0]).abs() < 1e-3);
+        assert_eq!(scaled[3], [0.0, 0.0]);
+        assert!((scaled[5][0] - 90.0).abs() < 1e-3);
+        assert!(matches!(
+            plain.prior_points_for_speed(&prior, 2, 15.0),
+            Cow::Borrowed(_)
+        ));
     }
 }

@@ -2,6 +2,7 @@
 //! its reachable-lane sets, and [`LampPredictor`], the model behind lampd's
 //! [`lamp_predict::Predictor`] trait.
 
+use std::borrow::Cow;
 use std::sync::Arc;
 
 use lamp_map::{Isometry2, LaneGraph, Point2, Vector2};
@@ -383,15 +384,18 @@ pub fn training_batch(
     let mut lane_points = Vec::new();
     let shared = config
         .align_intentions
-        .then(|| SharedIntentions::new(intention_path_points(model)));
+        .then(|| SharedIntentions::for_config(intention_path_points(model), config.match_speed));
     for &index in targets {
         let mut f = featurise_target(config, scene, index, graph)?;
+        let speed = scene.agents[index]
+            .last_valid()
+            .map_or(0.0, |(_, s)| s.vx.hypot(s.vy) as f64);
         if let Some(shared) = &shared {
             f.intentions = Some(lane_aligned_intentions(
                 graph,
                 &f.frame,
                 scene.agents[index].agent_type,
-                shared,
+                &shared.for_speed(speed as f32),
             ));
         }
         local(&f.frame, future_of(index), &mut future, &mut future_valid);
@@ -399,13 +403,16 @@ pub fn training_batch(
             let fut = f.agent_indices.get(slot).and_then(|&j| future_of(j));
             local(&f.frame, fut, &mut agent_future, &mut agent_valid);
         }
-        let speed = scene.agents[index]
-            .last_valid()
-            .map_or(0.0, |(_, s)| s.vx.hypot(s.vy) as f64);
+        let own_prior = match &shared {
+            Some(shared) => {
+                shared.prior_points_for_speed(&prior_points, per_intention, speed as f32)
+            }
+            None => Cow::Borrowed(prior_points.as_slice()),
+        };
         distances.extend(reachable_lane_distances(
             graph,
             &f.frame,
-            &prior_points,
+            &own_prior,
             per_intention,
             budget_m,
             min_travel(speed, config.reach_brake as f64),

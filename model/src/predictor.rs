@@ -76,10 +76,12 @@ impl ScenePredictor {
         let mut model = model.valid();
         model.config = model.config.for_serving();
         model.serving = true;
-        let intentions = model
-            .config
-            .align_intentions
-            .then(|| SharedIntentions::new(crate::loss::intention_path_points(&model)));
+        let intentions = model.config.align_intentions.then(|| {
+            SharedIntentions::for_config(
+                crate::loss::intention_path_points(&model),
+                model.config.match_speed,
+            )
+        });
         let queries = model.shared_queries();
         ScenePredictor {
             model,
@@ -246,6 +248,7 @@ impl ScenePredictor {
                         frame: f.frame,
                         track_id: f.track_id,
                         agent_type: scene.agents[index].agent_type,
+                        speed: agent_speed(&scene.agents[index]),
                     });
                     outcomes.push(None);
                     features.push(f);
@@ -313,6 +316,7 @@ impl ScenePredictor {
                 frame: features.frames[t],
                 track_id: features.track_ids[t],
                 agent_type: scene.agents[index].agent_type,
+                speed: agent_speed(&scene.agents[index]),
             });
         }
         clock.lap(|t| &mut t.features);
@@ -419,8 +423,9 @@ impl ScenePredictor {
                     .par_iter()
                     .zip(kept.par_chunks(per_target.max(1)))
                     .map(|(target, which)| {
-                        map.lane_aligned_selection(&target.frame, target.agent_type, shared, which)
-                            .unwrap_or_else(|| shared.unaligned.subset(which))
+                        let own = shared.for_speed(target.speed);
+                        map.lane_aligned_selection(&target.frame, target.agent_type, &own, which)
+                            .unwrap_or_else(|| own.unaligned.subset(which))
                     })
                     .collect();
                 clock.lap(|t| &mut t.intentions);
@@ -491,6 +496,15 @@ struct DecodedTarget {
     frame: AgentFrame,
     track_id: u64,
     agent_type: AgentType,
+    /// Its current speed, m/s (what speed-matched intentions are scaled to).
+    speed: f32,
+}
+
+/// The current speed of `agent` (m/s; 0 without an observed state).
+fn agent_speed(agent: &lamp_shared::Agent) -> f32 {
+    agent
+        .last_valid()
+        .map_or(0.0, |(_, s)| s.vx.hypot(s.vy) as f32)
 }
 
 /// The stages' wall times of one scene, lapped as they end.

@@ -10,6 +10,7 @@
 //! ([`crate::lane_graph`], [`min_travel`]). For the scene backbone it also builds the
 //! tokens of each scene of the batch once, with its targets' contexts ([`crate::scene`]).
 
+use std::borrow::Cow;
 use std::sync::Arc;
 
 use burn::prelude::*;
@@ -217,12 +218,16 @@ pub fn collate(
                 source,
             },
         )?;
+        let speed = sample.scene.agents[r.agent]
+            .last_valid()
+            .map(|(_, s)| s.vx.hypot(s.vy) as f64)
+            .unwrap_or(0.0);
         if let Some(shared) = intentions {
             f.intentions = Some(lane_aligned_intentions(
                 &sample.map,
                 &f.frame,
                 sample.scene.agents[r.agent].agent_type,
-                shared,
+                &shared.for_speed(speed as f32),
             ));
         }
         let (points, valid) = sample.local_future(r.agent).ok_or(CollateError::NoFuture {
@@ -257,10 +262,6 @@ pub fn collate(
                 }
             }
         }
-        let speed = sample.scene.agents[r.agent]
-            .last_valid()
-            .map(|(_, s)| s.vx.hypot(s.vy) as f64)
-            .unwrap_or(0.0);
         let budget = speed * REACH_HORIZON_S + config.reach_margin as f64;
         if config.lambda_lane > 0.0 {
             lane_points.push(reachable_lane_points(
@@ -270,10 +271,16 @@ pub fn collate(
             ));
         }
         if let Some(points) = prior_points {
+            let points = match intentions {
+                Some(shared) => {
+                    shared.prior_points_for_speed(points, config.prior_points, speed as f32)
+                }
+                None => Cow::Borrowed(points),
+            };
             distances.extend(reachable_lane_distances(
                 &sample.map,
                 &f.frame,
-                points,
+                &points,
                 config.prior_points,
                 budget,
                 min_travel(speed, config.reach_brake as f64),
