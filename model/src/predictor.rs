@@ -504,7 +504,7 @@ struct DecodedTarget {
 fn agent_speed(agent: &lamp_shared::Agent) -> f32 {
     agent
         .last_valid()
-        .map_or(0.0, |(_, s)| s.vx.hypot(s.vy) as f32)
+        .map_or(0.0, |(_, s)| s.vx.hypot(s.vy))
 }
 
 /// The stages' wall times of one scene, lapped as they end.
