@@ -834,7 +834,7 @@ fn stage2(
     let lamp = model.config.intention == IntentionKind::Lamp;
     let endpoints = lamp.then(|| intention_prior_points(&model));
     let ends = endpoints.as_deref();
-    let aligned = model.config.align_intentions.then(|| {
+    let aligned = model.config.own_intentions().then(|| {
         SharedIntentions::for_config(intention_path_points(&model), model.config.match_speed)
     });
     let aligned = aligned.as_ref();

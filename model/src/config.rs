@@ -180,7 +180,8 @@ pub struct ModelConfig {
     /// and in the lane prior. A primitive is then a pattern of motion relative to the
     /// agent's speed, so one codebook serves a car at 3 m/s and one at 20 m/s, and the
     /// fast traffic a training set holds little of still gets intentions that reach as far
-    /// as it goes. Off: every target starts from the same paths.
+    /// as it goes. With `align_intentions` off (the MTR-style baseline), each target
+    /// starts from its own scaled paths, not aligned to lanes. Off: the paths as they are.
     #[serde(default)]
     pub match_speed: bool,
     /// Weight of the intention-selector KL loss.
@@ -282,6 +283,12 @@ pub enum ConfigError {
 }
 
 impl ModelConfig {
+    /// Whether each target gets its own intentions ([`crate::features::TargetIntentions`]):
+    /// aligned to its lanes, matched to its speed, or both.
+    pub fn own_intentions(&self) -> bool {
+        self.align_intentions || self.match_speed
+    }
+
     /// Parses and checks a config from TOML text; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<ModelConfig, ConfigError> {
         let config: ModelConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
@@ -418,12 +425,6 @@ impl ModelConfig {
             return invalid(
                 "path_form",
                 "\"frenet\" needs align_intentions = true (reference lines)".to_string(),
-            );
-        }
-        if self.match_speed && !self.align_intentions {
-            return invalid(
-                "match_speed",
-                "needs align_intentions = true (each target's own intentions)".to_string(),
             );
         }
         if let Some(form) = kinematic_form
@@ -770,9 +771,6 @@ mod tests {
         assert_eq!((c.path_form, c.align_intentions), (PathForm::Frenet, true));
         c.align_intentions = false;
         assert!(refused(c, "path_form"));
-        let mut c = ModelConfig::mtr_s();
-        c.match_speed = true;
-        assert!(refused(c, "match_speed"));
         let mut c = ModelConfig::lamp_s();
         c.reach_margin = -1.0;
         assert!(refused(c, "reach_margin"));

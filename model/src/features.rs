@@ -253,8 +253,10 @@ impl TargetIntentions {
 pub struct SharedIntentions {
     /// K paths of 60 points, agent frame, metres, path by path.
     pub paths: Vec<[f32; 2]>,
-    /// The same paths as intentions that keep them ([`TargetIntentions::unaligned`]).
-    pub unaligned: TargetIntentions,
+    /// The same paths as intentions that keep them ([`TargetIntentions::unaligned`]),
+    /// built once for the shared paths; `None` for a target's own scaled copy
+    /// ([`SharedIntentions::for_speed`]), which builds only those it is asked for.
+    unaligned: Option<TargetIntentions>,
     /// Each path's own speed over its first second (m/s), where the paths are matched to
     /// each target's speed; `None`: every target gets the paths as they are.
     start_speeds: Option<Vec<f32>>,
@@ -294,11 +296,46 @@ const FIRST_SECOND_STEP: usize = 9;
 impl SharedIntentions {
     /// The intentions of `paths` (K paths of 60 points, agent frame, metres).
     pub fn new(paths: Vec<[f32; 2]>) -> SharedIntentions {
-        let unaligned = TargetIntentions::unaligned(&paths);
+        let unaligned = Some(TargetIntentions::unaligned(&paths));
         SharedIntentions {
             paths,
             unaligned,
             start_speeds: None,
+        }
+    }
+
+    /// Every path as an intention that keeps it ([`TargetIntentions::unaligned`]).
+    pub fn unaligned(&self) -> TargetIntentions {
+        match &self.unaligned {
+            Some(all) => all.clone(),
+            None => TargetIntentions::unaligned(&self.paths),
+        }
+    }
+
+    /// The paths `which` (indices, in that order) as intentions that keep them.
+    pub fn unaligned_subset(&self, which: &[usize]) -> TargetIntentions {
+        let mut out = TargetIntentions::default();
+        for &k in which {
+            self.push_unaligned(&mut out, k);
+        }
+        out
+    }
+
+    /// Adds path `k` to `out` as an intention that keeps it (nothing where there is no
+    /// path `k`).
+    pub fn push_unaligned(&self, out: &mut TargetIntentions, k: usize) {
+        match &self.unaligned {
+            Some(all) => out.push_copy(all, k),
+            None => {
+                let steps = k * FUTURE_STEPS..(k + 1) * FUTURE_STEPS;
+                if let Some(Ok(path)) = self
+                    .paths
+                    .get(steps)
+                    .map(<&[[f32; 2]; FUTURE_STEPS]>::try_from)
+                {
+                    out.push_unaligned(path);
+                }
+            }
         }
     }
 
@@ -345,7 +382,11 @@ impl SharedIntentions {
             .zip(&factors)
             .flat_map(|(path, &f)| path.iter().map(move |p| [p[0] * f, p[1] * f]))
             .collect();
-        Cow::Owned(SharedIntentions::new(paths))
+        Cow::Owned(SharedIntentions {
+            paths,
+            unaligned: None,
+            start_speeds: None,
+        })
     }
 
     /// `prior_points` (`per_intention` points of each intention, as
@@ -1016,11 +1057,24 @@ pub(crate) mod tests {
         assert!((end(0)[0] - 30.0 * 16.0 / 6.0).abs() < 1e-3, "{:?}", end(0));
         assert_eq!(end(1), [0.0, 0.0]);
         assert!((end(2)[0] - 90.0).abs() < 1e-3, "{:?}", end(2));
-        assert_eq!(own.unaligned.len(), 3);
-        // The unaligned intentions are the scaled paths' own.
-        assert_eq!(own.unaligned, TargetIntentions::unaligned(&own.paths));
+        // The unaligned intentions are the scaled paths' own, all or some.
+        assert_eq!(own.unaligned(), TargetIntentions::unaligned(&own.paths));
+        assert_eq!(own.unaligned().len(), 3);
+        assert_eq!(
+            own.unaligned_subset(&[2, 0]),
+            own.unaligned().subset(&[2, 0])
+        );
+        assert_eq!(plain.unaligned_subset(&[1]), plain.unaligned().subset(&[1]));
+        assert!(own.unaligned_subset(&[7]).is_empty());
         // The prior points lie on the scaled paths.
-        let prior = [[5.0, 0.0], [30.0, 0.0], [0.0, 0.0], [0.0, 0.0], [15.0, 0.0], [90.0, 0.0]];
+        let prior = [
+            [5.0, 0.0],
+            [30.0, 0.0],
+            [0.0, 0.0],
+            [0.0, 0.0],
+            [15.0, 0.0],
+            [90.0, 0.0],
+        ];
         let scaled = matched.prior_points_for_speed(&prior, 2, 15.0);
         assert!((scaled[1][0] - end(0)[0]).abs() < 1e-3);
         assert_eq!(scaled[3], [0.0, 0.0]);

@@ -141,8 +141,8 @@ fn aligned_intentions(
     which: Option<&[usize]>,
 ) -> TargetIntentions {
     let unaligned = || match which {
-        Some(which) => shared.unaligned.subset(which),
-        None => shared.unaligned.clone(),
+        Some(which) => shared.unaligned_subset(which),
+        None => shared.unaligned(),
     };
     let lane_driver = agent_type.is_vehicle_like() || agent_type == AgentType::Cyclist;
     if !lane_driver {
@@ -204,7 +204,7 @@ fn aligned_intentions(
                 }
                 out.push_along(&r.points, &on_route, travel, &r.lateral);
             }
-            _ => out.push_copy(&shared.unaligned, k),
+            _ => shared.push_unaligned(&mut out, k),
         }
     }
     out
@@ -383,7 +383,7 @@ pub fn training_batch(
     let mut distances = Vec::new();
     let mut lane_points = Vec::new();
     let shared = config
-        .align_intentions
+        .own_intentions()
         .then(|| SharedIntentions::for_config(intention_path_points(model), config.match_speed));
     for &index in targets {
         let mut f = featurise_target(config, scene, index, graph)?;
@@ -391,12 +391,12 @@ pub fn training_batch(
             .last_valid()
             .map_or(0.0, |(_, s)| s.vx.hypot(s.vy) as f64);
         if let Some(shared) = &shared {
-            f.intentions = Some(lane_aligned_intentions(
-                graph,
-                &f.frame,
-                scene.agents[index].agent_type,
-                &shared.for_speed(speed as f32),
-            ));
+            let own = shared.for_speed(speed as f32);
+            f.intentions = Some(if config.align_intentions {
+                lane_aligned_intentions(graph, &f.frame, scene.agents[index].agent_type, &own)
+            } else {
+                own.unaligned()
+            });
         }
         local(&f.frame, future_of(index), &mut future, &mut future_valid);
         for slot in 0..a {

@@ -40,7 +40,8 @@ pub struct ScenePredictor {
     model: LampModel,
     /// The model's intention queries, the same for every scene (frozen weights).
     queries: SharedQueries,
-    /// The model's intentions where its config aligns them to lanes.
+    /// The model's intentions where its config gives each target its own (aligned to its
+    /// lanes, matched to its speed).
     intentions: Option<SharedIntentions>,
     device: Device,
     model_id: String,
@@ -76,7 +77,7 @@ impl ScenePredictor {
         let mut model = model.valid();
         model.config = model.config.for_serving();
         model.serving = true;
-        let intentions = model.config.align_intentions.then(|| {
+        let intentions = model.config.own_intentions().then(|| {
             SharedIntentions::for_config(
                 crate::loss::intention_path_points(&model),
                 model.config.match_speed,
@@ -409,6 +410,7 @@ impl ScenePredictor {
     ) -> Result<Vec<Result<TargetModes, OutputError>>, OutputError> {
         let selection = self.model.select(&memory, &self.queries);
         clock.lap(|t| &mut t.decode);
+        let align = self.model.config.align_intentions;
         let own = match self.intentions.as_ref() {
             Some(shared) => {
                 let kept = selection
@@ -424,8 +426,17 @@ impl ScenePredictor {
                     .zip(kept.par_chunks(per_target.max(1)))
                     .map(|(target, which)| {
                         let own = shared.for_speed(target.speed);
-                        map.lane_aligned_selection(&target.frame, target.agent_type, &own, which)
-                            .unwrap_or_else(|| own.unaligned.subset(which))
+                        align
+                            .then(|| {
+                                map.lane_aligned_selection(
+                                    &target.frame,
+                                    target.agent_type,
+                                    &own,
+                                    which,
+                                )
+                            })
+                            .flatten()
+                            .unwrap_or_else(|| own.unaligned_subset(which))
                     })
                     .collect();
                 clock.lap(|t| &mut t.intentions);
@@ -502,9 +513,7 @@ struct DecodedTarget {
 
 /// The current speed of `agent` (m/s; 0 without an observed state).
 fn agent_speed(agent: &lamp_shared::Agent) -> f32 {
-    agent
-        .last_valid()
-        .map_or(0.0, |(_, s)| s.vx.hypot(s.vy))
+    agent.last_valid().map_or(0.0, |(_, s)| s.vx.hypot(s.vy))
 }
 
 /// The stages' wall times of one scene, lapped as they end.

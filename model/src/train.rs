@@ -223,12 +223,17 @@ pub fn collate(
             .map(|(_, s)| s.vx.hypot(s.vy) as f64)
             .unwrap_or(0.0);
         if let Some(shared) = intentions {
-            f.intentions = Some(lane_aligned_intentions(
-                &sample.map,
-                &f.frame,
-                sample.scene.agents[r.agent].agent_type,
-                &shared.for_speed(speed as f32),
-            ));
+            let own = shared.for_speed(speed as f32);
+            f.intentions = Some(if config.align_intentions {
+                lane_aligned_intentions(
+                    &sample.map,
+                    &f.frame,
+                    sample.scene.agents[r.agent].agent_type,
+                    &own,
+                )
+            } else {
+                own.unaligned()
+            });
         }
         let (points, valid) = sample.local_future(r.agent).ok_or(CollateError::NoFuture {
             scene: r.scene,
