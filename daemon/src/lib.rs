@@ -10,7 +10,8 @@
 //! - [`predictors`]: the one factory from a predictor name (`lamp`, `mtr`, `lane`,
 //!   `kinematic`, `noop`) to a [`lamp_predict::Predictor`], used by serve, eval and demo.
 //! - [`demo`], [`inproc`]: the whole path in one process for a few seconds.
-//! - [`bench_ipc`], [`bench_infer`], [`soak`]: benchmarks that print percentiles.
+//! - [`bench_ipc`], [`bench_infer`], [`soak`]: benchmarks that print percentiles;
+//!   [`chaos`]: `lampd soak --chaos`, kills and restarts with every scene accounted for.
 //! - [`eval`], [`train`]: the paper's table over a data set; training stage 1 and 2.
 //! - [`plot_map`], [`plot_scene`], [`plot_primitives`]: PNG figures with plotters.
 //!
@@ -24,6 +25,7 @@
 pub mod allocator;
 pub mod bench_infer;
 pub mod bench_ipc;
+pub mod chaos;
 pub mod config;
 pub mod demo;
 pub mod eval;

@@ -4,6 +4,15 @@
 //! scenes, publish-to-prediction latency percentiles and memory growth.
 //!
 //! `lamp-sim` is looked up beside the `lampd` executable (both live in `target/<profile>/`).
+//!
+//! With `--chaos` the same processes are killed with SIGKILL at random moments (seeded
+//! by `--seed`) and restarted while the publisher injects its fault flags, and every
+//! scene published is accounted for: see [`crate::chaos`] for what is done, measured and
+//! how each scene is put in exactly one row.
+//!
+//! The soak runs in a namespace of its own (`soak/<pid>`, iceoryx2 prefix and root folder
+//! its own too, removed at the end) unless `--namespace`, `--iceoryx-prefix` and
+//! `--iceoryx-root` name one (a test's); then it leaves that namespace's files alone.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -41,6 +50,36 @@ pub struct SoakArgs {
     /// Write the report as JSON to this file too.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Kill -9 the publisher, a planner and the daemon at random moments, restart them,
+    /// inject the publisher's fault flags, and account for every scene (see
+    /// `lamp_daemon::chaos`).
+    #[arg(long)]
+    pub chaos: bool,
+    /// Seed of the chaos: its moments, its victims and the fault flags.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Mean seconds from a restart to the next kill.
+    #[arg(long)]
+    pub chaos_every_s: Option<f64>,
+    /// A killed process stays down a random 0 to this many seconds.
+    #[arg(long)]
+    pub chaos_max_down_s: Option<f64>,
+    /// With --chaos: no fault flags (kills only).
+    #[arg(long)]
+    pub no_faults: bool,
+    /// With --chaos: `[ipc] reader_buffer` of the daemon, so the soak's own reader of
+    /// every set keeps up on a loaded machine.
+    #[arg(long, default_value_t = 16)]
+    pub reader_buffer: usize,
+    /// Namespace to run in (default: a private `soak/<pid>`).
+    #[arg(long)]
+    pub namespace: Option<String>,
+    /// iceoryx2 file prefix (default: a private one).
+    #[arg(long)]
+    pub iceoryx_prefix: Option<String>,
+    /// iceoryx2 root folder (default: a private temporary folder).
+    #[arg(long)]
+    pub iceoryx_root: Option<String>,
 }
 
 /// The `[soak]` section of a soak config.
@@ -59,6 +98,12 @@ pub struct SoakConfig {
     pub sample_s: f64,
     /// 0: scored agents are targets; k: every k-th agent.
     pub target_every: usize,
+    /// Seed of the chaos (`--chaos`).
+    pub seed: u64,
+    /// Mean seconds from a restart to the next kill (`--chaos`).
+    pub chaos_every_s: f64,
+    /// Most seconds a killed process stays down (`--chaos`).
+    pub chaos_max_down_s: f64,
 }
 
 impl Default for SoakConfig {
@@ -70,6 +115,9 @@ impl Default for SoakConfig {
             predictor: String::new(),
             sample_s: 10.0,
             target_every: 0,
+            seed: 1,
+            chaos_every_s: 15.0,
+            chaos_max_down_s: 2.0,
         }
     }
 }
@@ -93,8 +141,8 @@ struct Sample {
     serve_p99_us: f32,
 }
 
-/// Resident memory of a process, KiB, from `/proc/<pid>/status`.
-fn vm_rss_kib(pid: u32) -> u64 {
+/// Resident memory of a process, KiB, from `/proc/<pid>/status` (0 when unreadable).
+pub(crate) fn vm_rss_kib(pid: u32) -> u64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))
         .ok()
         .and_then(|s| {
@@ -185,6 +233,15 @@ pub fn run(args: SoakArgs) -> anyhow::Result<()> {
     if let Some(v) = args.target_every {
         config.target_every = v;
     }
+    if let Some(v) = args.seed {
+        config.seed = v;
+    }
+    if let Some(v) = args.chaos_every_s {
+        config.chaos_every_s = v;
+    }
+    if let Some(v) = args.chaos_max_down_s {
+        config.chaos_max_down_s = v;
+    }
     if !(config.minutes > 0.0 && config.rate_hz > 0.0 && config.sample_s > 0.0) {
         bail!("soak: minutes, rate and sample_s must be positive");
     }
@@ -197,12 +254,24 @@ pub fn run(args: SoakArgs) -> anyhow::Result<()> {
         );
     }
     let pid = std::process::id();
+    let private = args.namespace.is_none();
     let root = std::env::temp_dir().join(format!("lamp-soak-{pid}"));
     std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
     let settings = IpcSettings {
-        namespace: format!("soak/{pid}"),
-        iceoryx_prefix: Some(format!("soak{pid}_")),
-        iceoryx_root: Some(format!("{}/", root.display())),
+        namespace: args
+            .namespace
+            .clone()
+            .unwrap_or_else(|| format!("soak/{pid}")),
+        iceoryx_prefix: Some(
+            args.iceoryx_prefix
+                .clone()
+                .unwrap_or_else(|| format!("soak{pid}_")),
+        ),
+        iceoryx_root: Some(
+            args.iceoryx_root
+                .clone()
+                .unwrap_or_else(|| format!("{}/", root.display())),
+        ),
     };
     let ns_args = vec![
         "--namespace".to_string(),
@@ -218,17 +287,36 @@ pub fn run(args: SoakArgs) -> anyhow::Result<()> {
         "--target-every".to_string(),
         config.target_every.to_string(),
     ];
-    let result = soak(
-        &config,
-        &lampd,
-        &sim,
-        &settings,
-        &ns_args,
-        &stream_args,
-        &args,
-    );
+    let result = if args.chaos {
+        let chaos = crate::chaos::ChaosSettings {
+            seed: config.seed,
+            every_s: config.chaos_every_s,
+            max_down_s: config.chaos_max_down_s,
+            faults: !args.no_faults,
+            reader_buffer: args.reader_buffer,
+        };
+        crate::chaos::run(&config, &chaos, &lampd, &sim, &settings, &ns_args, &root).and_then(
+            |report| {
+                if let Some(path) = &args.json {
+                    std::fs::write(path, serde_json::to_string_pretty(&report)?)
+                        .with_context(|| format!("writing {}", path.display()))?;
+                }
+                Ok(())
+            },
+        )
+    } else {
+        soak(
+            &config,
+            &lampd,
+            &sim,
+            &settings,
+            &ns_args,
+            &stream_args,
+            &args,
+        )
+    };
     let _ = std::fs::remove_dir_all(&root);
-    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+    if private && let Ok(entries) = std::fs::read_dir("/dev/shm") {
         let prefix = format!("soak{pid}_");
         for e in entries.flatten() {
             if e.file_name().to_string_lossy().starts_with(&prefix) {
@@ -456,6 +544,8 @@ mod tests {
             toml::from_str("[soak]\nminutes = 2.0\nagents = 64\nrate_hz = 10.0\n").unwrap();
         assert_eq!(f.soak.minutes, 2.0);
         assert_eq!(f.soak.sample_s, SoakConfig::default().sample_s);
+        let f: SoakFile = toml::from_str("[soak]\nseed = 9\nchaos_every_s = 5.0\n").unwrap();
+        assert_eq!((f.soak.seed, f.soak.chaos_every_s), (9, 5.0));
         assert!(toml::from_str::<SoakFile>("[soak]\nminuts = 2.0\n").is_err());
         assert!(vm_rss_kib(std::process::id()) > 0);
         assert_eq!(

@@ -47,7 +47,9 @@ pub use dataset::{
 };
 pub use generate::{LogInfo, ObservationConfig, ScenarioGenerator};
 pub use ipc_args::IpcArgs;
-pub use replay::{Expected, FaultPlan, Replay, ReplayConfig, ReplayError, ReplaySource, ScenePlan};
+pub use replay::{
+    Expected, FaultPlan, Replay, ReplayConfig, ReplayError, ReplaySource, ScenePlan, StreamOrder,
+};
 pub use scenario::{
     GroundTruth, NOW_STEP, OBSERVED_STEPS, ObjectState, ObjectType, SCENARIO_STEPS, Scenario,
     SceneConversionError, Track, TrackCategory, track_id_to_u64,

@@ -143,9 +143,34 @@ pub struct Replay {
     config: ReplayConfig,
     faults: FaultPlan,
     start_sequence: u64,
-    /// Validator state of the daemon, replayed: `accepted_before[i]` is the latest
-    /// capture time accepted among the scenes before scene `start + i`.
+}
+
+/// The daemon's time-order check replayed for one stream of scenes: one publisher's
+/// (the daemon keeps time order per publisher), whose capture clock started at
+/// `time_base_ns`. A planner that reads the answers of several publishers, or of one
+/// publisher restarted (a new publisher id, a new time base), keeps one per
+/// [`lamp_shared::SceneId::publisher_id`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StreamOrder {
+    time_base_ns: u64,
+    /// `accepted_before[i]` is the latest capture time accepted among the scenes before
+    /// scene `start + i`.
     accepted_before: Vec<u64>,
+}
+
+impl StreamOrder {
+    /// The time-order state of a stream whose frame 0 was captured at `time_base_ns`.
+    pub fn new(time_base_ns: u64) -> StreamOrder {
+        StreamOrder {
+            time_base_ns,
+            accepted_before: Vec::new(),
+        }
+    }
+
+    /// The capture time of the stream's frame 0.
+    pub fn time_base_ns(&self) -> u64 {
+        self.time_base_ns
+    }
 }
 
 impl Replay {
@@ -210,7 +235,6 @@ impl Replay {
             config,
             faults,
             start_sequence,
-            accepted_before: Vec::new(),
         })
     }
 
@@ -324,22 +348,34 @@ impl Replay {
         })
     }
 
-    /// What the answer to scene `seq` must hold, in any order of `seq`.
+    /// The time base of the stream scene `seq` with capture time `capture_time_ns`
+    /// belongs to (what a planner that joins a stream late derives from the first answer
+    /// it reads).
+    pub fn time_base_of(&self, seq: u64, capture_time_ns: u64) -> u64 {
+        (capture_time_ns as i64)
+            .saturating_sub(self.capture_offset_ns(seq))
+            .max(0) as u64
+    }
+
+    /// What the answer to scene `seq` of the stream `order` must hold, in any order of
+    /// `seq`.
     ///
     /// The daemon's time-order check is replayed over every scene from the first: a
     /// scene is accepted when its capture time is not before the latest accepted one, so
     /// that latest is the running maximum over the scenes not refused for their count.
-    /// (A scene the daemon never received, lost in a burst, does not move its maximum:
-    /// an expected `TimeWentBackwards` may then come back `Ok`.)
-    pub fn expect(&mut self, seq: u64, time_base_ns: u64) -> Result<Expected, ReplayError> {
+    /// (A scene the daemon never received, lost in a burst or sent while no daemon ran,
+    /// does not move its maximum, nor does a daemon restarted meanwhile remember it: an
+    /// expected `TimeWentBackwards` may then come back `Ok`.)
+    pub fn expect(&self, seq: u64, order: &mut StreamOrder) -> Result<Expected, ReplayError> {
         let idx = seq.saturating_sub(self.start_sequence) as usize;
-        while self.accepted_before.len() <= idx {
-            let i = self.accepted_before.len();
+        let time_base_ns = order.time_base_ns;
+        while order.accepted_before.len() <= idx {
+            let i = order.accepted_before.len();
             let before = if i == 0 {
                 0
             } else {
                 let prev_seq = self.start_sequence + i as u64 - 1;
-                let prev = self.accepted_before[i - 1];
+                let prev = order.accepted_before[i - 1];
                 if hits(self.faults.over_capacity_every, i as u64 - 1) {
                     prev
                 } else {
@@ -348,9 +384,9 @@ impl Replay {
                     prev.max(capture)
                 }
             };
-            self.accepted_before.push(before);
+            order.accepted_before.push(before);
         }
-        let last_accepted = self.accepted_before[idx];
+        let last_accepted = order.accepted_before[idx];
         let plan = self.scene(seq, time_base_ns)?;
         let mut expected = Expected {
             scene_status: SceneStatus::Ok,
@@ -417,18 +453,24 @@ mod tests {
             gap_every: 4,
             gap_steps: 10,
         };
-        let mut r = replay(faults);
+        let r = replay(faults);
+        let mut order = StreamOrder::new(5_000_000_000);
         let mut statuses = std::collections::BTreeMap::new();
         let mut non_finite = 0;
         let mut bursts = 0;
         for seq in 1..=60 {
             let plan = r.scene(seq, 5_000_000_000).unwrap();
             bursts += usize::from(plan.in_burst);
-            let e = r.expect(seq, 5_000_000_000).unwrap();
+            let e = r.expect(seq, &mut order).unwrap();
+            assert_eq!(
+                r.time_base_of(seq, plan.capture_time_ns),
+                5_000_000_000,
+                "the time base follows from any scene"
+            );
             *statuses.entry(e.scene_status.code()).or_insert(0) += 1;
             if e.scene_status == SceneStatus::Ok {
                 assert!(
-                    r.expect(seq, 5_000_000_000).unwrap() == e,
+                    r.expect(seq, &mut StreamOrder::new(5_000_000_000)).unwrap() == e,
                     "order independent"
                 );
                 non_finite += e

@@ -1,12 +1,12 @@
 //! `lamp-sim plan`: a synthetic planner that checks every prediction set it reads.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use hdrhistogram::Histogram;
-use lamp_shared::{PredictionSet, monotonic_ns};
-use lamp_sim::Replay;
+use lamp_shared::{PredictionSet, SceneId, monotonic_ns};
+use lamp_sim::{Replay, StreamOrder};
 
 use super::{IpcArgs, StreamArgs, install_stop_handler, open_with_retry, stop_requested};
 
@@ -38,35 +38,86 @@ pub struct PlanArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
+    /// Also print the summary so far as one JSON line (`"done": false`) every this many
+    /// seconds (0: never), so a planner that is killed leaves its figures behind.
+    #[arg(long, default_value_t = 0.0)]
+    progress_s: f64,
     /// Exit with an error when any set did not answer its scene correctly.
     #[arg(long)]
     strict: bool,
 }
 
-/// Checks sets against the replayed scenes and keeps the figures.
+/// The answers of one scene stream: the scenes of one publisher, by
+/// [`SceneId::publisher_id`] (a restarted publisher, or a second one numbering its scenes
+/// alike, is a stream of its own).
+#[derive(Debug)]
+struct Stream {
+    /// The daemon's time-order check replayed for this stream (its time base from the
+    /// first answer read).
+    order: StreamOrder,
+    /// Sequences answered.
+    answered: BTreeSet<u64>,
+    /// The highest sequence answered.
+    last_seq: u64,
+}
+
+impl Stream {
+    /// Scenes between the first and the last answered that were not answered.
+    fn holes(&self) -> u64 {
+        match (self.answered.first(), self.answered.last()) {
+            (Some(first), Some(last)) => {
+                (last - first + 1).saturating_sub(self.answered.len() as u64)
+            }
+            _ => 0,
+        }
+    }
+}
+
+/// Checks sets against the replayed scenes and keeps the figures. A set is matched to
+/// its scene by the full scene identity ([`SceneId`]: publisher id and sequence), never
+/// by the sequence alone.
 struct Checker {
     replay: Replay,
-    time_base: Option<u64>,
     histogram: Histogram<u64>,
     count: u64,
     stale: u64,
-    dropped: u64,
     out_of_order: u64,
     errors: u64,
     first_errors: Vec<String>,
-    last_seq: Option<u64>,
-    first_seq: Option<u64>,
-    /// Sequences answered, from `first_seq`.
-    answered: Vec<bool>,
+    /// One per publisher id.
+    streams: BTreeMap<u64, Stream>,
     /// Scenes expected back `TimeWentBackwards` that came back `Ok` (the scene that
-    /// set the daemon's latest time was lost before it read it).
+    /// set the daemon's latest time was lost before it read it, or the daemon was
+    /// restarted since).
     backwards_accepted: u64,
     scene_status: BTreeMap<String, u64>,
     agent_status: BTreeMap<String, u64>,
     stale_ns: u64,
+    /// When the first and the last set were read, [`monotonic_ns`].
+    first_set_ns: Option<u64>,
+    last_set_ns: Option<u64>,
 }
 
 impl Checker {
+    fn new(replay: Replay, stale_ns: u64) -> anyhow::Result<Checker> {
+        Ok(Checker {
+            replay,
+            histogram: Histogram::new_with_bounds(1, 600_000_000, 3).context("histogram")?,
+            count: 0,
+            stale: 0,
+            out_of_order: 0,
+            errors: 0,
+            first_errors: Vec::new(),
+            streams: BTreeMap::new(),
+            backwards_accepted: 0,
+            scene_status: BTreeMap::new(),
+            agent_status: BTreeMap::new(),
+            stale_ns,
+            first_set_ns: None,
+            last_set_ns: None,
+        })
+    }
+
     fn error(&mut self, message: String) {
         self.errors += 1;
         if self.first_errors.len() < 10 {
@@ -77,11 +128,14 @@ impl Checker {
 
     fn check(&mut self, set: &PredictionSet, received_ns: u64) {
         let h = set.header;
+        let id: SceneId = h.scene_id();
         if h.sequence < self.replay.start_sequence() {
             // A set of an earlier stream (the newest one is kept for late subscribers).
             return;
         }
         self.count += 1;
+        self.first_set_ns.get_or_insert(received_ns);
+        self.last_set_ns = Some(received_ns);
         let latency_ns = received_ns.saturating_sub(h.scene_publish_time_ns);
         let _ = self.histogram.record((latency_ns / 1000).max(1));
         if latency_ns > self.stale_ns {
@@ -92,50 +146,37 @@ impl Checker {
             None => format!("code {}", h.scene_status),
         };
         *self.scene_status.entry(status_name).or_default() += 1;
+        // The stream's time base, from the first set of that publisher read.
+        let replay = &self.replay;
+        let stream = self
+            .streams
+            .entry(id.publisher_id)
+            .or_insert_with(|| Stream {
+                order: StreamOrder::new(replay.time_base_of(h.sequence, h.capture_time_ns)),
+                answered: BTreeSet::new(),
+                last_seq: h.sequence,
+            });
         // Sets may come out of order (the daemon answers refused scenes at once and
         // predicts the others on workers); each scene is answered at most once.
-        let first = *self.first_seq.get_or_insert(h.sequence);
-        if h.sequence < first {
-            self.error(format!(
-                "set {} answers a scene before the first set's {first}",
-                h.sequence
-            ));
-            return;
-        }
-        if self.last_seq.is_some_and(|last| h.sequence < last) {
+        if h.sequence < stream.last_seq {
             self.out_of_order += 1;
         }
-        self.last_seq = Some(self.last_seq.map_or(h.sequence, |l| l.max(h.sequence)));
-        let slot = (h.sequence - first) as usize;
-        if slot >= self.answered.len() {
-            self.answered.resize(slot + 1, false);
-        }
-        if std::mem::replace(&mut self.answered[slot], true) {
-            self.error(format!("scene {} answered twice", h.sequence));
+        stream.last_seq = stream.last_seq.max(h.sequence);
+        if !stream.answered.insert(h.sequence) {
+            self.error(format!("scene {id} answered twice"));
             return;
         }
-        if h.sequence < self.replay.start_sequence() {
-            self.error(format!(
-                "set {} answers a scene before the stream's first",
-                h.sequence
-            ));
-            return;
-        }
-        // The stream's time base, from the first set's capture time.
-        let base = *self.time_base.get_or_insert_with(|| {
-            (h.capture_time_ns as i64 - self.replay.capture_offset_ns(h.sequence)).max(0) as u64
-        });
-        let expected = match self.replay.expect(h.sequence, base) {
+        let expected = match self.replay.expect(h.sequence, &mut stream.order) {
             Ok(e) => e,
             Err(e) => {
-                self.error(format!("set {}: cannot rebuild its scene: {e}", h.sequence));
+                self.error(format!("set for scene {id}: cannot rebuild its scene: {e}"));
                 return;
             }
         };
         if h.capture_time_ns != expected.capture_time_ns {
             self.error(format!(
-                "set {}: capture time {} is not the scene's {}",
-                h.sequence, h.capture_time_ns, expected.capture_time_ns
+                "set for scene {id}: capture time {} is not the scene's {}",
+                h.capture_time_ns, expected.capture_time_ns
             ));
         }
         let lost_latest = expected.scene_status == lamp_shared::SceneStatus::TimeWentBackwards
@@ -144,8 +185,8 @@ impl Checker {
             self.backwards_accepted += 1;
         } else if set.scene_status() != Some(expected.scene_status) {
             self.error(format!(
-                "set {}: scene status {} expected {:?}",
-                h.sequence, h.scene_status, expected.scene_status
+                "set for scene {id}: scene status {} expected {:?}",
+                h.scene_status, expected.scene_status
             ));
             return;
         }
@@ -153,8 +194,7 @@ impl Checker {
         if set.scene_status() != Some(lamp_shared::SceneStatus::Ok) {
             if !predictions.is_empty() {
                 self.error(format!(
-                    "set {}: refused scene carries {} predictions",
-                    h.sequence,
+                    "set for scene {id}: refused scene carries {} predictions",
                     predictions.len()
                 ));
             }
@@ -162,8 +202,7 @@ impl Checker {
         }
         if predictions.len() != expected.targets.len() {
             self.error(format!(
-                "set {}: {} predictions for {} target agents",
-                h.sequence,
+                "set for scene {id}: {} predictions for {} target agents",
                 predictions.len(),
                 expected.targets.len()
             ));
@@ -178,26 +217,24 @@ impl Checker {
             *self.agent_status.entry(name).or_default() += 1;
             if p.track_id != track_id || p.agent_index != index {
                 self.error(format!(
-                    "set {}: prediction for track {} (index {}) where track {track_id} (index {index}) was expected",
-                    h.sequence, p.track_id, p.agent_index
+                    "set for scene {id}: prediction for track {} (index {}) where track {track_id} (index {index}) was expected",
+                    p.track_id, p.agent_index
                 ));
                 continue;
             }
             let Some(status) = status else {
                 self.error(format!(
-                    "set {}: track {track_id} has unknown status {}",
-                    h.sequence, p.status
+                    "set for scene {id}: track {track_id} has unknown status {}",
+                    p.status
                 ));
                 continue;
             };
             match required {
                 Some(want) if status != want => self.error(format!(
-                    "set {}: track {track_id} status {status:?}, expected {want:?}",
-                    h.sequence
+                    "set for scene {id}: track {track_id} status {status:?}, expected {want:?}"
                 )),
                 None if !status.has_prediction() => self.error(format!(
-                    "set {}: track {track_id} status {status:?}, expected a prediction",
-                    h.sequence
+                    "set for scene {id}: track {track_id} status {status:?}, expected a prediction"
                 )),
                 _ => {}
             }
@@ -207,8 +244,7 @@ impl Checker {
                     && p.modes.iter().flatten().flatten().all(|v| v.is_finite());
                 if !finite || (sum - 1.0).abs() > 1e-3 {
                     self.error(format!(
-                        "set {}: track {track_id}: probabilities sum to {sum} or points are not finite",
-                        h.sequence
+                        "set for scene {id}: track {track_id}: probabilities sum to {sum} or points are not finite"
                     ));
                 }
             }
@@ -221,6 +257,43 @@ impl Checker {
         } else {
             self.histogram.value_at_quantile(q)
         }
+    }
+
+    /// The figures so far as one JSON object; `done` is false for a progress line.
+    fn summary(&self, done: bool) -> serde_json::Value {
+        let streams: Vec<serde_json::Value> = self
+            .streams
+            .iter()
+            .map(|(id, s)| {
+                serde_json::json!({
+                    "publisher_id": id,
+                    "count": s.answered.len(),
+                    "first_seq": s.answered.first(),
+                    "last_seq": s.answered.last(),
+                    "dropped": s.holes(),
+                })
+            })
+            .collect();
+        serde_json::json!({
+            "done": done,
+            "backwards_accepted": self.backwards_accepted,
+            "count": self.count,
+            "dropped": self.streams.values().map(Stream::holes).sum::<u64>(),
+            "stale": self.stale,
+            "out_of_order": self.out_of_order,
+            "errors": self.errors,
+            "first_errors": self.first_errors,
+            "publishers": self.streams.len(),
+            "streams": streams,
+            "first_set_ns": self.first_set_ns,
+            "last_set_ns": self.last_set_ns,
+            "p50_us": self.quantile_us(0.5),
+            "p99_us": self.quantile_us(0.99),
+            "p999_us": self.quantile_us(0.999),
+            "max_us": self.histogram.max(),
+            "scene_status": self.scene_status,
+            "agent_status": self.agent_status,
+        })
     }
 }
 
@@ -242,27 +315,18 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     if args.ready {
         println!("ready");
     }
-    let mut checker = Checker {
-        replay,
-        time_base: None,
-        histogram: Histogram::new_with_bounds(1, 600_000_000, 3).context("histogram")?,
-        count: 0,
-        stale: 0,
-        dropped: 0,
-        out_of_order: 0,
-        errors: 0,
-        first_errors: Vec::new(),
-        last_seq: None,
-        first_seq: None,
-        answered: Vec::new(),
-        backwards_accepted: 0,
-        scene_status: BTreeMap::new(),
-        agent_status: BTreeMap::new(),
-        stale_ns: (args.stale_ms * 1e6) as u64,
-    };
+    let mut checker = Checker::new(replay, (args.stale_ms * 1e6) as u64)?;
     let start = Instant::now();
     let mut last_set = Instant::now();
+    let progress = (args.progress_s > 0.0).then(|| Duration::from_secs_f64(args.progress_s));
+    let mut next_progress = progress.unwrap_or_default();
     loop {
+        if let Some(every) = progress
+            && start.elapsed() >= next_progress
+        {
+            println!("{}", checker.summary(false));
+            next_progress += every;
+        }
         if stop_requested()
             || (args.count > 0 && checker.count >= args.count)
             || (args.duration_s > 0.0 && start.elapsed().as_secs_f64() >= args.duration_s)
@@ -290,33 +354,17 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
             last_set = Instant::now();
         }
     }
-    checker.dropped = checker.answered.iter().filter(|a| !**a).count() as u64;
-    let summary = serde_json::json!({
-        "backwards_accepted": checker.backwards_accepted,
-        "count": checker.count,
-        "dropped": checker.dropped,
-        "stale": checker.stale,
-        "out_of_order": checker.out_of_order,
-        "errors": checker.errors,
-        "first_errors": checker.first_errors,
-        "first_seq": checker.first_seq,
-        "last_seq": checker.last_seq,
-        "p50_us": checker.quantile_us(0.5),
-        "p99_us": checker.quantile_us(0.99),
-        "p999_us": checker.quantile_us(0.999),
-        "max_us": checker.histogram.max(),
-        "scene_status": checker.scene_status,
-        "agent_status": checker.agent_status,
-    });
+    let summary = checker.summary(true);
     if args.json {
         println!("{summary}");
     } else {
         println!(
-            "plan: count {} dropped {} stale {} errors {} latency p50 {} us p99 {} us p99.9 {} us max {} us",
+            "plan: count {} dropped {} stale {} errors {} publishers {} latency p50 {} us p99 {} us p99.9 {} us max {} us",
             checker.count,
-            checker.dropped,
+            summary["dropped"],
             checker.stale,
             checker.errors,
+            checker.streams.len(),
             checker.quantile_us(0.5),
             checker.quantile_us(0.99),
             checker.quantile_us(0.999),

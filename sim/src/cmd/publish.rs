@@ -35,6 +35,14 @@ pub struct PublishArgs {
     /// Print `published <seq>` after each scene.
     #[arg(long)]
     verbose: bool,
+    /// Report what is sent, live, on stdout: `publisher id=<id> pid=<pid>` once attached
+    /// (the id every scene's [`lamp_shared::SceneId`] carries), then
+    /// `sent seq=<seq> t=<CLOCK_MONOTONIC ns>` for each scene, written (stdout is line
+    /// buffered: one write a line) just before the scene is sent. So a publisher killed
+    /// at any moment has reported every scene it sent, and at most its last line names a
+    /// scene it did not get to send.
+    #[arg(long)]
+    print_sent: bool,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
@@ -76,6 +84,9 @@ pub fn run(args: PublishArgs) -> anyhow::Result<()> {
         let publisher = lamp.scene_publisher()?;
         Ok((lamp, publisher))
     })?;
+    if args.print_sent {
+        println!("publisher id={} pid={}", publisher.id(), std::process::id());
+    }
     let period = (args.rate_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / args.rate_hz));
     // Frames are 100 ms apart in capture time whatever the publishing rate, and gaps
     // skip frames: start the capture clock far enough back that no planned scene is
@@ -133,6 +144,9 @@ pub fn run(args: PublishArgs) -> anyhow::Result<()> {
             over_capacity += 1;
         }
         burst += u64::from(plan.in_burst);
+        if args.print_sent {
+            println!("sent seq={seq} t={}", monotonic_ns());
+        }
         w.publish()?;
         published += 1;
         first.get_or_insert(seq);
