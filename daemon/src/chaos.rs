@@ -316,6 +316,15 @@ pub struct RestartRecord {
     pub gap_s: Option<f64>,
 }
 
+/// Restarts of one kind of process.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct RestartCount {
+    /// Restarts done (after a kill, or an exit of its own).
+    pub done: u64,
+    /// Of which the restarted process worked again.
+    pub survived: u64,
+}
+
 /// A daemon incarnation's life and memory.
 #[derive(Debug, Clone, Serialize)]
 pub struct DaemonLifeReport {
@@ -362,8 +371,8 @@ pub struct ChaosReport {
     pub fault_flags: Vec<String>,
     /// Where every scene went.
     pub accounting: Accounting,
-    /// Restarts by kind: (done, survived).
-    pub restarts: BTreeMap<Kind, (u64, u64)>,
+    /// Restarts by kind.
+    pub restarts: BTreeMap<Kind, RestartCount>,
     /// The longest gap of a survived restart, seconds, by kind.
     pub longest_gap_s: BTreeMap<Kind, f64>,
     /// Every restart.
@@ -1118,13 +1127,13 @@ pub fn run(
             gap_s: back_ns.map(|b| b.saturating_sub(killed_ns) as f64 / 1e9),
         });
     }
-    let mut restarts_by_kind: BTreeMap<Kind, (u64, u64)> = BTreeMap::new();
+    let mut restarts_by_kind: BTreeMap<Kind, RestartCount> = BTreeMap::new();
     let mut longest_gap_s: BTreeMap<Kind, f64> = BTreeMap::new();
     for r in &restart_log {
         let e = restarts_by_kind.entry(r.kind).or_default();
-        e.0 += 1;
+        e.done += 1;
         if let Some(g) = r.gap_s {
-            e.1 += 1;
+            e.survived += 1;
             let m = longest_gap_s.entry(r.kind).or_insert(0.0);
             *m = m.max(g);
         }
@@ -1268,7 +1277,7 @@ pub fn print_report(r: &ChaosReport) {
     let restarts: Vec<String> = kinds
         .iter()
         .map(|k| {
-            let (done, survived) = r.restarts.get(k).copied().unwrap_or((0, 0));
+            let RestartCount { done, survived } = r.restarts.get(k).copied().unwrap_or_default();
             let gap = r
                 .longest_gap_s
                 .get(k)

@@ -140,3 +140,45 @@ fn gaps_are_answered_ok() {
     );
     assert_eq!(scene_status(&s, "Ok"), s["count"].as_u64().unwrap(), "{s}");
 }
+
+/// Two perception processes numbering their scenes alike (both from 1, on capture clocks
+/// of their own) at the same time: the planner tells their answers apart by the full
+/// scene identity (publisher id and sequence), so none is taken for the other's.
+#[test]
+fn two_publishers_numbering_alike_are_told_apart() {
+    let ns = Namespace::new("sim_two_publishers");
+    let mut lampd = spawn_lampd(&ns, &["--predictor", "kinematic", "--workers", "1"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    let stream: Vec<String> = ["--agents", "16", "--target-every", "2"]
+        .map(String::from)
+        .to_vec();
+    let mut plan = vec!["plan".to_string()];
+    plan.extend(ns.args());
+    plan.extend(stream.iter().cloned());
+    plan.extend(["--json", "--ready", "--idle-exit-s", "3"].map(String::from));
+    let planner = Child::spawn("lamp-sim", &plan).unwrap();
+    assert_eq!(planner.next_line(UP).as_deref(), Some("ready"));
+    let mut publish = vec!["publish".to_string()];
+    publish.extend(ns.args());
+    publish.extend(stream);
+    publish.extend(["--count", "30", "--rate-hz", "10"].map(String::from));
+    let mut first = Child::spawn("lamp-sim", &publish).unwrap();
+    let mut second = Child::spawn("lamp-sim", &publish).unwrap();
+    assert!(first.wait_exit(LONG).unwrap().success());
+    assert!(second.wait_exit(LONG).unwrap().success());
+    let lines = planner.lines_until(LONG, |ls| {
+        ls.last()
+            .is_some_and(|l| serde_json::from_str::<Value>(l).is_ok())
+    });
+    let summary: Value = lines
+        .iter()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .unwrap_or_else(|| panic!("no summary from the planner: {lines:?}"));
+    assert_eq!(summary["errors"], 0, "{summary}");
+    assert_eq!(summary["publishers"], 2, "{summary}");
+    for s in summary["streams"].as_array().unwrap() {
+        assert!(s["count"].as_u64().unwrap_or(0) > 0, "{summary}");
+    }
+    assert!(lampd.terminate(Duration::from_secs(10)).unwrap().success());
+}

@@ -379,3 +379,77 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lamp_shared::{AgentStatus, MODES, SceneStatus, zeroed_box};
+    use lamp_sim::{FaultPlan, ReplayConfig, ReplaySource};
+
+    fn replay() -> Replay {
+        Replay::new(
+            ReplayConfig {
+                source: ReplaySource::Synthetic { scenarios: 1 },
+                agents: 8,
+                target_every: 2,
+                seed: 1,
+            },
+            FaultPlan::default(),
+            1,
+        )
+        .unwrap()
+    }
+
+    /// The right answer to scene `seq` of publisher `publisher_id`, whose capture clock
+    /// started at `time_base`.
+    fn answer(r: &Replay, publisher_id: u64, seq: u64, time_base: u64) -> Box<PredictionSet> {
+        let e = r.expect(seq, &mut StreamOrder::new(time_base)).unwrap();
+        let mut set = zeroed_box::<PredictionSet>();
+        set.header.sequence = seq;
+        set.header.publisher_id = publisher_id;
+        set.header.capture_time_ns = e.capture_time_ns;
+        set.header.scene_publish_time_ns = 1;
+        set.header.scene_status = e.scene_status.code();
+        set.header.agent_count = e.targets.len() as u32;
+        for (slot, &(track_id, index, _)) in set.agents.iter_mut().zip(&e.targets) {
+            slot.write_without_trajectory(
+                track_id,
+                index,
+                AgentStatus::Ok,
+                &[1.0 / MODES as f32; MODES],
+            );
+        }
+        set
+    }
+
+    #[test]
+    fn sets_are_matched_by_publisher_id_and_sequence() {
+        let r = replay();
+        let mut c = Checker::new(r.clone(), u64::MAX).unwrap();
+        // Two publishers numbering their scenes alike, on clocks 7 s apart.
+        for seq in 1..=5 {
+            c.check(&answer(&r, 0xaaaa, seq, 10_000_000_000), 2);
+            c.check(&answer(&r, 0xbbbb, seq, 17_000_000_000), 2);
+        }
+        assert_eq!(c.errors, 0, "{:?}", c.first_errors);
+        assert_eq!((c.count, c.streams.len()), (10, 2));
+        assert_eq!(c.summary(true)["dropped"], 0);
+        assert_eq!(c.scene_status.get("Ok"), Some(&10));
+        // The same scene identity again is an error; a hole is a dropped scene.
+        c.check(&answer(&r, 0xaaaa, 3, 10_000_000_000), 2);
+        assert_eq!(c.errors, 1);
+        assert!(c.first_errors[0].contains("answered twice"), "{:?}", c.first_errors);
+        c.check(&answer(&r, 0xbbbb, 8, 17_000_000_000), 2);
+        assert_eq!(c.summary(true)["dropped"], 2);
+        // A set carrying one publisher's id with the other's scene is caught.
+        c.check(&answer(&r, 0xaaaa, 6, 17_000_000_000), 2);
+        assert_eq!(c.errors, 2);
+        assert!(c.first_errors[1].contains("capture time"), "{:?}", c.first_errors);
+        // A refused scene's answer carries no predictions.
+        let mut refused = answer(&r, 0xcccc, 1, 1_000_000_000);
+        refused.header.scene_status = SceneStatus::TooManyAgents.code();
+        c.check(&refused, 2);
+        assert_eq!(c.errors, 3);
+        assert_eq!(c.summary(false)["publishers"], 3);
+    }
+}

@@ -1,0 +1,87 @@
+//! `lampd soak --chaos` end to end: the real `lampd`, `lamp-sim publish` and two
+//! `lamp-sim plan` processes (build them first: `cargo build -p lamp-daemon -p
+//! lamp-sim`), killed with SIGKILL at seeded random moments and restarted, the
+//! publisher's fault flags on, in the test's own namespace. Every scene published must be
+//! accounted for, each kind of restart survived at least once, and every answer the
+//! planners read right. Nothing here depends on how fast the machine is: only counts are
+//! asserted, never a time.
+
+use std::time::Duration;
+
+use lamp_tests::{Namespace, run_lampd};
+use serde_json::Value;
+
+#[test]
+fn a_chaos_soak_accounts_for_every_scene_and_survives_every_kind_of_restart() {
+    let ns = Namespace::new("chaos_soak");
+    let json = ns.root().join("chaos.json");
+    let json_arg = json.display().to_string();
+    let out = run_lampd(
+        &ns,
+        "soak",
+        &[
+            "--chaos",
+            "--minutes",
+            "0.5",
+            "--agents",
+            "16",
+            "--rate",
+            "10",
+            "--predictor",
+            "kinematic",
+            "--chaos-every-s",
+            "2.5",
+            "--seed",
+            "11",
+            "--sample-s",
+            "1",
+            "--json",
+            &json_arg,
+        ],
+        // Start-ups on a loaded machine, the end's settling: far more than it takes.
+        Duration::from_secs(600),
+    )
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "soak failed\n{}\n{}",
+        out.stdout,
+        out.stderr
+    );
+    let text = std::fs::read_to_string(&json).unwrap();
+    let report: Value = serde_json::from_str(&text).unwrap();
+    let a = &report["accounting"];
+    let n = |v: &Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"));
+    assert!(n(&a["published"]) > 0, "{}", out.stdout);
+    assert_eq!(n(&a["lost_unaccounted"]), 0, "{}", out.stdout);
+    assert_eq!(n(&a["answers_to_unknown_scenes"]), 0, "{}", out.stdout);
+    assert_eq!(n(&a["duplicate_answers"]), 0, "{}", out.stdout);
+    // Every scene is in exactly one row.
+    let refused: u64 = a["refused"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| n(v))
+        .sum();
+    let rows = n(&a["answered_ok"])
+        + refused
+        + n(&a["dropped_counted"])
+        + n(&a["no_daemon_live"])
+        + n(&a["after_last_heartbeat"])
+        + n(&a["in_pipeline"])
+        + n(&a["cut_by_publisher_kill"])
+        + n(&a["lost_unaccounted"]);
+    assert_eq!(rows, n(&a["published"]), "{}", out.stdout);
+    // The faults came back with their codes.
+    assert!(refused > 0, "{}", out.stdout);
+    for kind in ["daemon", "publisher", "planner"] {
+        assert!(
+            n(&report["restarts"][kind]["survived"]) >= 1,
+            "no {kind} restart survived\n{}",
+            out.stdout
+        );
+    }
+    assert_eq!(n(&report["planner_errors"]), 0, "{}", out.stdout);
+    assert!(n(&report["planner_sets"]) > 0, "{}", out.stdout);
+    assert_eq!(report["daemon_clean_exit"], true, "{}", out.stdout);
+}
