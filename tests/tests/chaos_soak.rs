@@ -57,12 +57,7 @@ fn a_chaos_soak_accounts_for_every_scene_and_survives_every_kind_of_restart() {
     assert_eq!(n(&a["answers_to_unknown_scenes"]), 0, "{}", out.stdout);
     assert_eq!(n(&a["duplicate_answers"]), 0, "{}", out.stdout);
     // Every scene is in exactly one row.
-    let refused: u64 = a["refused"]
-        .as_object()
-        .unwrap()
-        .values()
-        .map(|v| n(v))
-        .sum();
+    let refused: u64 = a["refused"].as_object().unwrap().values().map(&n).sum();
     let rows = n(&a["answered_ok"])
         + refused
         + n(&a["dropped_counted"])

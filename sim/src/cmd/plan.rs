@@ -438,13 +438,21 @@ mod tests {
         // The same scene identity again is an error; a hole is a dropped scene.
         c.check(&answer(&r, 0xaaaa, 3, 10_000_000_000), 2);
         assert_eq!(c.errors, 1);
-        assert!(c.first_errors[0].contains("answered twice"), "{:?}", c.first_errors);
+        assert!(
+            c.first_errors[0].contains("answered twice"),
+            "{:?}",
+            c.first_errors
+        );
         c.check(&answer(&r, 0xbbbb, 8, 17_000_000_000), 2);
         assert_eq!(c.summary(true)["dropped"], 2);
         // A set carrying one publisher's id with the other's scene is caught.
         c.check(&answer(&r, 0xaaaa, 6, 17_000_000_000), 2);
         assert_eq!(c.errors, 2);
-        assert!(c.first_errors[1].contains("capture time"), "{:?}", c.first_errors);
+        assert!(
+            c.first_errors[1].contains("capture time"),
+            "{:?}",
+            c.first_errors
+        );
         // A refused scene's answer carries no predictions.
         let mut refused = answer(&r, 0xcccc, 1, 1_000_000_000);
         refused.header.scene_status = SceneStatus::TooManyAgents.code();

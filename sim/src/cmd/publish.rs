@@ -36,11 +36,11 @@ pub struct PublishArgs {
     #[arg(long)]
     verbose: bool,
     /// Report what is sent, live, on stdout: `publisher id=<id> pid=<pid>` once attached
-    /// (the id every scene's [`lamp_shared::SceneId`] carries), then
-    /// `sent seq=<seq> t=<CLOCK_MONOTONIC ns>` for each scene, written (stdout is line
-    /// buffered: one write a line) just before the scene is sent. So a publisher killed
-    /// at any moment has reported every scene it sent, and at most its last line names a
-    /// scene it did not get to send.
+    /// (the publisher id of every scene's identity), then `sent seq=<seq> t=<ns>` (t:
+    /// CLOCK_MONOTONIC) for each scene, written (stdout is line buffered: one write a
+    /// line) just before the scene is sent. So a publisher killed at any moment has
+    /// reported every scene it sent, and at most its last line names a scene it did not
+    /// get to send.
     #[arg(long)]
     print_sent: bool,
     /// Print the summary as JSON.
