@@ -41,15 +41,20 @@
 //!
 //! 1. **answered Ok** / **refused, per code**: the soak's reader saw a set with its
 //!    `SceneId`.
-//! 2. **published while no daemon was live**: not answered, and its `sent` time is in no
+//! 2. **published while no daemon was live**: not answered, its `sent` time in no
 //!    daemon's live window (from its first heartbeat to its kill, or to the end of the
-//!    run for the last one). Nobody received it; by design nobody counts it.
+//!    run for the last one), and not one of the drops of row 4 (a daemon's scene
+//!    subscriber exists a moment before its first heartbeat, so a scene sent while it
+//!    was starting may have been received and dropped). Nobody received it; by design
+//!    nobody counts it.
 //! 3. **published after a killed daemon's last heartbeat**: not answered, sent within a
 //!    killed daemon's window but after the last heartbeat the soak saw from it; what
 //!    happened to it died with the daemon.
 //! 4. For the unanswered scenes sent within a daemon's window up to its last heartbeat
 //!    (U, per daemon incarnation), in this order: **dropped and counted**: at most that
-//!    heartbeat's `scenes_dropped` of them; **in the daemon's pipeline at its last
+//!    heartbeat's `scenes_dropped` of them (drops are counts, not names: what is left of
+//!    the count goes to the unanswered scenes sent while that daemon was starting, from
+//!    its start to its first heartbeat, which then leave row 2); **in the daemon's pipeline at its last
 //!    heartbeat**: at most `scenes_received - sets_published - scenes_dropped` of that
 //!    heartbeat (received, neither answered nor dropped yet: the worker's slot and the
 //!    scene being predicted) of the rest; **last line of a killed publisher**: at most the
@@ -240,6 +245,7 @@ pub fn account(
     // Per daemon: unanswered scenes up to its last heartbeat, and those of them cut.
     let mut unanswered = vec![0u64; daemons.len()];
     let mut cut = vec![0u64; daemons.len()];
+    let mut starting = vec![0u64; daemons.len()];
     for s in scenes {
         if let Some(r) = by_id.get(&(s.publisher_id, s.sequence)) {
             if r.scene_status == SceneStatus::Ok.code() {
@@ -255,6 +261,14 @@ pub fn account(
         });
         let Some(k) = window else {
             a.no_daemon_live += 1;
+            // Sent while a daemon was starting: it may have received it (its scene
+            // subscriber comes before its first heartbeat) and dropped it.
+            if let Some(k) = daemons.iter().position(|d| {
+                d.live_ns
+                    .is_some_and(|live| s.sent_ns >= d.spawned_ns && s.sent_ns < live)
+            }) {
+                starting[k] += 1;
+            }
             continue;
         };
         let d = &daemons[k];
@@ -277,8 +291,11 @@ pub fn account(
         });
         let mut rest = unanswered[k];
         let counted = rest.min(dropped);
-        a.dropped_counted += counted;
-        a.drops_not_matched += dropped - counted;
+        // Drops left over belong to scenes sent while it was starting.
+        let early = starting[k].min(dropped - counted);
+        a.dropped_counted += counted + early;
+        a.no_daemon_live -= early;
+        a.drops_not_matched += dropped - counted - early;
         rest -= counted;
         let in_pipeline = rest.min(pending);
         a.in_pipeline += in_pipeline;
@@ -1439,6 +1456,17 @@ mod tests {
             + a.cut_by_publisher_kill
             + a.lost_unaccounted;
         assert_eq!(rows, a.published);
+        // A scene sent while daemon 2 was starting (360 < 400) is no daemon's, unless
+        // daemon 2 counted a drop it cannot match in its window.
+        let mut early = scenes.clone();
+        early.push(scene(9, 0, 360));
+        let b = account(&early, &answers, &daemons);
+        assert_eq!((b.no_daemon_live, b.dropped_counted), (3, 3));
+        let mut more_drops = daemons;
+        more_drops[1].last = Some(beat(990, 4, 1, 3));
+        let b = account(&early, &answers, &more_drops);
+        assert_eq!((b.no_daemon_live, b.dropped_counted), (2, 5));
+        assert_eq!((b.lost_unaccounted, b.drops_not_matched), (0, 0));
         // The lost scene was the last line of a killed publisher: accounted.
         scenes[11].cut = true;
         let a = account(&scenes, &answers, &daemons);

@@ -1833,14 +1833,22 @@ mod tests {
         assert_eq!(p[1].agent_status(), Some(AgentStatus::Ok));
         // The no-op predictor says it carries no trajectory, and carries none.
         answer(&mut engine, &mut dst, &validated(&snapshot(3, 3)));
+        // The no-op answer writes the entries it counts and no other: an entry past the
+        // count keeps what it held (clients never read it: `predictions()` stops at the
+        // count), so a set of n targets writes n entries, not MAX_AGENTS.
+        dst.agents[3].track_id = 0xdead;
+        dst.agents[3].modes[0][0] = [9.0, 9.0];
         let mut noop = Engine::new(Box::new(NoopPredictor));
         answer(&mut noop, &mut dst, &validated(&snapshot(3, 4)));
+        assert_eq!(dst.predictions().len(), 3);
         for p in dst.predictions() {
             assert_eq!(p.agent_status(), Some(AgentStatus::NoTrajectory));
             assert!(!AgentStatus::NoTrajectory.has_prediction());
             assert!(all_modes_zero(p));
             assert!((p.probs.iter().sum::<f32>() - 1.0).abs() < 1e-5);
         }
+        assert_eq!(dst.agents[3].track_id, 0xdead);
+        assert_eq!(dst.agents[3].modes[0][0], [9.0, 9.0]);
         // A predictor that fails the whole scene: every entry written, none stale.
         answer(&mut engine, &mut dst, &validated(&snapshot(3, 5)));
         engine.write(&mut dst, 1, &validated(&snapshot(3, 6)), Outcome::Failed);
