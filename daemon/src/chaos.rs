@@ -17,7 +17,7 @@
 //! 0 to `--chaos-max-down-s` seconds and is started again with the same flags. A
 //! restarted publisher is a new perception process: a new publisher id, sequences from
 //! 1 again, its own capture clock. A process that exits by itself is a failure: it is
-//! reported (`unexpected exits`) and started again.
+//! reported (`unexpected exits`) and started again half a second later.
 //!
 //! # What is measured
 //!
@@ -922,7 +922,7 @@ pub fn run(
     let mut round: Vec<Kind> = Vec::new();
     // Restarts due: (kind, slot, restart at, killed ns, by chaos).
     let mut pending: Vec<(Kind, usize, Instant, u64, bool)> = Vec::new();
-    let mut restarts: Vec<(Kind, usize, u64, u64, bool, usize)> = Vec::new();
+    let mut restarts: Vec<Restart> = Vec::new();
     let mut unexpected: BTreeMap<Kind, u64> = BTreeMap::new();
     let sample_every = Duration::from_secs_f64(config.sample_s.clamp(0.05, 1.0));
     let mut next_sample = Instant::now();
@@ -967,7 +967,14 @@ pub fn run(
                 kind = kind.name(),
                 "a process exited by itself; starting it again"
             );
-            pending.push((kind, slot, now, ended_ns, false));
+            // Half a second later, so a process that cannot start does not spin.
+            pending.push((
+                kind,
+                slot,
+                now + Duration::from_millis(500),
+                ended_ns,
+                false,
+            ));
         }
         let due: Vec<_> = pending.iter().copied().filter(|p| now >= p.2).collect();
         pending.retain(|p| now < p.2);
@@ -1073,14 +1080,69 @@ pub fn run(
     }
     let answers = answers.lock().map(|v| v.clone()).unwrap_or_default();
 
-    // The accounting.
+    let report = build_report(Finished {
+        config,
+        seed: chaos.seed,
+        faults,
+        cast: &cast,
+        answers: &answers,
+        restarts: &restarts,
+        unexpected,
+        t0_ns,
+        end_ns,
+        shm_start,
+        shm_end,
+        daemon_clean_exit,
+    });
+    print_report(&report);
+    Ok(report)
+}
+
+/// A restart as the run loop records it: kind, slot, killed (or exited) ns, started
+/// again ns, whether the chaos killed it, and the index of the new life.
+type Restart = (Kind, usize, u64, u64, bool, usize);
+
+/// What a finished run leaves for its report.
+struct Finished<'a, 'c> {
+    config: &'a SoakConfig,
+    seed: u64,
+    faults: Vec<String>,
+    cast: &'a Cast<'c>,
+    answers: &'a [AnswerRecord],
+    restarts: &'a [Restart],
+    unexpected: BTreeMap<Kind, u64>,
+    t0_ns: u64,
+    end_ns: u64,
+    shm_start: (u64, u64),
+    shm_end: (u64, u64),
+    daemon_clean_exit: bool,
+}
+
+/// The accounting, the restarts and their gaps, the planners' checks and the memory.
+fn build_report(f: Finished<'_, '_>) -> ChaosReport {
+    let Finished {
+        config,
+        seed,
+        faults,
+        cast,
+        answers,
+        restarts,
+        unexpected,
+        t0_ns,
+        end_ns,
+        shm_start,
+        shm_end,
+        daemon_clean_exit,
+    } = f;
+    let at = |ns: u64| ns.saturating_sub(t0_ns) as f64 / 1e9;
     let period_ns = crate::config::ServeConfig::builtin().serve.heartbeat_ms * 1_000_000;
     let windows: Vec<DaemonWindow> = cast
         .daemons
         .iter()
         .map(|d| DaemonWindow {
             spawned_ns: d.spawned_ns,
-            // A missed first heartbeat: the earliest it can have been.
+            // A missed first heartbeat: the latest it can have been (heartbeats are at
+            // least a period apart), so the live window never starts before it.
             live_ns: d
                 .first_beat
                 .map(|(n, t)| t.saturating_sub(n.saturating_sub(1) * period_ns)),
@@ -1102,7 +1164,7 @@ pub fn run(
             });
         }
     }
-    let accounting = account(&scenes, &answers, &windows);
+    let accounting = account(&scenes, answers, &windows);
 
     // Restarts and their gaps.
     let mut seen_sorted: Vec<u64> = answers.iter().map(|a| a.seen_ns).collect();
@@ -1112,7 +1174,7 @@ pub fn run(
         .map(|w| (w[1] - w[0]) as f64 / 1e9)
         .fold(0.0, f64::max);
     let mut restart_log = Vec::new();
-    for &(kind, slot, killed_ns, respawned_ns, by_chaos, life) in &restarts {
+    for &(kind, slot, killed_ns, respawned_ns, by_chaos, life) in restarts {
         let back_ns = match kind {
             Kind::Daemon => {
                 let end = windows.get(life).map_or(u64::MAX, |w| w.end_ns);
@@ -1214,8 +1276,8 @@ pub fn run(
         .iter()
         .filter(|d| d.rss_warm_kib.is_some())
         .max_by(|a, b| a.rss_span_s.total_cmp(&b.rss_span_s));
-    let report = ChaosReport {
-        seed: chaos.seed,
+    ChaosReport {
+        seed,
         minutes: config.minutes,
         agents: config.agents,
         rate_hz: config.rate_hz,
@@ -1243,9 +1305,7 @@ pub fn run(
         shm_start,
         shm_end,
         daemon_clean_exit,
-    };
-    print_report(&report);
-    Ok(report)
+    }
 }
 
 /// Prints the report as text.

@@ -12,7 +12,8 @@
 //!
 //! The soak runs in a namespace of its own (`soak/<pid>`, iceoryx2 prefix and root folder
 //! its own too, removed at the end) unless `--namespace`, `--iceoryx-prefix` and
-//! `--iceoryx-root` name one (a test's); then it leaves that namespace's files alone.
+//! `--iceoryx-root` name others (a test's); it removes the shared-memory files of its own
+//! prefix only.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -254,7 +255,8 @@ pub fn run(args: SoakArgs) -> anyhow::Result<()> {
         );
     }
     let pid = std::process::id();
-    let private = args.namespace.is_none();
+    // Shared-memory files are removed at the end only under a prefix of the soak's own.
+    let private_prefix = args.iceoryx_prefix.is_none();
     let root = std::env::temp_dir().join(format!("lamp-soak-{pid}"));
     std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
     let settings = IpcSettings {
@@ -316,7 +318,7 @@ pub fn run(args: SoakArgs) -> anyhow::Result<()> {
         )
     };
     let _ = std::fs::remove_dir_all(&root);
-    if private && let Ok(entries) = std::fs::read_dir("/dev/shm") {
+    if private_prefix && let Ok(entries) = std::fs::read_dir("/dev/shm") {
         let prefix = format!("soak{pid}_");
         for e in entries.flatten() {
             if e.file_name().to_string_lossy().starts_with(&prefix) {
