@@ -100,7 +100,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::soak::{SoakConfig, vm_rss_kib};
+use crate::soak::{SoakConfig, await_daemon, vm_rss_kib};
 
 /// The chaos settings of a soak.
 #[derive(Debug, Clone, PartialEq)]
@@ -865,21 +865,12 @@ pub fn run(
         plans: Vec::new(),
     };
     cast.start(Kind::Daemon, 0)?;
-    let up = Instant::now();
-    let (_lamp, mut status) = loop {
-        let attempt = Attachment::attach_named(settings, "lampd-soak")
-            .and_then(|a| a.status_reader().map(|s| (a, s)));
-        match attempt {
-            Ok(pair) => break pair,
-            Err(_) if up.elapsed() < Duration::from_secs(120) => {
-                std::thread::sleep(Duration::from_millis(50))
-            }
-            Err(e) => return Err(e).context("lampd did not come up"),
-        }
-    };
-    status
-        .wait_newer(0, Duration::from_secs(60))
-        .context("no heartbeat from lampd")?;
+    let (_lamp, mut status) = await_daemon(
+        settings,
+        Duration::from_secs(120),
+        Duration::from_millis(50),
+        Duration::from_secs(60),
+    )?;
     cast.poll_status(&mut status);
     let prefix = settings.iceoryx_prefix.clone().unwrap_or_default();
     // Taken when every process is up, right before the first kill.

@@ -79,6 +79,20 @@ pub struct IpcConfig {
     pub max_nodes: usize,
 }
 
+impl IpcConfig {
+    /// The capacities [`MAX_IPC_CAPACITY`] bounds, in its order.
+    pub fn capacities(&self) -> [usize; 6] {
+        [
+            self.max_scene_publishers,
+            self.max_prediction_readers,
+            self.scene_queue,
+            self.reader_buffer,
+            self.reader_max_borrowed,
+            self.max_nodes,
+        ]
+    }
+}
+
 /// How the IPC thread waits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -255,14 +269,7 @@ impl ServeConfig {
             );
         }
         let ipc = &self.ipc;
-        for ((key, max), value) in MAX_IPC_CAPACITY.iter().zip([
-            ipc.max_scene_publishers,
-            ipc.max_prediction_readers,
-            ipc.scene_queue,
-            ipc.reader_buffer,
-            ipc.reader_max_borrowed,
-            ipc.max_nodes,
-        ]) {
+        for ((key, max), value) in MAX_IPC_CAPACITY.iter().zip(ipc.capacities()) {
             if value > *max {
                 bail!("[ipc] {key} = {value} is over {max}");
             }
@@ -350,15 +357,7 @@ pub fn fuzz_check_config(data: &[u8]) {
         return;
     };
     assert!(config.check().is_ok());
-    let ipc = &config.ipc;
-    for ((key, max), value) in MAX_IPC_CAPACITY.iter().zip([
-        ipc.max_scene_publishers,
-        ipc.max_prediction_readers,
-        ipc.scene_queue,
-        ipc.reader_buffer,
-        ipc.reader_max_borrowed,
-        ipc.max_nodes,
-    ]) {
+    for ((key, max), value) in MAX_IPC_CAPACITY.iter().zip(config.ipc.capacities()) {
         assert!(value >= 1 && value <= *max, "{key} = {value}");
     }
     assert!((1..=MAX_HEARTBEAT_MS).contains(&config.serve.heartbeat_ms));

@@ -21,7 +21,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use lamp_client::{Attachment, IpcSettings};
+use lamp_client::{Attachment, IpcSettings, StatusReader};
 use serde::{Deserialize, Serialize};
 
 /// Arguments of this subcommand.
@@ -140,6 +140,30 @@ struct Sample {
     scenes_received: u64,
     scenes_dropped: u64,
     serve_p99_us: f32,
+}
+
+/// Attaches to the daemon of `settings`' namespace once it has come up (retrying every
+/// `poll` for at most `up`) and waits at most `heartbeat` for its first heartbeat.
+pub(crate) fn await_daemon(
+    settings: &IpcSettings,
+    up: Duration,
+    poll: Duration,
+    heartbeat: Duration,
+) -> anyhow::Result<(Attachment, StatusReader)> {
+    let start = Instant::now();
+    let (lamp, mut status) = loop {
+        let attempt = Attachment::attach_named(settings, "lampd-soak")
+            .and_then(|a| a.status_reader().map(|s| (a, s)));
+        match attempt {
+            Ok(pair) => break pair,
+            Err(_) if start.elapsed() < up => std::thread::sleep(poll),
+            Err(e) => return Err(e).context("lampd did not come up"),
+        }
+    };
+    status
+        .wait_newer(0, heartbeat)
+        .context("no heartbeat from lampd")?;
+    Ok((lamp, status))
 }
 
 /// Resident memory of a process, KiB, from `/proc/<pid>/status` (0 when unreadable).
@@ -363,22 +387,12 @@ fn soak(
     children
         .0
         .push(daemon.spawn().context("starting lampd serve")?);
-    // Wait for the heartbeat.
-    let up = Instant::now();
-    let (_lamp, mut status) = loop {
-        let attempt = Attachment::attach_named(settings, "lampd-soak")
-            .and_then(|a| a.status_reader().map(|s| (a, s)));
-        match attempt {
-            Ok(pair) => break pair,
-            Err(_) if up.elapsed() < Duration::from_secs(60) => {
-                std::thread::sleep(Duration::from_millis(100))
-            }
-            Err(e) => return Err(e).context("lampd did not come up"),
-        }
-    };
-    status
-        .wait_newer(0, Duration::from_secs(30))
-        .context("no heartbeat from lampd")?;
+    let (_lamp, mut status) = await_daemon(
+        settings,
+        Duration::from_secs(60),
+        Duration::from_millis(100),
+        Duration::from_secs(30),
+    )?;
     let seconds = config.minutes * 60.0;
     let mut plan_args = vec!["plan".to_string()];
     plan_args.extend(ns_args.iter().cloned());

@@ -376,14 +376,8 @@ impl SharedIntentions {
         let Some(factors) = self.speed_factors(speed) else {
             return Cow::Borrowed(self);
         };
-        let paths = self
-            .paths
-            .chunks_exact(FUTURE_STEPS)
-            .zip(&factors)
-            .flat_map(|(path, &f)| path.iter().map(move |p| [p[0] * f, p[1] * f]))
-            .collect();
         Cow::Owned(SharedIntentions {
-            paths,
+            paths: scaled(&self.paths, FUTURE_STEPS, &factors),
             unaligned: None,
             start_speeds: None,
         })
@@ -401,14 +395,18 @@ impl SharedIntentions {
         let Some(factors) = self.speed_factors(speed) else {
             return Cow::Borrowed(prior_points);
         };
-        Cow::Owned(
-            prior_points
-                .chunks(per_intention.max(1))
-                .zip(factors.iter().chain(std::iter::repeat(&1.0)))
-                .flat_map(|(points, &f)| points.iter().map(move |p| [p[0] * f, p[1] * f]))
-                .collect(),
-        )
+        Cow::Owned(scaled(prior_points, per_intention, &factors))
     }
+}
+
+/// `points`, `per_intention` of each intention, each intention's scaled about the origin
+/// by its factor in `factors` (1 past their end).
+fn scaled(points: &[[f32; 2]], per_intention: usize, factors: &[f32]) -> Vec<[f32; 2]> {
+    points
+        .chunks(per_intention.max(1))
+        .zip(factors.iter().chain(std::iter::repeat(&1.0)))
+        .flat_map(|(points, &f)| points.iter().map(move |p| [p[0] * f, p[1] * f]))
+        .collect()
 }
 
 /// The distance travelled along `path` (from the origin) at each of its points.

@@ -387,9 +387,7 @@ pub fn training_batch(
         .then(|| SharedIntentions::for_config(intention_path_points(model), config.match_speed));
     for &index in targets {
         let mut f = featurise_target(config, scene, index, graph)?;
-        let speed = scene.agents[index]
-            .last_valid()
-            .map_or(0.0, |(_, s)| s.vx.hypot(s.vy) as f64);
+        let speed = scene.agents[index].speed() as f64;
         if let Some(shared) = &shared {
             let own = shared.for_speed(speed as f32);
             f.intentions = Some(if config.align_intentions {

@@ -249,7 +249,7 @@ impl ScenePredictor {
                         frame: f.frame,
                         track_id: f.track_id,
                         agent_type: scene.agents[index].agent_type,
-                        speed: agent_speed(&scene.agents[index]),
+                        speed: scene.agents[index].speed(),
                     });
                     outcomes.push(None);
                     features.push(f);
@@ -317,7 +317,7 @@ impl ScenePredictor {
                 frame: features.frames[t],
                 track_id: features.track_ids[t],
                 agent_type: scene.agents[index].agent_type,
-                speed: agent_speed(&scene.agents[index]),
+                speed: scene.agents[index].speed(),
             });
         }
         clock.lap(|t| &mut t.features);
@@ -509,11 +509,6 @@ struct DecodedTarget {
     agent_type: AgentType,
     /// Its current speed, m/s (what speed-matched intentions are scaled to).
     speed: f32,
-}
-
-/// The current speed of `agent` (m/s; 0 without an observed state).
-fn agent_speed(agent: &lamp_shared::Agent) -> f32 {
-    agent.last_valid().map_or(0.0, |(_, s)| s.vx.hypot(s.vy))
 }
 
 /// The stages' wall times of one scene, lapped as they end.

@@ -218,10 +218,7 @@ pub fn collate(
                 source,
             },
         )?;
-        let speed = sample.scene.agents[r.agent]
-            .last_valid()
-            .map(|(_, s)| s.vx.hypot(s.vy) as f64)
-            .unwrap_or(0.0);
+        let speed = sample.scene.agents[r.agent].speed() as f64;
         if let Some(shared) = intentions {
             let own = shared.for_speed(speed as f32);
             f.intentions = Some(if config.align_intentions {

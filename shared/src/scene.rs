@@ -122,6 +122,11 @@ impl Agent {
     pub fn last_valid(&self) -> Option<(usize, &AgentState)> {
         self.history.iter().enumerate().rev().find(|(_, s)| s.valid)
     }
+
+    /// The speed of the most recent valid state, m/s (0 without one).
+    pub fn speed(&self) -> f32 {
+        self.last_valid().map_or(0.0, |(_, s)| s.vx.hypot(s.vy))
+    }
 }
 
 /// A checked scene: every agent of one snapshot.
