@@ -25,24 +25,20 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
-use arrow_array::{
-    Array, ArrayRef, BooleanArray, Float64Array, Int64Array, LargeStringArray, RecordBatch,
-    StringArray, UInt64Array,
-};
-use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use bytes::Bytes;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::{ArrowSchemaConverter, add_encoded_arrow_schema_to_metadata};
-use parquet::basic::{Compression, Encoding};
+use parquet::basic::{Compression, Encoding, Type as PhysicalType};
 use parquet::column::page::{CompressedPage, Page, PageWriter};
+use parquet::column::reader::{ColumnReaderImpl, get_typed_column_reader};
 use parquet::column::writer::ColumnCloseResult;
+use parquet::data_type::{BoolType, ByteArray, ByteArrayType, DataType, DoubleType, Int64Type};
 use parquet::errors::ParquetError;
 use parquet::file::metadata::ColumnChunkMetaData;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::file::reader::{FileReader, RowGroupReader, SerializedFileReader};
 use parquet::file::writer::{
     SerializedFileWriter, SerializedPageWriter, SerializedRowGroupWriter, TrackedWrite,
 };
-use parquet::schema::types::{ColumnDescPtr, SchemaDescriptor};
+use parquet::schema::types::{ColumnDescPtr, SchemaDescPtr, SchemaDescriptor};
 
 use crate::scenario::{ObjectState, ObjectType, Scenario, Track, TrackCategory};
 
@@ -68,33 +64,38 @@ pub const COLUMNS: [&str; 18] = [
     "slice_id",
 ];
 
-/// The arrow schema of an AV2 scenario parquet file: the columns of [`COLUMNS`] with
-/// the types and nullability of the real files.
-pub fn scenario_schema() -> SchemaRef {
-    static SCHEMA: OnceLock<SchemaRef> = OnceLock::new();
+/// The parquet schema of an AV2 scenario parquet file: the columns of [`COLUMNS`] with
+/// the physical and logical types and the nullability of the real files (every column
+/// optional; strings UTF-8 byte arrays, integers int64, `map_id` unsigned int64, the
+/// timestamps and the states doubles).
+pub fn scenario_schema() -> SchemaDescPtr {
+    static SCHEMA: OnceLock<SchemaDescPtr> = OnceLock::new();
     SCHEMA
         .get_or_init(|| {
-            let field = |name: &str, data_type: DataType| Field::new(name, data_type, true);
-            Arc::new(Schema::new(vec![
-                field("observed", DataType::Boolean),
-                field("track_id", DataType::Utf8),
-                field("object_type", DataType::Utf8),
-                field("object_category", DataType::Int64),
-                field("timestep", DataType::Int64),
-                field("position_x", DataType::Float64),
-                field("position_y", DataType::Float64),
-                field("heading", DataType::Float64),
-                field("velocity_x", DataType::Float64),
-                field("velocity_y", DataType::Float64),
-                field("scenario_id", DataType::Utf8),
-                field("start_timestamp", DataType::Float64),
-                field("end_timestamp", DataType::Float64),
-                field("num_timestamps", DataType::Int64),
-                field("focal_track_id", DataType::Utf8),
-                field("city", DataType::Utf8),
-                field("map_id", DataType::UInt64),
-                field("slice_id", DataType::Utf8),
-            ]))
+            let message = "message schema {
+                OPTIONAL BOOLEAN observed;
+                OPTIONAL BYTE_ARRAY track_id (STRING);
+                OPTIONAL BYTE_ARRAY object_type (STRING);
+                OPTIONAL INT64 object_category;
+                OPTIONAL INT64 timestep;
+                OPTIONAL DOUBLE position_x;
+                OPTIONAL DOUBLE position_y;
+                OPTIONAL DOUBLE heading;
+                OPTIONAL DOUBLE velocity_x;
+                OPTIONAL DOUBLE velocity_y;
+                OPTIONAL BYTE_ARRAY scenario_id (STRING);
+                OPTIONAL DOUBLE start_timestamp;
+                OPTIONAL DOUBLE end_timestamp;
+                OPTIONAL INT64 num_timestamps;
+                OPTIONAL BYTE_ARRAY focal_track_id (STRING);
+                OPTIONAL BYTE_ARRAY city (STRING);
+                OPTIONAL INT64 map_id (INTEGER(64, false));
+                OPTIONAL BYTE_ARRAY slice_id (STRING);
+            }";
+            // A constant of this file: the tests parse it (`the_schema_parses`).
+            let root = parquet::schema::parser::parse_message_type(message)
+                .expect("the scenario schema is valid parquet schema text");
+            Arc::new(SchemaDescriptor::new(Arc::new(root)))
         })
         .clone()
 }
@@ -118,13 +119,35 @@ pub enum ReadScenarioError {
         /// The cause.
         source: parquet::errors::ParquetError,
     },
-    /// A batch of rows could not be decoded.
-    #[error("scenario file {path}: cannot decode rows: {source}")]
-    Arrow {
+    /// A column of a row group could not be decoded.
+    #[error(
+        "scenario file {path}: row group {row_group}: cannot decode column `{column}`: {source}"
+    )]
+    Decode {
         /// The file.
         path: PathBuf,
+        /// Row group index.
+        row_group: usize,
+        /// The column.
+        column: &'static str,
         /// The cause.
-        source: arrow_schema::ArrowError,
+        source: parquet::errors::ParquetError,
+    },
+    /// A column of a row group has fewer rows than the row group.
+    #[error(
+        "scenario file {path}: row group {row_group}: column `{column}` ends after {rows} rows, the row group has {expected}"
+    )]
+    ShortColumn {
+        /// The file.
+        path: PathBuf,
+        /// Row group index.
+        row_group: usize,
+        /// The column.
+        column: &'static str,
+        /// Rows the column has.
+        rows: usize,
+        /// Rows the row group claims.
+        expected: usize,
     },
     /// A column is missing.
     #[error("scenario file {path} has no column `{column}`")]
@@ -141,10 +164,10 @@ pub enum ReadScenarioError {
         path: PathBuf,
         /// The column.
         column: &'static str,
-        /// The type in the file.
-        found: DataType,
-        /// The AV2 type.
-        expected: DataType,
+        /// The type in the file (physical, and `nested` for a repeated or nested one).
+        found: String,
+        /// The AV2 type (physical).
+        expected: PhysicalType,
     },
     /// A value is null.
     #[error("scenario file {path}: column `{column}` is null at row {row}")]
@@ -315,129 +338,276 @@ pub enum WriteScenarioError {
     },
 }
 
-/// One string column, either arrow string layout.
-enum Strings<'a> {
-    Small(&'a StringArray),
-    Large(&'a LargeStringArray),
+/// Rows decoded at a time from every column.
+const BATCH_ROWS: usize = 8192;
+
+/// Where each column of the AV2 schema is in a file's parquet schema; `map_id` and
+/// `slice_id` may be missing (older files).
+struct Layout {
+    /// Leaf column index of each of [`COLUMNS`], `None` where the file lacks it.
+    index: [Option<usize>; COLUMNS.len()],
 }
 
-impl Strings<'_> {
-    fn get(&self, row: usize) -> Option<&str> {
-        match self {
-            Strings::Small(a) => (!a.is_null(row)).then(|| a.value(row)),
-            Strings::Large(a) => (!a.is_null(row)).then(|| a.value(row)),
+impl Layout {
+    /// Finds the columns by name and checks their physical types; nested or repeated
+    /// columns are refused.
+    fn new(path: &Path, schema: &SchemaDescriptor) -> Result<Layout, ReadScenarioError> {
+        let expected = scenario_schema();
+        let mut index = [None; COLUMNS.len()];
+        for (i, name) in COLUMNS.iter().enumerate() {
+            let want = expected.column(i).physical_type();
+            let found = schema
+                .columns()
+                .iter()
+                .position(|c| c.path().parts().first().map(String::as_str) == Some(name));
+            let Some(j) = found else {
+                if matches!(*name, "map_id" | "slice_id") {
+                    continue;
+                }
+                return Err(ReadScenarioError::MissingColumn {
+                    path: path.to_path_buf(),
+                    column: name,
+                });
+            };
+            let column = schema.column(j);
+            let flat = column.path().parts().len() == 1
+                && column.max_rep_level() == 0
+                && column.max_def_level() <= 1;
+            if !flat || column.physical_type() != want {
+                return Err(ReadScenarioError::ColumnType {
+                    path: path.to_path_buf(),
+                    column: name,
+                    found: if flat {
+                        column.physical_type().to_string()
+                    } else {
+                        format!("nested {}", column.physical_type())
+                    },
+                    expected: want,
+                });
+            }
+            index[i] = Some(j);
         }
+        Ok(Layout { index })
     }
 }
 
-/// The columns of one record batch, typed.
-struct Columns<'a> {
-    observed: &'a BooleanArray,
-    track_id: Strings<'a>,
-    object_type: Strings<'a>,
-    object_category: &'a Int64Array,
-    timestep: &'a Int64Array,
-    position_x: &'a Float64Array,
-    position_y: &'a Float64Array,
-    heading: &'a Float64Array,
-    velocity_x: &'a Float64Array,
-    velocity_y: &'a Float64Array,
-    scenario_id: Strings<'a>,
-    start_timestamp: &'a Float64Array,
-    end_timestamp: &'a Float64Array,
-    num_timestamps: &'a Int64Array,
-    focal_track_id: Strings<'a>,
-    city: Strings<'a>,
-    map_id: Option<&'a UInt64Array>,
-    slice_id: Option<Strings<'a>>,
+/// One column of a row group, decoded a batch of rows at a time: each row's value, or
+/// `None` for a null.
+struct ColumnCursor<T: DataType> {
+    name: &'static str,
+    reader: ColumnReaderImpl<T>,
+    defs: Vec<i16>,
+    values: Vec<T::T>,
+    /// Per row of the batch: the index of its value in `values`, `None` when null.
+    rows: Vec<Option<u32>>,
 }
 
-fn column<'a>(
-    batch: &'a RecordBatch,
-    path: &Path,
-    name: &'static str,
-) -> Result<&'a ArrayRef, ReadScenarioError> {
-    batch
-        .column_by_name(name)
-        .ok_or_else(|| ReadScenarioError::MissingColumn {
-            path: path.to_path_buf(),
-            column: name,
+impl<T: DataType> ColumnCursor<T> {
+    fn open(
+        path: &Path,
+        group: &dyn RowGroupReader,
+        row_group: usize,
+        layout: &Layout,
+        name: &'static str,
+    ) -> Result<Option<ColumnCursor<T>>, ReadScenarioError> {
+        let Some(i) = COLUMNS.iter().position(|c| *c == name) else {
+            return Ok(None);
+        };
+        let Some(j) = layout.index[i] else {
+            return Ok(None);
+        };
+        let reader = group
+            .get_column_reader(j)
+            .map_err(|source| ReadScenarioError::Decode {
+                path: path.to_path_buf(),
+                row_group,
+                column: name,
+                source,
+            })?;
+        // The layout checked the physical type, so this is the reader's own type.
+        Ok(Some(ColumnCursor {
+            name,
+            reader: get_typed_column_reader::<T>(reader),
+            defs: Vec::new(),
+            values: Vec::new(),
+            rows: Vec::new(),
+        }))
+    }
+
+    /// Like [`ColumnCursor::open`], for a column every file has.
+    fn open_required(
+        path: &Path,
+        group: &dyn RowGroupReader,
+        row_group: usize,
+        layout: &Layout,
+        name: &'static str,
+    ) -> Result<ColumnCursor<T>, ReadScenarioError> {
+        ColumnCursor::open(path, group, row_group, layout, name)?.ok_or_else(|| {
+            ReadScenarioError::MissingColumn {
+                path: path.to_path_buf(),
+                column: name,
+            }
         })
-}
-
-fn typed<'a, T: 'static>(
-    batch: &'a RecordBatch,
-    path: &Path,
-    name: &'static str,
-    expected: DataType,
-) -> Result<&'a T, ReadScenarioError> {
-    let array = column(batch, path, name)?;
-    array
-        .as_any()
-        .downcast_ref::<T>()
-        .ok_or_else(|| ReadScenarioError::ColumnType {
-            path: path.to_path_buf(),
-            column: name,
-            found: array.data_type().clone(),
-            expected,
-        })
-}
-
-fn strings<'a>(
-    batch: &'a RecordBatch,
-    path: &Path,
-    name: &'static str,
-) -> Result<Strings<'a>, ReadScenarioError> {
-    let array = column(batch, path, name)?;
-    if let Some(a) = array.as_any().downcast_ref::<StringArray>() {
-        return Ok(Strings::Small(a));
     }
-    if let Some(a) = array.as_any().downcast_ref::<LargeStringArray>() {
-        return Ok(Strings::Large(a));
+
+    /// Decodes the next `rows` rows (the previous batch is dropped).
+    fn next_batch(
+        &mut self,
+        path: &Path,
+        row_group: usize,
+        rows: usize,
+        expected: usize,
+        before: usize,
+    ) -> Result<(), ReadScenarioError> {
+        self.defs.clear();
+        self.values.clear();
+        self.rows.clear();
+        let (records, values, levels) = self
+            .reader
+            .read_records(rows, Some(&mut self.defs), None, &mut self.values)
+            .map_err(|source| ReadScenarioError::Decode {
+                path: path.to_path_buf(),
+                row_group,
+                column: self.name,
+                source,
+            })?;
+        if records != rows || values > rows {
+            return Err(ReadScenarioError::ShortColumn {
+                path: path.to_path_buf(),
+                row_group,
+                column: self.name,
+                rows: before + records,
+                expected,
+            });
+        }
+        if levels == 0 {
+            // A required column: every row has a value.
+            self.rows.extend((0..rows as u32).map(Some));
+        } else {
+            let mut next = 0u32;
+            for &d in &self.defs[..levels.min(self.defs.len())] {
+                if d > 0 {
+                    self.rows.push(Some(next));
+                    next += 1;
+                } else {
+                    self.rows.push(None);
+                }
+            }
+            if self.rows.len() != rows || next as usize != values {
+                return Err(ReadScenarioError::ShortColumn {
+                    path: path.to_path_buf(),
+                    row_group,
+                    column: self.name,
+                    rows: before + self.rows.len().min(rows),
+                    expected,
+                });
+            }
+        }
+        Ok(())
     }
-    Err(ReadScenarioError::ColumnType {
-        path: path.to_path_buf(),
-        column: name,
-        found: array.data_type().clone(),
-        expected: DataType::Utf8,
-    })
+
+    /// The value of a row of the batch, `None` for a null.
+    fn get(&self, row: usize) -> Option<&T::T> {
+        let i = (*self.rows.get(row)?)?;
+        self.values.get(i as usize)
+    }
 }
 
-impl<'a> Columns<'a> {
-    fn new(batch: &'a RecordBatch, path: &Path) -> Result<Columns<'a>, ReadScenarioError> {
-        let ints = |name| typed::<Int64Array>(batch, path, name, DataType::Int64);
-        let floats = |name| typed::<Float64Array>(batch, path, name, DataType::Float64);
+/// The columns of one row group, typed.
+struct Columns {
+    observed: ColumnCursor<BoolType>,
+    track_id: ColumnCursor<ByteArrayType>,
+    object_type: ColumnCursor<ByteArrayType>,
+    object_category: ColumnCursor<Int64Type>,
+    timestep: ColumnCursor<Int64Type>,
+    position_x: ColumnCursor<DoubleType>,
+    position_y: ColumnCursor<DoubleType>,
+    heading: ColumnCursor<DoubleType>,
+    velocity_x: ColumnCursor<DoubleType>,
+    velocity_y: ColumnCursor<DoubleType>,
+    scenario_id: ColumnCursor<ByteArrayType>,
+    start_timestamp: ColumnCursor<DoubleType>,
+    end_timestamp: ColumnCursor<DoubleType>,
+    num_timestamps: ColumnCursor<Int64Type>,
+    focal_track_id: ColumnCursor<ByteArrayType>,
+    city: ColumnCursor<ByteArrayType>,
+    map_id: Option<ColumnCursor<Int64Type>>,
+    slice_id: Option<ColumnCursor<ByteArrayType>>,
+}
+
+impl Columns {
+    fn open(
+        path: &Path,
+        group: &dyn RowGroupReader,
+        row_group: usize,
+        layout: &Layout,
+    ) -> Result<Columns, ReadScenarioError> {
+        macro_rules! required {
+            ($name:literal) => {
+                ColumnCursor::open_required(path, group, row_group, layout, $name)?
+            };
+        }
         Ok(Columns {
-            observed: typed::<BooleanArray>(batch, path, "observed", DataType::Boolean)?,
-            track_id: strings(batch, path, "track_id")?,
-            object_type: strings(batch, path, "object_type")?,
-            object_category: ints("object_category")?,
-            timestep: ints("timestep")?,
-            position_x: floats("position_x")?,
-            position_y: floats("position_y")?,
-            heading: floats("heading")?,
-            velocity_x: floats("velocity_x")?,
-            velocity_y: floats("velocity_y")?,
-            scenario_id: strings(batch, path, "scenario_id")?,
-            start_timestamp: floats("start_timestamp")?,
-            end_timestamp: floats("end_timestamp")?,
-            num_timestamps: ints("num_timestamps")?,
-            focal_track_id: strings(batch, path, "focal_track_id")?,
-            city: strings(batch, path, "city")?,
-            map_id: match batch.column_by_name("map_id") {
-                Some(_) => Some(typed::<UInt64Array>(
-                    batch,
-                    path,
-                    "map_id",
-                    DataType::UInt64,
-                )?),
-                None => None,
-            },
-            slice_id: match batch.column_by_name("slice_id") {
-                Some(_) => Some(strings(batch, path, "slice_id")?),
-                None => None,
-            },
+            observed: required!("observed"),
+            track_id: required!("track_id"),
+            object_type: required!("object_type"),
+            object_category: required!("object_category"),
+            timestep: required!("timestep"),
+            position_x: required!("position_x"),
+            position_y: required!("position_y"),
+            heading: required!("heading"),
+            velocity_x: required!("velocity_x"),
+            velocity_y: required!("velocity_y"),
+            scenario_id: required!("scenario_id"),
+            start_timestamp: required!("start_timestamp"),
+            end_timestamp: required!("end_timestamp"),
+            num_timestamps: required!("num_timestamps"),
+            focal_track_id: required!("focal_track_id"),
+            city: required!("city"),
+            map_id: ColumnCursor::open(path, group, row_group, layout, "map_id")?,
+            slice_id: ColumnCursor::open(path, group, row_group, layout, "slice_id")?,
         })
+    }
+
+    /// Decodes the next `rows` rows of every column.
+    fn next_batch(
+        &mut self,
+        path: &Path,
+        row_group: usize,
+        rows: usize,
+        expected: usize,
+        before: usize,
+    ) -> Result<(), ReadScenarioError> {
+        macro_rules! each {
+            ($($c:ident),*) => {
+                $(self.$c.next_batch(path, row_group, rows, expected, before)?;)*
+            };
+        }
+        each!(
+            observed,
+            track_id,
+            object_type,
+            object_category,
+            timestep,
+            position_x,
+            position_y,
+            heading,
+            velocity_x,
+            velocity_y,
+            scenario_id,
+            start_timestamp,
+            end_timestamp,
+            num_timestamps,
+            focal_track_id,
+            city
+        );
+        if let Some(c) = &mut self.map_id {
+            c.next_batch(path, row_group, rows, expected, before)?;
+        }
+        if let Some(c) = &mut self.slice_id {
+            c.next_batch(path, row_group, rows, expected, before)?;
+        }
+        Ok(())
     }
 }
 
@@ -465,34 +635,51 @@ impl RowReader<'_> {
         }
     }
 
-    fn string<'s>(
+    fn value<'c, T: DataType>(
         &self,
-        array: &'s Strings<'_>,
+        cursor: &'c ColumnCursor<T>,
         row: usize,
-        column: &'static str,
-    ) -> Result<&'s str, ReadScenarioError> {
-        array.get(row).ok_or_else(|| self.null(column))
+    ) -> Result<&'c T::T, ReadScenarioError> {
+        cursor.get(row).ok_or_else(|| self.null(cursor.name))
     }
 
-    fn int(
+    fn text<'c>(
         &self,
-        array: &Int64Array,
-        row: usize,
+        bytes: &'c ByteArray,
         column: &'static str,
-    ) -> Result<i64, ReadScenarioError> {
-        if array.is_null(row) {
-            return Err(self.null(column));
-        }
-        Ok(array.value(row))
+    ) -> Result<&'c str, ReadScenarioError> {
+        bytes
+            .as_utf8()
+            .map_err(|_| self.bad(column, "not UTF-8".to_string()))
+    }
+
+    fn string<'c>(
+        &self,
+        cursor: &'c ColumnCursor<ByteArrayType>,
+        row: usize,
+    ) -> Result<&'c str, ReadScenarioError> {
+        self.text(self.value(cursor, row)?, cursor.name)
+    }
+
+    fn int(&self, cursor: &ColumnCursor<Int64Type>, row: usize) -> Result<i64, ReadScenarioError> {
+        self.value(cursor, row).copied()
+    }
+
+    fn float(
+        &self,
+        cursor: &ColumnCursor<DoubleType>,
+        row: usize,
+    ) -> Result<f64, ReadScenarioError> {
+        self.value(cursor, row).copied()
     }
 
     fn timestamp(
         &self,
-        array: &Float64Array,
+        cursor: &ColumnCursor<DoubleType>,
         row: usize,
-        column: &'static str,
     ) -> Result<i64, ReadScenarioError> {
-        let value = self.float(array, row, column)?;
+        let column = cursor.name;
+        let value = self.float(cursor, row)?;
         if !value.is_finite() || value.fract() != 0.0 {
             return Err(self.bad(
                 column,
@@ -506,18 +693,6 @@ impl RowReader<'_> {
             ));
         }
         Ok(value as i64)
-    }
-
-    fn float(
-        &self,
-        array: &Float64Array,
-        row: usize,
-        column: &'static str,
-    ) -> Result<f64, ReadScenarioError> {
-        if array.is_null(row) {
-            return Err(self.null(column));
-        }
-        Ok(array.value(row))
     }
 }
 
@@ -628,153 +803,105 @@ fn read_bounded<R: parquet::file::reader::ChunkReader + 'static>(
         rows,
         max: bounds.max_rows,
     };
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|source| {
-        ReadScenarioError::Parquet {
-            path: path.to_path_buf(),
-            source,
-        }
+    let reader = SerializedFileReader::new(file).map_err(|source| ReadScenarioError::Parquet {
+        path: path.to_path_buf(),
+        source,
     })?;
     // What the footer claims first (nothing decoded yet), what is decoded below.
-    check_column_chunks(path, builder.metadata(), bytes)?;
-    let claimed = builder.metadata().file_metadata().num_rows();
+    let metadata = reader.metadata();
+    check_column_chunks(path, metadata, bytes)?;
+    let claimed = metadata.file_metadata().num_rows();
     if u64::try_from(claimed).is_ok_and(|n| n > bounds.max_rows as u64) {
         return Err(too_many_rows(claimed as u64));
     }
-    let reader =
-        builder
-            .with_batch_size(8192)
-            .build()
-            .map_err(|source| ReadScenarioError::Parquet {
-                path: path.to_path_buf(),
-                source,
-            })?;
+    let layout = Layout::new(path, metadata.file_metadata().schema_descr())?;
     let mut header: Option<Scenario> = None;
     let mut tracks: Vec<Track> = Vec::new();
     let mut index: HashMap<String, usize> = HashMap::new();
     let mut base_row = 0usize;
-    for batch in reader {
-        let batch = batch.map_err(|source| ReadScenarioError::Arrow {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        if base_row + batch.num_rows() > bounds.max_rows {
-            return Err(too_many_rows((base_row + batch.num_rows()) as u64));
-        }
-        let c = Columns::new(&batch, path)?;
-        for row in 0..batch.num_rows() {
-            let r = RowReader {
-                path,
-                row: base_row + row,
-            };
-            if header.is_none() {
-                let num = r.int(c.num_timestamps, row, "num_timestamps")?;
-                let num = usize::try_from(num)
+    for g in 0..reader.num_row_groups() {
+        let group_rows = metadata.row_group(g).num_rows();
+        let group_rows = usize::try_from(group_rows)
+            .ok()
+            .filter(|n| base_row + n <= bounds.max_rows)
+            .ok_or_else(|| too_many_rows(group_rows.max(0) as u64 + base_row as u64))?;
+        let group = reader
+            .get_row_group(g)
+            .map_err(|source| ReadScenarioError::Parquet {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        let mut c = Columns::open(path, group.as_ref(), g, &layout)?;
+        let mut done = 0usize;
+        while done < group_rows {
+            let batch = (group_rows - done).min(BATCH_ROWS);
+            c.next_batch(path, g, batch, group_rows, done)?;
+            for row in 0..batch {
+                let r = RowReader {
+                    path,
+                    row: base_row + done + row,
+                };
+                if header.is_none() {
+                    header = Some(read_header(&r, &c, row, bounds)?);
+                }
+                let num_timestamps = header.as_ref().map_or(0, |h| h.num_timestamps);
+                let observed = *r.value(&c.observed, row)?;
+                let timestep = r.int(&c.timestep, row)?;
+                let timestep = usize::try_from(timestep)
                     .ok()
-                    .filter(|n| *n <= bounds.max_steps)
+                    .filter(|t| *t < num_timestamps)
                     .ok_or_else(|| {
                         r.bad(
-                            "num_timestamps",
-                            format!("{num} is outside 0..={}", bounds.max_steps),
+                            "timestep",
+                            format!("{timestep} is outside 0..{num_timestamps}"),
                         )
                     })?;
-                let start_timestamp = r.timestamp(c.start_timestamp, row, "start_timestamp")?;
-                let end_timestamp = r.timestamp(c.end_timestamp, row, "end_timestamp")?;
-                // Both lie in 0..=2^62: the difference cannot overflow.
-                let span = end_timestamp - start_timestamp;
-                if !(0..=bounds.max_span_ns).contains(&span) {
-                    return Err(r.bad(
-                        "end_timestamp",
-                        format!(
-                            "{end_timestamp} ns is {span} ns after start_timestamp, outside 0..={} ns",
-                            bounds.max_span_ns
-                        ),
-                    ));
-                }
-                header = Some(Scenario {
-                    scenario_id: r.string(&c.scenario_id, row, "scenario_id")?.to_string(),
-                    city: r.string(&c.city, row, "city")?.to_string(),
-                    focal_track_id: r
-                        .string(&c.focal_track_id, row, "focal_track_id")?
-                        .to_string(),
-                    start_timestamp,
-                    end_timestamp,
-                    num_timestamps: num,
-                    map_id: c
-                        .map_id
-                        .and_then(|a| (!a.is_null(row)).then(|| a.value(row))),
-                    slice_id: c
-                        .slice_id
-                        .as_ref()
-                        .and_then(|a| a.get(row))
-                        .map(str::to_string),
-                    tracks: Vec::new(),
-                });
-            }
-            let num_timestamps = header.as_ref().map_or(0, |h| h.num_timestamps);
-            if c.observed.is_null(row) {
-                return Err(r.null("observed"));
-            }
-            let observed = c.observed.value(row);
-            let timestep = r.int(c.timestep, row, "timestep")?;
-            let timestep = usize::try_from(timestep)
-                .ok()
-                .filter(|t| *t < num_timestamps)
-                .ok_or_else(|| {
-                    r.bad(
-                        "timestep",
-                        format!("{timestep} is outside 0..{num_timestamps}"),
-                    )
-                })?;
-            let state = ObjectState {
-                observed,
-                timestep,
-                position: [
-                    r.float(c.position_x, row, "position_x")?,
-                    r.float(c.position_y, row, "position_y")?,
-                ],
-                heading: r.float(c.heading, row, "heading")?,
-                velocity: [
-                    r.float(c.velocity_x, row, "velocity_x")?,
-                    r.float(c.velocity_y, row, "velocity_y")?,
-                ],
-            };
-            let track_id = r.string(&c.track_id, row, "track_id")?;
-            match index.get(track_id) {
-                Some(&i) => tracks[i].object_states.push(state),
-                None => {
-                    if tracks.len() >= bounds.max_tracks {
-                        return Err(ReadScenarioError::TooManyTracks {
-                            path: path.to_path_buf(),
-                            row: base_row + row,
+                let state = ObjectState {
+                    observed,
+                    timestep,
+                    position: [r.float(&c.position_x, row)?, r.float(&c.position_y, row)?],
+                    heading: r.float(&c.heading, row)?,
+                    velocity: [r.float(&c.velocity_x, row)?, r.float(&c.velocity_y, row)?],
+                };
+                let track_id = r.string(&c.track_id, row)?;
+                match index.get(track_id) {
+                    Some(&i) => tracks[i].object_states.push(state),
+                    None => {
+                        if tracks.len() >= bounds.max_tracks {
+                            return Err(ReadScenarioError::TooManyTracks {
+                                path: path.to_path_buf(),
+                                row: r.row,
+                                track_id: track_id.to_string(),
+                                max: bounds.max_tracks,
+                            });
+                        }
+                        let type_name = r.string(&c.object_type, row)?;
+                        let object_type = ObjectType::parse(type_name).ok_or_else(|| {
+                            r.bad(
+                                "object_type",
+                                format!("`{type_name}` is not an AV2 object type"),
+                            )
+                        })?;
+                        let code = r.int(&c.object_category, row)?;
+                        let category = TrackCategory::from_code(code).ok_or_else(|| {
+                            r.bad(
+                                "object_category",
+                                format!("{code} is not a track category (0 to 3)"),
+                            )
+                        })?;
+                        index.insert(track_id.to_string(), tracks.len());
+                        tracks.push(Track {
                             track_id: track_id.to_string(),
-                            max: bounds.max_tracks,
+                            object_type,
+                            category,
+                            object_states: vec![state],
                         });
                     }
-                    let type_name = r.string(&c.object_type, row, "object_type")?;
-                    let object_type = ObjectType::parse(type_name).ok_or_else(|| {
-                        r.bad(
-                            "object_type",
-                            format!("`{type_name}` is not an AV2 object type"),
-                        )
-                    })?;
-                    let code = r.int(c.object_category, row, "object_category")?;
-                    let category = TrackCategory::from_code(code).ok_or_else(|| {
-                        r.bad(
-                            "object_category",
-                            format!("{code} is not a track category (0 to 3)"),
-                        )
-                    })?;
-                    index.insert(track_id.to_string(), tracks.len());
-                    tracks.push(Track {
-                        track_id: track_id.to_string(),
-                        object_type,
-                        category,
-                        object_states: vec![state],
-                    });
                 }
             }
+            done += batch;
         }
-        base_row += batch.num_rows();
+        base_row += group_rows;
     }
     let Some(mut scenario) = header else {
         return Err(ReadScenarioError::Empty {
@@ -799,30 +926,77 @@ fn read_bounded<R: parquet::file::reader::ChunkReader + 'static>(
     Ok(scenario)
 }
 
+/// The scenario's own fields (ids, time span, steps), from its first row.
+fn read_header(
+    r: &RowReader<'_>,
+    c: &Columns,
+    row: usize,
+    bounds: &ScenarioBounds,
+) -> Result<Scenario, ReadScenarioError> {
+    let num = r.int(&c.num_timestamps, row)?;
+    let num = usize::try_from(num)
+        .ok()
+        .filter(|n| *n <= bounds.max_steps)
+        .ok_or_else(|| {
+            r.bad(
+                "num_timestamps",
+                format!("{num} is outside 0..={}", bounds.max_steps),
+            )
+        })?;
+    let start_timestamp = r.timestamp(&c.start_timestamp, row)?;
+    let end_timestamp = r.timestamp(&c.end_timestamp, row)?;
+    // Both lie in 0..=2^62: the difference cannot overflow.
+    let span = end_timestamp - start_timestamp;
+    if !(0..=bounds.max_span_ns).contains(&span) {
+        return Err(r.bad(
+            "end_timestamp",
+            format!(
+                "{end_timestamp} ns is {span} ns after start_timestamp, outside 0..={} ns",
+                bounds.max_span_ns
+            ),
+        ));
+    }
+    let slice_id = match &c.slice_id {
+        Some(cursor) => match cursor.get(row) {
+            Some(bytes) => Some(r.text(bytes, cursor.name)?.to_string()),
+            None => None,
+        },
+        None => None,
+    };
+    Ok(Scenario {
+        scenario_id: r.string(&c.scenario_id, row)?.to_string(),
+        city: r.string(&c.city, row)?.to_string(),
+        focal_track_id: r.string(&c.focal_track_id, row)?.to_string(),
+        start_timestamp,
+        end_timestamp,
+        num_timestamps: num,
+        // Unsigned int64 is stored as int64's bits.
+        map_id: c
+            .map_id
+            .as_ref()
+            .and_then(|cursor| cursor.get(row))
+            .map(|v| *v as u64),
+        slice_id,
+        tracks: Vec::new(),
+    })
+}
+
 /// Writer settings: no statistics, no compression (the encodings below leave nothing
-/// for a codec to find but the noisy state doubles, where snappy finds nothing either),
-/// and the arrow schema of [`scenario_schema`] in the file metadata; with the parquet
-/// schema it converts to.
-fn writer_settings() -> Result<&'static (Arc<WriterProperties>, SchemaDescriptor), ParquetError> {
-    static SETTINGS: OnceLock<Result<(Arc<WriterProperties>, SchemaDescriptor), String>> =
-        OnceLock::new();
-    SETTINGS
+/// for a codec to find but the noisy state doubles, where snappy finds nothing either).
+fn writer_properties() -> Arc<WriterProperties> {
+    static PROPERTIES: OnceLock<Arc<WriterProperties>> = OnceLock::new();
+    PROPERTIES
         .get_or_init(|| {
-            let schema = scenario_schema();
-            let mut props = WriterProperties::builder()
-                .set_compression(Compression::UNCOMPRESSED)
-                .set_dictionary_enabled(false)
-                .set_statistics_enabled(EnabledStatistics::None)
-                .set_offset_index_disabled(true)
-                .build();
-            add_encoded_arrow_schema_to_metadata(&schema, &mut props);
-            let parquet_schema = ArrowSchemaConverter::new()
-                .convert(&schema)
-                .map_err(|e| e.to_string())?;
-            Ok((Arc::new(props), parquet_schema))
+            Arc::new(
+                WriterProperties::builder()
+                    .set_compression(Compression::UNCOMPRESSED)
+                    .set_dictionary_enabled(false)
+                    .set_statistics_enabled(EnabledStatistics::None)
+                    .set_offset_index_disabled(true)
+                    .build(),
+            )
         })
-        .as_ref()
-        .map_err(|e| ParquetError::General(e.clone()))
+        .clone()
 }
 
 /// Steps beyond which `timestep` is written plain rather than as a dictionary of steps.
@@ -1173,8 +1347,9 @@ fn write_file(
     rows: usize,
     file: &mut Vec<u8>,
 ) -> Result<(), ParquetError> {
-    let (props, schema) = writer_settings()?;
-    let mut writer = SerializedFileWriter::new(file, schema.root_schema_ptr(), props.clone())?;
+    let schema = scenario_schema();
+    let mut writer =
+        SerializedFileWriter::new(file, schema.root_schema_ptr(), writer_properties())?;
     let mut row_group = writer.next_row_group()?;
     for (i, chunk) in columns.into_iter().enumerate() {
         chunk.append_to(&mut row_group, schema.column(i), rows)?;
@@ -1305,17 +1480,46 @@ mod tests {
         assert_eq!(gt.len(), scene.agents.iter().filter(|a| a.predict).count());
     }
 
+    /// Names, physical and logical types and repetition of a file's columns.
+    fn columns_of(path: &Path) -> Vec<(String, PhysicalType, String, bool)> {
+        let reader = SerializedFileReader::new(File::open(path).unwrap()).unwrap();
+        reader
+            .metadata()
+            .file_metadata()
+            .schema_descr()
+            .columns()
+            .iter()
+            .map(|c| {
+                (
+                    c.name().to_string(),
+                    c.physical_type(),
+                    format!("{:?}", c.converted_type()),
+                    c.self_type().is_optional(),
+                )
+            })
+            .collect()
+    }
+
     #[test]
     fn the_real_schema_is_the_one_written() {
+        let expected: Vec<_> = scenario_schema()
+            .columns()
+            .iter()
+            .map(|c| {
+                (
+                    c.name().to_string(),
+                    c.physical_type(),
+                    format!("{:?}", c.converted_type()),
+                    c.self_type().is_optional(),
+                )
+            })
+            .collect();
+        let names: Vec<&str> = expected.iter().map(|c| c.0.as_str()).collect();
+        assert_eq!(names, COLUMNS);
         let Some(path) = real_scenario_file() else {
             return;
         };
-        let file = File::open(&path).unwrap();
-        let real = ParquetRecordBatchReaderBuilder::try_new(file).unwrap();
-        let real_fields = real.schema().fields().clone();
-        assert_eq!(real_fields, scenario_schema().fields().clone());
-        let names: Vec<&str> = real_fields.iter().map(|f| f.name().as_str()).collect();
-        assert_eq!(names, COLUMNS);
+        assert_eq!(columns_of(&path), expected);
     }
 
     #[test]
@@ -1329,24 +1533,80 @@ mod tests {
         write_scenario(&original, &out).unwrap();
         let copy = read_scenario(&out).unwrap();
         assert_eq!(copy, original);
-        let written = ParquetRecordBatchReaderBuilder::try_new(File::open(&out).unwrap()).unwrap();
-        let real = ParquetRecordBatchReaderBuilder::try_new(File::open(&path).unwrap()).unwrap();
-        assert_eq!(written.schema().fields(), real.schema().fields());
-        assert_eq!(
-            written.metadata().file_metadata().num_rows(),
-            real.metadata().file_metadata().num_rows()
-        );
-        // Physical parquet schema as well (types, logical types, repetition).
-        let physical = |b: &ParquetRecordBatchReaderBuilder<File>| {
-            b.metadata()
+        assert_eq!(columns_of(&out), columns_of(&path));
+        let rows = |p: &Path| {
+            SerializedFileReader::new(File::open(p).unwrap())
+                .unwrap()
+                .metadata()
                 .file_metadata()
-                .schema_descr()
-                .columns()
-                .iter()
-                .map(|c| (c.name().to_string(), c.physical_type(), c.converted_type()))
-                .collect::<Vec<_>>()
+                .num_rows()
         };
-        assert_eq!(physical(&written), physical(&real));
+        assert_eq!(rows(&out), rows(&path));
+    }
+
+    #[test]
+    fn columns_of_another_type_or_nested_are_refused() {
+        let schema = |text: &str| {
+            SchemaDescriptor::new(Arc::new(
+                parquet::schema::parser::parse_message_type(text).unwrap(),
+            ))
+        };
+        let base = scenario_schema();
+        let path = Path::new("t.parquet");
+        assert!(Layout::new(path, &base).is_ok());
+        // `timestep` as a double.
+        let mut text = String::from("message schema {");
+        for c in base.columns() {
+            let ty = if c.name() == "timestep" {
+                "DOUBLE".to_string()
+            } else {
+                c.physical_type().to_string()
+            };
+            text.push_str(&format!("OPTIONAL {ty} {};", c.name()));
+        }
+        text.push('}');
+        let err = Layout::new(path, &schema(&text)).err().unwrap();
+        assert!(
+            matches!(
+                err,
+                ReadScenarioError::ColumnType {
+                    column: "timestep",
+                    expected: PhysicalType::INT64,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        // `city` repeated, and `heading` missing.
+        let mut nested = String::from("message schema {");
+        let mut missing = String::from("message schema {");
+        for c in base.columns() {
+            let ty = c.physical_type();
+            let rep = if c.name() == "city" {
+                "REPEATED"
+            } else {
+                "OPTIONAL"
+            };
+            nested.push_str(&format!("{rep} {ty} {};", c.name()));
+            if c.name() != "heading" {
+                missing.push_str(&format!("OPTIONAL {ty} {};", c.name()));
+            }
+        }
+        nested.push('}');
+        missing.push('}');
+        let err = Layout::new(path, &schema(&nested)).err().unwrap();
+        assert!(err.to_string().contains("nested BYTE_ARRAY"), "{err}");
+        let err = Layout::new(path, &schema(&missing)).err().unwrap();
+        assert!(
+            matches!(
+                err,
+                ReadScenarioError::MissingColumn {
+                    column: "heading",
+                    ..
+                }
+            ),
+            "{err}"
+        );
     }
 
     #[test]
