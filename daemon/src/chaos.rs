@@ -58,10 +58,13 @@
 //!    heartbeat**: at most `scenes_received - sets_published - scenes_dropped` of that
 //!    heartbeat (received, neither answered nor dropped yet: the worker's slot and the
 //!    scene being predicted) of the rest; **last line of a killed publisher**: at most the
-//!    number of such lines among the rest (perhaps never sent).
-//! 5. **lost unaccounted**: what is left of U. A scene the daemon never saw because its
-//!    queue overflowed (`[ipc] scene_queue`), or an answer the soak's reader did not get,
-//!    lands here. It must be 0.
+//!    number of such lines among the rest (perhaps never sent); **missed and counted**:
+//!    at most that heartbeat's `scenes_missed` of the rest (scenes that never reached the
+//!    daemon, its scene queue overflowed while it was busy: `[ipc] scene_queue`, counted
+//!    from the gaps in each publisher's sequence numbers).
+//! 5. **lost unaccounted**: what is left of U. A scene lost without a count (one the
+//!    daemon never saw after the last one it received from that publisher), or an
+//!    answer the soak's reader did not get, lands here. It must be 0.
 //!
 //! Checks beside the rows: answers to scenes no publisher reported, scenes answered
 //! twice, counted drops not matched to an unanswered scene, and the sets a daemon counted
@@ -201,6 +204,8 @@ pub struct Accounting {
     pub in_pipeline: u64,
     /// Not answered, the last line of a killed publisher (perhaps never sent).
     pub cut_by_publisher_kill: u64,
+    /// Not answered, and counted in a daemon's `scenes_missed` (it never reached it).
+    pub missed_counted: u64,
     /// Not answered and not accounted for by anything above. Must be 0.
     pub lost_unaccounted: u64,
     /// Answers whose scene no publisher reported.
@@ -281,12 +286,13 @@ pub fn account(
         cut[k] += u64::from(s.cut);
     }
     for (k, d) in daemons.iter().enumerate() {
-        let (dropped, pending) = d.last.map_or((0, 0), |h| {
+        let (dropped, pending, missed) = d.last.map_or((0, 0, 0), |h| {
             (
                 h.scenes_dropped,
                 h.scenes_received
                     .saturating_sub(h.sets_published)
                     .saturating_sub(h.scenes_dropped),
+                h.scenes_missed,
             )
         });
         let mut rest = unanswered[k];
@@ -303,6 +309,9 @@ pub fn account(
         let cut_here = rest.min(cut[k]);
         a.cut_by_publisher_kill += cut_here;
         rest -= cut_here;
+        let missed_here = rest.min(missed);
+        a.missed_counted += missed_here;
+        rest -= missed_here;
         a.lost_unaccounted += rest;
         if let Some(h) = d.last {
             let seen = by_id
@@ -1329,6 +1338,10 @@ pub fn print_report(r: &ChaosReport) {
             "last line of a killed publisher, unanswered",
             a.cut_by_publisher_kill,
         ),
+        (
+            "missed (never reached the daemon) and counted",
+            a.missed_counted,
+        ),
         ("lost unaccounted", a.lost_unaccounted),
     ];
     for (name, n) in rows {
@@ -1505,6 +1518,7 @@ mod tests {
             + a.after_last_heartbeat
             + a.in_pipeline
             + a.cut_by_publisher_kill
+            + a.missed_counted
             + a.lost_unaccounted;
         assert_eq!(rows, a.published);
         // A scene sent while daemon 2 was starting (360 < 400) is no daemon's, unless
@@ -1522,6 +1536,14 @@ mod tests {
         scenes[11].cut = true;
         let a = account(&scenes, &answers, &daemons);
         assert_eq!((a.cut_by_publisher_kill, a.lost_unaccounted), (1, 0));
+        scenes[11].cut = false;
+        // Or daemon 2 counted it missed (its scene queue overflowed): accounted.
+        let mut missed = daemons;
+        let mut beat_missed = beat(990, 3, 2, 1);
+        beat_missed.scenes_missed = 1;
+        missed[1].last = Some(beat_missed);
+        let a = account(&scenes, &answers, &missed);
+        assert_eq!((a.missed_counted, a.lost_unaccounted), (1, 0));
         // The same sequence of another publisher is another scene; a second answer to
         // one scene is a duplicate.
         let mut twice = answers.to_vec();

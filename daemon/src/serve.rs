@@ -48,9 +48,10 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use lamp_predict::Predictor;
 use lamp_shared::{
-    AgentPrediction, AgentStatus, DaemonErrorCode, DaemonStatus, Histories, LatencySummary, MODES,
-    ModelId, PredictionHeader, PredictionSet, SceneHeader, SceneSnapshot, SceneStatus,
-    ServiceNames, StreamStamp, TargetSlot, Validated, Validator, model_id_bytes, monotonic_ns,
+    AgentPrediction, AgentStatus, DaemonErrorCode, DaemonStatus, Histories, LatencySummary,
+    MAX_TIME_SOURCES, MODES, ModelId, PredictionHeader, PredictionSet, SceneHeader, SceneSnapshot,
+    SceneStatus, ServiceNames, StreamStamp, TargetSlot, Validated, Validator, model_id_bytes,
+    monotonic_ns,
 };
 
 use crate::config::{LoopMode, ServeConfig};
@@ -188,6 +189,45 @@ pub fn init_logging() {
     set_log_level(LogLevel::Warn);
 }
 
+/// Each publisher's last sequence number, so that the scenes that never reached the
+/// daemon are counted (`scenes_missed`): iceoryx2's scene queue keeps the newest
+/// `[ipc] scene_queue` samples and overwrites older ones while the daemon is busy, which
+/// the subscriber is not told. A publisher numbers its scenes one after another
+/// (`lamp-client` does), so a jump from `n` to `n + 1 + k` between two scenes received
+/// from the same publisher (iceoryx2's id of the sending port, as time order uses) is
+/// `k` scenes missed. A number that does not increase (a publisher renumbering) starts
+/// the count again from there; scenes lost before a publisher's first received scene or
+/// after its last are not seen. At most [`MAX_TIME_SOURCES`] publishers are remembered,
+/// the one heard from least recently making room.
+#[derive(Debug, Default)]
+pub struct SequenceGaps {
+    /// (publisher, last sequence number, when heard from: a counter of observations).
+    sources: Vec<(u128, u64, u64)>,
+    observed: u64,
+}
+
+impl SequenceGaps {
+    /// Notes a scene `sequence` received from `source`; the scenes missed since its
+    /// last one.
+    pub fn observe(&mut self, source: u128, sequence: u64) -> u64 {
+        self.observed += 1;
+        let now = self.observed;
+        if let Some(entry) = self.sources.iter_mut().find(|e| e.0 == source) {
+            let missed = sequence.saturating_sub(entry.1).saturating_sub(1);
+            entry.1 = sequence;
+            entry.2 = now;
+            return missed;
+        }
+        let entry = (source, sequence, now);
+        if self.sources.len() < MAX_TIME_SOURCES {
+            self.sources.push(entry);
+        } else if let Some(oldest) = self.sources.iter_mut().min_by_key(|e| e.2) {
+            *oldest = entry;
+        }
+        0
+    }
+}
+
 /// Counters shared by the IPC thread and the workers.
 #[derive(Debug, Default)]
 pub struct Counters {
@@ -197,6 +237,8 @@ pub struct Counters {
     pub sets_published: AtomicU64,
     /// Scenes dropped because a newer one came first.
     pub scenes_dropped: AtomicU64,
+    /// Scenes that never reached the daemon (gaps in a publisher's sequence numbers).
+    pub scenes_missed: AtomicU64,
     /// Scenes answered with a status other than Ok.
     pub scenes_rejected: AtomicU64,
     /// Agents left out by validation.
@@ -233,6 +275,8 @@ pub struct ServeSummary {
     pub sets_published: u64,
     /// Scenes dropped (newest wins).
     pub scenes_dropped: u64,
+    /// Scenes that never reached the daemon (see [`SequenceGaps`]).
+    pub scenes_missed: u64,
     /// Scenes rejected.
     pub scenes_rejected: u64,
     /// Requests answered.
@@ -274,6 +318,7 @@ impl Shared {
             scenes_received: c.scenes_received.load(Ordering::Relaxed),
             sets_published: c.sets_published.load(Ordering::Relaxed),
             scenes_dropped: c.scenes_dropped.load(Ordering::Relaxed),
+            scenes_missed: c.scenes_missed.load(Ordering::Relaxed),
             scenes_rejected: c.scenes_rejected.load(Ordering::Relaxed),
             requests_answered: c.requests_answered.load(Ordering::Relaxed),
             worker_restarts: c.worker_restarts.load(Ordering::Relaxed),
@@ -1070,6 +1115,7 @@ pub fn serve_with(
         own_publisher,
         engine,
         stream: Validator::stream(config.validation_limits()),
+        gaps: SequenceGaps::default(),
         requests: Validator::independent(config.validation_limits()),
         job_tx,
         job_rx,
@@ -1207,6 +1253,8 @@ struct IpcLoop<'c> {
     own_publisher: SetPublisher,
     engine: Engine,
     stream: Validator,
+    /// Each publisher's last sequence number, for the scenes that never arrived.
+    gaps: SequenceGaps,
     requests: Validator,
     job_tx: Sender<Box<Job>>,
     job_rx: Receiver<Box<Job>>,
@@ -1371,6 +1419,17 @@ impl IpcLoop<'_> {
         }
     }
 
+    /// Counts the scenes of `source` that never arrived before `sequence`.
+    fn count_missed(&mut self, source: u128, sequence: u64) {
+        let missed = self.gaps.observe(source, sequence);
+        if missed > 0 {
+            self.shared
+                .counters
+                .scenes_missed
+                .fetch_add(missed, Ordering::Relaxed);
+        }
+    }
+
     fn counters_rejected(&self) {
         self.shared
             .counters
@@ -1388,11 +1447,21 @@ impl IpcLoop<'_> {
                         .counters
                         .scenes_received
                         .fetch_add(1, Ordering::Relaxed);
-                    if newest.replace(sample).is_some() {
+                    if let Some(older) = newest.replace(sample) {
                         self.shared
                             .counters
                             .scenes_dropped
                             .fetch_add(1, Ordering::Relaxed);
+                        // A dropped scene is never validated: its publisher and
+                        // sequence number are read here, once each.
+                        let source = older.header().publisher_id().value();
+                        let shared: *const SceneSnapshot = older.payload();
+                        // SAFETY: the sample is held; one volatile read of a plain u64
+                        // inside it (any bit pattern is a valid u64).
+                        let sequence = unsafe {
+                            std::ptr::read_volatile(std::ptr::addr_of!((*shared).header.sequence))
+                        };
+                        self.count_missed(source, sequence);
                     }
                 }
                 Ok(None) => break,
@@ -1438,6 +1507,7 @@ impl IpcLoop<'_> {
         };
         // Everything from here on comes from validation's one copy of the header.
         drop(sample);
+        self.count_missed(stamp.source, job.validated.header.sequence);
         self.shared
             .counters
             .agents_rejected
@@ -1708,6 +1778,7 @@ impl IpcLoop<'_> {
             worker_restarts: c.worker_restarts.load(Ordering::Relaxed),
             requests_refused: c.requests_refused.load(Ordering::Relaxed),
             last_error_time_ns: c.last_error_time_ns.load(Ordering::Relaxed),
+            scenes_missed: c.scenes_missed.load(Ordering::Relaxed),
         };
         if let Err(e) = self.services.status.send_copy(status) {
             tracing::warn!(error = ?e, "publishing the heartbeat failed");
@@ -1718,6 +1789,34 @@ impl IpcLoop<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sequence_gaps_count_the_scenes_between_two_received_ones_per_publisher() {
+        let mut gaps = SequenceGaps::default();
+        // A publisher's first scene is the start; 2 and 3 arrive, 4 to 6 never do.
+        assert_eq!(gaps.observe(1, 1), 0);
+        assert_eq!(gaps.observe(1, 2), 0);
+        assert_eq!(gaps.observe(1, 3), 0);
+        assert_eq!(gaps.observe(1, 7), 3);
+        // Another publisher numbering alike has its own count.
+        assert_eq!(gaps.observe(2, 1), 0);
+        assert_eq!(gaps.observe(2, 3), 1);
+        assert_eq!(gaps.observe(1, 8), 0);
+        // A number that does not increase starts again from there (nothing counted);
+        // an absurd jump saturates instead of wrapping.
+        assert_eq!(gaps.observe(1, 8), 0);
+        assert_eq!(gaps.observe(1, 2), 0);
+        assert_eq!(gaps.observe(1, 4), 1);
+        assert_eq!(gaps.observe(2, u64::MAX), u64::MAX - 4);
+        // Past MAX_TIME_SOURCES publishers, the one heard from least recently is
+        // forgotten: its next scene starts a new count.
+        for source in 100..100 + MAX_TIME_SOURCES as u128 {
+            assert_eq!(gaps.observe(source, 10), 0);
+        }
+        assert_eq!(gaps.sources.len(), MAX_TIME_SOURCES);
+        assert_eq!(gaps.observe(1, 50), 0);
+        assert_eq!(gaps.observe(1, 52), 1);
+    }
     use lamp_client::{Attachment, synthetic};
     use lamp_predict::PredictError;
     use lamp_shared::{FUTURE_STEPS, Scene, zeroed_box};

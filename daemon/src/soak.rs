@@ -502,6 +502,7 @@ fn soak(
         "published": get(&published, "published"),
         "daemon_scenes_received": final_status.map(|s| s.scenes_received),
         "daemon_scenes_dropped": final_status.map(|s| s.scenes_dropped),
+        "daemon_scenes_missed": final_status.map(|s| s.scenes_missed),
         "daemon_scenes_rejected": final_status.map(|s| s.scenes_rejected),
         "daemon_serve_p99_us": final_status.map(|s| s.serve_latency.p99_us),
         "planners": [plan1, plan2],
@@ -512,10 +513,11 @@ fn soak(
     });
     println!("soak report:");
     println!(
-        "  published {}  daemon received {}  dropped {}  rejected {}",
+        "  published {}  daemon received {}  dropped {}  missed {}  rejected {}",
         report["published"],
         report["daemon_scenes_received"],
         report["daemon_scenes_dropped"],
+        report["daemon_scenes_missed"],
         report["daemon_scenes_rejected"]
     );
     for (i, p) in report["planners"]

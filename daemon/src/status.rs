@@ -105,7 +105,7 @@ pub fn describe(namespace: &str, s: &DaemonStatus) -> String {
         "lampd in namespace {namespace:?}: alive\n\
          \x20 pid {}  model {}  mode {}  workers {}\n\
          \x20 heartbeat {} ({:.3} s ago)\n\
-         \x20 scenes: received {}  published {}  dropped {}  rejected {}  agents rejected {}  last sequence {}\n\
+         \x20 scenes: received {}  published {}  dropped {}  missed {}  rejected {}  agents rejected {}  last sequence {}\n\
          \x20 requests: answered {}  refused {}\n\
          \x20 workers restarted {}  last error {}\n\
          \x20 receive -> publish (us): p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  ({} sets)\n",
@@ -118,6 +118,7 @@ pub fn describe(namespace: &str, s: &DaemonStatus) -> String {
         s.scenes_received,
         s.sets_published,
         s.scenes_dropped,
+        s.scenes_missed,
         s.scenes_rejected,
         s.agents_rejected,
         s.last_sequence,
@@ -146,6 +147,7 @@ pub fn to_json(s: &DaemonStatus) -> serde_json::Value {
         "scenes_received": s.scenes_received,
         "sets_published": s.sets_published,
         "scenes_dropped": s.scenes_dropped,
+        "scenes_missed": s.scenes_missed,
         "scenes_rejected": s.scenes_rejected,
         "agents_rejected": s.agents_rejected,
         "requests_answered": s.requests_answered,

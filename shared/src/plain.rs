@@ -50,7 +50,7 @@ const _: () = assert!(
     core::mem::size_of::<PredictionSet>()
         == 96 + crate::MAX_AGENTS * core::mem::size_of::<WireAgentPrediction>()
 );
-const _: () = assert!(core::mem::size_of::<DaemonStatus>() == 168);
+const _: () = assert!(core::mem::size_of::<DaemonStatus>() == 176);
 
 /// A zeroed `T` on the heap (all zeros is a valid value of every [`Plain`] type).
 pub fn zeroed_box<T: Plain>() -> Box<T> {

@@ -467,7 +467,7 @@ impl DaemonErrorCode {
 /// The daemon's heartbeat on `<namespace>/status`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("lamp.status.v2")]
+#[type_name("lamp.status.v3")]
 pub struct DaemonStatus {
     /// Heartbeat counter, from 1.
     pub heartbeat: u64,
@@ -505,6 +505,11 @@ pub struct DaemonStatus {
     pub requests_refused: u64,
     /// When the last failure happened, `CLOCK_MONOTONIC` ns (0: none since start).
     pub last_error_time_ns: u64,
+    /// Scenes that never reached the daemon: gaps in a publisher's sequence numbers
+    /// between two scenes the daemon received (a scene queue that overflowed while the
+    /// daemon was busy, `[ipc] scene_queue`). Counted from the sequence numbers the
+    /// publishers stamp (one more per scene, as `lamp-client` numbers them).
+    pub scenes_missed: u64,
 }
 
 impl DaemonStatus {

@@ -65,6 +65,7 @@ fn a_chaos_soak_accounts_for_every_scene_and_survives_every_kind_of_restart() {
         + n(&a["after_last_heartbeat"])
         + n(&a["in_pipeline"])
         + n(&a["cut_by_publisher_kill"])
+        + n(&a["missed_counted"])
         + n(&a["lost_unaccounted"]);
     assert_eq!(rows, n(&a["published"]), "{}", out.stdout);
     // The faults came back with their codes.

@@ -327,3 +327,49 @@ fn a_128_agent_request_goes_through_a_worker_while_scenes_are_answered() {
         scenes.len()
     );
 }
+
+#[test]
+fn scenes_lost_to_a_full_scene_queue_are_counted_missed() {
+    let ns = Namespace::new("missed");
+    // The learned model predicting inline (no workers) on 128-agent scenes: the IPC
+    // thread is busy for tens of milliseconds a scene, while the publisher sends a
+    // burst far larger than the scene queue (`[ipc] scene_queue`, 64).
+    let _lampd = spawn_lampd(&ns, &["--predictor", "lamp", "--workers", "0"]).unwrap();
+    wait_for_daemon(&ns, UP).unwrap();
+    let lamp = Attachment::attach(&ns.settings).unwrap();
+    let publisher = lamp.scene_publisher().unwrap();
+    let reader = lamp.prediction_reader().unwrap();
+    let mut status = lamp.status_reader().unwrap();
+    let send = |seq: u64| {
+        let mut w = publisher.loan().unwrap();
+        w.set_header(seq, monotonic_ns(), 0);
+        synthetic::push_agents(&mut w, MAX_AGENTS, 1, 5.0 + seq as f64 * 0.1).unwrap();
+        w.publish().unwrap()
+    };
+    // The first scene is answered before the burst, so the daemon knows where the
+    // publisher's numbers start.
+    let first = reader.wait_for(send(1), LONG).unwrap();
+    assert_eq!(first.scene_status(), Some(SceneStatus::Ok));
+    let last = 300;
+    let mut newest = None;
+    for seq in 2..=last {
+        newest = Some(send(seq));
+    }
+    // The last scene always arrives (nothing overwrites it) and is answered.
+    let set = reader.wait_for(newest.unwrap(), LONG).unwrap();
+    assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+    // A heartbeat sent after that answer.
+    let mut s = status.wait_newer(0, LONG).unwrap();
+    while s.sets_published < 2 || s.time_ns <= set.header.finished_time_ns {
+        s = status.wait_newer(s.heartbeat, LONG).unwrap();
+    }
+    // Every scene published is received or counted missed, and every one received is
+    // answered or counted dropped.
+    assert!(s.scenes_missed > 0, "{s:?}");
+    assert_eq!(s.scenes_received + s.scenes_missed, last, "{s:?}");
+    assert_eq!(
+        s.sets_published + s.scenes_dropped,
+        s.scenes_received,
+        "{s:?}"
+    );
+}
