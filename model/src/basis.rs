@@ -312,7 +312,7 @@ impl FrenetRows {
                     let step = if product > SOFTPLUS_LINEAR_ABOVE {
                         logit[s] + base_minus_one.ln()
                     } else {
-                        product.ln_1p()
+                        ln_1p_fast(product)
                     };
                     travelled += step * SPEED_UNIT;
                     travel[s] = travelled;
@@ -335,12 +335,34 @@ impl FrenetRows {
     }
 }
 
+/// ln(1 + x) for x >= 0, within a few float ulps of `f32::ln_1p` and several times
+/// faster (libm's `log1pf` was a quarter of the Frenet refinement's time): with
+/// u = fl(1 + x), x ln(u) / (u - 1) (Goldberg's correction, exact where 1 + x rounds).
+#[inline]
+fn ln_1p_fast(x: f32) -> f32 {
+    let u = 1.0 + x;
+    if u == 1.0 { x } else { u.ln() * x / (u - 1.0) }
+}
+
 /// e^20: past it softplus(x) is x (burn's threshold of 20 on x).
 const SOFTPLUS_LINEAR_ABOVE: f32 = 4.851_652e8;
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_fast_ln_1p_is_ln_1p() {
+        for i in 0..=4000 {
+            let x = 10f32.powf(i as f32 / 200.0 - 10.0);
+            let (fast, exact) = (ln_1p_fast(x), x.ln_1p());
+            assert!(
+                (fast - exact).abs() <= 8.0 * f32::EPSILON * exact,
+                "{x}: {fast} against {exact}"
+            );
+        }
+        assert_eq!(ln_1p_fast(0.0), 0.0);
+    }
 
     #[test]
     fn frenet_rows_refine_as_the_tensor_ops_do() {

@@ -186,11 +186,14 @@ impl TargetIntentions {
         lateral: &[f32; FUTURE_STEPS],
     ) {
         let last = reference.last().copied().unwrap_or([0.0, 0.0]);
-        for j in 0..REFERENCE_POINTS {
-            let q = reference.get(j).copied().unwrap_or(last);
-            self.reference
-                .extend_from_slice(&[q[0] * POSITION_SCALE, q[1] * POSITION_SCALE]);
-        }
+        let kept = reference.len().min(REFERENCE_POINTS);
+        self.reference.reserve(REFERENCE_POINTS * 2);
+        self.reference.extend(
+            reference[..kept]
+                .iter()
+                .chain(std::iter::repeat_n(&last, REFERENCE_POINTS - kept))
+                .flat_map(|q| [q[0] * POSITION_SCALE, q[1] * POSITION_SCALE]),
+        );
         self.paths.extend(
             path.iter()
                 .flat_map(|p| [p[0] * POSITION_SCALE, p[1] * POSITION_SCALE]),

@@ -184,7 +184,10 @@ fn aligned_intentions(
                 .iter()
                 .map(|&t| {
                     let q = r.point(travel[t], t);
-                    (q[0] - path[t][0]).hypot(q[1] - path[t][1]) as f64
+                    let (dx, dy) = (q[0] - path[t][0], q[1] - path[t][1]);
+                    // Agent-frame metres (a map is within 1e7 m): no overflow, so
+                    // no need for libm's slower `hypot`.
+                    (dx * dx + dy * dy).sqrt() as f64
                 })
                 .sum::<f64>()
                 / ALIGN_STEPS.len() as f64
@@ -245,7 +248,7 @@ impl RouteReference {
             return self.points.first().copied().unwrap_or([0.0, 0.0]);
         };
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let norm = dx.hypot(dy).max(1e-6);
+        let norm = (dx * dx + dy * dy).sqrt().max(1e-6);
         let d = self.lateral[t];
         [a[0] + dx * f - dy / norm * d, a[1] + dy * f + dx / norm * d]
     }

@@ -317,12 +317,27 @@ impl LampModel {
     /// `(memory [B, M, d], invalid [B, M])` in the slots [`LampModel::encode`] gives.
     pub fn encode_scene(&self, scene: &SceneTensors) -> (Tensor<3>, Tensor<2, Bool>) {
         let d = self.config.d_model;
-        let agents = self
-            .agent_encoder
-            .forward(scene.agents.clone(), scene.agent_step_valid.clone());
-        let map = self
-            .map_encoder
-            .forward(scene.map.clone(), scene.map_point_valid.clone());
+        let encode_agents = || {
+            self.agent_encoder
+                .forward(scene.agents.clone(), scene.agent_step_valid.clone())
+        };
+        let encode_map = || {
+            self.map_encoder
+                .forward(scene.map.clone(), scene.map_point_valid.clone())
+        };
+        // Serving encodes the agents and the map side by side, and each encoder layer's
+        // tokens in parts, on rayon's pool (their ops are too small for burn to spread
+        // over the cores); training keeps one graph.
+        let parts = if self.serving {
+            rayon::current_num_threads().clamp(1, 4)
+        } else {
+            1
+        };
+        let (agents, map) = if parts > 1 {
+            rayon::join(encode_agents, encode_map)
+        } else {
+            (encode_agents(), encode_map())
+        };
         let [_, a, _] = agents.dims();
         let [_, p, _] = map.dims();
         // The empty piece of a scene without map tokens is left out.
@@ -334,11 +349,12 @@ impl LampModel {
         };
         let neighbour_pose = embed(scene.neighbour_pose.clone());
         for layer in &self.scene_encoder {
-            x = layer.forward(
+            x = layer.forward_in_parts(
                 x,
                 scene.neighbours.clone(),
                 neighbour_pose.clone(),
                 scene.neighbour_invalid.clone(),
+                parts,
             );
         }
         let x = self.encoder_norm.forward(x);
@@ -515,6 +531,15 @@ impl LampModel {
             _ => None,
         };
 
+        // Serving reads only the means and scores: every layer shares one pair of zero
+        // spreads (a tensor clone shares its buffer).
+        let serving_spread = self.serving.then(|| {
+            let device = memory.device();
+            (
+                Tensor::<4>::zeros([b, l, FUTURE_STEPS, 2], &device),
+                Tensor::<3>::zeros([b, l, FUTURE_STEPS], &device),
+            )
+        });
         let mut layers = Vec::with_capacity(self.decoder.len());
         for (layer, head) in self.decoder.iter().zip(&self.heads) {
             let endpoint = path
@@ -585,11 +610,10 @@ impl LampModel {
                     ])
                 }
             };
-            let (log_sigma, rho, scores) = if self.serving {
-                let device = out.device();
+            let (log_sigma, rho, scores) = if let Some((log_sigma, rho)) = &serving_spread {
                 (
-                    Tensor::zeros([b, l, FUTURE_STEPS, 2], &device),
-                    Tensor::zeros([b, l, FUTURE_STEPS], &device),
+                    log_sigma.clone(),
+                    rho.clone(),
                     out.narrow(2, path_dim, 1).reshape([b, l]),
                 )
             } else {

@@ -597,22 +597,54 @@ impl SceneEncoderLayer {
         pose: Tensor<3>,
         invalid: Tensor<2, Bool>,
     ) -> Tensor<2> {
+        self.forward_in_parts(x, neighbours, pose, invalid, 1)
+    }
+
+    /// [`SceneEncoderLayer::forward`], the tokens after the key and value projection
+    /// (which every token's neighbours read) in `parts` row ranges computed side by side
+    /// on rayon's pool: the same numbers, each op a fraction of the size.
+    pub fn forward_in_parts(
+        &self,
+        x: Tensor<2>,
+        neighbours: Tensor<1, Int>,
+        pose: Tensor<3>,
+        invalid: Tensor<2, Bool>,
+        parts: usize,
+    ) -> Tensor<2> {
         let [n, d] = x.dims();
+        let k = invalid.dims()[1];
         let normed = self.norm_attn.forward(x.clone());
         let source_kv = self.attn.key_value.forward(normed.clone());
-        let pose_kv = linear_rows(&self.pose_kv, pose);
-        let attended = relative_attention(
-            &self.attn,
-            normed.reshape([n, 1, d]),
-            source_kv,
-            neighbours,
-            pose_kv,
-            invalid,
-        )
-        .reshape([n, d]);
-        let x = x + attended;
-        let normed = self.norm_ffn.forward(x.clone());
-        x + self.ffn.forward(normed)
+        let rows = |first: usize, len: usize| {
+            let x = x.clone().narrow(0, first, len);
+            let pose_kv = linear_rows(&self.pose_kv, pose.clone().narrow(0, first, len));
+            let attended = relative_attention(
+                &self.attn,
+                normed.clone().narrow(0, first, len).reshape([len, 1, d]),
+                source_kv.clone(),
+                neighbours.clone().narrow(0, first * k, len * k),
+                pose_kv,
+                invalid.clone().narrow(0, first, len),
+            )
+            .reshape([len, d]);
+            let x = x + attended;
+            let normed = self.norm_ffn.forward(x.clone());
+            x + self.ffn.forward(normed)
+        };
+        let parts = parts.clamp(1, n.max(1));
+        if parts == 1 {
+            return rows(0, n);
+        }
+        let per_part = n.div_ceil(parts);
+        let ranges: Vec<(usize, usize)> = (0..n)
+            .step_by(per_part)
+            .map(|first| (first, per_part.min(n - first)))
+            .collect();
+        let outs: Vec<Tensor<2>> = ranges
+            .into_par_iter()
+            .map(|(first, len)| rows(first, len))
+            .collect();
+        Tensor::cat(outs, 0)
     }
 }
 
