@@ -298,34 +298,49 @@ impl FrenetRows {
             .zip(speed_logit.par_chunks(FUTURE_STEPS))
             .zip(offset.par_chunks(FUTURE_STEPS))
             .zip(self.reference.par_chunks(m * 2))
+            .with_min_len(32)
             .for_each(|(((((mu, travel), lateral), logit), offset), line)| {
+                // In passes over the 60 steps, so that only the running sum is a chain
+                // from one step to the next (one loop doing all of it was bound by the
+                // latency of its divisions and libm calls).
+                let mut step = [0.0f32; FUTURE_STEPS];
                 let mut previous = 0.0f32;
-                let mut travelled = 0.0f32;
-                for s in 0..FUTURE_STEPS {
-                    // The base step b (kept off 0) and softplus(logit + softplus⁻¹(b)) =
-                    // ln(1 + e^logit (e^b - 1)): three transcendentals, not four; past
-                    // burn's softplus threshold the argument itself.
-                    let base = ((travel[s] - previous).max(0.0) / SPEED_UNIT).max(1e-3);
-                    previous = travel[s];
-                    let base_minus_one = base.exp() - 1.0;
-                    let product = logit[s].exp() * base_minus_one;
-                    let step = if product > SOFTPLUS_LINEAR_ABOVE {
-                        logit[s] + base_minus_one.ln()
+                for (b, &t) in step.iter_mut().zip(travel.iter()) {
+                    // The base step b, kept off 0.
+                    *b = ((t - previous).max(0.0) * INV_SPEED_UNIT).max(1e-3);
+                    previous = t;
+                }
+                for (b, &logit) in step.iter_mut().zip(logit.iter()) {
+                    // softplus(logit + softplus⁻¹(b)) = ln(1 + e^logit (e^b - 1)): three
+                    // transcendentals, not four; past burn's softplus threshold the
+                    // argument itself.
+                    let base_minus_one = b.exp() - 1.0;
+                    let product = logit.exp() * base_minus_one;
+                    *b = if product > SOFTPLUS_LINEAR_ABOVE {
+                        logit + base_minus_one.ln()
                     } else {
                         ln_1p_fast(product)
                     };
-                    travelled += step * SPEED_UNIT;
-                    travel[s] = travelled;
-                    lateral[s] += offset[s] * LATERAL_UNIT;
+                }
+                let mut travelled = 0.0f32;
+                for (t, b) in travel.iter_mut().zip(step.iter()) {
+                    travelled += b * SPEED_UNIT;
+                    *t = travelled;
+                }
+                for (d, o) in lateral.iter_mut().zip(offset.iter()) {
+                    *d += o * LATERAL_UNIT;
+                }
+                let inv_spacing = 1.0 / spacing;
+                for s in 0..FUTURE_STEPS {
                     // Travel never falls below 0, so truncation is the floor.
-                    let at = travelled / spacing;
+                    let at = travel[s] * inv_spacing;
                     let i = (at as usize).min(m - 2);
                     let fraction = at - i as f32;
                     let (ax, ay) = (line[2 * i], line[2 * i + 1]);
                     let (sx, sy) = (line[2 * i + 2] - ax, line[2 * i + 3] - ay);
-                    let length = (sx * sx + sy * sy).sqrt().max(1e-6);
-                    mu[2 * s] = ax + sx * fraction - sy / length * lateral[s];
-                    mu[2 * s + 1] = ay + sy * fraction + sx / length * lateral[s];
+                    let across = lateral[s] / (sx * sx + sy * sy).sqrt().max(1e-6);
+                    mu[2 * s] = ax + sx * fraction - sy * across;
+                    mu[2 * s + 1] = ay + sy * fraction + sx * across;
                 }
             });
         Some(Tensor::from_data(
@@ -343,6 +358,9 @@ fn ln_1p_fast(x: f32) -> f32 {
     let u = 1.0 + x;
     if u == 1.0 { x } else { u.ln() * x / (u - 1.0) }
 }
+
+/// 1 / [`SPEED_UNIT`].
+const INV_SPEED_UNIT: f32 = 1.0 / SPEED_UNIT;
 
 /// e^20: past it softplus(x) is x (burn's threshold of 20 on x).
 const SOFTPLUS_LINEAR_ABOVE: f32 = 4.851_652e8;
@@ -416,6 +434,49 @@ mod tests {
             &device,
         );
         assert!((travel_now - t).abs().max().into_scalar::<f32>() < 1e-5);
+    }
+
+    /// `cargo test -p lamp-model --release --lib frenet_refine_cost -- --ignored
+    /// --nocapture`: the CPU refinement of a 128-target scene's modes (14 of each).
+    #[test]
+    #[ignore = "a measurement, not a check"]
+    fn frenet_refine_cost() {
+        use burn::tensor::Distribution;
+        let device = Device::flex();
+        let (rows, m, degree) = (128 * 14, crate::features::REFERENCE_POINTS, 10);
+        let spacing = 2.0 * crate::features::POSITION_SCALE;
+        let reference: Vec<f32> = (0..rows * m)
+            .flat_map(|i| [(i % m) as f32 * spacing, 0.0])
+            .collect();
+        let travel: Vec<f32> = (0..rows * FUTURE_STEPS)
+            .map(|i| (i % FUTURE_STEPS + 1) as f32 * 0.05)
+            .collect();
+        let lateral = vec![0.01f32; rows * FUTURE_STEPS];
+        let coefficients = Tensor::<2>::random(
+            [rows, kinematic_coefficients(degree)],
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let runs = 50;
+        let mut state = FrenetRows {
+            reference,
+            points: m,
+            spacing,
+            travel,
+            lateral,
+        };
+        let t = std::time::Instant::now();
+        for _ in 0..runs {
+            let _ = speed_and_heading_profiles(coefficients.clone(), degree);
+        }
+        let profiles = t.elapsed().as_secs_f64() * 1e3 / runs as f64;
+        let t = std::time::Instant::now();
+        for _ in 0..runs {
+            let out = state.refine(coefficients.clone(), degree).unwrap();
+            let _ = out.into_data();
+        }
+        let all = t.elapsed().as_secs_f64() * 1e3 / runs as f64;
+        println!("refine of {rows} rows: {all:.3} ms, of which the profiles {profiles:.3} ms");
     }
 
     #[test]

@@ -418,7 +418,9 @@ pub fn travelled(path: &[[f32; 2]]) -> [f32; FUTURE_STEPS] {
     let mut s = 0.0;
     let mut previous = [0.0f32; 2];
     for (o, p) in out.iter_mut().zip(path) {
-        s += (p[0] - previous[0]).hypot(p[1] - previous[1]);
+        let (dx, dy) = (p[0] - previous[0], p[1] - previous[1]);
+        // Agent-frame metres: no overflow, so no need for libm's slower `hypot`.
+        s += (dx * dx + dy * dy).sqrt();
         *o = s;
         previous = *p;
     }
