@@ -310,12 +310,18 @@ impl FrenetRows {
                     *b = ((t - previous).max(0.0) * INV_SPEED_UNIT).max(1e-3);
                     previous = t;
                 }
-                for (b, &logit) in step.iter_mut().zip(logit.iter()) {
+                // The two exponentials of every step in one vectorised pass.
+                let mut grow = [0.0f32; FUTURE_STEPS];
+                for ((g, b), &logit) in grow.iter_mut().zip(step.iter_mut()).zip(logit.iter()) {
+                    *b = exp_fast(*b);
+                    *g = exp_fast(logit);
+                }
+                for ((b, &logit), &grow) in step.iter_mut().zip(logit.iter()).zip(grow.iter()) {
                     // softplus(logit + softplus⁻¹(b)) = ln(1 + e^logit (e^b - 1)): three
                     // transcendentals, not four; past burn's softplus threshold the
-                    // argument itself.
-                    let base_minus_one = b.exp() - 1.0;
-                    let product = logit.exp() * base_minus_one;
+                    // argument itself. `b` holds e^b here, `grow` e^logit.
+                    let base_minus_one = *b - 1.0;
+                    let product = grow * base_minus_one;
                     *b = if product > SOFTPLUS_LINEAR_ABOVE {
                         logit + base_minus_one.ln()
                     } else {
@@ -359,6 +365,31 @@ fn ln_1p_fast(x: f32) -> f32 {
     if u == 1.0 { x } else { u.ln() * x / (u - 1.0) }
 }
 
+/// e^x within 2 float ulps of `f32::exp` for x in [-87, 88] (x is clamped to
+/// [-87, 88.72]: e^-87 below, +inf from 88.72 on), without branches or libm calls, so that a loop over an array of it
+/// vectorises: x = n ln 2 + r with |r| <= ln 2 / 2, e^r by its Taylor polynomial of
+/// degree 7 (error below r^8 / 8! < 5e-9), times 2^n built in the exponent bits.
+#[inline(always)]
+fn exp_fast(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 in two parts: n * LN2_HI is exact for |n| < 2^12.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.72);
+    let n = (x * LOG2_E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
 /// 1 / [`SPEED_UNIT`].
 const INV_SPEED_UNIT: f32 = 1.0 / SPEED_UNIT;
 
@@ -368,6 +399,20 @@ const SOFTPLUS_LINEAR_ABOVE: f32 = 4.851_652e8;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_fast_exp_is_exp() {
+        for i in 0..=17500 {
+            let x = -87.0 + i as f32 * 0.01;
+            let (fast, exact) = (exp_fast(x), x.exp());
+            assert!(
+                (fast - exact).abs() <= 2.0 * f32::EPSILON * exact,
+                "{x}: {fast} against {exact}"
+            );
+        }
+        assert_eq!(exp_fast(0.0), 1.0);
+        assert!(exp_fast(-1e9) < 1e-37 && exp_fast(1e9) > 1e38);
+    }
 
     #[test]
     fn the_fast_ln_1p_is_ln_1p() {

@@ -347,7 +347,9 @@ impl LampModel {
             Some(mlp) => relu(mlp.forward(pose)),
             None => pose,
         };
-        let neighbour_pose = embed(scene.neighbour_pose.clone());
+        let neighbour_pose = crate::scene::in_parts(x.dims()[0], parts, |first, len| {
+            embed(scene.neighbour_pose.clone().narrow(0, first, len))
+        });
         for layer in &self.scene_encoder {
             x = layer.forward_in_parts(
                 x,
@@ -359,10 +361,20 @@ impl LampModel {
         }
         let x = self.encoder_norm.forward(x);
         let [b, m] = scene.context_invalid.dims();
-        let mut memory = x.select(0, scene.context.clone()).reshape([b, m, d]);
-        if let Some(proj) = &self.context_pose {
-            memory = memory + linear_rows(proj, embed(scene.context_pose.clone()));
-        }
+        // Each target's context, its targets in parts side by side as above.
+        let memory = crate::scene::in_parts(b, parts, |first, len| {
+            let memory = x
+                .clone()
+                .select(0, scene.context.clone().narrow(0, first * m, len * m))
+                .reshape([len, m, d]);
+            match &self.context_pose {
+                Some(proj) => {
+                    let pose = scene.context_pose.clone().narrow(0, first, len);
+                    memory + linear_rows(proj, embed(pose))
+                }
+                None => memory,
+            }
+        });
         (memory, scene.context_invalid.clone())
     }
 

@@ -631,21 +631,32 @@ impl SceneEncoderLayer {
             let normed = self.norm_ffn.forward(x.clone());
             x + self.ffn.forward(normed)
         };
-        let parts = parts.clamp(1, n.max(1));
-        if parts == 1 {
-            return rows(0, n);
-        }
-        let per_part = n.div_ceil(parts);
-        let ranges: Vec<(usize, usize)> = (0..n)
-            .step_by(per_part)
-            .map(|first| (first, per_part.min(n - first)))
-            .collect();
-        let outs: Vec<Tensor<2>> = ranges
-            .into_par_iter()
-            .map(|(first, len)| rows(first, len))
-            .collect();
-        Tensor::cat(outs, 0)
+        in_parts(n, parts, rows)
     }
+}
+
+/// `f(first, len)` of `parts` row ranges of `0..n` side by side on rayon's pool, the
+/// results concatenated along the first dimension (`f(0, n)` on this thread for one
+/// part).
+pub fn in_parts<const D: usize>(
+    n: usize,
+    parts: usize,
+    f: impl Fn(usize, usize) -> Tensor<D> + Sync,
+) -> Tensor<D> {
+    let parts = parts.clamp(1, n.max(1));
+    if parts == 1 {
+        return f(0, n);
+    }
+    let per_part = n.div_ceil(parts);
+    let ranges: Vec<(usize, usize)> = (0..n)
+        .step_by(per_part)
+        .map(|first| (first, per_part.min(n - first)))
+        .collect();
+    let outs: Vec<Tensor<D>> = ranges
+        .into_par_iter()
+        .map(|(first, len)| f(first, len))
+        .collect();
+    Tensor::cat(outs, 0)
 }
 
 #[cfg(test)]
