@@ -260,6 +260,10 @@ pub struct SharedIntentions {
     /// built once for the shared paths; `None` for a target's own scaled copy
     /// ([`SharedIntentions::for_speed`]), which builds only those it is asked for.
     unaligned: Option<TargetIntentions>,
+    /// The distance travelled along each path at each of its points ([`travelled`]),
+    /// metres: what lane alignment reads of every path, kept so that it is not computed
+    /// again for every target (a scaled copy scales it with its path).
+    travels: Vec<[f32; FUTURE_STEPS]>,
     /// Each path's own speed over its first second (m/s), where the paths are matched to
     /// each target's speed; `None`: every target gets the paths as they are.
     start_speeds: Option<Vec<f32>>,
@@ -300,11 +304,18 @@ impl SharedIntentions {
     /// The intentions of `paths` (K paths of 60 points, agent frame, metres).
     pub fn new(paths: Vec<[f32; 2]>) -> SharedIntentions {
         let unaligned = Some(TargetIntentions::unaligned(&paths));
+        let travels = paths.chunks_exact(FUTURE_STEPS).map(travelled).collect();
         SharedIntentions {
             paths,
             unaligned,
+            travels,
             start_speeds: None,
         }
+    }
+
+    /// The distance travelled along each path at each of its 60 points, metres.
+    pub fn travels(&self) -> &[[f32; FUTURE_STEPS]] {
+        &self.travels
     }
 
     /// Every path as an intention that keeps it ([`TargetIntentions::unaligned`]).
@@ -351,9 +362,9 @@ impl SharedIntentions {
             let first = (FIRST_SECOND_STEP + 1) as f32 * STEP_SECONDS;
             shared.start_speeds = Some(
                 shared
-                    .paths
-                    .chunks_exact(FUTURE_STEPS)
-                    .map(|p| travelled(p)[FIRST_SECOND_STEP] / first)
+                    .travels
+                    .iter()
+                    .map(|t| t[FIRST_SECOND_STEP] / first)
                     .collect(),
             );
         }
@@ -379,9 +390,17 @@ impl SharedIntentions {
         let Some(factors) = self.speed_factors(speed) else {
             return Cow::Borrowed(self);
         };
+        // Scaled about the agent, a path travels its factor times as far.
+        let travels = self
+            .travels
+            .iter()
+            .zip(factors.iter().chain(std::iter::repeat(&1.0)))
+            .map(|(t, &f)| t.map(|s| s * f))
+            .collect();
         Cow::Owned(SharedIntentions {
             paths: scaled(&self.paths, FUTURE_STEPS, &factors),
             unaligned: None,
+            travels,
             start_speeds: None,
         })
     }

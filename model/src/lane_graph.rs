@@ -17,7 +17,6 @@ use lamp_shared::limits::FUTURE_STEPS;
 use crate::features::{
     BatchTensors, FeatureError, MapContext, MapPolyline, PolylineKind, REFERENCE_POINTS,
     REFERENCE_SPACING_M, SharedIntentions, TargetIntentions, batch_tensors, featurise_target,
-    travelled,
 };
 use crate::frame::AgentFrame;
 use crate::loss::{
@@ -149,8 +148,7 @@ fn aligned_intentions(
         return unaligned();
     }
     let paths = &shared.paths;
-    let travels: Vec<[f32; FUTURE_STEPS]> =
-        paths.chunks_exact(FUTURE_STEPS).map(travelled).collect();
+    let travels = shared.travels();
     let longest = travels
         .iter()
         .map(|t| t[FUTURE_STEPS - 1] as f64)
@@ -683,7 +681,10 @@ mod tests {
             .fold(0.0, f64::max);
         assert!(worst_after < 0.5, "{worst_after} (before {worst_before})");
         assert!(
-            (travelled(bent)[FUTURE_STEPS - 1] - travelled(&bending)[FUTURE_STEPS - 1]).abs() < 1.0
+            (crate::features::travelled(bent)[FUTURE_STEPS - 1]
+                - crate::features::travelled(&bending)[FUTURE_STEPS - 1])
+                .abs()
+                < 1.0
         );
         // The U-turn fits no route, and the standing path needs none: both unchanged.
         for (kept, original) in [(turned, &u_turn), (stood, &standing)] {
