@@ -17,9 +17,7 @@ use crate::config::{
     PathForm, RELPOSE_FEATURES,
 };
 use crate::features::{BatchTensors, IntentionTensors, POSITION_SCALE, REFERENCE_SPACING_M};
-use crate::nn::{
-    DecoderLayer, EncoderLayer, Memory, Mlp, PolylineEncoder, linear_rows, sine_encoding,
-};
+use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
 use crate::primitives::PrimitiveAutoencoder;
 use crate::scene::{SceneEncoderLayer, SceneTensors};
 
@@ -318,20 +316,6 @@ impl LampModel {
     /// then each target's context tokens with their pose in its frame, as
     /// `(memory [B, M, d], invalid [B, M])` in the slots [`LampModel::encode`] gives.
     pub fn encode_scene(&self, scene: &SceneTensors) -> (Tensor<3>, Tensor<2, Bool>) {
-        let (memory, invalid, _) = self.encode_scene_with_kv(scene);
-        (memory, invalid)
-    }
-
-    /// [`LampModel::encode_scene`], and when serving also every decoder layer's
-    /// cross-attention keys and values of each target's context, `[B, M, layers * 2d]`
-    /// (layer after layer): each token projected once, its pose in the target's frame
-    /// through the context-pose projection and the layer's key and value projection
-    /// composed (one product of the two weights), rather than each of the B * M context
-    /// slots projected in every layer. The same numbers up to float rounding.
-    pub fn encode_scene_with_kv(
-        &self,
-        scene: &SceneTensors,
-    ) -> (Tensor<3>, Tensor<2, Bool>, Option<Tensor<3>>) {
         let d = self.config.d_model;
         let encode_agents = || {
             self.agent_encoder
@@ -377,61 +361,21 @@ impl LampModel {
         }
         let x = self.encoder_norm.forward(x);
         let [b, m] = scene.context_invalid.dims();
-        // Serving: every decoder layer's key and value projection of each token, and of
-        // an embedded pose through the context-pose projection.
-        let kv_parts = match (&self.context_pose, self.serving) {
-            (Some(proj), true) => Some(
-                self.decoder
-                    .iter()
-                    .map(|layer| {
-                        let kv = &layer.cross_attn.key_value;
-                        let w = kv.weight.val();
-                        let pose_weight = proj.weight.val().matmul(w.clone());
-                        // The token's projection carries the layer's own bias; the pose's
-                        // adds the context-pose bias projected.
-                        let pose_bias = proj.bias.as_ref().map(|b| {
-                            let dims = b.val().dims();
-                            b.val().reshape([1, dims[0]]).matmul(w).reshape([2 * d])
-                        });
-                        (kv.forward(x.clone()), pose_weight, pose_bias)
-                    })
-                    .collect::<Vec<_>>(),
-            ),
-            _ => None,
-        };
-        let layers = self.decoder.len();
-        // Each target's context, its targets in parts side by side as above; with the
-        // keys and values after the tokens, `[len, M, d + layers * 2d]`.
-        let packed = crate::scene::in_parts(b, parts, |first, len| {
-            let context = scene.context.clone().narrow(0, first * m, len * m);
-            let memory = x.clone().select(0, context.clone()).reshape([len, m, d]);
-            let Some(proj) = &self.context_pose else {
-                return memory;
-            };
-            let pose = embed(scene.context_pose.clone().narrow(0, first, len));
-            let memory = memory + linear_rows(proj, pose.clone());
-            let Some(kv_parts) = &kv_parts else {
-                return memory;
-            };
-            let width = pose.dims()[2];
-            let rows = pose.reshape([len * m, width]);
-            let mut packed = vec![memory];
-            for (tokens, pose_weight, bias) in kv_parts {
-                let mut kv = tokens.clone().select(0, context.clone())
-                    + rows.clone().matmul(pose_weight.clone());
-                if let Some(bias) = bias {
-                    kv = kv + bias.clone().reshape([1, 2 * d]);
+        // Each target's context, its targets in parts side by side as above.
+        let memory = crate::scene::in_parts(b, parts, |first, len| {
+            let memory = x
+                .clone()
+                .select(0, scene.context.clone().narrow(0, first * m, len * m))
+                .reshape([len, m, d]);
+            match &self.context_pose {
+                Some(proj) => {
+                    let pose = scene.context_pose.clone().narrow(0, first, len);
+                    memory + linear_rows(proj, embed(pose))
                 }
-                packed.push(kv.reshape([len, m, 2 * d]));
+                None => memory,
             }
-            Tensor::cat(packed, 2)
         });
-        if kv_parts.is_some() {
-            let memory = packed.clone().narrow(2, 0, d);
-            let kv = packed.narrow(2, d, layers * 2 * d);
-            return (memory, scene.context_invalid.clone(), Some(kv));
-        }
-        (packed, scene.context_invalid.clone(), None)
+        (memory, scene.context_invalid.clone())
     }
 
     /// What every target of a forward pass shares: the intention queries, their paths
@@ -477,7 +421,7 @@ impl LampModel {
             .intentions
             .as_ref()
             .map(|own| pick_intentions(own, &selection.selected, self.config.k));
-        self.decode_selected(memory, invalid, shared, selection, own.as_ref(), None)
+        self.decode_selected(memory, invalid, shared, selection, own.as_ref())
     }
 
     /// The selector (LAMP: the top L of the targets' context against the intention
@@ -533,7 +477,6 @@ impl LampModel {
         shared: &SharedQueries,
         selection: Selection,
         intentions: Option<&IntentionTensors>,
-        cross_kv: Option<Tensor<3>>,
     ) -> ModelOutput {
         let config = &self.config;
         let [b, _, d] = memory.dims();
@@ -610,7 +553,7 @@ impl LampModel {
             )
         });
         let mut layers = Vec::with_capacity(self.decoder.len());
-        for (i, (layer, head)) in self.decoder.iter().zip(&self.heads).enumerate() {
+        for (layer, head) in self.decoder.iter().zip(&self.heads) {
             let endpoint = path
                 .clone()
                 .narrow(2, FUTURE_STEPS - 1, 1)
@@ -618,11 +561,7 @@ impl LampModel {
             let qpos = self
                 .query_pos
                 .forward(sine_encoding(endpoint, PE_BANDS, PE_MAX_WAVELENGTH));
-            let cross = match &cross_kv {
-                Some(kv) => Memory::KeyValue(kv.clone().narrow(2, i * 2 * d, 2 * d)),
-                None => Memory::Tokens(memory.clone()),
-            };
-            x = layer.forward_with(x, qpos, cross, invalid.clone());
+            x = layer.forward(x, qpos, memory.clone(), invalid.clone());
             let path_dim = config.head_path_dim();
             let out = if self.serving {
                 path_and_score(head, x.clone(), path_dim)

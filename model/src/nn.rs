@@ -198,28 +198,19 @@ impl Attention {
         memory: Tensor<3>,
         key_invalid: Option<Tensor<2, Bool>>,
     ) -> Tensor<3> {
-        self.forward_kv(query, linear_rows(&self.key_value, memory), key_invalid)
-    }
-
-    /// [`Attention::forward`] with the memory's key and value projection `kv [B, Sk, 2d]`
-    /// given (the key heads, then the value heads, of each token), as
-    /// `self.key_value` would compute it.
-    pub fn forward_kv(
-        &self,
-        query: Tensor<3>,
-        kv: Tensor<3>,
-        key_invalid: Option<Tensor<2, Bool>>,
-    ) -> Tensor<3> {
         let [b, sq, d] = query.dims();
-        let sk = kv.dims()[1];
+        let sk = memory.dims()[1];
         let h = self.heads;
         let dk = d / h;
         let q = linear_rows(&self.query, query)
             .reshape([b, sq, h, dk])
             .swap_dims(1, 2);
-        // Keys and values as views `[B, h, Sk, dk]` of the one projection: the attention
-        // op makes each contiguous once, no copy before.
-        let kv = kv.reshape([b, sk, 2 * h, dk]).swap_dims(1, 2);
+        // Keys and values as views `[B, h, Sk, dk]` of the one projection (the key heads,
+        // then the value heads, of each token): the attention op makes each contiguous
+        // once, no copy before.
+        let kv = linear_rows(&self.key_value, memory)
+            .reshape([b, sk, 2 * h, dk])
+            .swap_dims(1, 2);
         let k = kv.clone().narrow(1, 0, h);
         let v = kv.narrow(1, h, h);
         let ctx = scaled_attention(q, k, v, key_invalid);
@@ -259,16 +250,6 @@ impl EncoderLayer {
         let n = self.norm_ffn.forward(x.clone());
         x + self.ffn.forward(n)
     }
-}
-
-/// What a decoder layer's cross-attention reads: the encoded tokens `[B, S, d]`, or their
-/// key and value projection by that layer's cross-attention `[B, S, 2d]`.
-#[derive(Debug, Clone)]
-pub enum Memory {
-    /// The tokens.
-    Tokens(Tensor<3>),
-    /// Their key and value projection.
-    KeyValue(Tensor<3>),
 }
 
 /// Pre-norm decoder layer: self-attention among the queries, cross-attention to the
@@ -311,26 +292,10 @@ impl DecoderLayer {
         memory: Tensor<3>,
         memory_invalid: Tensor<2, Bool>,
     ) -> Tensor<3> {
-        self.forward_with(queries, query_pos, Memory::Tokens(memory), memory_invalid)
-    }
-
-    /// [`DecoderLayer::forward`] over `memory` as tokens or as their cross-attention
-    /// key and value projection.
-    pub fn forward_with(
-        &self,
-        queries: Tensor<3>,
-        query_pos: Tensor<3>,
-        memory: Memory,
-        memory_invalid: Tensor<2, Bool>,
-    ) -> Tensor<3> {
         let n = self.norm_self.forward(queries.clone()) + query_pos.clone();
         let x = queries + self.self_attn.forward(n.clone(), n, None);
         let n = self.norm_cross.forward(x.clone()) + query_pos;
-        let cross = match memory {
-            Memory::Tokens(memory) => self.cross_attn.forward(n, memory, Some(memory_invalid)),
-            Memory::KeyValue(kv) => self.cross_attn.forward_kv(n, kv, Some(memory_invalid)),
-        };
-        let x = x + cross;
+        let x = x + self.cross_attn.forward(n, memory, Some(memory_invalid));
         let n = self.norm_ffn.forward(x.clone());
         x + self.ffn.forward(n)
     }

@@ -269,7 +269,7 @@ impl ScenePredictor {
             clock.lap(|t| &mut t.encode);
             clock.times.tokens[0] += chunk.len() * config.n_agents_ctx;
             clock.times.tokens[1] += chunk.len() * config.n_polylines;
-            modes.extend(self.decode_targets(memory, invalid, None, targets, map, &mut clock)?);
+            modes.extend(self.decode_targets(memory, invalid, targets, map, &mut clock)?);
         }
         Ok(self.finish(outcomes, &decoded, modes, clock))
     }
@@ -327,9 +327,9 @@ impl ScenePredictor {
             let tensors = scene_tensors(config, &[&features], &rows, &self.device);
             clock.times.tokens = [tensors.agent_tokens, tensors.map_tokens];
             clock.lap(|t| &mut t.tensors);
-            let (memory, invalid, cross_kv) = self.model.encode_scene_with_kv(&tensors);
+            let (memory, invalid) = self.model.encode_scene(&tensors);
             clock.lap(|t| &mut t.encode);
-            modes = self.decode_targets(memory, invalid, cross_kv, &decoded, map, &mut clock)?;
+            modes = self.decode_targets(memory, invalid, &decoded, map, &mut clock)?;
         }
         // A target with no map piece near is off the map, as the per-target backbone
         // says (its modes, decoded with the others, are not used).
@@ -356,7 +356,6 @@ impl ScenePredictor {
         &self,
         memory: Tensor<3>,
         invalid: Tensor<2, Bool>,
-        cross_kv: Option<Tensor<3>>,
         targets: &[DecodedTarget],
         map: &(dyn MapContext + Sync),
         clock: &mut StageClock,
@@ -366,7 +365,7 @@ impl ScenePredictor {
             .min(b / PARALLEL_DECODE_TARGETS)
             .max(1);
         if parts == 1 {
-            return self.decode_part(memory, invalid, cross_kv, targets, map, clock);
+            return self.decode_part(memory, invalid, targets, map, clock);
         }
         let per = b.div_ceil(parts);
         let start = Instant::now();
@@ -379,7 +378,6 @@ impl ScenePredictor {
                 let modes = self.decode_part(
                     memory.clone().narrow(0, first, len),
                     invalid.clone().narrow(0, first, len),
-                    cross_kv.clone().map(|kv| kv.narrow(0, first, len)),
                     &targets[first..first + len],
                     map,
                     &mut own,
@@ -406,7 +404,6 @@ impl ScenePredictor {
         &self,
         memory: Tensor<3>,
         invalid: Tensor<2, Bool>,
-        cross_kv: Option<Tensor<3>>,
         targets: &[DecodedTarget],
         map: &(dyn MapContext + Sync),
         clock: &mut StageClock,
@@ -450,14 +447,9 @@ impl ScenePredictor {
             }
             None => None,
         };
-        let out = self.model.decode_selected(
-            memory,
-            invalid,
-            &self.queries,
-            selection,
-            own.as_ref(),
-            cross_kv,
-        );
+        let out =
+            self.model
+                .decode_selected(memory, invalid, &self.queries, selection, own.as_ref());
         clock.lap(|t| &mut t.decode);
         let modes = out.final_modes_each()?;
         clock.lap(|t| &mut t.output);
