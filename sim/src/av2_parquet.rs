@@ -471,14 +471,16 @@ impl<T: DataType> ColumnCursor<T> {
                 column: self.name,
                 source,
             })?;
+        let column = self.name;
+        let short = |read: usize| ReadScenarioError::ShortColumn {
+            path: path.to_path_buf(),
+            row_group,
+            column,
+            rows: before + read,
+            expected,
+        };
         if records != rows || values > rows {
-            return Err(ReadScenarioError::ShortColumn {
-                path: path.to_path_buf(),
-                row_group,
-                column: self.name,
-                rows: before + records,
-                expected,
-            });
+            return Err(short(records));
         }
         if levels == 0 {
             // A required column: every row has a value.
@@ -494,13 +496,7 @@ impl<T: DataType> ColumnCursor<T> {
                 }
             }
             if self.rows.len() != rows || next as usize != values {
-                return Err(ReadScenarioError::ShortColumn {
-                    path: path.to_path_buf(),
-                    row_group,
-                    column: self.name,
-                    rows: before + self.rows.len().min(rows),
-                    expected,
-                });
+                return Err(short(self.rows.len().min(rows)));
             }
         }
         Ok(())
