@@ -13,9 +13,19 @@ const SECOND: u64 = 1_000_000_000;
 
 /// Publishes three synthetic agents (all targets) stamped `capture_ns`; its identity.
 fn publish(p: &lamp_client::ScenePublisher, seq: u64, capture_ns: u64) -> SceneId {
+    publish_agents(p, seq, capture_ns, 3)
+}
+
+/// Publishes `agents` synthetic agents (all targets) stamped `capture_ns`; its identity.
+fn publish_agents(
+    p: &lamp_client::ScenePublisher,
+    seq: u64,
+    capture_ns: u64,
+    agents: usize,
+) -> SceneId {
     let mut w = p.loan().unwrap();
     w.set_header(seq, capture_ns, 0);
-    synthetic::push_agents(&mut w, 3, 1, 5.0 + seq as f64 * 0.1).unwrap();
+    synthetic::push_agents(&mut w, agents, 1, 5.0 + seq as f64 * 0.1).unwrap();
     w.publish().unwrap()
 }
 
@@ -243,10 +253,7 @@ fn two_publishers_numbering_alike_each_get_their_own_answer() {
     // Both number their first scene 1: B's (five agents) is answered first, then A's
     // (three agents), so both sets wait in each planner's queue.
     let send = |p: &lamp_client::ScenePublisher, agents: usize| {
-        let mut w = p.loan().unwrap();
-        w.set_header(1, monotonic_ns(), 0);
-        synthetic::push_agents(&mut w, agents, 1, 5.0).unwrap();
-        w.publish().unwrap()
+        publish_agents(p, 1, monotonic_ns(), agents)
     };
     let scene_b = send(&b, 5);
     answered(&mut status, 1);
@@ -333,19 +340,14 @@ fn scenes_lost_to_a_full_scene_queue_are_counted_missed() {
     let ns = Namespace::new("missed");
     // The learned model predicting inline (no workers) on 128-agent scenes: the IPC
     // thread is busy for tens of milliseconds a scene, while the publisher sends a
-    // burst far larger than the scene queue (`[ipc] scene_queue`, 64).
+    // burst far larger than the scene queue (`[ipc] scene_queue`, 8 by default).
     let _lampd = spawn_lampd(&ns, &["--predictor", "lamp", "--workers", "0"]).unwrap();
     wait_for_daemon(&ns, UP).unwrap();
     let lamp = Attachment::attach(&ns.settings).unwrap();
     let publisher = lamp.scene_publisher().unwrap();
     let reader = lamp.prediction_reader().unwrap();
     let mut status = lamp.status_reader().unwrap();
-    let send = |seq: u64| {
-        let mut w = publisher.loan().unwrap();
-        w.set_header(seq, monotonic_ns(), 0);
-        synthetic::push_agents(&mut w, MAX_AGENTS, 1, 5.0 + seq as f64 * 0.1).unwrap();
-        w.publish().unwrap()
-    };
+    let send = |seq: u64| publish_agents(&publisher, seq, monotonic_ns(), MAX_AGENTS);
     // The first scene is answered before the burst, so the daemon knows where the
     // publisher's numbers start.
     let first = reader.wait_for(send(1), LONG).unwrap();

@@ -56,20 +56,25 @@ fn run_stream(
         publisher.wait_exit(LONG).unwrap().success(),
         "publisher failed"
     );
-    let lines = planner.lines_until(LONG, |ls| {
-        ls.last()
-            .is_some_and(|l| serde_json::from_str::<Value>(l).is_ok())
-    });
-    let summary: Value = lines
-        .iter()
-        .rev()
-        .find_map(|l| serde_json::from_str(l).ok())
-        .unwrap_or_else(|| panic!("no summary from the planner: {lines:?}"));
+    let summary = planner_summary(&planner);
     assert_eq!(
         summary["errors"], 0,
         "planner found wrong answers: {summary}"
     );
     summary
+}
+
+/// The JSON summary `lamp-sim plan` prints last, once it has printed it.
+fn planner_summary(planner: &Child) -> Value {
+    let lines = planner.lines_until(LONG, |ls| {
+        ls.last()
+            .is_some_and(|l| serde_json::from_str::<Value>(l).is_ok())
+    });
+    lines
+        .iter()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .unwrap_or_else(|| panic!("no summary from the planner: {lines:?}"))
 }
 
 fn scene_status(summary: &Value, name: &str) -> u64 {
@@ -166,15 +171,7 @@ fn two_publishers_numbering_alike_are_told_apart() {
     let mut second = Child::spawn("lamp-sim", &publish).unwrap();
     assert!(first.wait_exit(LONG).unwrap().success());
     assert!(second.wait_exit(LONG).unwrap().success());
-    let lines = planner.lines_until(LONG, |ls| {
-        ls.last()
-            .is_some_and(|l| serde_json::from_str::<Value>(l).is_ok())
-    });
-    let summary: Value = lines
-        .iter()
-        .rev()
-        .find_map(|l| serde_json::from_str(l).ok())
-        .unwrap_or_else(|| panic!("no summary from the planner: {lines:?}"));
+    let summary = planner_summary(&planner);
     assert_eq!(summary["errors"], 0, "{summary}");
     assert_eq!(summary["publishers"], 2, "{summary}");
     for s in summary["streams"].as_array().unwrap() {
