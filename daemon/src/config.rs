@@ -147,6 +147,10 @@ pub struct PredictorConfig {
     /// Model config (TOML) of that checkpoint; "" for lamp-s (`lamp`) or mtr-s (`mtr`).
     #[serde(default)]
     pub model_config: String,
+    /// Weight of lane following's modes in a learned predictor's (0 to 1); absent: the
+    /// model config's `lane_following_weight`.
+    #[serde(default)]
+    pub lane_following_weight: Option<f32>,
 }
 
 /// `[validation]`.

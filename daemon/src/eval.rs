@@ -54,6 +54,10 @@ pub struct EvalArgs {
     /// Model config (TOML) of that checkpoint, when it is not lamp-s or mtr-s.
     #[arg(long, requires = "model")]
     pub model_config: Option<PathBuf>,
+    /// Weight of lane following's modes in the learned predictors' (0 to 1) instead of
+    /// each model config's `lane_following_weight`; 0 shows the model's modes alone.
+    #[arg(long)]
+    pub lane_following_weight: Option<f32>,
     /// Also write the table as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -125,6 +129,11 @@ struct DumpedPrediction<'a> {
     scenario_id: &'a str,
     track_id: &'a str,
     predictor: &'a str,
+    /// The agent's type, as the table's type rows name it.
+    agent_type: &'static str,
+    /// How far the agent really travels over the future, metres (the bucket rows' measure);
+    /// `null` where the ground truth has too many gaps to say.
+    travel: Option<f64>,
     /// `MODES` x `FUTURE_STEPS` x [x, y], world frame.
     modes: Vec<Vec<[f32; 2]>>,
     /// The probabilities as scored (normalised).
@@ -192,6 +201,7 @@ pub(crate) fn predictor_for_map(
     map_file: &Path,
     model: Option<&Path>,
     model_config: Option<&Path>,
+    lane_following_weight: Option<f32>,
 ) -> anyhow::Result<Box<dyn Predictor>> {
     let mut config = ServeConfig::builtin();
     config.predictor.name = name.to_string();
@@ -208,6 +218,7 @@ pub(crate) fn predictor_for_map(
     if let Some(model_config) = model_config {
         config.predictor.model_config = model_config.to_string_lossy().into_owned();
     }
+    config.predictor.lane_following_weight = lane_following_weight;
     build_predictor(name, &config)
 }
 
@@ -269,6 +280,8 @@ fn score(
                 scenario_id: &loaded.scenario.scenario_id,
                 track_id: &future.track_id_str,
                 predictor,
+                agent_type: future.agent_type.av2_name(),
+                travel,
                 modes: pred.modes.iter().map(|m| m.to_vec()).collect(),
                 probs: normalised_probs(&pred.probs)?.to_vec(),
                 gt: (0..FUTURE_STEPS)
@@ -348,6 +361,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
                     &map_file,
                     args.model.as_deref(),
                     args.model_config.as_deref(),
+                    args.lane_following_weight,
                 )
                 .with_context(|| format!("building predictor {}", e.name))?;
                 if e.instances.len() >= MAX_MAP_INSTANCES {

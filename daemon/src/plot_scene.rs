@@ -37,6 +37,10 @@ pub struct PlotSceneArgs {
     /// Model config (TOML) of that checkpoint, when it is not lamp-s or mtr-s.
     #[arg(long, requires = "model")]
     pub model_config: Option<PathBuf>,
+    /// Weight of lane following's modes in the learned predictors' (0 to 1) instead of
+    /// each model config's; 0 draws the model's modes alone.
+    #[arg(long)]
+    pub lane_following_weight: Option<f32>,
     /// Output PNG file.
     #[arg(long)]
     pub out: PathBuf,
@@ -441,6 +445,7 @@ pub fn plot(args: &PlotSceneArgs) -> anyhow::Result<()> {
                 &s.entry.map_path,
                 args.model.as_deref(),
                 args.model_config.as_deref(),
+                args.lane_following_weight,
             )
             .with_context(|| format!("building predictor {name}"))?;
             let mut out = Vec::new();

@@ -41,28 +41,32 @@ pub fn build_predictor(name: &str, config: &ServeConfig) -> anyhow::Result<Box<d
         "lane" => Ok(Box::new(LaneFollowingPredictor::new(lane_graph(config)?))),
         // The learned models: lamp-s and the MTR-style baseline at the same size, with
         // the trained checkpoints built into lampd, or `[predictor] model` when set.
-        "lamp" => Ok(Box::new(LampPredictor::new(
-            learned(ModelConfig::lamp_s(), IntentionKind::Lamp, config)?,
-            lane_graph(config)?,
-        ))),
-        "mtr" => Ok(Box::new(LampPredictor::new(
-            learned(ModelConfig::mtr_s(), IntentionKind::Mtr, config)?,
-            lane_graph(config)?,
-        ))),
+        "lamp" => learned_predictor(ModelConfig::lamp_s(), IntentionKind::Lamp, config),
+        "mtr" => learned_predictor(ModelConfig::mtr_s(), IntentionKind::Mtr, config),
         // The same two on the scene backbone: the scene encoded once for all targets.
-        "lamp-scene" => Ok(Box::new(LampPredictor::new(
-            learned(ModelConfig::lamp_scene(), IntentionKind::Lamp, config)?,
-            lane_graph(config)?,
-        ))),
-        "mtr-scene" => Ok(Box::new(LampPredictor::new(
-            learned(ModelConfig::mtr_scene(), IntentionKind::Mtr, config)?,
-            lane_graph(config)?,
-        ))),
+        "lamp-scene" => learned_predictor(ModelConfig::lamp_scene(), IntentionKind::Lamp, config),
+        "mtr-scene" => learned_predictor(ModelConfig::mtr_scene(), IntentionKind::Mtr, config),
         other => bail!(
             "unknown predictor {other:?} in [predictor] name; known: {}",
             NAMES.join(", ")
         ),
     }
+}
+
+/// A learned model as a predictor on the lane graph of `[map] file`, with lane
+/// following's modes mixed in at `[predictor] lane_following_weight` where that is set.
+fn learned_predictor(
+    default_config: ModelConfig,
+    kind: IntentionKind,
+    config: &ServeConfig,
+) -> anyhow::Result<Box<dyn Predictor>> {
+    let mut model = learned(default_config, kind, config)?;
+    if let Some(w) = config.predictor.lane_following_weight {
+        model = model
+            .with_lane_following_weight(w)
+            .map_err(|e| anyhow::anyhow!("[predictor] lane_following_weight: {e}"))?;
+    }
+    Ok(Box::new(LampPredictor::new(model, lane_graph(config)?)))
 }
 
 /// A learned model: of `[predictor] model_config` (which must have intentions of

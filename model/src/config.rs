@@ -199,6 +199,15 @@ pub struct ModelConfig {
     pub vq_beta: f32,
     /// Endpoint distance under which NMS suppresses a mode, metres.
     pub nms_threshold: f32,
+    /// Weight of the lane-following predictor's modes in the served prediction (a
+    /// departure from the paper; 0: off, the model's modes alone). For every road vehicle
+    /// with a lane at its pose, the model's six modes (probabilities times `1 - w`) and
+    /// lane following's six (times `w`) are pooled and NMS keeps six
+    /// ([`crate::nms::mix_modes`]): the map prior's own guess, the agent's speed along
+    /// each reachable route, is kept unless a likelier mode of the model ends near it.
+    /// Applied where the model serves ([`crate::LampPredictor`]), not in training.
+    #[serde(default)]
+    pub lane_following_weight: f32,
     /// Degree of the Bernstein basis that decoded paths (primitives and the residual of
     /// every mode) are built from (see [`crate::basis`]); 0 regresses the 60 points of a
     /// path independently.
@@ -500,6 +509,12 @@ impl ModelConfig {
                 return invalid(field, format!("{value} must be finite and positive"));
             }
         }
+        if !(0.0..=1.0).contains(&self.lane_following_weight) {
+            return invalid(
+                "lane_following_weight",
+                format!("{} must be between 0 and 1", self.lane_following_weight),
+            );
+        }
         for (field, value) in [
             ("reach_margin", self.reach_margin),
             ("reach_brake", self.reach_brake),
@@ -774,6 +789,11 @@ mod tests {
         let mut c = ModelConfig::lamp_s();
         c.reach_margin = -1.0;
         assert!(refused(c, "reach_margin"));
+        for w in [-0.1, 1.5, f32::NAN] {
+            let mut c = ModelConfig::lamp_s();
+            c.lane_following_weight = w;
+            assert!(refused(c, "lane_following_weight"));
+        }
         let mut c = ModelConfig::lamp_s();
         c.quantizer = QuantizerKind::Fsq;
         c.fsq_levels = vec![4, 4];

@@ -88,6 +88,14 @@ pub trait MapContext {
         self.lane_aligned_intentions(frame, agent_type, shared)
             .map(|all| all.subset(which))
     }
+
+    /// The lane-following prediction of `agent` (world frame), where the map has lanes
+    /// and one matches its pose: what a model config's `lane_following_weight` mixes into
+    /// the model's modes. `None` (the default): the map has no lanes.
+    fn lane_following(&self, agent: &Agent) -> Option<lamp_shared::AgentPrediction> {
+        let _ = agent;
+        None
+    }
 }
 
 /// Points of each intention's reference line ([`TargetIntentions::reference`]).

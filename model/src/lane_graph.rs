@@ -9,7 +9,7 @@ use lamp_map::{Isometry2, LaneGraph, Point2, Vector2};
 use lamp_predict::lane_following::{RouteLine, route_lines};
 use lamp_predict::{PredictError, Predictor};
 use lamp_shared::limits::STEP_SECONDS;
-use lamp_shared::{AgentPrediction, AgentStatus, AgentType, Scene};
+use lamp_shared::{Agent, AgentPrediction, AgentStatus, AgentType, Scene};
 
 use burn::prelude::*;
 use lamp_shared::limits::FUTURE_STEPS;
@@ -253,6 +253,10 @@ impl RouteReference {
 }
 
 impl MapContext for LaneGraph {
+    fn lane_following(&self, agent: &Agent) -> Option<AgentPrediction> {
+        lamp_predict::lane_following::predict_agent(self, agent)
+    }
+
     fn polylines_near(
         &self,
         frame: &AgentFrame,

@@ -1,4 +1,8 @@
-//! Non-maximum suppression of predicted modes on their endpoints: the one NMS of the project.
+//! Non-maximum suppression of predicted modes on their endpoints: the one NMS of the project,
+//! and the mixture of two predictors' modes through it.
+
+use lamp_shared::AgentPrediction;
+use lamp_shared::limits::{FUTURE_STEPS, MODES};
 
 /// Greedy NMS: takes modes by decreasing probability, skipping any whose endpoint lies
 /// within `threshold` metres of an endpoint already taken, until `modes` are taken; if
@@ -54,6 +58,46 @@ pub fn nms_endpoints(
     (chosen, renormalised)
 }
 
+/// Mixes two sets of modes of one agent, `first` weighted `1 - weight` and `second`
+/// weighted `weight` (each set's probabilities as given, times its weight), into one
+/// set of `MODES` by [`nms_endpoints`] over the pooled modes with `threshold`.
+///
+/// This is how a learned model's modes take in the lane-following predictor's
+/// (`lane_following_weight` of the model config): a mode of either set survives unless
+/// a likelier pooled mode ends within `threshold` of it. `weight` is clamped to [0, 1];
+/// at 0 `first` comes back unchanged. The result's status and track id are `first`'s.
+pub fn mix_modes(
+    first: &AgentPrediction,
+    second: &AgentPrediction,
+    weight: f32,
+    threshold: f32,
+) -> AgentPrediction {
+    let weight = if weight.is_finite() {
+        weight.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    if weight == 0.0 {
+        return first.clone();
+    }
+    let pooled: Vec<&[[f32; 2]; FUTURE_STEPS]> =
+        first.modes.iter().chain(second.modes.iter()).collect();
+    let endpoints: Vec<[f32; 2]> = pooled.iter().map(|m| m[FUTURE_STEPS - 1]).collect();
+    let probs: Vec<f32> = first
+        .probs
+        .iter()
+        .map(|p| p * (1.0 - weight))
+        .chain(second.probs.iter().map(|p| p * weight))
+        .collect();
+    let (chosen, renormalised) = nms_endpoints(&endpoints, &probs, threshold, MODES);
+    let mut out = first.clone();
+    for (mode, (&i, &p)) in chosen.iter().zip(&renormalised).enumerate() {
+        out.modes[mode] = *pooled[i];
+        out.probs[mode] = p;
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -98,5 +142,52 @@ mod tests {
         assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         let (_, zero) = nms_endpoints(&ends[..6], &[0.0; 6], 2.5, 6);
         assert!(zero.iter().all(|&v| (v - 1.0 / 6.0).abs() < 1e-6));
+    }
+
+    fn straight(track_id: u64, ends: [f32; MODES], probs: [f32; MODES]) -> AgentPrediction {
+        let mut p = AgentPrediction::empty(track_id, lamp_shared::AgentStatus::Ok);
+        for (k, &x) in ends.iter().enumerate() {
+            for t in 0..FUTURE_STEPS {
+                p.modes[k][t] = [x * (t + 1) as f32 / FUTURE_STEPS as f32, 0.0];
+            }
+        }
+        p.probs = probs;
+        p
+    }
+
+    #[test]
+    fn mixing_pools_both_sets_by_weight_and_keeps_the_first_ones_identity() {
+        let model = straight(
+            7,
+            [10.0, 20.0, 30.0, 40.0, 50.0, 60.0],
+            [0.3, 0.25, 0.2, 0.1, 0.1, 0.05],
+        );
+        let mut lane = straight(
+            8,
+            [61.0, 100.0, 110.0, 120.0, 130.0, 140.0],
+            [0.5, 0.3, 0.1, 0.05, 0.03, 0.02],
+        );
+        lane.status = lamp_shared::AgentStatus::FallbackLane;
+        // Weight 0: the first set unchanged.
+        assert_eq!(mix_modes(&model, &lane, 0.0, 2.5), model);
+        assert_eq!(mix_modes(&model, &lane, f32::NAN, 2.5), model);
+        // Weight 0.3: pooled 0.21 (10 m), 0.175 (20 m), 0.15 (lane, 61 m), 0.14 (30 m),
+        // 0.09 (lane, 100 m), 0.07 (40 m and 50 m: the first listed wins the tie); the
+        // lane's 61 m mode suppresses the model's 60 m one.
+        let mixed = mix_modes(&model, &lane, 0.3, 2.5);
+        assert_eq!(mixed.track_id, 7);
+        assert_eq!(mixed.status, lamp_shared::AgentStatus::Ok);
+        let ends: Vec<f32> = mixed.modes.iter().map(|m| m[FUTURE_STEPS - 1][0]).collect();
+        assert_eq!(ends, [10.0, 20.0, 61.0, 30.0, 100.0, 40.0]);
+        assert!((mixed.probs.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        assert!(
+            mixed.probs.windows(2).all(|w| w[0] >= w[1]),
+            "{:?}",
+            mixed.probs
+        );
+        // Weight 1: only the second set's modes carry probability.
+        let all_lane = mix_modes(&model, &lane, 1.0, 2.5);
+        assert_eq!(all_lane.modes, lane.modes);
+        assert_eq!(all_lane.track_id, 7);
     }
 }

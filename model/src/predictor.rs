@@ -100,6 +100,20 @@ impl ScenePredictor {
         self
     }
 
+    /// The same predictor with lane following's modes mixed in at `weight` instead of
+    /// its config's `lane_following_weight` (0: the model's modes alone), or the refusal
+    /// of a weight outside [0, 1].
+    pub fn with_lane_following_weight(
+        mut self,
+        weight: f32,
+    ) -> Result<ScenePredictor, crate::config::ConfigError> {
+        let mut config = self.model.config.clone();
+        config.lane_following_weight = weight;
+        config.validate()?;
+        self.model.config = config;
+        Ok(self)
+    }
+
     /// The most targets per forward pass.
     pub fn max_batch(&self) -> usize {
         self.max_batch
@@ -271,7 +285,7 @@ impl ScenePredictor {
             clock.times.tokens[1] += chunk.len() * config.n_polylines;
             modes.extend(self.decode_targets(memory, invalid, targets, map, &mut clock)?);
         }
-        Ok(self.finish(outcomes, &decoded, modes, clock))
+        Ok(self.finish(scene, map, outcomes, &decoded, modes, clock))
     }
 
     /// The scene backbone: the scene's tokens encoded once, each target decoding its
@@ -306,7 +320,7 @@ impl ScenePredictor {
                         reason: reason.clone(),
                     });
                 }
-                return Ok(self.finish(outcomes, &[], Vec::new(), clock));
+                return Ok(self.finish(scene, map, outcomes, &[], Vec::new(), clock));
             }
         };
         let mut decoded: Vec<DecodedTarget> = Vec::with_capacity(candidates.len());
@@ -344,7 +358,7 @@ impl ScenePredictor {
                 });
             }
         }
-        Ok(self.finish(outcomes, &decoded, modes, clock))
+        Ok(self.finish(scene, map, outcomes, &decoded, modes, clock))
     }
 
     /// The selector, each target's lane-aligned intentions (only those the selector
@@ -457,37 +471,58 @@ impl ScenePredictor {
     }
 
     /// NMS down to the served modes and the world frame, for the decoded `targets` and
-    /// their `modes`, into `outcomes` (the targets' slots).
+    /// their `modes`, into `outcomes` (the targets' slots); then, for road vehicles with
+    /// a lane at their pose, lane following's modes mixed in at the config's
+    /// `lane_following_weight` ([`crate::nms::mix_modes`]). Targets side by side on the
+    /// rayon pool.
     fn finish(
         &self,
+        scene: &Scene,
+        map: &(dyn MapContext + Sync),
         mut outcomes: Vec<Option<TargetOutcome>>,
         targets: &[DecodedTarget],
         modes: Vec<Result<TargetModes, OutputError>>,
         mut clock: StageClock,
     ) -> (Vec<TargetOutcome>, StageTimes) {
         let config = &self.model.config;
-        for (target, m) in targets.iter().zip(modes) {
-            if outcomes[target.slot].is_some() {
-                continue;
-            }
-            let m = match m {
-                Ok(m) => m,
-                Err(reason) => {
-                    outcomes[target.slot] = Some(TargetOutcome::Failed {
-                        index: target.index,
-                        reason,
-                    });
-                    continue;
+        let finished: Vec<(usize, TargetOutcome)> = targets
+            .par_iter()
+            .zip(modes.into_par_iter())
+            .with_min_len(8)
+            .filter(|(target, _)| outcomes[target.slot].is_none())
+            .map(|(target, m)| {
+                let m = match m {
+                    Ok(m) => m,
+                    Err(reason) => {
+                        let index = target.index;
+                        return (target.slot, TargetOutcome::Failed { index, reason });
+                    }
+                };
+                let endpoints: Vec<[f32; 2]> =
+                    m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
+                let (chosen, probs) =
+                    nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
+                let mut prediction = AgentPrediction::empty(target.track_id, AgentStatus::Ok);
+                for (mode, (&i, &p)) in chosen.iter().zip(&probs).enumerate() {
+                    prediction.modes[mode] = to_world_path(&target.frame, &m.paths[i]);
+                    prediction.probs[mode] = p;
                 }
-            };
-            let endpoints: Vec<[f32; 2]> = m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
-            let (chosen, probs) = nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
-            let mut prediction = AgentPrediction::empty(target.track_id, AgentStatus::Ok);
-            for (mode, (&i, &p)) in chosen.iter().zip(&probs).enumerate() {
-                prediction.modes[mode] = to_world_path(&target.frame, &m.paths[i]);
-                prediction.probs[mode] = p;
-            }
-            outcomes[target.slot] = Some(TargetOutcome::Predicted(Box::new(prediction)));
+                let agent = &scene.agents[target.index];
+                let mixes =
+                    config.lane_following_weight > 0.0 && agent.agent_type.is_vehicle_like();
+                if let Some(lane) = mixes.then(|| map.lane_following(agent)).flatten() {
+                    prediction = crate::nms::mix_modes(
+                        &prediction,
+                        &lane,
+                        config.lane_following_weight,
+                        config.nms_threshold,
+                    );
+                }
+                (target.slot, TargetOutcome::Predicted(Box::new(prediction)))
+            })
+            .collect();
+        for (slot, outcome) in finished {
+            outcomes[slot] = Some(outcome);
         }
         let outcomes = outcomes.into_iter().flatten().collect();
         clock.lap(|t| &mut t.output);
@@ -854,12 +889,75 @@ mod tests {
             let bytes = checkpoint::builtin_checkpoint_bytes(&config).unwrap();
             ScenePredictor::from_checkpoint_bytes(&config, bytes, Device::flex()).unwrap()
         };
+        // The models' own modes: lane following's are mixed in after them (tested below).
+        let alone = |p: ScenePredictor| p.with_lane_following_weight(0.0).unwrap();
         vec![
-            ("lamp-s", ScenePredictor::default_flex().unwrap()),
-            ("mtr-s", mtr),
-            ("lamp-scene", builtin(ModelConfig::lamp_scene())),
-            ("mtr-scene", builtin(ModelConfig::mtr_scene())),
+            ("lamp-s", alone(ScenePredictor::default_flex().unwrap())),
+            ("mtr-s", alone(mtr)),
+            ("lamp-scene", alone(builtin(ModelConfig::lamp_scene()))),
+            ("mtr-scene", alone(builtin(ModelConfig::mtr_scene()))),
         ]
+    }
+
+    /// Served at the config's weight, the modes are the model's own and lane
+    /// following's; lane following's likeliest one is kept (or a mode ending near it)
+    /// wherever its weighted probability beats the model's least likely mode's.
+    #[test]
+    fn served_modes_take_in_lane_followings_likeliest_mode() {
+        let graph = lamp_map::LaneGraph::default_map();
+        let scene = crate::synthetic::lane_graph_scene(&graph, GOLDEN_TARGETS);
+        let served = ScenePredictor::default_flex().unwrap();
+        let w = served.config().lane_following_weight;
+        assert!(w > 0.0 && w < 1.0, "{w}");
+        let threshold = served.config().nms_threshold;
+        let alone = golden_predictions(
+            &ScenePredictor::default_flex()
+                .unwrap()
+                .with_lane_following_weight(0.0)
+                .unwrap(),
+        );
+        let mixed = golden_predictions(&served);
+        let end = |m: &[[f32; 2]; FUTURE_STEPS]| m[FUTURE_STEPS - 1];
+        let dist = |a: [f32; 2], b: [f32; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
+        let (mut taken, mut checked) = (0, 0);
+        for ((agent, own), mixed) in scene.agents.iter().zip(&alone).zip(&mixed) {
+            assert_eq!(own.track_id, mixed.track_id);
+            if !agent.agent_type.is_vehicle_like() {
+                // Cyclists and pedestrians keep the model's modes.
+                assert_eq!(own, mixed, "track {}", agent.track_id);
+                continue;
+            }
+            let lane = lamp_predict::lane_following::predict_agent(&graph, agent).unwrap();
+            for m in &mixed.modes {
+                let from_lane = lane.modes.contains(m);
+                assert!(
+                    from_lane || own.modes.contains(m),
+                    "track {}: a mode of neither",
+                    agent.track_id
+                );
+                taken += usize::from(from_lane && !own.modes.contains(m));
+            }
+            assert!((mixed.probs.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+            let (best, p_best) = lane
+                .probs
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.total_cmp(b.1))
+                .unwrap();
+            let least_own = own.probs.iter().copied().fold(f32::INFINITY, f32::min);
+            if w * p_best > (1.0 - w) * least_own {
+                checked += 1;
+                assert!(
+                    mixed
+                        .modes
+                        .iter()
+                        .any(|m| dist(end(m), end(&lane.modes[best])) < threshold),
+                    "track {}: lane following's likeliest mode is lost",
+                    agent.track_id
+                );
+            }
+        }
+        assert!(taken > 0 && checked > 0, "taken {taken}, checked {checked}");
     }
 
     const GOLDEN_TARGETS: usize = 12;
