@@ -47,6 +47,10 @@ pub struct BenchInferArgs {
     /// Most targets per forward pass (larger scenes run in several passes).
     #[arg(long, default_value_t = lamp_model::predictor::DEFAULT_MAX_BATCH)]
     pub max_batch: usize,
+    /// Weight of lane following's modes in the served ones (0 to 1) instead of the model
+    /// config's `lane_following_weight`; 0 times the model's modes alone.
+    #[arg(long)]
+    pub lane_following_weight: Option<f32>,
     /// Agents in each scene (0: as many as its targets); the first of them are the
     /// targets, so a scene of 128 agents with 8 to 128 targets shows what a target costs
     /// in a dense scene.
@@ -393,6 +397,12 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
     )
     .context("loading the model")?
     .with_max_batch(args.max_batch);
+    let predictor = match args.lane_following_weight {
+        Some(w) => predictor
+            .with_lane_following_weight(w)
+            .context("--lane-following-weight")?,
+        None => predictor,
+    };
     let config = predictor.config().clone();
     let matmul = matmul_gflops(&device, 512, 20);
     let queries_ms = {

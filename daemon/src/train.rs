@@ -151,6 +151,12 @@ pub struct TrainConfig {
     /// training data only; validation stays on the main data set's val split.
     #[serde(default)]
     pub mix: Vec<MixedData>,
+    /// Which stage-2 checkpoint the run ends with: `"last"` (the default: its last epoch)
+    /// or `"best"` (the epoch of lowest validation minFDE6, kept as `best.bpk` when it
+    /// comes). Validation decides only as well as it is large: set `max_val_scenarios`
+    /// to a few hundred.
+    #[serde(default)]
+    pub keep: KeepCheckpoint,
     /// Stage 1: the primitive autoencoder (LAMP).
     pub stage1: StageConfig,
     /// Stage 2: end to end.
@@ -229,6 +235,17 @@ impl MixedData {
     }
 }
 
+/// Which stage-2 checkpoint a run ends with (`keep` of the training config).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KeepCheckpoint {
+    /// The last epoch's.
+    #[default]
+    Last,
+    /// The epoch of lowest validation minFDE6.
+    Best,
+}
+
 /// Where training stands (`state.json`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TrainState {
@@ -242,6 +259,10 @@ pub struct TrainState {
     pub step: u64,
     /// Wall seconds spent training so far, all stages.
     pub elapsed_s: f64,
+    /// The stage-2 epoch of lowest validation minFDE6 so far and that minFDE6 (metres),
+    /// whose model is `best.bpk`.
+    #[serde(default)]
+    pub best: Option<(usize, f64)>,
 }
 
 /// One line of `curves.jsonl`.
@@ -288,6 +309,9 @@ impl RunFiles {
     }
     fn state(&self) -> PathBuf {
         self.dir.join("state.json")
+    }
+    fn best(&self) -> PathBuf {
+        self.dir.join("best.bpk")
     }
     fn curves(&self) -> PathBuf {
         self.dir.join("curves.jsonl")
@@ -690,7 +714,15 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
         save_state(&files, &state)?;
     }
     let final_path = files.dir.join(format!("{}.bpk", model_config.name));
-    checkpoint::save_file(model.valid(), &final_path)?;
+    match (config.keep, state.best) {
+        (KeepCheckpoint::Best, Some((epoch, fde))) => {
+            std::fs::copy(files.best(), &final_path).with_context(|| {
+                format!("copying {} to {}", files.best().display(), final_path.display())
+            })?;
+            println!("kept stage 2 epoch {epoch}, validation minFDE6 {fde:.3} m (keep = \"best\")");
+        }
+        _ => checkpoint::save_file(model.valid(), &final_path)?,
+    }
     println!(
         "done in {:.1} min: {}",
         state.elapsed_s / 60.0,
@@ -938,6 +970,10 @@ fn stage2(
             "stage 2 epoch {}: loss {:.3} val {:.3} minADE6 {:.2} m minFDE6 {:.2} m, {} steps, {:.0} s",
             state.epoch, point.loss, val_loss, ade, fde, state.step, point.elapsed_s
         );
+        if fde.is_finite() && state.best.is_none_or(|(_, best)| fde < best) {
+            checkpoint::save_file(model.valid(), &files.best())?;
+            state.best = Some((state.epoch, fde));
+        }
         let st = TrainState {
             elapsed_s: elapsed(state, start),
             ..state.clone()
@@ -1064,6 +1100,7 @@ mod tests {
             mix: Vec::new(),
             max_val_scenarios: 0,
             checkpoint_every_steps: 0,
+            keep: KeepCheckpoint::Last,
             stage1: stage(epochs, 1e-3),
             stage2: stage(epochs, 1e-3),
         }
@@ -1148,10 +1185,28 @@ mod tests {
         let _one = training_lock();
         let Some(data) = sample_dir() else { return };
         let out = tempfile::tempdir().unwrap();
-        let config = tiny_config(data, out.path().to_path_buf(), "configs/mtr-s.toml", 4);
-        train(&config, false).unwrap();
+        let mut config = tiny_config(data, out.path().to_path_buf(), "configs/mtr-s.toml", 4);
+        config.keep = KeepCheckpoint::Best;
+        let state = train(&config, false).unwrap();
         let c = curve(out.path(), 2);
         assert!(c[3] < c[0], "{c:?}");
+        // keep = "best": the run ends with the epoch of lowest validation minFDE6.
+        let fdes: Vec<f64> = std::fs::read_to_string(out.path().join("curves.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["stage"].as_u64() == Some(2) && v["kind"] == "epoch")
+            .map(|v| v["min_fde6"].as_f64().unwrap())
+            .collect();
+        let lowest = fdes.iter().copied().fold(f64::INFINITY, f64::min);
+        let (epoch, fde) = state.best.unwrap();
+        // (curves.jsonl rounds the last digit)
+        assert!((fde - lowest).abs() < 1e-9, "{fde} {fdes:?}");
+        assert!((fdes[epoch - 1] - lowest).abs() < 1e-9, "{epoch} {fdes:?}");
+        assert_eq!(
+            std::fs::read(out.path().join("mtr-s.bpk")).unwrap(),
+            std::fs::read(out.path().join("best.bpk")).unwrap()
+        );
         let (m, _) = checkpoint::load_file(
             &ModelConfig::mtr_s(),
             &out.path().join("mtr-s.bpk"),
