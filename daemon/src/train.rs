@@ -717,7 +717,11 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
     match (config.keep, state.best) {
         (KeepCheckpoint::Best, Some((epoch, fde))) => {
             std::fs::copy(files.best(), &final_path).with_context(|| {
-                format!("copying {} to {}", files.best().display(), final_path.display())
+                format!(
+                    "copying {} to {}",
+                    files.best().display(),
+                    final_path.display()
+                )
             })?;
             println!("kept stage 2 epoch {epoch}, validation minFDE6 {fde:.3} m (keep = \"best\")");
         }
