@@ -111,12 +111,11 @@ fn motion(agent: &Agent) -> Option<(Isometry2<f64>, f64, f64)> {
 /// [`ACCEL_FADE_S`], speed kept in `[0, MAX_SPEED]` (integrated per step).
 fn travel_profile(v0: f64, a: f64, factor: f64) -> [f64; FUTURE_STEPS] {
     let dt = STEP_SECONDS as f64;
+    let fade = accel_fade();
     let mut out = [0.0; FUTURE_STEPS];
     let mut s = 0.0;
     for (k, o) in out.iter_mut().enumerate() {
-        let t = (k + 1) as f64 * dt;
-        let v = ((v0 + a * ACCEL_FADE_S * (1.0 - (-t / ACCEL_FADE_S).exp())) * factor)
-            .clamp(0.0, MAX_SPEED);
+        let v = ((v0 + a * ACCEL_FADE_S * fade[k]) * factor).clamp(0.0, MAX_SPEED);
         s += v * dt;
         *o = s;
     }
@@ -171,13 +170,36 @@ impl RouteLine {
     /// The points along the route at the travelled distances `travel` (one per future
     /// step).
     pub fn along(&self, travel: &[f64; FUTURE_STEPS]) -> [[f32; 2]; FUTURE_STEPS] {
+        let decay = offset_decay();
         let mut out = [[0.0f32; 2]; FUTURE_STEPS];
         for (k, o) in out.iter_mut().enumerate() {
-            let p = self.point_at(travel[k], (k + 1) as f64 * STEP_SECONDS as f64);
+            // `point_at` at t = (k + 1) steps, its decay factor computed once per step.
+            let (c, dir) = self.centerline_at(travel[k]);
+            let p = c + Vector2::new(-dir.y, dir.x) * (self.offset * decay[k]);
             *o = [p.x as f32, p.y as f32];
         }
         out
     }
+}
+
+/// How much of the observed acceleration has acted by each future step,
+/// `1 - exp(-t / ACCEL_FADE_S)`, computed once.
+fn accel_fade() -> &'static [f64; FUTURE_STEPS] {
+    static FADE: std::sync::OnceLock<[f64; FUTURE_STEPS]> = std::sync::OnceLock::new();
+    FADE.get_or_init(|| {
+        std::array::from_fn(|k| {
+            1.0 - (-((k + 1) as f64 * STEP_SECONDS as f64) / ACCEL_FADE_S).exp()
+        })
+    })
+}
+
+/// The factor by which the start offset has decayed at each future step (what
+/// [`RouteLine::offset_at`] multiplies by), computed once.
+fn offset_decay() -> &'static [f64; FUTURE_STEPS] {
+    static DECAY: std::sync::OnceLock<[f64; FUTURE_STEPS]> = std::sync::OnceLock::new();
+    DECAY.get_or_init(|| {
+        std::array::from_fn(|k| (-((k + 1) as f64 * STEP_SECONDS as f64) / OFFSET_DECAY_S).exp())
+    })
 }
 
 /// Every route an agent of type `agent_type` at `pose` can follow for `length` metres:
