@@ -323,6 +323,11 @@ impl ServeConfig {
                 self.validation.max_capture_lead_ms
             );
         }
+        if let Some(w) = self.predictor.lane_following_weight
+            && !(0.0..=1.0).contains(&w)
+        {
+            bail!("[predictor] lane_following_weight = {w} must be between 0 and 1");
+        }
         Ok(())
     }
 
@@ -417,6 +422,12 @@ mod tests {
         assert!(format!("{e:#}").contains("max_capture_lead_ms"), "{e:#}");
         let e = ServeConfig::from_toml_str("[ipc]\nscene_queue = 1\n", "test").unwrap_err();
         assert!(format!("{e:#}").contains("scene_queue"), "{e:#}");
+        let e = ServeConfig::from_toml_str("[predictor]\nlane_following_weight = -0.5\n", "test")
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("lane_following_weight"), "{e:#}");
+        let c = ServeConfig::from_toml_str("[predictor]\nlane_following_weight = 0.5\n", "test")
+            .unwrap();
+        assert_eq!(c.predictor.lane_following_weight, Some(0.5));
     }
 
     #[test]

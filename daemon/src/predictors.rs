@@ -189,6 +189,21 @@ mod tests {
     }
 
     #[test]
+    fn a_lane_following_weight_outside_0_to_1_is_refused() {
+        let mut config = ServeConfig::builtin();
+        for name in ["lamp", "mtr", "lamp-scene", "mtr-scene"] {
+            config.predictor.lane_following_weight = Some(1.5);
+            let e = build_predictor(name, &config).err().unwrap();
+            assert!(
+                format!("{e:#}").contains("lane_following_weight"),
+                "{name}: {e:#}"
+            );
+            config.predictor.lane_following_weight = Some(0.0);
+            assert!(build_predictor(name, &config).is_ok(), "{name}");
+        }
+    }
+
+    #[test]
     fn the_factory_makes_independent_instances() {
         let mut config = ServeConfig::builtin();
         config.predictor.name = "noop".into();
