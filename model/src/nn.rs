@@ -113,10 +113,9 @@ pub fn scaled_attention(
         let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
         attention(q, k, v, mask, None, AttentionModuleOptions::default())
     };
-    let scores = q
-        .clone()
-        .reshape([b * h, sq, dk])
-        .matmul(k.clone().swap_dims(2, 3).reshape([b * h, dk, sk]));
+    // Batched over [b, h] on the strided head views: flex's matmul reads them in place,
+    // where a reshape to [b * h, ..] would copy q, k and v first.
+    let scores = q.clone().matmul(k.clone().swap_dims(2, 3));
     let invalid = match key_invalid
         .clone()
         .map(|m| m.into_data().try_into_vec::<bool>())
@@ -160,10 +159,8 @@ pub fn scaled_attention(
             .with_min_len(256)
             .for_each(softmax);
     }
-    let weights = Tensor::<3>::from_data(TensorData::new(weights, [b * h, sq, sk]), &device);
-    weights
-        .matmul(v.reshape([b * h, sk, dk]))
-        .reshape([b, h, sq, dk])
+    let weights = Tensor::<4>::from_data(TensorData::new(weights, [b, h, sq, sk]), &device);
+    weights.matmul(v)
 }
 
 /// Multi-head attention on burn's fused attention op, with a key padding mask.
