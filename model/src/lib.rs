@@ -11,8 +11,9 @@
 //! - [`loss`]: the stage-1 and stage-2 losses and the lane prior; [`nms`]: the one NMS.
 //! - [`checkpoint`]: burnpack checkpoints, the built-in default, the model id.
 //! - [`predictor::ScenePredictor`]: all targets of a scene in one forward pass, NMS, world
-//!   frame; [`LampPredictor`]: it as lampd's `Predictor` on a lamp-map lane graph, with
-//!   the lane-following or kinematic fallback for agents it cannot featurise.
+//!   frame, and lane following's modes mixed in at the config's `lane_following_weight`
+//!   ([`nms::mix_modes`]); [`LampPredictor`]: it as lampd's `Predictor` on a lamp-map lane
+//!   graph, with the lane-following or kinematic fallback for agents it cannot featurise.
 //!
 //! ```
 //! use burn::prelude::*;
