@@ -425,7 +425,7 @@ impl LampModel {
     }
 
     /// The selector (LAMP: the top L of the targets' context against the intention
-    /// queries, [`spaced_top`] where the config spaces them) or every intention (MTR), from
+    /// queries, `spaced_top` where the config spaces them) or every intention (MTR), from
     /// the encoded tokens `memory [B, S, d]`.
     pub fn select(&self, memory: &Tensor<3>, shared: &SharedQueries) -> Selection {
         let config = &self.config;
