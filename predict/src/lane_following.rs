@@ -163,8 +163,13 @@ impl RouteLine {
     /// The point `travel` metres along the route at `t` seconds, offset from the
     /// centerline by [`RouteLine::offset_at`]; past the route's end, straight on.
     pub fn point_at(&self, travel: f64, t: f64) -> Point2<f64> {
+        self.point_offset(travel, self.offset_at(t))
+    }
+
+    /// The point `travel` metres along the route, `offset` metres left of the centerline.
+    fn point_offset(&self, travel: f64, offset: f64) -> Point2<f64> {
         let (p, dir) = self.centerline_at(travel);
-        p + Vector2::new(-dir.y, dir.x) * self.offset_at(t)
+        p + Vector2::new(-dir.y, dir.x) * offset
     }
 
     /// The points along the route at the travelled distances `travel` (one per future
@@ -174,8 +179,7 @@ impl RouteLine {
         let mut out = [[0.0f32; 2]; FUTURE_STEPS];
         for (k, o) in out.iter_mut().enumerate() {
             // `point_at` at t = (k + 1) steps, its decay factor computed once per step.
-            let (c, dir) = self.centerline_at(travel[k]);
-            let p = c + Vector2::new(-dir.y, dir.x) * (self.offset * decay[k]);
+            let p = self.point_offset(travel[k], self.offset * decay[k]);
             *o = [p.x as f32, p.y as f32];
         }
         out
