@@ -699,13 +699,17 @@ mod tests {
 
     #[test]
     fn serving_decodes_serving_l_intentions_where_set() {
-        let lamp = ModelConfig::lamp_s();
+        let lamp = ModelConfig::lamp_scene();
         assert!(lamp.serving_l != 0 && lamp.serving_l < lamp.l);
         let serving = lamp.for_serving();
         assert_eq!((serving.l, serving.serving_l), (lamp.serving_l, 0));
         assert!(serving.validate().is_ok());
-        // Without serving_l (MTR, the paper), serving decodes what training does.
-        for config in [ModelConfig::mtr_s(), ModelConfig::paper()] {
+        // Without serving_l (lamp-s, MTR, the paper), serving decodes what training does.
+        for config in [
+            ModelConfig::lamp_s(),
+            ModelConfig::mtr_s(),
+            ModelConfig::paper(),
+        ] {
             assert_eq!(config.for_serving(), config);
         }
     }

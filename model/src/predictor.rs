@@ -860,7 +860,7 @@ mod tests {
     }
 
     #[test]
-    fn the_default_serves_the_selectors_serving_l_intentions() {
+    fn the_default_serves_all_the_selectors_intentions() {
         let trained = ModelConfig::lamp_s();
         let predictor = ScenePredictor::default_flex().unwrap();
         assert_eq!(predictor.config(), &trained.for_serving());
@@ -871,8 +871,9 @@ mod tests {
             .unwrap();
         let batch = crate::features::batch_tensors(predictor.config(), &feats, &predictor.device);
         let out = predictor.model().forward(&batch);
-        assert_eq!(out.selected.dims(), [3, trained.serving_l]);
-        assert!(trained.serving_l < trained.l);
+        // lamp-s's `serving_l` is 0: serving decodes all L, as training does.
+        assert_eq!(trained.serving_l, 0);
+        assert_eq!(out.selected.dims(), [3, trained.l]);
     }
 
     /// The two built-in checkpoints on the fixed scene of the golden files: the 12
