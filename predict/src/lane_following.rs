@@ -157,7 +157,7 @@ impl RouteLine {
     /// The agent's offset from the centerline (left positive) `t` seconds from now: the
     /// start offset decaying with a time constant of 1.5 s.
     pub fn offset_at(&self, t: f64) -> f64 {
-        self.offset * (-t / OFFSET_DECAY_S).exp()
+        self.offset * offset_decay_at(t)
     }
 
     /// The point `travel` metres along the route at `t` seconds, offset from the
@@ -190,20 +190,24 @@ impl RouteLine {
 /// `1 - exp(-t / ACCEL_FADE_S)`, computed once.
 fn accel_fade() -> &'static [f64; FUTURE_STEPS] {
     static FADE: std::sync::OnceLock<[f64; FUTURE_STEPS]> = std::sync::OnceLock::new();
-    FADE.get_or_init(|| {
-        std::array::from_fn(|k| {
-            1.0 - (-((k + 1) as f64 * STEP_SECONDS as f64) / ACCEL_FADE_S).exp()
-        })
-    })
+    FADE.get_or_init(|| std::array::from_fn(|k| 1.0 - (-step_time(k) / ACCEL_FADE_S).exp()))
 }
 
 /// The factor by which the start offset has decayed at each future step (what
 /// [`RouteLine::offset_at`] multiplies by), computed once.
 fn offset_decay() -> &'static [f64; FUTURE_STEPS] {
     static DECAY: std::sync::OnceLock<[f64; FUTURE_STEPS]> = std::sync::OnceLock::new();
-    DECAY.get_or_init(|| {
-        std::array::from_fn(|k| (-((k + 1) as f64 * STEP_SECONDS as f64) / OFFSET_DECAY_S).exp())
-    })
+    DECAY.get_or_init(|| std::array::from_fn(|k| offset_decay_at(step_time(k))))
+}
+
+/// The factor by which the start offset has decayed after `t` seconds.
+fn offset_decay_at(t: f64) -> f64 {
+    (-t / OFFSET_DECAY_S).exp()
+}
+
+/// The time of future step `k` (0-based), seconds from now.
+fn step_time(k: usize) -> f64 {
+    (k + 1) as f64 * STEP_SECONDS as f64
 }
 
 /// Every route an agent of type `agent_type` at `pose` can follow for `length` metres:
