@@ -157,6 +157,11 @@ pub struct TrainConfig {
     /// to a few hundred.
     #[serde(default)]
     pub keep: KeepCheckpoint,
+    /// Stage 2: average the parameters of its last this many epochs (0: none), kept as
+    /// `average-N.bpk` (N: the epochs in it so far) and validated at the end of the stage
+    /// beside the best epoch; `keep = "average"` ends the run with it.
+    #[serde(default)]
+    pub average_epochs: usize,
     /// Stage 1: the primitive autoencoder (LAMP).
     pub stage1: StageConfig,
     /// Stage 2: end to end.
@@ -175,6 +180,20 @@ impl TrainConfig {
                 "{}: [[mix]] {} needs repeat >= 1",
                 path.display(),
                 m.data.display()
+            );
+        }
+        if config.average_epochs > config.stage2.epochs {
+            bail!(
+                "{}: average_epochs = {} is more than the {} epochs of [stage2]",
+                path.display(),
+                config.average_epochs,
+                config.stage2.epochs
+            );
+        }
+        if config.keep == KeepCheckpoint::Average && config.average_epochs == 0 {
+            bail!(
+                "{}: keep = \"average\" needs average_epochs >= 1",
+                path.display()
             );
         }
         for (name, s) in [("stage1", &config.stage1), ("stage2", &config.stage2)] {
@@ -244,6 +263,8 @@ pub enum KeepCheckpoint {
     Last,
     /// The epoch of lowest validation minFDE6.
     Best,
+    /// The mean of the parameters of the last `average_epochs` epochs.
+    Average,
 }
 
 /// Where training stands (`state.json`).
@@ -263,6 +284,9 @@ pub struct TrainState {
     /// whose model is `best.bpk`.
     #[serde(default)]
     pub best: Option<(usize, f64)>,
+    /// Stage-2 epochs in the parameter average so far (`average-N.bpk`, N this count).
+    #[serde(default)]
+    pub averaged: usize,
 }
 
 /// One line of `curves.jsonl`.
@@ -312,6 +336,10 @@ impl RunFiles {
     }
     fn best(&self) -> PathBuf {
         self.dir.join("best.bpk")
+    }
+    /// The mean of the last `epochs` stage-2 epochs' parameters.
+    fn average(&self, epochs: usize) -> PathBuf {
+        self.dir.join(format!("average-{epochs}.bpk"))
     }
     fn curves(&self) -> PathBuf {
         self.dir.join("curves.jsonl")
@@ -725,6 +753,22 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
             })?;
             println!("kept stage 2 epoch {epoch}, validation minFDE6 {fde:.3} m (keep = \"best\")");
         }
+        (KeepCheckpoint::Average, _) if state.averaged > 0 => {
+            let average = files.average(state.averaged);
+            std::fs::copy(&average, &final_path).with_context(|| {
+                format!("copying {} to {}", average.display(), final_path.display())
+            })?;
+            println!(
+                "kept the mean of the last {} stage 2 epochs' parameters (keep = \"average\")",
+                state.averaged
+            );
+        }
+        (KeepCheckpoint::Average, _) => {
+            println!(
+                "keep = \"average\": the stage ended before its averaged epochs, kept the last epoch"
+            );
+            checkpoint::save_file(model.valid(), &final_path)?;
+        }
         _ => checkpoint::save_file(model.valid(), &final_path)?,
     }
     println!(
@@ -978,11 +1022,20 @@ fn stage2(
             checkpoint::save_file(model.valid(), &files.best())?;
             state.best = Some((state.epoch, fde));
         }
+        let averages = config.average_epochs > 0
+            && state.epoch > s.epochs.saturating_sub(config.average_epochs);
+        if averages {
+            add_to_average(files, &model, state)?;
+        }
         let st = TrainState {
             elapsed_s: elapsed(state, start),
             ..state.clone()
         };
         save_checkpoint(files, &model, &optim, &st)?;
+        if averages && state.averaged > 1 {
+            // The state now names the new average; the one before it is not needed.
+            let _ = std::fs::remove_file(files.average(state.averaged - 1));
+        }
         if stopped {
             println!(
                 "stage 2: time limit of {} min reached in epoch {}",
@@ -991,8 +1044,60 @@ fn stage2(
             break;
         }
     }
+    if state.averaged > 0 {
+        let (mean, _) = checkpoint::load_file(
+            &model.config,
+            &files.average(state.averaged),
+            &Device::flex(),
+        )?;
+        let (val_loss, ade, fde) =
+            validate_stage2(&mean, val_scenes, val_refs, ends, aligned, s.batch_size)?;
+        append_curve(
+            &files.curves(),
+            &CurvePoint {
+                stage: 2,
+                epoch: state.epoch,
+                step: state.step,
+                kind: "average",
+                loss: val_loss,
+                val_loss: Some(val_loss),
+                min_ade6: Some(ade),
+                min_fde6: Some(fde),
+                elapsed_s: elapsed(state, start),
+                ..CurvePoint::default()
+            },
+        )?;
+        println!(
+            "stage 2: the mean of the last {} epochs' parameters: val {val_loss:.3} minADE6 {ade:.2} m minFDE6 {fde:.2} m",
+            state.averaged
+        );
+    }
     state.elapsed_s = elapsed(state, start);
     Ok(model)
+}
+
+/// Adds the model at the end of a stage-2 epoch to the parameter average: writes
+/// `average-N.bpk` with N = `state.averaged + 1` and counts it in `state` (saved by the
+/// caller; a run cut off before that resumes from the previous average).
+fn add_to_average(
+    files: &RunFiles,
+    model: &LampModel,
+    state: &mut TrainState,
+) -> anyhow::Result<()> {
+    let model = model.valid();
+    let mean = if state.averaged == 0 {
+        model
+    } else {
+        let (mean, _) = checkpoint::load_file(
+            &model.config,
+            &files.average(state.averaged),
+            &Device::flex(),
+        )?;
+        checkpoint::running_mean(mean, &model, state.averaged)?
+    };
+    checkpoint::save_file(mean, &files.average(state.averaged + 1))?;
+    state.averaged += 1;
+    Ok(())
 }
 
 #[cfg(test)]
@@ -1105,6 +1210,7 @@ mod tests {
             max_val_scenarios: 0,
             checkpoint_every_steps: 0,
             keep: KeepCheckpoint::Last,
+            average_epochs: 0,
             stage1: stage(epochs, 1e-3),
             stage2: stage(epochs, 1e-3),
         }
@@ -1132,7 +1238,13 @@ mod tests {
 
     #[test]
     fn config_files_parse() {
-        for f in ["configs/train.toml", "configs/train-mtr.toml"] {
+        for f in [
+            "configs/train.toml",
+            "configs/train-mtr.toml",
+            "configs/train-scene.toml",
+            "configs/train-mtr-scene.toml",
+            "configs/train-ablation.toml",
+        ] {
             let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(f);
             let c = TrainConfig::from_file(&path).unwrap();
             let m = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -1221,5 +1333,59 @@ mod tests {
         let spread =
             anchors.clone().max().into_scalar::<f32>() - anchors.min().into_scalar::<f32>();
         assert!(spread > 0.0);
+    }
+
+    /// keep = "average": the run ends with the mean of its last epochs' parameters, which
+    /// is validated, and only the latest average stays on disk.
+    #[test]
+    fn keep_average_ends_with_the_mean_of_the_last_epochs() {
+        let _one = training_lock();
+        let Some(data) = sample_dir() else { return };
+        let out = tempfile::tempdir().unwrap();
+        let mut config = tiny_config(data, out.path().to_path_buf(), "configs/mtr-s.toml", 4);
+        config.keep = KeepCheckpoint::Average;
+        config.average_epochs = 2;
+        let state = train(&config, false).unwrap();
+        assert_eq!(state.averaged, 2);
+        assert!(!out.path().join("average-1.bpk").exists());
+        let kept = std::fs::read(out.path().join("mtr-s.bpk")).unwrap();
+        assert_eq!(
+            kept,
+            std::fs::read(out.path().join("average-2.bpk")).unwrap()
+        );
+        let device = Device::flex();
+        let weights = |file: &str| {
+            let (m, _) =
+                checkpoint::load_file(&ModelConfig::mtr_s(), &out.path().join(file), &device)
+                    .unwrap();
+            m.encoder[0].attn.query.weight.val().into_data()
+        };
+        // Not the last epoch's parameters (the mean of the last two).
+        assert_ne!(weights("mtr-s.bpk"), weights("model.bpk"));
+        let averages = std::fs::read_to_string(out.path().join("curves.jsonl"))
+            .unwrap()
+            .lines()
+            .filter(|l| l.contains("\"kind\":\"average\""))
+            .count();
+        assert_eq!(averages, 1);
+    }
+
+    #[test]
+    fn keep_average_needs_averaged_epochs_within_the_stage() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |extra: &str| {
+            let path = dir.path().join("t.toml");
+            let stages = "[stage1]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n[stage2]\nepochs = 4\nbatch_size = 1\nlr = 0.1\n";
+            std::fs::write(
+                &path,
+                format!("model = \"m\"\ndata = \"d\"\nout = \"o\"\nseed = 1\n{extra}\n{stages}"),
+            )
+            .unwrap();
+            TrainConfig::from_file(&path)
+        };
+        assert!(write("keep = \"average\"").is_err());
+        assert!(write("keep = \"average\"\naverage_epochs = 5").is_err());
+        let ok = write("keep = \"average\"\naverage_epochs = 4").unwrap();
+        assert_eq!(ok.keep, KeepCheckpoint::Average);
     }
 }

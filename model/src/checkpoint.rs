@@ -1,7 +1,7 @@
 //! Checkpoints in burn's record format (burnpack, `.bpk`), the default checkpoint built into
 //! the crate, and the model id derived from checkpoint bytes.
 
-use burn::module::Module;
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::prelude::*;
 use burn::store::ModuleRecord;
 
@@ -18,6 +18,24 @@ pub enum CheckpointError {
         origin: String,
         /// What burn said.
         reason: String,
+    },
+    /// Two models to average have different numbers of parameters (another config).
+    #[error("averaging checkpoints: the model added has {found} parameters, the mean {expected}")]
+    ParameterCount {
+        /// Float parameters of the model added.
+        found: usize,
+        /// Float parameters of the mean.
+        expected: usize,
+    },
+    /// Two models to average have a parameter of different sizes (another config).
+    #[error("averaging checkpoints: parameter {index} has {found} values, the mean has {expected}")]
+    ParameterSize {
+        /// The parameter's position in the model's parameter order.
+        index: usize,
+        /// Its number of values in the model added.
+        found: usize,
+        /// Its number of values in the mean.
+        expected: usize,
     },
     /// The file could not be read or written.
     #[error("checkpoint {path}: {source}")]
@@ -157,6 +175,83 @@ pub fn default_model(device: &Device) -> Result<(LampModel, String), CheckpointE
     Ok((model, model_id(&config, bytes)))
 }
 
+/// The running mean of model parameters (weight averaging over training epochs, as
+/// stochastic weight averaging does): `mean` is the mean of `count` models, and the result
+/// is the mean of those and `model`, every float parameter
+/// `mean + (model - mean) / (count + 1)`. Both must be of the same config (one parameter
+/// of another size is refused); `count = 0` gives `model`'s parameters.
+pub fn running_mean(
+    mean: LampModel,
+    model: &LampModel,
+    count: usize,
+) -> Result<LampModel, CheckpointError> {
+    /// Every float parameter of a model, flattened, in the module's parameter order.
+    struct Collect(Vec<Tensor<1>>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let values = param.val();
+            let n = values.shape().num_elements();
+            self.0.push(values.reshape([n]));
+        }
+    }
+    /// Moves each float parameter of the mean towards the collected one.
+    struct Blend {
+        added: std::vec::IntoIter<Tensor<1>>,
+        weight: f32,
+        index: usize,
+        mismatch: Option<CheckpointError>,
+    }
+    impl ModuleMapper for Blend {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let index = self.index;
+            self.index += 1;
+            // The counts were compared before mapping.
+            let Some(added) = self.added.next() else {
+                return param;
+            };
+            let weight = self.weight;
+            let (found, expected) = (
+                added.shape().num_elements(),
+                param.val().shape().num_elements(),
+            );
+            if found != expected {
+                self.mismatch.get_or_insert(CheckpointError::ParameterSize {
+                    index,
+                    found,
+                    expected,
+                });
+                return param;
+            }
+            param.map(|mean| {
+                let added = added.reshape(mean.dims());
+                mean.clone() + (added - mean).mul_scalar(weight)
+            })
+        }
+    }
+    let mut collect = Collect(Vec::new());
+    model.visit(&mut collect);
+    let mut in_mean = Collect(Vec::new());
+    mean.visit(&mut in_mean);
+    if in_mean.0.len() != collect.0.len() {
+        return Err(CheckpointError::ParameterCount {
+            found: collect.0.len(),
+            expected: in_mean.0.len(),
+        });
+    }
+    drop(in_mean);
+    let mut blend = Blend {
+        added: collect.0.into_iter(),
+        weight: 1.0 / (count as f32 + 1.0),
+        index: 0,
+        mismatch: None,
+    };
+    let mean = mean.map(&mut blend);
+    match blend.mismatch {
+        Some(err) => Err(err),
+        None => Ok(mean),
+    }
+}
+
 /// A freshly initialised lamp-s with a fixed seed: what the built-in checkpoint holds
 /// until a trained one replaces it (`cargo run -p lamp-model --example init_checkpoint`).
 pub fn fresh_lamp_s(device: &Device, seed: u64) -> LampModel {
@@ -203,6 +298,46 @@ mod tests {
         );
         assert_eq!(model_id(&config, &file_bytes), model_id(&config, &bytes));
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn running_mean_averages_every_parameter_and_refuses_another_config() {
+        let device = Device::flex();
+        let config = ModelConfig::lamp_s();
+        let models: Vec<LampModel> = (0..3).map(|_| LampModel::new(&config, &device)).collect();
+        let weight = |m: &LampModel| {
+            m.encoder[0]
+                .attn
+                .query
+                .weight
+                .val()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        };
+        let mut mean = models[0].clone();
+        for (count, model) in models.iter().enumerate().skip(1) {
+            mean = running_mean(mean, model, count).unwrap();
+        }
+        let (a, b, c, got) = (
+            weight(&models[0]),
+            weight(&models[1]),
+            weight(&models[2]),
+            weight(&mean),
+        );
+        assert_ne!(a, b);
+        for i in 0..a.len() {
+            let want = (a[i] + b[i] + c[i]) / 3.0;
+            assert!((got[i] - want).abs() < 1e-5, "{i}: {} vs {want}", got[i]);
+        }
+        // count = 0 is the model itself.
+        let first = running_mean(models[1].clone(), &models[2], 0).unwrap();
+        assert_eq!(weight(&first), c);
+        let other = LampModel::new(&ModelConfig::mtr_s(), &device);
+        assert!(matches!(
+            running_mean(models[0].clone(), &other, 1),
+            Err(CheckpointError::ParameterCount { .. } | CheckpointError::ParameterSize { .. })
+        ));
     }
 
     #[test]

@@ -232,6 +232,13 @@ pub struct ModelConfig {
     /// Scene backbone: most map polylines of a scene (those nearest a target first).
     #[serde(default = "default_scene_polylines")]
     pub scene_polylines: usize,
+    /// Scene backbone: layers in which each target's own token attends to all of its
+    /// context tokens (their pose in its frame added) before the selector reads it and the
+    /// decoder attends to it (0: none, the token as the scene encoder left it, which saw
+    /// only its `scene_neighbours` nearest tokens). The per-target backbone's target token
+    /// has seen its whole context by then; this gives the scene backbone's the same reach.
+    #[serde(default)]
+    pub target_context_layers: usize,
 }
 
 fn default_scene_neighbours() -> usize {
@@ -413,6 +420,7 @@ impl ModelConfig {
             ("scene_neighbours", self.scene_neighbours, 256),
             ("relpose_hidden", self.relpose_hidden, 1024),
             ("scene_polylines", self.scene_polylines, 8192),
+            ("target_context_layers", self.target_context_layers, 64),
         ] {
             if value > most {
                 return invalid(field, format!("{value} must be at most {most}"));
@@ -632,7 +640,16 @@ impl ModelConfig {
             Backbone::Scene => {
                 let dr = self.relpose_hidden as u64;
                 let context = mm(n, RELPOSE_FEATURES as u64, dr) + mm(n, dr, dr) + mm(n, dr, d);
-                context + dense + selector + decoder
+                // The target's token over its context: keys and values of every context
+                // token; query, scores, weighted sum, output and feed-forward of one.
+                let target_layer = mm(n, d, 2 * d)
+                    + mm(1, d, d)
+                    + 2 * mm(1, d, n)
+                    + mm(1, d, d)
+                    + mm(1, d, ffn)
+                    + mm(1, ffn, d);
+                let target_context = self.target_context_layers as u64 * target_layer;
+                context + target_context + dense + selector + decoder
             }
         }
     }

@@ -68,6 +68,9 @@ pub struct LampModel {
     /// Scene backbone: the embedded pose of a context token in the target's frame, added
     /// to the token.
     pub context_pose: Option<Linear>,
+    /// Scene backbone: the layers in which each target's own token attends to its
+    /// context (`target_context_layers`; empty for none and for the per-target backbone).
+    pub target_context: Vec<EncoderLayer>,
     /// The configuration it was built with.
     #[module(skip)]
     pub config: ModelConfig,
@@ -228,6 +231,13 @@ impl LampModel {
                 .map(|_| SceneEncoderLayer::new(d, config.heads, config.ffn_dim, dr, device))
                 .collect(),
             context_pose: scene.then(|| LinearConfig::new(dr, d).init(device)),
+            target_context: (0..if scene {
+                config.target_context_layers
+            } else {
+                0
+            })
+                .map(|_| EncoderLayer::new(d, config.heads, config.ffn_dim, device))
+                .collect(),
             config: config.clone(),
             serving: false,
         }
@@ -367,13 +377,18 @@ impl LampModel {
                 .clone()
                 .select(0, scene.context.clone().narrow(0, first * m, len * m))
                 .reshape([len, m, d]);
-            match &self.context_pose {
+            let mut memory = match &self.context_pose {
                 Some(proj) => {
                     let pose = scene.context_pose.clone().narrow(0, first, len);
                     memory + linear_rows(proj, embed(pose))
                 }
                 None => memory,
+            };
+            let invalid = scene.context_invalid.clone().narrow(0, first, len);
+            for layer in &self.target_context {
+                memory = layer.forward_first(memory, invalid.clone());
             }
+            memory
         });
         (memory, scene.context_invalid.clone())
     }

@@ -247,6 +247,25 @@ impl EncoderLayer {
         let n = self.norm_ffn.forward(x.clone());
         x + self.ffn.forward(n)
     }
+
+    /// [`EncoderLayer::forward`] for the first token of each row alone: `x [B, S, d]`
+    /// with `invalid [B, S]` to `[B, S, d]` where the first token has attended to all of
+    /// its row's valid tokens (itself included) and the others are as given.
+    pub fn forward_first(&self, x: Tensor<3>, invalid: Tensor<2, Bool>) -> Tensor<3> {
+        let [b, s, d] = x.dims();
+        let n = self.norm_attn.forward(x.clone());
+        let first = x.clone().narrow(1, 0, 1);
+        let first = first
+            + self
+                .attn
+                .forward(n.clone().narrow(1, 0, 1), n, Some(invalid));
+        let normed = self.norm_ffn.forward(first.clone());
+        let first = first + self.ffn.forward(normed);
+        if s == 1 {
+            return first;
+        }
+        Tensor::cat(vec![first, x.narrow(1, 1, s - 1)], 1).reshape([b, s, d])
+    }
 }
 
 /// Pre-norm decoder layer: self-attention among the queries, cross-attention to the
@@ -361,5 +380,34 @@ mod tests {
             let worst = (ours - fused).abs().max().into_scalar::<f32>();
             assert!(worst < 1e-4, "{worst}");
         }
+    }
+
+    #[test]
+    fn forward_first_is_the_layer_for_the_first_token_and_leaves_the_others() {
+        let device = Device::flex();
+        let (b, s, d) = (3, 6, 16);
+        let layer = EncoderLayer::new(d, 4, 32, &device);
+        let x = Tensor::<3>::random([b, s, d], Distribution::Normal(0.0, 1.0), &device);
+        // Row 1 pads its last two tokens.
+        let invalid = || {
+            let rows: Vec<bool> = (0..b * s).map(|i| i / s == 1 && i % s >= 4).collect();
+            Tensor::<2, Bool>::from_data(TensorData::new(rows, [b, s]), &device)
+        };
+        let worst = |a: Tensor<3>, b: Tensor<3>| (a - b).abs().max().into_scalar::<f32>();
+        let full = layer.forward(x.clone(), invalid());
+        let first = layer.forward_first(x.clone(), invalid());
+        assert_eq!(first.dims(), [b, s, d]);
+        let head = |t: &Tensor<3>| t.clone().narrow(1, 0, 1);
+        let rest = |t: &Tensor<3>| t.clone().narrow(1, 1, s - 1);
+        assert!(worst(head(&first), head(&full)) < 1e-5);
+        assert_eq!(worst(rest(&first), rest(&x)), 0.0);
+        // Padded tokens change nothing: row 1's padding replaced, its first token is the same.
+        let mut values = x.clone().into_data().try_to_vec::<f32>().unwrap();
+        for v in &mut values[(s + 4) * d..2 * s * d] {
+            *v = 100.0;
+        }
+        let padded = Tensor::<3>::from_data(TensorData::new(values, [b, s, d]), &device);
+        let again = layer.forward_first(padded, invalid());
+        assert!(worst(head(&again), head(&first)) < 1e-5);
     }
 }
