@@ -31,7 +31,7 @@ use lamp_metrics::{
     normalised_probs, pose_of,
 };
 use lamp_predict::Predictor;
-use lamp_shared::{AgentPrediction, FUTURE_STEPS, HISTORY_STEPS, Scene};
+use lamp_shared::{AgentPrediction, AgentStatus, FUTURE_STEPS, HISTORY_STEPS, MODES, Scene};
 use lamp_sim::{Dataset, LoadedScenario, NOW_STEP};
 use serde::Serialize;
 
@@ -46,6 +46,9 @@ pub struct EvalArgs {
     #[arg(long)]
     pub data: PathBuf,
     /// Predictor to evaluate (`kinematic`, `lane`, ...); repeat for a row each.
+    /// `ground-truth` (eval only) scores the real future itself as all six modes: its
+    /// DAC and FR say how often the recorded traffic passes the feasibility tests on
+    /// its own map.
     #[arg(long = "predictor", required = true)]
     pub predictors: Vec<String>,
     /// Checkpoint for a learned predictor (instead of its default one).
@@ -192,6 +195,47 @@ struct Evaluated {
     unscored: Unscored,
     timing: PredictorTiming,
     out: Vec<AgentPrediction>,
+}
+
+/// The name of the reference row that scores the real future itself (`--predictor
+/// ground-truth`): not a predictor of the daemon, since only evaluation has the future.
+pub const GROUND_TRUTH: &str = "ground-truth";
+
+/// The real futures as predictions: each scored agent with a valid current state gets
+/// its future as all six modes, uniform probabilities. Steps not observed hold the last
+/// observed position (the current one before the first), so a track that ends early
+/// stands where it was last seen.
+fn ground_truth_predictions(
+    scene: &Scene,
+    futures: &[lamp_sim::GroundTruth],
+    out: &mut Vec<AgentPrediction>,
+) {
+    out.clear();
+    for future in futures {
+        let Some(current) = scene
+            .agents
+            .iter()
+            .find(|a| a.track_id == future.track_id)
+            .map(|a| a.history[HISTORY_STEPS - 1])
+            .filter(|s| s.valid)
+        else {
+            continue;
+        };
+        let mut path = [[0.0f32; 2]; FUTURE_STEPS];
+        let mut last = [current.x, current.y];
+        for (t, point) in path.iter_mut().enumerate() {
+            if future.valid[t] {
+                last = future.points[t];
+            }
+            *point = last;
+        }
+        out.push(AgentPrediction {
+            track_id: future.track_id,
+            status: AgentStatus::Ok,
+            modes: [path; MODES],
+            probs: crate::predictors::UNIFORM_PROBS,
+        });
+    }
 }
 
 /// The daemon's predictor `name` for the map in `map_file`, through
@@ -354,29 +398,36 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
         let futures = loaded.scenario.ground_truth(NOW_STEP);
         load_time += loading.elapsed();
         for e in &mut evaluated {
-            let map_file = loaded.entry.map_path.clone();
-            if !e.instances.contains_key(&map_file) {
-                let p = predictor_for_map(
-                    &e.name,
-                    &map_file,
-                    args.model.as_deref(),
-                    args.model_config.as_deref(),
-                    args.lane_following_weight,
-                )
-                .with_context(|| format!("building predictor {}", e.name))?;
-                if e.instances.len() >= MAX_MAP_INSTANCES {
-                    e.instances.clear();
+            let t0 = if e.name == GROUND_TRUTH {
+                let t0 = Instant::now();
+                ground_truth_predictions(&scene, &futures, &mut e.out);
+                t0
+            } else {
+                let map_file = loaded.entry.map_path.clone();
+                if !e.instances.contains_key(&map_file) {
+                    let p = predictor_for_map(
+                        &e.name,
+                        &map_file,
+                        args.model.as_deref(),
+                        args.model_config.as_deref(),
+                        args.lane_following_weight,
+                    )
+                    .with_context(|| format!("building predictor {}", e.name))?;
+                    if e.instances.len() >= MAX_MAP_INSTANCES {
+                        e.instances.clear();
+                    }
+                    e.instances.insert(map_file.clone(), p);
                 }
-                e.instances.insert(map_file.clone(), p);
-            }
-            let Some(predictor) = e.instances.get_mut(&map_file) else {
-                anyhow::bail!("predictor {} for {} vanished", e.name, map_file.display());
+                let Some(predictor) = e.instances.get_mut(&map_file) else {
+                    anyhow::bail!("predictor {} for {} vanished", e.name, map_file.display());
+                };
+                e.out.clear();
+                let t0 = Instant::now();
+                predictor.predict(&scene, &mut e.out).with_context(|| {
+                    format!("predictor {} on {}", e.name, loaded.entry.scenario_id)
+                })?;
+                t0
             };
-            e.out.clear();
-            let t0 = Instant::now();
-            predictor
-                .predict(&scene, &mut e.out)
-                .with_context(|| format!("predictor {} on {}", e.name, loaded.entry.scenario_id))?;
             let t1 = Instant::now();
             score(
                 &loaded,

@@ -189,3 +189,55 @@ fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
         assert_eq!(e["gt"].as_array().unwrap().len(), 60);
     }
 }
+
+/// `--predictor ground-truth`: the real future scored as all six modes. Its errors are
+/// zero where the future is whole, it scores the same agents as a predictor, and its DAC
+/// and FR are the recorded traffic's own on the map.
+#[test]
+fn the_ground_truth_row_scores_the_real_future_itself() {
+    let Some(data) = av2_sample() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("table.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_lampd"))
+        .args(["eval", "--no-progress", "--predictor", "ground-truth"])
+        .args(["--predictor", "lane", "--data"])
+        .arg(&data)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "lampd eval failed: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("| ground-truth | vehicles |"), "{stdout}");
+    let table: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let row = |predictor: &str, subset: &str| {
+        table["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| {
+                r["predictor"] == predictor && r["subset"] == subset && r.get("bucket").is_none()
+            })
+            .unwrap_or_else(|| panic!("no {predictor} {subset} row"))
+            .clone()
+    };
+    let truth = row("ground-truth", "all");
+    assert_eq!(truth["count"], row("lane", "all")["count"]);
+    // Scored agents of AV2 are observed over the whole future: no error at all.
+    assert!(number(&truth, "minFDE6") < 1e-6, "{truth}");
+    assert!(number(&truth, "minADE6") < 1e-6, "{truth}");
+    assert_eq!(number(&truth, "MR"), 0.0);
+    // Six copies of one path: no spread.
+    assert!(number(&truth, "FPD6") < 1e-6, "{truth}");
+    for key in ["DAC", "FR"] {
+        let v = number(&truth, key);
+        assert!((0.0..=1.0).contains(&v), "{key} = {v}");
+    }
+    // Real vehicles on a real AV2 map drive in its drivable area.
+    assert!(number(&row("ground-truth", "vehicles"), "DAC") > 0.5);
+}
