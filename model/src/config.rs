@@ -208,6 +208,13 @@ pub struct ModelConfig {
     /// Applied where the model serves ([`crate::LampPredictor`]), not in training.
     #[serde(default)]
     pub lane_following_weight: f32,
+    /// Route coverage (a departure from the paper, with `lane_following_weight`): after
+    /// the mixture, up to this many of lane following's routes that no served mode
+    /// covers each take the slot of the most redundant mode
+    /// ([`crate::nms::cover_routes`]), so every branch at a junction keeps a mode
+    /// while slots last. 0: off. At most `MODES - 1`.
+    #[serde(default)]
+    pub cover_routes: usize,
     /// Degree of the Bernstein basis that decoded paths (primitives and the residual of
     /// every mode) are built from (see [`crate::basis`]); 0 regresses the 60 points of a
     /// path independently.
@@ -421,6 +428,11 @@ impl ModelConfig {
             ("relpose_hidden", self.relpose_hidden, 1024),
             ("scene_polylines", self.scene_polylines, 8192),
             ("target_context_layers", self.target_context_layers, 64),
+            (
+                "cover_routes",
+                self.cover_routes,
+                lamp_shared::limits::MODES - 1,
+            ),
         ] {
             if value > most {
                 return invalid(field, format!("{value} must be at most {most}"));

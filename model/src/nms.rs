@@ -98,6 +98,124 @@ pub fn mix_modes(
     out
 }
 
+/// Distance (metres) under which a mode covers a route: a route of lane following counts
+/// as covered when a kept mode ends this close to the second half of the route's path,
+/// or the route ends this close to the second half of the kept mode's (so a slower or
+/// faster mode along the same route covers it, and so does one in the next lane; one
+/// that stops short of a fork covers none of its branches).
+pub const COVER_DISTANCE: f32 = 4.0;
+
+/// The slot that gives up least when freed: of the two modes that end nearest each
+/// other (at least one of them not `placed`), the less probable one not placed (ties:
+/// the least probable such). So the extremes of a spread, the fastest and the slowest
+/// along a route, stay.
+fn most_redundant(prediction: &AgentPrediction, placed: &[bool; MODES]) -> Option<usize> {
+    let end = |k: usize| prediction.modes[k][FUTURE_STEPS - 1];
+    let mut best: Option<(f32, usize)> = None;
+    for i in 0..MODES {
+        for j in i + 1..MODES {
+            let candidate = match (placed[i], placed[j]) {
+                (true, true) => continue,
+                (false, true) => i,
+                (true, false) => j,
+                (false, false) => {
+                    if prediction.probs[j].total_cmp(&prediction.probs[i]).is_le() {
+                        j
+                    } else {
+                        i
+                    }
+                }
+            };
+            let (a, b) = (end(i), end(j));
+            let d = (a[0] - b[0]).hypot(a[1] - b[1]);
+            let closer = best.is_none_or(|(nearest, slot)| {
+                d < nearest
+                    || (d == nearest && prediction.probs[candidate] < prediction.probs[slot])
+            });
+            if closer {
+                best = Some((d, candidate));
+            }
+        }
+    }
+    best.map(|(_, slot)| slot)
+}
+
+/// Route coverage after [`mix_modes`]: for each of `lane`'s modes, likeliest first, that
+/// no mode of `mixed` covers ([`COVER_DISTANCE`]), the most redundant mode of `mixed`
+/// that is not a route put in here (the less probable of the two that end nearest each
+/// other) gives its slot to it, at most `routes` times, with
+/// the route's pooled probability (its own times `weight`, as in the mixture); the
+/// probabilities are then renormalised and the modes sorted by them. So every branch
+/// the agent can take at a junction keeps a mode as long as there are slots, even when
+/// the model's modes all go another way. `routes = 0`, a weight of 0 or a `lane` with no
+/// probability leave `mixed` unchanged.
+pub fn cover_routes(
+    mixed: &AgentPrediction,
+    lane: &AgentPrediction,
+    weight: f32,
+    routes: usize,
+) -> AgentPrediction {
+    let weight = if weight.is_finite() {
+        weight.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let routes = routes.min(MODES - 1);
+    if routes == 0 || weight == 0.0 {
+        return mixed.clone();
+    }
+    let last = FUTURE_STEPS - 1;
+    // Only the second half of a path: a mode that stops short of a fork covers none
+    // of its branches.
+    let near_path = |point: &[f32; 2], path: &[[f32; 2]; FUTURE_STEPS]| {
+        path[FUTURE_STEPS / 2..]
+            .iter()
+            .any(|q| (q[0] - point[0]).hypot(q[1] - point[1]) < COVER_DISTANCE)
+    };
+    let covers = |a: &[[f32; 2]; FUTURE_STEPS], b: &[[f32; 2]; FUTURE_STEPS]| {
+        near_path(&a[last], b) || near_path(&b[last], a)
+    };
+    let mut order: Vec<usize> = (0..MODES)
+        .filter(|&k| lane.probs[k].is_finite() && lane.probs[k] > 0.0)
+        .collect();
+    order.sort_by(|&a, &b| lane.probs[b].total_cmp(&lane.probs[a]));
+    let mut out = mixed.clone();
+    let mut placed = [false; MODES];
+    let mut done = 0;
+    for k in order {
+        if done == routes {
+            break;
+        }
+        let route = &lane.modes[k];
+        if out.modes.iter().any(|m| covers(m, route)) {
+            continue;
+        }
+        let Some(slot) = most_redundant(&out, &placed) else {
+            break;
+        };
+        out.modes[slot] = *route;
+        out.probs[slot] = lane.probs[k] * weight;
+        placed[slot] = true;
+        done += 1;
+    }
+    if done == 0 {
+        return out;
+    }
+    let total: f32 = out.probs.iter().filter(|p| p.is_finite()).sum();
+    let mut order: Vec<usize> = (0..MODES).collect();
+    order.sort_by(|&a, &b| out.probs[b].total_cmp(&out.probs[a]));
+    let (modes, probs) = (out.modes, out.probs);
+    for (slot, &k) in order.iter().enumerate() {
+        out.modes[slot] = modes[k];
+        out.probs[slot] = if total > 0.0 && probs[k].is_finite() {
+            probs[k] / total
+        } else {
+            1.0 / MODES as f32
+        };
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -189,5 +307,77 @@ mod tests {
         let all_lane = mix_modes(&model, &lane, 1.0, 2.5);
         assert_eq!(all_lane.modes, lane.modes);
         assert_eq!(all_lane.track_id, 7);
+    }
+
+    /// A path bending off the x axis by `side` metres at its end (a branch at a fork).
+    fn branch(track_id: u64, length: f32, side: f32, prob: f32) -> AgentPrediction {
+        let mut p = AgentPrediction::empty(track_id, lamp_shared::AgentStatus::Ok);
+        for t in 0..FUTURE_STEPS {
+            let f = (t + 1) as f32 / FUTURE_STEPS as f32;
+            p.modes[0][t] = [length * f, side * f * f];
+        }
+        p.probs[0] = prob;
+        p
+    }
+
+    #[test]
+    fn an_uncovered_route_takes_the_least_probable_slot() {
+        // The model: six modes along +x, all straight on.
+        let model = straight(
+            3,
+            [10.0, 20.0, 30.0, 40.0, 50.0, 60.0],
+            [0.3, 0.25, 0.2, 0.1, 0.1, 0.05],
+        );
+        // Lane following: straight on at 40 m (covered), a branch 30 m to the left
+        // (not covered: the model's 10 and 20 m modes end near its first half only), a
+        // slower variant of straight on at 30 m (covered), and a branch to the right,
+        // less likely.
+        let mut lane = straight(
+            4,
+            [40.0, 40.0, 30.0, 40.0, 40.0, 40.0],
+            [0.4, 0.0, 0.2, 0.0, 0.0, 0.0],
+        );
+        let left = branch(4, 35.0, 30.0, 0.3);
+        let right = branch(4, 35.0, -30.0, 0.1);
+        lane.modes[1] = left.modes[0];
+        lane.probs[1] = 0.3;
+        lane.modes[3] = right.modes[0];
+        lane.probs[3] = 0.1;
+        assert_eq!(cover_routes(&model, &lane, 0.25, 0), model);
+        assert_eq!(cover_routes(&model, &lane, 0.0, 2), model);
+        let one = cover_routes(&model, &lane, 0.25, 1);
+        assert!(one.modes.contains(&left.modes[0]));
+        assert!(!one.modes.contains(&right.modes[0]));
+        // All six end 10 m from their neighbours: the least probable of them (60 m)
+        // gave its slot; the rest are the model's.
+        let ends: Vec<f32> = one.modes.iter().map(|m| m[FUTURE_STEPS - 1][0]).collect();
+        assert!(!ends.contains(&60.0), "{ends:?}");
+        assert!((one.probs.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        assert!(
+            one.probs.windows(2).all(|w| w[0] >= w[1]),
+            "{:?}",
+            one.probs
+        );
+        // The left branch's pooled probability 0.3 * 0.25 = 0.075 over the new total 1.025.
+        let at = one.modes.iter().position(|m| *m == left.modes[0]).unwrap();
+        assert!(
+            (one.probs[at] - 0.075 / 1.025).abs() < 1e-5,
+            "{:?}",
+            one.probs
+        );
+        // Two: both branches, the second replacing one of the next least probable (50 m
+        // or 40 m), never the left branch placed before it.
+        let two = cover_routes(&model, &lane, 0.25, 2);
+        assert!(two.modes.contains(&left.modes[0]) && two.modes.contains(&right.modes[0]));
+        let ends: Vec<f32> = two.modes.iter().map(|m| m[FUTURE_STEPS - 1][0]).collect();
+        assert_eq!(
+            ends.iter()
+                .filter(|&&x| x == 10.0 || x == 20.0 || x == 30.0)
+                .count(),
+            3
+        );
+        // Already covered: nothing changes but the order.
+        let again = cover_routes(&two, &lane, 0.25, 2);
+        assert_eq!(again.modes, two.modes);
     }
 }

@@ -473,8 +473,9 @@ impl ScenePredictor {
     /// NMS down to the served modes and the world frame, for the decoded `targets` and
     /// their `modes`, into `outcomes` (the targets' slots); then, for road vehicles with
     /// a lane at their pose, lane following's modes mixed in at the config's
-    /// `lane_following_weight` ([`crate::nms::mix_modes`]). Targets side by side on the
-    /// rayon pool.
+    /// `lane_following_weight` ([`crate::nms::mix_modes`]) and, with `cover_routes`, its
+    /// uncovered routes given slots ([`crate::nms::cover_routes`]). Targets side by side
+    /// on the rayon pool.
     fn finish(
         &self,
         scene: &Scene,
@@ -517,6 +518,14 @@ impl ScenePredictor {
                         config.lane_following_weight,
                         config.nms_threshold,
                     );
+                    if config.cover_routes > 0 {
+                        prediction = crate::nms::cover_routes(
+                            &prediction,
+                            &lane,
+                            config.lane_following_weight,
+                            config.cover_routes,
+                        );
+                    }
                 }
                 (target.slot, TargetOutcome::Predicted(Box::new(prediction)))
             })
