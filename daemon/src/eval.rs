@@ -201,6 +201,16 @@ struct Evaluated {
 /// ground-truth`): not a predictor of the daemon, since only evaluation has the future.
 pub const GROUND_TRUTH: &str = "ground-truth";
 
+/// The state at the current step of the scene's agent `track_id`, where it has a valid one.
+fn current_state(scene: &Scene, track_id: u64) -> Option<lamp_shared::AgentState> {
+    scene
+        .agents
+        .iter()
+        .find(|a| a.track_id == track_id)
+        .map(|a| a.history[HISTORY_STEPS - 1])
+        .filter(|s| s.valid)
+}
+
 /// The real futures as predictions: each scored agent with a valid current state gets
 /// its future as all six modes, uniform probabilities. Steps not observed hold the last
 /// observed position (the current one before the first), so a track that ends early
@@ -212,13 +222,7 @@ fn ground_truth_predictions(
 ) {
     out.clear();
     for future in futures {
-        let Some(current) = scene
-            .agents
-            .iter()
-            .find(|a| a.track_id == future.track_id)
-            .map(|a| a.history[HISTORY_STEPS - 1])
-            .filter(|s| s.valid)
-        else {
+        let Some(current) = current_state(scene, future.track_id) else {
             continue;
         };
         let mut path = [[0.0f32; 2]; FUTURE_STEPS];
@@ -289,13 +293,7 @@ fn score(
             continue;
         };
         // Scored agents have a state at the current step (lamp-sim's ground_truth).
-        let Some(current) = scene
-            .agents
-            .iter()
-            .find(|a| a.track_id == future.track_id)
-            .map(|a| a.history[HISTORY_STEPS - 1])
-            .filter(|s| s.valid)
-        else {
+        let Some(current) = current_state(scene, future.track_id) else {
             unscored.no_prediction += 1;
             continue;
         };
