@@ -228,17 +228,23 @@ pub fn running_mean(
             })
         }
     }
+    /// How many float parameters a model has.
+    struct Count(usize);
+    impl ModuleVisitor for Count {
+        fn visit_float<const D: usize>(&mut self, _: &Param<Tensor<D>>) {
+            self.0 += 1;
+        }
+    }
     let mut collect = Collect(Vec::new());
     model.visit(&mut collect);
-    let mut in_mean = Collect(Vec::new());
+    let mut in_mean = Count(0);
     mean.visit(&mut in_mean);
-    if in_mean.0.len() != collect.0.len() {
+    if in_mean.0 != collect.0.len() {
         return Err(CheckpointError::ParameterCount {
             found: collect.0.len(),
-            expected: in_mean.0.len(),
+            expected: in_mean.0,
         });
     }
-    drop(in_mean);
     let mut blend = Blend {
         added: collect.0.into_iter(),
         weight: 1.0 / (count as f32 + 1.0),

@@ -231,11 +231,8 @@ impl LampModel {
                 .map(|_| SceneEncoderLayer::new(d, config.heads, config.ffn_dim, dr, device))
                 .collect(),
             context_pose: scene.then(|| LinearConfig::new(dr, d).init(device)),
-            target_context: (0..if scene {
-                config.target_context_layers
-            } else {
-                0
-            })
+            target_context: (0..config.target_context_layers)
+                .filter(|_| scene)
                 .map(|_| EncoderLayer::new(d, config.heads, config.ffn_dim, device))
                 .collect(),
             config: config.clone(),
@@ -384,9 +381,11 @@ impl LampModel {
                 }
                 None => memory,
             };
-            let invalid = scene.context_invalid.clone().narrow(0, first, len);
-            for layer in &self.target_context {
-                memory = layer.forward_first(memory, invalid.clone());
+            if !self.target_context.is_empty() {
+                let invalid = scene.context_invalid.clone().narrow(0, first, len);
+                for layer in &self.target_context {
+                    memory = layer.forward_first(memory, invalid.clone());
+                }
             }
             memory
         });

@@ -321,7 +321,7 @@ mod tests {
     }
 
     #[test]
-    fn an_uncovered_route_takes_the_least_probable_slot() {
+    fn an_uncovered_route_takes_the_most_redundant_slot() {
         // The model: six modes along +x, all straight on.
         let model = straight(
             3,
