@@ -5,10 +5,14 @@
 //! default synthetic map, so lane-aligned intentions pay for their routes as they do in
 //! the daemon. The report says which Cargo profile the binary was built with.
 //!
-//! Shared and per-target parts: the model encodes each target's own agent-centric copy
-//! of the scene, so no stage is shared by the targets of a scene (the intention queries,
-//! the one thing they share, are computed when the model is loaded: `queries_ms`).
-//! The split comes from the latencies themselves: at each target count n, one more
+//! The counts are timed in rounds, one scene of each count per round, so that the host's
+//! speed, which drifts on shared machines, weighs on every count alike and their ratios
+//! hold; the matmul is measured before and after the scenes.
+//!
+//! Shared and per-target parts: the per-target backbone encodes each target's own
+//! agent-centric copy of the scene, so no stage of it is shared by the targets (the
+//! intention queries, the one thing they share, are computed when the model is loaded:
+//! `queries_ms`); the scene backbone encodes the scene once. The split comes from the latencies themselves: at each target count n, one more
 //! target costs the slope of the p50 between n and its neighbouring counts (`marginal_ms`),
 //! the per-target part is n times that, and the shared part is what remains of the p50:
 //! the cost of a scene that does not grow with its targets (passes, thread hand-offs,
@@ -31,10 +35,11 @@ pub struct BenchInferArgs {
     /// Target agents per scene, comma separated (each at most 128).
     #[arg(long, value_delimiter = ',', default_value = "1,8,32,64,128")]
     pub targets: Vec<usize>,
-    /// Timed scenes per target count.
+    /// Timed scenes per target count, taken in rounds of one scene of each count, so that
+    /// a change in the host's speed during the run weighs on every count alike.
     #[arg(long, default_value_t = 100)]
     pub iterations: usize,
-    /// Untimed scenes before timing each target count.
+    /// Untimed rounds (one scene of each target count) before the timed ones.
     #[arg(long, default_value_t = 5)]
     pub warmup: usize,
     /// Model config (TOML); the built-in lamp-s when absent.
@@ -350,7 +355,13 @@ struct Report {
     /// Agents per scene (0: as many as its targets).
     scene_agents: usize,
     parameters: usize,
+    /// The 512^3 matmul's GFLOP/s, the mean of `matmul_before_gflops` and
+    /// `matmul_after_gflops` (what the forward pass is compared with).
     matmul_gflops: f64,
+    /// The matmul measured before the scenes.
+    matmul_before_gflops: f64,
+    /// The matmul measured after the scenes.
+    matmul_after_gflops: f64,
     /// The intention queries all targets share, computed once per model (median of 20), ms.
     queries_ms: f64,
     /// The straight line through the p50s of all counts (null with a single count).
@@ -379,6 +390,61 @@ struct Measured {
     slow: SlowScenes,
 }
 
+/// The scene of one target count and what its timed scenes measured.
+struct CountRun {
+    n: usize,
+    scene: lamp_shared::Scene,
+    /// Agent and map tokens of its last scene.
+    tokens: [usize; 2],
+    /// Wall time (s) and counters of each timed scene.
+    timed: Vec<(f64, Counters)>,
+    stages: Vec<StageTimes>,
+}
+
+impl CountRun {
+    /// Predicts the scene once; `timed`: its time is kept.
+    fn scene_once(
+        &mut self,
+        predictor: &ScenePredictor,
+        map: &LaneGraph,
+        timed: bool,
+    ) -> anyhow::Result<()> {
+        let counters = Counters::now();
+        let start = Instant::now();
+        let (outcomes, times) = predictor.predict_targets_timed(&self.scene, map)?;
+        let elapsed = start.elapsed().as_secs_f64();
+        let counters = Counters::now().since(counters);
+        anyhow::ensure!(
+            outcomes.len() == self.n,
+            "{} outcomes for {} targets",
+            outcomes.len(),
+            self.n
+        );
+        self.tokens = times.tokens;
+        if timed {
+            self.timed.push((elapsed, counters));
+            self.stages.push(times);
+        }
+        Ok(())
+    }
+
+    /// Percentiles and stages of its timed scenes.
+    fn measured(&self, config: &lamp_model::config::ModelConfig) -> Measured {
+        let mut times: Vec<f64> = self.timed.iter().map(|(wall, _)| *wall).collect();
+        times.sort_by(f64::total_cmp);
+        let p50 = percentile(&times, 0.5);
+        Measured {
+            n: self.n,
+            gflop: config.flops_per_scene(self.tokens[0], self.tokens[1], self.n) as f64 / 1e9,
+            tokens: self.tokens,
+            p50,
+            p99: percentile(&times, 0.99),
+            stages: StageRow::of(&self.stages),
+            slow: SlowScenes::of(&self.timed, p50),
+        }
+    }
+}
+
 /// Runs the subcommand.
 pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
     let build = BuildProfile::current();
@@ -404,7 +470,7 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
         None => predictor,
     };
     let config = predictor.config().clone();
-    let matmul = matmul_gflops(&device, 512, 20);
+    let matmul_before = matmul_gflops(&device, 512, 20);
     let queries_ms = {
         let mut times: Vec<f64> = (0..20)
             .map(|_| {
@@ -421,54 +487,39 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
     let mut counts = args.targets.clone();
     counts.sort_unstable();
     counts.dedup();
-    let mut measured = Vec::new();
+    anyhow::ensure!(
+        args.scene_agents <= MAX_AGENTS,
+        "--scene-agents {}: must be at most {MAX_AGENTS}",
+        args.scene_agents
+    );
+    let mut runs = Vec::with_capacity(counts.len());
     for &n in &counts {
         anyhow::ensure!(
             (1..=MAX_AGENTS).contains(&n),
             "--targets {n}: must be 1..={MAX_AGENTS}"
         );
-        anyhow::ensure!(
-            args.scene_agents <= MAX_AGENTS,
-            "--scene-agents {}: must be at most {MAX_AGENTS}",
-            args.scene_agents
-        );
         let mut scene = lane_graph_scene(&map, n.max(args.scene_agents));
         for (i, agent) in scene.agents.iter_mut().enumerate() {
             agent.predict = i < n;
         }
-        let mut tokens = [0usize; 2];
-        let mut timed = Vec::with_capacity(args.iterations);
-        let mut stages = Vec::with_capacity(args.iterations);
-        for i in 0..args.warmup + args.iterations {
-            let counters = Counters::now();
-            let start = Instant::now();
-            let (outcomes, times) = predictor.predict_targets_timed(&scene, &map)?;
-            let elapsed = start.elapsed().as_secs_f64();
-            let counters = Counters::now().since(counters);
-            anyhow::ensure!(
-                outcomes.len() == n,
-                "{} outcomes for {n} targets",
-                outcomes.len()
-            );
-            tokens = times.tokens;
-            if i >= args.warmup {
-                timed.push((elapsed, counters));
-                stages.push(times);
-            }
-        }
-        let mut times: Vec<f64> = timed.iter().map(|(wall, _)| *wall).collect();
-        times.sort_by(f64::total_cmp);
-        let p50 = percentile(&times, 0.5);
-        measured.push(Measured {
+        runs.push(CountRun {
             n,
-            gflop: config.flops_per_scene(tokens[0], tokens[1], n) as f64 / 1e9,
-            tokens,
-            p50,
-            p99: percentile(&times, 0.99),
-            stages: StageRow::of(&stages),
-            slow: SlowScenes::of(&timed, p50),
+            scene,
+            tokens: [0; 2],
+            timed: Vec::with_capacity(args.iterations),
+            stages: Vec::with_capacity(args.iterations),
         });
     }
+    // Warm-up, then rounds of one scene of every count: a change in the host's speed
+    // during the run weighs on every count alike, so their ratios hold.
+    for round in 0..args.warmup + args.iterations {
+        for run in &mut runs {
+            run.scene_once(&predictor, &map, round >= args.warmup)?;
+        }
+    }
+    let matmul_after = matmul_gflops(&device, 512, 20);
+    let measured: Vec<Measured> = runs.iter().map(|run| run.measured(&config)).collect();
+    let matmul = (matmul_before + matmul_after) / 2.0;
     let points: Vec<(f64, f64)> = measured.iter().map(|m| (m.n as f64, m.p50 * 1e3)).collect();
     let rows: Vec<TargetRow> = measured
         .into_iter()
@@ -504,6 +555,8 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
         scene_agents: args.scene_agents,
         parameters: predictor.model().parameter_count(),
         matmul_gflops: matmul,
+        matmul_before_gflops: matmul_before,
+        matmul_after_gflops: matmul_after,
         queries_ms,
         fit: LineFit::of(&points),
         targets: rows,
@@ -525,9 +578,12 @@ fn print_text(report: &Report) {
         report.build.describe()
     );
     println!(
-        "matmul 512^3 (burn, this run): {:.1} GFLOP/s; intention queries shared by every \
-         target: {:.2} ms, once per model",
-        report.matmul_gflops, report.queries_ms
+        "matmul 512^3 (burn, this run): {:.1} GFLOP/s (before the scenes {:.1}, after {:.1}); \
+         intention queries shared by every target: {:.2} ms, once per model",
+        report.matmul_gflops,
+        report.matmul_before_gflops,
+        report.matmul_after_gflops,
+        report.queries_ms
     );
     match report.scene_agents {
         0 => println!("scenes: every agent a target"),

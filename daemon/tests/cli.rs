@@ -147,6 +147,14 @@ fn bench_infer_json_splits_the_scene_into_shared_and_per_target_parts() {
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     check_build(&report, &out.stderr);
     assert!(report["matmul_gflops"].as_f64().is_some_and(|v| v > 0.0));
+    // The matmul the forward pass is compared with: the mean of before and after.
+    let before = report["matmul_before_gflops"].as_f64().unwrap_or(f64::NAN);
+    let after = report["matmul_after_gflops"].as_f64().unwrap_or(f64::NAN);
+    assert!(before > 0.0 && after > 0.0, "{report}");
+    assert!(
+        (report["matmul_gflops"].as_f64().unwrap() - (before + after) / 2.0).abs() < 1e-9,
+        "{report}"
+    );
     let rows = report["targets"].as_array().unwrap();
     assert_eq!(rows.len(), 2, "{report}");
     for row in rows {
