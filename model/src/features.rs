@@ -432,11 +432,15 @@ impl SharedIntentions {
 /// `points`, `per_intention` of each intention, each intention's scaled about the origin
 /// by its factor in `factors` (1 past their end).
 fn scaled(points: &[[f32; 2]], per_intention: usize, factors: &[f32]) -> Vec<[f32; 2]> {
-    points
+    // One allocation of the final size (a collected `flat_map` grows by doubling).
+    let mut out = Vec::with_capacity(points.len());
+    for (points, &f) in points
         .chunks(per_intention.max(1))
         .zip(factors.iter().chain(std::iter::repeat(&1.0)))
-        .flat_map(|(points, &f)| points.iter().map(move |p| [p[0] * f, p[1] * f]))
-        .collect()
+    {
+        out.extend(points.iter().map(|p| [p[0] * f, p[1] * f]));
+    }
+    out
 }
 
 /// The distance travelled along `path` (from the origin) at each of its points.
