@@ -12,9 +12,10 @@
 //! Shared and per-target parts: the per-target backbone encodes each target's own
 //! agent-centric copy of the scene, so no stage of it is shared by the targets (the
 //! intention queries, the one thing they share, are computed when the model is loaded:
-//! `queries_ms`); the scene backbone encodes the scene once. The split comes from the latencies themselves: at each target count n, one more
-//! target costs the slope of the p50 between n and its neighbouring counts (`marginal_ms`),
-//! the per-target part is n times that, and the shared part is what remains of the p50:
+//! `queries_ms`); the scene backbone encodes the scene once. The split comes from the
+//! latencies themselves: at each target count n, one more target costs the slope of the
+//! p50 between n and its neighbouring counts (`marginal_ms`), the per-target part is n
+//! times that, and the shared part is what remains of the p50:
 //! the cost of a scene that does not grow with its targets (passes, thread hand-offs,
 //! fixed costs of each operation).
 
