@@ -16,6 +16,8 @@
 
 use burn::prelude::*;
 
+use crate::fast_math::{exp_fast, ln_1p_fast, ln_fast};
+
 use lamp_shared::limits::FUTURE_STEPS;
 
 /// Speed (scaled units per step) that a speed output of softplus value 1 stands for:
@@ -323,7 +325,7 @@ impl FrenetRows {
                     let base_minus_one = *b - 1.0;
                     let product = grow * base_minus_one;
                     *b = if product > SOFTPLUS_LINEAR_ABOVE {
-                        logit + base_minus_one.ln()
+                        logit + ln_fast(base_minus_one)
                     } else {
                         ln_1p_fast(product)
                     };
@@ -356,40 +358,6 @@ impl FrenetRows {
     }
 }
 
-/// ln(1 + x) for x >= 0, within a few float ulps of `f32::ln_1p` and several times
-/// faster (libm's `log1pf` was a quarter of the Frenet refinement's time): with
-/// u = fl(1 + x), x ln(u) / (u - 1) (Goldberg's correction, exact where 1 + x rounds).
-#[inline]
-fn ln_1p_fast(x: f32) -> f32 {
-    let u = 1.0 + x;
-    if u == 1.0 { x } else { u.ln() * x / (u - 1.0) }
-}
-
-/// e^x within 2 float ulps of `f32::exp` for x in [-87, 88] (x is clamped to
-/// [-87, 88.72]: e^-87 below, +inf from 88.72 on), without branches or libm calls, so that a loop over an array of it
-/// vectorises: x = n ln 2 + r with |r| <= ln 2 / 2, e^r by its Taylor polynomial of
-/// degree 7 (error below r^8 / 8! < 5e-9), times 2^n built in the exponent bits.
-#[inline(always)]
-fn exp_fast(x: f32) -> f32 {
-    const LOG2_E: f32 = std::f32::consts::LOG2_E;
-    // ln 2 in two parts: n * LN2_HI is exact for |n| < 2^12.
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer.
-    const ROUND: f32 = 12_582_912.0;
-    let x = x.clamp(-87.0, 88.72);
-    let n = (x * LOG2_E + ROUND) - ROUND;
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0
-                    + r * (1.0 / 24.0
-                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
-    p * scale
-}
-
 /// 1 / [`SPEED_UNIT`].
 const INV_SPEED_UNIT: f32 = 1.0 / SPEED_UNIT;
 
@@ -399,33 +367,6 @@ const SOFTPLUS_LINEAR_ABOVE: f32 = 4.851_652e8;
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_fast_exp_is_exp() {
-        for i in 0..=17500 {
-            let x = -87.0 + i as f32 * 0.01;
-            let (fast, exact) = (exp_fast(x), x.exp());
-            assert!(
-                (fast - exact).abs() <= 2.0 * f32::EPSILON * exact,
-                "{x}: {fast} against {exact}"
-            );
-        }
-        assert_eq!(exp_fast(0.0), 1.0);
-        assert!(exp_fast(-1e9) < 1e-37 && exp_fast(1e9) > 1e38);
-    }
-
-    #[test]
-    fn the_fast_ln_1p_is_ln_1p() {
-        for i in 0..=4000 {
-            let x = 10f32.powf(i as f32 / 200.0 - 10.0);
-            let (fast, exact) = (ln_1p_fast(x), x.ln_1p());
-            assert!(
-                (fast - exact).abs() <= 8.0 * f32::EPSILON * exact,
-                "{x}: {fast} against {exact}"
-            );
-        }
-        assert_eq!(ln_1p_fast(0.0), 0.0);
-    }
 
     #[test]
     fn frenet_rows_refine_as_the_tensor_ops_do() {

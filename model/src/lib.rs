@@ -45,6 +45,7 @@
 pub mod basis;
 pub mod checkpoint;
 pub mod config;
+mod fast_math;
 pub mod features;
 pub mod frame;
 pub mod lane_graph;

@@ -9,6 +9,8 @@ use burn::tensor::activation::relu;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 
+use crate::fast_math::exp_fast;
+
 /// Large negative value used to mask before a max-pool.
 const MASKED: f32 = -1.0e9;
 
@@ -90,77 +92,266 @@ impl PolylineEncoder {
     }
 }
 
-/// Scaled dot-product attention of `q [B, h, Sq, dk]` over `k` and `v` `[B, h, Sk, dk]`,
-/// ignoring the keys where `key_invalid [B, Sk]` is true. On an autodiff device (training)
-/// burn's fused attention op; otherwise (serving) two batched matmuls around a masked
-/// softmax computed on the CPU in one pass per row, which for the many small attentions of
-/// a scene (a batch row per target, a few dozen keys) is several times faster than the op.
-/// A row with every key ignored attends to nothing (zeros).
-pub fn scaled_attention(
-    q: Tensor<4>,
-    k: Tensor<4>,
-    v: Tensor<4>,
+/// Multi-head scaled dot-product attention of the projected queries `q [B, Sq, d]` over
+/// the projected keys and values `kv [B, Sk, 2d]` (each token's `heads` key heads, then
+/// its `heads` value heads), ignoring the keys where `key_invalid [B, Sk]` is true; the
+/// heads' outputs side by side, `[B, Sq, d]`. A row with every key ignored attends to
+/// nothing (zeros).
+///
+/// On an autodiff device (training) burn's fused attention op. Otherwise (serving) all of
+/// it on the CPU in one pass per batch row ([`attention_rows`]): a scene's attentions are
+/// many and tiny (a batch row per target and head, a few dozen keys of 16 values), where
+/// batched matmuls spend their time in one gemm call per row and head, and in the copies
+/// of the head views and the scores.
+pub fn multi_head_attention(
+    q: Tensor<3>,
+    kv: Tensor<3>,
+    heads: usize,
     key_invalid: Option<Tensor<2, Bool>>,
-) -> Tensor<4> {
-    let [b, h, sq, dk] = q.dims();
-    let sk = k.dims()[2];
-    if q.is_autodiff() {
-        let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
-        return attention(q, k, v, mask, None, AttentionModuleOptions::default());
-    }
+) -> Tensor<3> {
+    let [b, sq, d] = q.dims();
+    let sk = kv.dims()[1];
     let device = q.device();
-    let fused = |q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, key_invalid: Option<Tensor<2, Bool>>| {
+    let fused = |q: Tensor<3>, kv: Tensor<3>, key_invalid: Option<Tensor<2, Bool>>| {
+        let (h, dk) = (heads, d / heads);
+        let q = q.reshape([b, sq, h, dk]).swap_dims(1, 2);
+        // Keys and values as views `[B, h, Sk, dk]` of the one projection: the attention
+        // op makes each contiguous once, no copy before.
+        let kv = kv.reshape([b, sk, 2 * h, dk]).swap_dims(1, 2);
+        let k = kv.clone().narrow(1, 0, h);
+        let v = kv.narrow(1, h, h);
         let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
         attention(q, k, v, mask, None, AttentionModuleOptions::default())
+            .swap_dims(1, 2)
+            .reshape([b, sq, d])
     };
-    // Batched over [b, h] on the strided head views: flex's matmul reads them in place,
-    // where a reshape to [b * h, ..] would copy q, k and v first.
-    let scores = q.clone().matmul(k.clone().swap_dims(2, 3));
+    if q.is_autodiff() {
+        return fused(q, kv, key_invalid);
+    }
     let invalid = match key_invalid
         .clone()
         .map(|m| m.into_data().try_into_vec::<bool>())
     {
         None => None,
         Some(Ok(mask)) => Some(mask),
-        Some(Err(_)) => return fused(q, k, v, key_invalid),
+        Some(Err(_)) => return fused(q, kv, key_invalid),
     };
-    let Ok(mut weights) = scores.into_data().try_into_vec::<f32>() else {
-        return fused(q, k, v, key_invalid);
+    let (Ok(q_rows), Ok(kv_rows)) = (
+        q.clone().into_data().try_into_vec::<f32>(),
+        kv.clone().into_data().try_into_vec::<f32>(),
+    ) else {
+        return fused(q, kv, key_invalid);
     };
-    let scale = 1.0 / (dk as f32).sqrt();
-    let rows_per_batch = h * sq;
-    let softmax = |(row, values): (usize, &mut [f32])| {
-        let mask = invalid
-            .as_deref()
-            .and_then(|m| m.get((row / rows_per_batch) * sk..(row / rows_per_batch + 1) * sk));
-        let ignored = |j: usize| mask.is_some_and(|m| m[j]);
-        let mut max = f32::NEG_INFINITY;
-        for (j, x) in values.iter_mut().enumerate() {
-            *x *= scale;
-            if !ignored(j) && *x > max {
-                max = *x;
-            }
-        }
-        let mut sum = 0.0f32;
-        for (j, x) in values.iter_mut().enumerate() {
-            *x = if ignored(j) { 0.0 } else { (*x - max).exp() };
-            sum += *x;
-        }
-        let norm = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-        for x in values.iter_mut() {
-            *x *= norm;
-        }
+    let shape = AttentionShape {
+        batch: b,
+        queries: sq,
+        keys: sk,
+        heads,
+        width: d,
     };
-    {
-        use rayon::prelude::*;
-        weights
-            .par_chunks_mut(sk.max(1))
-            .enumerate()
-            .with_min_len(256)
-            .for_each(softmax);
+    let out = attention_rows(&q_rows, KvRows::Dense(&kv_rows), invalid.as_deref(), shape);
+    Tensor::<3>::from_data(TensorData::new(out, [b, sq, d]), &device)
+}
+
+/// [`multi_head_attention`] where row b's keys and values are gathered: `source_kv [N,
+/// 2d]` at `index [B * Sk]`, plus `pose_kv [B, Sk, 2d]` (a relative pose, embedded). On
+/// the CPU (serving) each row gathers its own keys and values into a scratch buffer: the
+/// gathered `[B, Sk, 2d]` tensor is never built.
+pub fn gathered_attention(
+    q: Tensor<3>,
+    source_kv: Tensor<2>,
+    index: Tensor<1, Int>,
+    pose_kv: Tensor<3>,
+    heads: usize,
+    key_invalid: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    let [b, sq, d] = q.dims();
+    let [_, sk, _] = pose_kv.dims();
+    let n = source_kv.dims()[0];
+    let device = q.device();
+    let tensors =
+        |q: Tensor<3>, source_kv: Tensor<2>, index: Tensor<1, Int>, pose_kv: Tensor<3>| {
+            let kv = source_kv.select(0, index).reshape([b, sk, 2 * d]) + pose_kv;
+            multi_head_attention(q, kv, heads, key_invalid.clone())
+        };
+    if q.is_autodiff() {
+        return tensors(q, source_kv, index, pose_kv);
     }
-    let weights = Tensor::<4>::from_data(TensorData::new(weights, [b, h, sq, sk]), &device);
-    weights.matmul(v)
+    let invalid = match key_invalid
+        .clone()
+        .map(|m| m.into_data().try_into_vec::<bool>())
+    {
+        None => None,
+        Some(Ok(mask)) => Some(mask),
+        Some(Err(_)) => return tensors(q, source_kv, index, pose_kv),
+    };
+    let rows: Vec<usize> = index
+        .clone()
+        .into_data()
+        .iter::<i64>()
+        .map(|i| usize::try_from(i).unwrap_or(usize::MAX))
+        .collect();
+    let (Ok(q_rows), Ok(source), Ok(pose)) = (
+        q.clone().into_data().try_into_vec::<f32>(),
+        source_kv.clone().into_data().try_into_vec::<f32>(),
+        pose_kv.clone().into_data().try_into_vec::<f32>(),
+    ) else {
+        return tensors(q, source_kv, index, pose_kv);
+    };
+    // An index off the table is the tensor ops' to report, as they would.
+    if rows.len() != b * sk || rows.iter().any(|&i| i >= n) {
+        return tensors(q, source_kv, index, pose_kv);
+    }
+    let shape = AttentionShape {
+        batch: b,
+        queries: sq,
+        keys: sk,
+        heads,
+        width: d,
+    };
+    let kv = KvRows::Gathered {
+        source: &source,
+        index: &rows,
+        pose: &pose,
+    };
+    let out = attention_rows(&q_rows, kv, invalid.as_deref(), shape);
+    Tensor::<3>::from_data(TensorData::new(out, [b, sq, d]), &device)
+}
+
+/// Where [`attention_rows`] reads each batch row's keys and values `[Sk, 2d]`.
+#[derive(Debug, Clone, Copy)]
+enum KvRows<'a> {
+    /// `[B, Sk, 2d]`, row-major.
+    Dense(&'a [f32]),
+    /// Row b, key j: `source [N, 2d]` at `index[b * Sk + j]` plus `pose [B, Sk, 2d]`.
+    Gathered {
+        source: &'a [f32],
+        index: &'a [usize],
+        pose: &'a [f32],
+    },
+}
+
+/// The sizes of one [`attention_rows`] call.
+#[derive(Debug, Clone, Copy)]
+struct AttentionShape {
+    batch: usize,
+    queries: usize,
+    keys: usize,
+    heads: usize,
+    /// d: the heads' widths together.
+    width: usize,
+}
+
+/// [`multi_head_attention`] on row-major slices: `q [B, Sq, d]`, each row's keys and
+/// values `[Sk, 2d]` as `kv_rows` holds them, `invalid [B, Sk]`; batch rows side by side
+/// on rayon's pool.
+fn attention_rows(
+    q: &[f32],
+    kv_rows: KvRows<'_>,
+    invalid: Option<&[bool]>,
+    shape: AttentionShape,
+) -> Vec<f32> {
+    use rayon::prelude::*;
+    let AttentionShape {
+        batch,
+        queries: sq,
+        keys: sk,
+        heads,
+        width: d,
+    } = shape;
+    let dk = d / heads;
+    let scale = 1.0 / (dk as f32).sqrt();
+    let mut out = vec![0.0f32; batch * sq * d];
+    if sq == 0 || d == 0 {
+        return out;
+    }
+    // Enough rows to a task that a hand-off is worth it (a few thousand multiply-adds).
+    let per_task = (4096 / (sq * sk * d).max(1)).max(1);
+    out.par_chunks_mut(sq * d)
+        .enumerate()
+        .with_min_len(per_task)
+        .for_each_init(
+            || (vec![0.0f32; sk], Vec::new()),
+            |(weights, scratch), (row, out)| {
+                let q = &q[row * sq * d..(row + 1) * sq * d];
+                let width = 2 * d;
+                let kv: &[f32] = match kv_rows {
+                    KvRows::Dense(kv) => &kv[row * sk * width..(row + 1) * sk * width],
+                    KvRows::Gathered {
+                        source,
+                        index,
+                        pose,
+                    } => {
+                        scratch.clear();
+                        let pose = &pose[row * sk * width..(row + 1) * sk * width];
+                        for (&i, pose) in index[row * sk..(row + 1) * sk]
+                            .iter()
+                            .zip(pose.chunks_exact(width))
+                        {
+                            let token = &source[i * width..(i + 1) * width];
+                            scratch.extend(token.iter().zip(pose).map(|(t, p)| t + p));
+                        }
+                        scratch
+                    }
+                };
+                let ignored = |j: usize| invalid.is_some_and(|m| m[row * sk + j]);
+                for (i, out) in out.chunks_exact_mut(d).enumerate() {
+                    for (h, out) in out.chunks_exact_mut(dk).enumerate() {
+                        let query = &q[i * d + h * dk..i * d + (h + 1) * dk];
+                        let mut max = f32::NEG_INFINITY;
+                        for (j, w) in weights.iter_mut().enumerate() {
+                            if ignored(j) {
+                                continue;
+                            }
+                            let key = &kv[j * 2 * d + h * dk..j * 2 * d + (h + 1) * dk];
+                            *w = dot(query, key) * scale;
+                            max = max.max(*w);
+                        }
+                        if max == f32::NEG_INFINITY {
+                            // Every key ignored: zeros, as the output already holds.
+                            continue;
+                        }
+                        let mut sum = 0.0f32;
+                        for (j, w) in weights.iter_mut().enumerate() {
+                            *w = if ignored(j) { 0.0 } else { exp_fast(*w - max) };
+                            sum += *w;
+                        }
+                        let norm = 1.0 / sum;
+                        for (j, &w) in weights.iter().enumerate() {
+                            if w == 0.0 {
+                                continue;
+                            }
+                            let value = &kv[j * 2 * d + d + h * dk..j * 2 * d + d + (h + 1) * dk];
+                            let w = w * norm;
+                            for (o, &v) in out.iter_mut().zip(value) {
+                                *o += w * v;
+                            }
+                        }
+                    }
+                }
+            },
+        );
+    out
+}
+
+/// The dot product of two equal-length slices, in eight running sums (so that it
+/// vectorises).
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut sums = [0.0f32; 8];
+    let (a_chunks, b_chunks) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a_chunks
+        .remainder()
+        .iter()
+        .zip(b_chunks.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in a_chunks.zip(b_chunks) {
+        for k in 0..8 {
+            sums[k] += x[k] * y[k];
+        }
+    }
+    sums.iter().sum::<f32>() + tail
 }
 
 /// Multi-head attention on burn's fused attention op, with a key padding mask.
@@ -195,25 +386,63 @@ impl Attention {
         memory: Tensor<3>,
         key_invalid: Option<Tensor<2, Bool>>,
     ) -> Tensor<3> {
-        let [b, sq, d] = query.dims();
-        let sk = memory.dims()[1];
-        let h = self.heads;
-        let dk = d / h;
-        let q = linear_rows(&self.query, query)
-            .reshape([b, sq, h, dk])
-            .swap_dims(1, 2);
-        // Keys and values as views `[B, h, Sk, dk]` of the one projection (the key heads,
-        // then the value heads, of each token): the attention op makes each contiguous
-        // once, no copy before.
-        let kv = linear_rows(&self.key_value, memory)
-            .reshape([b, sk, 2 * h, dk])
-            .swap_dims(1, 2);
-        let k = kv.clone().narrow(1, 0, h);
-        let v = kv.narrow(1, h, h);
-        let ctx = scaled_attention(q, k, v, key_invalid);
-        let ctx = ctx.swap_dims(1, 2).reshape([b, sq, d]);
+        let q = linear_rows(&self.query, query);
+        let kv = linear_rows(&self.key_value, memory);
+        let ctx = multi_head_attention(q, kv, self.heads, key_invalid);
         linear_rows(&self.output, ctx)
     }
+
+    /// `query [B, Sq, d]` attends to keys and values already projected
+    /// ([`CrossMemory::Gathered`]); `key_invalid [B, Sk]` as in [`Attention::forward`].
+    pub fn forward_gathered(
+        &self,
+        query: Tensor<3>,
+        source_kv: Tensor<2>,
+        index: Tensor<1, Int>,
+        pose_kv: Tensor<3>,
+        key_invalid: Option<Tensor<2, Bool>>,
+    ) -> Tensor<3> {
+        let q = linear_rows(&self.query, query);
+        let ctx = gathered_attention(q, source_kv, index, pose_kv, self.heads, key_invalid);
+        linear_rows(&self.output, ctx)
+    }
+
+    /// `query [B, Sq, d]` attends to `memory` with `key_invalid [B, Sk]`.
+    pub fn forward_memory(
+        &self,
+        query: Tensor<3>,
+        memory: CrossMemory,
+        key_invalid: Option<Tensor<2, Bool>>,
+    ) -> Tensor<3> {
+        match memory {
+            CrossMemory::Tokens(memory) => self.forward(query, memory, key_invalid),
+            CrossMemory::Gathered {
+                source_kv,
+                index,
+                pose_kv,
+            } => self.forward_gathered(query, source_kv, index, pose_kv, key_invalid),
+        }
+    }
+}
+
+/// What a cross-attention reads.
+// A few of these a forward pass: their size does not matter.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone)]
+pub enum CrossMemory {
+    /// Tokens `[B, Sk, d]`, projected to keys and values by the attention.
+    Tokens(Tensor<3>),
+    /// Keys and values already projected: row b's are `source_kv [N, 2d]` (the attention's
+    /// key and value projection of N shared tokens) at `index [B * Sk]`, plus `pose_kv [B,
+    /// Sk, 2d]` (the same projection of what each row adds to those tokens).
+    Gathered {
+        /// `[N, 2d]`.
+        source_kv: Tensor<2>,
+        /// `[B * Sk]` rows of `source_kv`.
+        index: Tensor<1, Int>,
+        /// `[B, Sk, 2d]`.
+        pose_kv: Tensor<3>,
+    },
 }
 
 /// Pre-norm transformer layer: self-attention over the tokens, then a feed-forward block.
@@ -300,18 +529,20 @@ impl DecoderLayer {
     }
 
     /// `queries [B, L, d]` (with their position embedding `query_pos [B, L, d]` added before
-    /// attention) over `memory [B, S, d]` with `memory_invalid [B, S]`.
+    /// attention) over `memory` (S tokens a row) with `memory_invalid [B, S]`.
     pub fn forward(
         &self,
         queries: Tensor<3>,
         query_pos: Tensor<3>,
-        memory: Tensor<3>,
+        memory: CrossMemory,
         memory_invalid: Tensor<2, Bool>,
     ) -> Tensor<3> {
         let n = self.norm_self.forward(queries.clone()) + query_pos.clone();
         let x = queries + self.self_attn.forward(n.clone(), n, None);
         let n = self.norm_cross.forward(x.clone()) + query_pos;
-        let x = x + self.cross_attn.forward(n, memory, Some(memory_invalid));
+        let x = x + self
+            .cross_attn
+            .forward_memory(n, memory, Some(memory_invalid));
         let n = self.norm_ffn.forward(x.clone());
         x + self.ffn.forward(n)
     }
@@ -328,10 +559,35 @@ pub fn sine_encoding<const D: usize>(
     let freqs: Vec<f32> = (0..bands)
         .map(|i| std::f32::consts::TAU / (max_wavelength * (0.5f32).powi(i as i32)))
         .collect();
+    let dims = points.dims();
+    let mut out_dims = dims;
+    out_dims[D - 1] = 4 * bands;
+    // Serving: in one pass on the CPU, the same products and functions as the tensor ops
+    // below (a dozen small ops per decoder layer otherwise).
+    if !points.is_autodiff()
+        && let Ok(values) = points.clone().into_data().try_into_vec::<f32>()
+    {
+        let mut out = Vec::with_capacity(values.len() / 2 * 4 * bands);
+        for point in values.chunks_exact(2) {
+            for &coordinate in point {
+                out.extend(freqs.iter().map(|&f| (coordinate * f).sin()));
+                out.extend(freqs.iter().map(|&f| (coordinate * f).cos()));
+            }
+        }
+        return Tensor::from_data(TensorData::new(out, out_dims), &device);
+    }
+    sine_encoding_ops(points, &freqs)
+}
+
+/// [`sine_encoding`] in tensor ops, at the frequencies `freqs` (what autodiff sees).
+fn sine_encoding_ops<const D: usize>(points: Tensor<D>, freqs: &[f32]) -> Tensor<D> {
+    let device = points.device();
+    let bands = freqs.len();
+    let dims = points.dims();
+    let freqs = freqs.to_vec();
     let mut shape = [1usize; D];
     shape[D - 1] = bands;
     let freqs = Tensor::<1>::from_data(TensorData::new(freqs, [bands]), &device).reshape(shape);
-    let dims = points.dims();
     let x = points.clone().narrow(D - 1, 0, 1);
     let y = points.narrow(D - 1, 1, 1);
     let mut rep = dims;
@@ -353,33 +609,63 @@ mod tests {
     fn the_serving_attention_is_burns_fused_attention() {
         let device = Device::flex();
         let (b, h, sq, sk, dk) = (5, 4, 7, 11, 16);
+        let d = h * dk;
         let draw =
-            |shape: [usize; 4]| Tensor::<4>::random(shape, Distribution::Normal(0.0, 2.0), &device);
-        let (q, k, v) = (
-            draw([b, h, sq, dk]),
-            draw([b, h, sk, dk]),
-            draw([b, h, sk, dk]),
-        );
-        // Row 2 ignores its first five keys, row 4 all but its last.
+            |shape: [usize; 3]| Tensor::<3>::random(shape, Distribution::Normal(0.0, 2.0), &device);
+        let (q, kv) = (draw([b, sq, d]), draw([b, sk, 2 * d]));
+        // Row 2 ignores its first five keys, row 4 all but its last, row 3 all of them.
         let invalid: Vec<bool> = (0..b * sk)
-            .map(|i| (i / sk == 2 && i % sk < 5) || (i / sk == 4 && i % sk != sk - 1))
+            .map(|i| {
+                (i / sk == 2 && i % sk < 5) || (i / sk == 4 && i % sk != sk - 1) || i / sk == 3
+            })
             .collect();
         let invalid = Tensor::<2, Bool>::from_data(TensorData::new(invalid, [b, sk]), &device);
         for mask in [None, Some(invalid)] {
+            // burn's op on the head views, as training computes it.
+            let heads = |t: Tensor<3>, s: usize| t.reshape([b, s, h, dk]).swap_dims(1, 2);
             let fused = attention(
-                q.clone(),
-                k.clone(),
-                v.clone(),
+                heads(q.clone(), sq),
+                heads(kv.clone().narrow(2, 0, d), sk),
+                heads(kv.clone().narrow(2, d, d), sk),
                 mask.clone()
                     .map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk])),
                 None,
                 AttentionModuleOptions::default(),
-            );
-            let ours = scaled_attention(q.clone(), k.clone(), v.clone(), mask);
-            assert_eq!(ours.dims(), [b, h, sq, dk]);
-            let worst = (ours - fused).abs().max().into_scalar::<f32>();
-            assert!(worst < 1e-4, "{worst}");
+            )
+            .swap_dims(1, 2)
+            .reshape([b, sq, d]);
+            let ours = multi_head_attention(q.clone(), kv.clone(), h, mask.clone());
+            assert_eq!(ours.dims(), [b, sq, d]);
+            let rows = |t: Tensor<3>, r: usize| t.narrow(0, r, 1);
+            for r in 0..b {
+                let worst = (rows(ours.clone(), r) - rows(fused.clone(), r))
+                    .abs()
+                    .max()
+                    .into_scalar::<f32>();
+                if mask.is_some() && r == 3 {
+                    // Every key ignored: nothing attended (burn's op averages them).
+                    let most = rows(ours.clone(), r).abs().max().into_scalar::<f32>();
+                    assert_eq!(most, 0.0);
+                } else {
+                    assert!(worst < 1e-4, "row {r}: {worst}");
+                }
+            }
         }
+    }
+
+    #[test]
+    fn the_serving_sine_encoding_is_the_tensor_ops() {
+        let device = Device::flex();
+        let points = Tensor::<3>::random([3, 5, 2], Distribution::Normal(0.0, 3.0), &device);
+        let served = sine_encoding(points.clone(), 8, 8.0);
+        assert_eq!(served.dims(), [3, 5, 32]);
+        // The tensor ops, as training runs them.
+        let freqs: Vec<f32> = (0..8)
+            .map(|i| std::f32::consts::TAU / (8.0 * 0.5f32.powi(i)))
+            .collect();
+        let ops = sine_encoding_ops(points, &freqs);
+        let worst = (served - ops).abs().max().into_scalar::<f32>();
+        assert_eq!(worst, 0.0);
     }
 
     #[test]

@@ -32,7 +32,7 @@ use crate::features::{
     write_polyline_points,
 };
 use crate::frame::AgentFrame;
-use crate::nn::{Attention, Mlp, linear_rows, scaled_attention};
+use crate::nn::{Attention, Mlp, linear_rows};
 
 /// A token's pose: position (metres, world frame) and heading (radians).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -525,35 +525,6 @@ pub fn scene_tensors(
     }
 }
 
-/// Attention of `query [B, Sq, d]` over M tokens of each row picked from `source` (its
-/// key and value projection `[N, 2d]`, by `attn.key_value`) by `index [B * M]`, each with
-/// `pose_kv [B, M, 2d]` (its embedded relative pose) added to its key and value;
-/// `invalid [B, M]` marks slots to ignore.
-pub fn relative_attention(
-    attn: &Attention,
-    query: Tensor<3>,
-    source_kv: Tensor<2>,
-    index: Tensor<1, Int>,
-    pose_kv: Tensor<3>,
-    invalid: Tensor<2, Bool>,
-) -> Tensor<3> {
-    let [b, sq, d] = query.dims();
-    let m = invalid.dims()[1];
-    let h = attn.heads;
-    let dk = d / h;
-    let q = linear_rows(&attn.query, query)
-        .reshape([b, sq, h, dk])
-        .swap_dims(1, 2);
-    let kv = (source_kv.select(0, index).reshape([b, m, 2 * d]) + pose_kv)
-        .reshape([b, m, 2 * h, dk])
-        .swap_dims(1, 2);
-    let k = kv.clone().narrow(1, 0, h);
-    let v = kv.narrow(1, h, h);
-    let ctx = scaled_attention(q, k, v, Some(invalid));
-    let ctx = ctx.swap_dims(1, 2).reshape([b, sq, d]);
-    linear_rows(&attn.output, ctx)
-}
-
 /// Pre-norm layer of the scene encoder: each token attends to its nearest tokens through
 /// their relative poses, then a feed-forward block.
 #[derive(Module, Debug)]
@@ -618,15 +589,16 @@ impl SceneEncoderLayer {
         let rows = |first: usize, len: usize| {
             let x = x.clone().narrow(0, first, len);
             let pose_kv = linear_rows(&self.pose_kv, pose.clone().narrow(0, first, len));
-            let attended = relative_attention(
-                &self.attn,
-                normed.clone().narrow(0, first, len).reshape([len, 1, d]),
-                source_kv.clone(),
-                neighbours.clone().narrow(0, first * k, len * k),
-                pose_kv,
-                invalid.clone().narrow(0, first, len),
-            )
-            .reshape([len, d]);
+            let attended = self
+                .attn
+                .forward_gathered(
+                    normed.clone().narrow(0, first, len).reshape([len, 1, d]),
+                    source_kv.clone(),
+                    neighbours.clone().narrow(0, first * k, len * k),
+                    pose_kv,
+                    Some(invalid.clone().narrow(0, first, len)),
+                )
+                .reshape([len, d]);
             let x = x + attended;
             let normed = self.norm_ffn.forward(x.clone());
             x + self.ffn.forward(normed)
@@ -827,6 +799,58 @@ mod tests {
                 }
             }
             assert!(compared > 0);
+        }
+    }
+
+    #[test]
+    fn projected_memory_decodes_as_the_context_tokens_do() {
+        use crate::model::{DecoderMemory, LampModel};
+        let config = scene_config();
+        let device = Device::flex();
+        let mut model = LampModel::new(&config, &device);
+        model.serving = true;
+        let (scene, map) = straight_road_scene(9);
+        let targets: Vec<usize> = (0..scene.agents.len()).collect();
+        let features = featurise_scene(&config, &scene, &targets, &map).unwrap();
+        let rows: Vec<(usize, usize)> = (0..targets.len()).map(|t| (0, t)).collect();
+        let tensors = scene_tensors(&config, &[&features], &rows, &device);
+        let (projected, invalid) = model.encode_scene_for_decoding(&tensors);
+        assert!(matches!(projected, DecoderMemory::Projected { .. }));
+        let (tokens, same_invalid) = model.encode_scene(&tensors);
+        assert_eq!(invalid.dims(), same_invalid.dims());
+        let tokens = DecoderMemory::Tokens(tokens);
+        let shared = model.shared_queries();
+        let worst = |a: Tensor<4>, b: Tensor<4>| (a - b).abs().max().into_scalar::<f32>();
+        // Whole, and in a part of the targets (as serving splits them over the threads).
+        for (p, t) in [
+            (projected.clone(), tokens.clone()),
+            (projected.narrow(3, 4), tokens.narrow(3, 4)),
+        ] {
+            let invalid = match &p {
+                DecoderMemory::Projected { .. } if p.targets() == 4 => {
+                    invalid.clone().narrow(0, 3, 4)
+                }
+                _ => invalid.clone(),
+            };
+            let (sp, st) = (model.select(&p, &shared), model.select(&t, &shared));
+            let kept = |s: &crate::model::Selection| {
+                s.selected
+                    .clone()
+                    .into_data()
+                    .iter::<i64>()
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(kept(&sp), kept(&st));
+            let a = model.decode_selected(&p, invalid.clone(), &shared, sp, None);
+            let b = model.decode_selected(&t, invalid, &shared, st, None);
+            for (x, y) in a.layers.iter().zip(&b.layers) {
+                assert!(worst(x.mu.clone(), y.mu.clone()) < 1e-4);
+                let scores = (x.scores.clone() - y.scores.clone())
+                    .abs()
+                    .max()
+                    .into_scalar::<f32>();
+                assert!(scores < 1e-4, "{scores}");
+            }
         }
     }
 
