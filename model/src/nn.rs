@@ -267,14 +267,19 @@ fn attention_rows(
     }
     // Enough rows to a task that a hand-off is worth it (a few thousand multiply-adds).
     let per_task = (4096 / (sq * sk * d).max(1)).max(1);
+    let width = 2 * d;
     out.par_chunks_mut(sq * d)
         .enumerate()
         .with_min_len(per_task)
         .for_each_init(
-            || (vec![0.0f32; sk], Vec::new()),
-            |(weights, scratch), (row, out)| {
+            || RowScratch {
+                kv: Vec::with_capacity(sk * width),
+                keys: vec![0.0; dk * sk],
+                scores: vec![0.0; sk],
+                keep: vec![0.0; sk],
+            },
+            |scratch, (row, out)| {
                 let q = &q[row * sq * d..(row + 1) * sq * d];
-                let width = 2 * d;
                 let kv: &[f32] = match kv_rows {
                     KvRows::Dense(kv) => &kv[row * sk * width..(row + 1) * sk * width],
                     KvRows::Gathered {
@@ -282,47 +287,61 @@ fn attention_rows(
                         index,
                         pose,
                     } => {
-                        scratch.clear();
+                        scratch.kv.clear();
                         let pose = &pose[row * sk * width..(row + 1) * sk * width];
                         for (&i, pose) in index[row * sk..(row + 1) * sk]
                             .iter()
                             .zip(pose.chunks_exact(width))
                         {
                             let token = &source[i * width..(i + 1) * width];
-                            scratch.extend(token.iter().zip(pose).map(|(t, p)| t + p));
+                            scratch
+                                .kv
+                                .extend(token.iter().zip(pose).map(|(t, p)| t + p));
                         }
-                        scratch
+                        &scratch.kv
                     }
                 };
-                let ignored = |j: usize| invalid.is_some_and(|m| m[row * sk + j]);
-                for (i, out) in out.chunks_exact_mut(d).enumerate() {
-                    for (h, out) in out.chunks_exact_mut(dk).enumerate() {
-                        let query = &q[i * d + h * dk..i * d + (h + 1) * dk];
-                        let mut max = f32::NEG_INFINITY;
-                        for (j, w) in weights.iter_mut().enumerate() {
-                            if ignored(j) {
-                                continue;
-                            }
-                            let key = &kv[j * 2 * d + h * dk..j * 2 * d + (h + 1) * dk];
-                            *w = dot(query, key) * scale;
-                            max = max.max(*w);
+                // 1 for the keys attended to, 0 for those ignored.
+                for (j, keep) in scratch.keep.iter_mut().enumerate() {
+                    let ignored = invalid.is_some_and(|m| m[row * sk + j]);
+                    *keep = if ignored { 0.0 } else { 1.0 };
+                }
+                if scratch.keep.iter().all(|&k| k == 0.0) {
+                    // Every key ignored: zeros, as the output already holds.
+                    return;
+                }
+                for h in 0..heads {
+                    // This head's keys transposed, `[dk, Sk]`: a query's scores are then
+                    // dk multiply-adds over all the keys at once, not Sk dot products.
+                    for (j, token) in kv.chunks_exact(width).enumerate() {
+                        for (t, &k) in token[h * dk..(h + 1) * dk].iter().enumerate() {
+                            scratch.keys[t * sk + j] = k;
                         }
-                        if max == f32::NEG_INFINITY {
-                            // Every key ignored: zeros, as the output already holds.
-                            continue;
+                    }
+                    for i in 0..sq {
+                        let query = &q[i * d + h * dk..i * d + (h + 1) * dk];
+                        let scores = &mut scratch.scores;
+                        scores.fill(0.0);
+                        for (&qt, keys) in query.iter().zip(scratch.keys.chunks_exact(sk)) {
+                            let qt = qt * scale;
+                            for (s, &k) in scores.iter_mut().zip(keys) {
+                                *s += qt * k;
+                            }
+                        }
+                        let mut max = f32::NEG_INFINITY;
+                        for (&s, &keep) in scores.iter().zip(&scratch.keep) {
+                            max = if keep > 0.0 { max.max(s) } else { max };
                         }
                         let mut sum = 0.0f32;
-                        for (j, w) in weights.iter_mut().enumerate() {
-                            *w = if ignored(j) { 0.0 } else { exp_fast(*w - max) };
-                            sum += *w;
+                        for (s, &keep) in scores.iter_mut().zip(&scratch.keep) {
+                            *s = if keep > 0.0 { exp_fast(*s - max) } else { 0.0 };
+                            sum += *s;
                         }
                         let norm = 1.0 / sum;
-                        for (j, &w) in weights.iter().enumerate() {
-                            if w == 0.0 {
-                                continue;
-                            }
-                            let value = &kv[j * 2 * d + d + h * dk..j * 2 * d + d + (h + 1) * dk];
+                        let out = &mut out[i * d + h * dk..i * d + (h + 1) * dk];
+                        for (&w, token) in scores.iter().zip(kv.chunks_exact(width)) {
                             let w = w * norm;
+                            let value = &token[d + h * dk..d + (h + 1) * dk];
                             for (o, &v) in out.iter_mut().zip(value) {
                                 *o += w * v;
                             }
@@ -334,24 +353,16 @@ fn attention_rows(
     out
 }
 
-/// The dot product of two equal-length slices, in eight running sums (so that it
-/// vectorises).
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut sums = [0.0f32; 8];
-    let (a_chunks, b_chunks) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = a_chunks
-        .remainder()
-        .iter()
-        .zip(b_chunks.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in a_chunks.zip(b_chunks) {
-        for k in 0..8 {
-            sums[k] += x[k] * y[k];
-        }
-    }
-    sums.iter().sum::<f32>() + tail
+/// The per-task buffers of [`attention_rows`].
+struct RowScratch {
+    /// A gathered row's keys and values `[Sk, 2d]`.
+    kv: Vec<f32>,
+    /// One head's keys, transposed `[dk, Sk]`.
+    keys: Vec<f32>,
+    /// One query's scores, then its weights `[Sk]`.
+    scores: Vec<f32>,
+    /// 1 for each key attended to, 0 for each ignored `[Sk]`.
+    keep: Vec<f32>,
 }
 
 /// Multi-head attention on burn's fused attention op, with a key padding mask.
