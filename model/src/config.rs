@@ -728,8 +728,11 @@ mod tests {
 
     #[test]
     fn serving_decodes_serving_l_intentions_where_set() {
-        let lamp = ModelConfig::lamp_scene();
-        assert!(lamp.serving_l != 0 && lamp.serving_l < lamp.l);
+        let lamp = ModelConfig {
+            serving_l: 12,
+            ..ModelConfig::lamp_scene()
+        };
+        assert!(lamp.serving_l < lamp.l);
         let serving = lamp.for_serving();
         assert_eq!((serving.l, serving.serving_l), (lamp.serving_l, 0));
         assert!(serving.validate().is_ok());

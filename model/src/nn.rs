@@ -9,8 +9,6 @@ use burn::tensor::activation::relu;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 
-use crate::fast_math::exp_fast;
-
 /// Large negative value used to mask before a max-pool.
 const MASKED: f32 = -1.0e9;
 
@@ -96,13 +94,7 @@ impl PolylineEncoder {
 /// the projected keys and values `kv [B, Sk, 2d]` (each token's `heads` key heads, then
 /// its `heads` value heads), ignoring the keys where `key_invalid [B, Sk]` is true; the
 /// heads' outputs side by side, `[B, Sq, d]`. A row with every key ignored attends to
-/// nothing (zeros).
-///
-/// On an autodiff device (training) burn's fused attention op. Otherwise (serving) all of
-/// it on the CPU in one pass per batch row ([`attention_rows`]): a scene's attentions are
-/// many and tiny (a batch row per target and head, a few dozen keys of 16 values), where
-/// batched matmuls spend their time in one gemm call per row and head, and in the copies
-/// of the head views and the scores.
+/// nothing (zeros) when served.
 pub fn multi_head_attention(
     q: Tensor<3>,
     kv: Tensor<3>,
@@ -111,52 +103,20 @@ pub fn multi_head_attention(
 ) -> Tensor<3> {
     let [b, sq, d] = q.dims();
     let sk = kv.dims()[1];
-    let device = q.device();
-    let fused = |q: Tensor<3>, kv: Tensor<3>, key_invalid: Option<Tensor<2, Bool>>| {
-        let (h, dk) = (heads, d / heads);
-        let q = q.reshape([b, sq, h, dk]).swap_dims(1, 2);
-        // Keys and values as views `[B, h, Sk, dk]` of the one projection: the attention
-        // op makes each contiguous once, no copy before.
-        let kv = kv.reshape([b, sk, 2 * h, dk]).swap_dims(1, 2);
-        let k = kv.clone().narrow(1, 0, h);
-        let v = kv.narrow(1, h, h);
-        let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
-        attention(q, k, v, mask, None, AttentionModuleOptions::default())
-            .swap_dims(1, 2)
-            .reshape([b, sq, d])
-    };
-    if q.is_autodiff() {
-        return fused(q, kv, key_invalid);
-    }
-    let invalid = match key_invalid
-        .clone()
-        .map(|m| m.into_data().try_into_vec::<bool>())
-    {
-        None => None,
-        Some(Ok(mask)) => Some(mask),
-        Some(Err(_)) => return fused(q, kv, key_invalid),
-    };
-    let (Ok(q_rows), Ok(kv_rows)) = (
-        q.clone().into_data().try_into_vec::<f32>(),
-        kv.clone().into_data().try_into_vec::<f32>(),
-    ) else {
-        return fused(q, kv, key_invalid);
-    };
-    let shape = AttentionShape {
-        batch: b,
-        queries: sq,
-        keys: sk,
-        heads,
-        width: d,
-    };
-    let out = attention_rows(&q_rows, KvRows::Dense(&kv_rows), invalid.as_deref(), shape);
-    Tensor::<3>::from_data(TensorData::new(out, [b, sq, d]), &device)
+    let (h, dk) = (heads, d / heads);
+    let q = q.reshape([b, sq, h, dk]).swap_dims(1, 2);
+    // Keys and values as views `[B, h, Sk, dk]` of the one projection: the attention reads
+    // them in place, no copy before.
+    let kv = kv.reshape([b, sk, 2 * h, dk]).swap_dims(1, 2);
+    let k = kv.clone().narrow(1, 0, h);
+    let v = kv.narrow(1, h, h);
+    head_attention(q, k, v, key_invalid)
+        .swap_dims(1, 2)
+        .reshape([b, sq, d])
 }
 
 /// [`multi_head_attention`] where row b's keys and values are gathered: `source_kv [N,
-/// 2d]` at `index [B * Sk]`, plus `pose_kv [B, Sk, 2d]` (a relative pose, embedded). On
-/// the CPU (serving) each row gathers its own keys and values into a scratch buffer: the
-/// gathered `[B, Sk, 2d]` tensor is never built.
+/// 2d]` at `index [B * Sk]`, plus `pose_kv [B, Sk, 2d]` (a relative pose, embedded).
 pub fn gathered_attention(
     q: Tensor<3>,
     source_kv: Tensor<2>,
@@ -165,204 +125,82 @@ pub fn gathered_attention(
     heads: usize,
     key_invalid: Option<Tensor<2, Bool>>,
 ) -> Tensor<3> {
-    let [b, sq, d] = q.dims();
-    let [_, sk, _] = pose_kv.dims();
-    let n = source_kv.dims()[0];
-    let device = q.device();
-    let tensors =
-        |q: Tensor<3>, source_kv: Tensor<2>, index: Tensor<1, Int>, pose_kv: Tensor<3>| {
-            let kv = source_kv.select(0, index).reshape([b, sk, 2 * d]) + pose_kv;
-            multi_head_attention(q, kv, heads, key_invalid.clone())
-        };
+    let [b, sk, width] = pose_kv.dims();
+    let kv = source_kv.select(0, index).reshape([b, sk, width]) + pose_kv;
+    multi_head_attention(q, kv, heads, key_invalid)
+}
+
+/// Scaled dot-product attention of `q [B, h, Sq, dk]` over `k` and `v` `[B, h, Sk, dk]`,
+/// ignoring the keys where `key_invalid [B, Sk]` is true. On an autodiff device (training)
+/// burn's fused attention op; otherwise (serving) two batched matmuls around a masked
+/// softmax computed on the CPU in one pass per row, which for the many small attentions of
+/// a scene (a batch row per target, a few dozen keys) is several times faster than the op.
+/// A row with every key ignored attends to nothing (zeros).
+fn head_attention(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    key_invalid: Option<Tensor<2, Bool>>,
+) -> Tensor<4> {
+    let [b, h, sq, dk] = q.dims();
+    let sk = k.dims()[2];
     if q.is_autodiff() {
-        return tensors(q, source_kv, index, pose_kv);
+        let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
+        return attention(q, k, v, mask, None, AttentionModuleOptions::default());
     }
+    let device = q.device();
+    let fused = |q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, key_invalid: Option<Tensor<2, Bool>>| {
+        let mask = key_invalid.map(|m| m.reshape([b, 1, 1, sk]).expand([b, h, sq, sk]));
+        attention(q, k, v, mask, None, AttentionModuleOptions::default())
+    };
+    // Batched over [b, h] on the strided head views: flex's matmul reads them in place,
+    // where a reshape to [b * h, ..] would copy q, k and v first.
+    let scores = q.clone().matmul(k.clone().swap_dims(2, 3));
     let invalid = match key_invalid
         .clone()
         .map(|m| m.into_data().try_into_vec::<bool>())
     {
         None => None,
         Some(Ok(mask)) => Some(mask),
-        Some(Err(_)) => return tensors(q, source_kv, index, pose_kv),
+        Some(Err(_)) => return fused(q, k, v, key_invalid),
     };
-    let rows: Vec<usize> = index
-        .clone()
-        .into_data()
-        .iter::<i64>()
-        .map(|i| usize::try_from(i).unwrap_or(usize::MAX))
-        .collect();
-    let (Ok(q_rows), Ok(source), Ok(pose)) = (
-        q.clone().into_data().try_into_vec::<f32>(),
-        source_kv.clone().into_data().try_into_vec::<f32>(),
-        pose_kv.clone().into_data().try_into_vec::<f32>(),
-    ) else {
-        return tensors(q, source_kv, index, pose_kv);
+    let Ok(mut weights) = scores.into_data().try_into_vec::<f32>() else {
+        return fused(q, k, v, key_invalid);
     };
-    // An index off the table is the tensor ops' to report, as they would.
-    if rows.len() != b * sk || rows.iter().any(|&i| i >= n) {
-        return tensors(q, source_kv, index, pose_kv);
-    }
-    let shape = AttentionShape {
-        batch: b,
-        queries: sq,
-        keys: sk,
-        heads,
-        width: d,
-    };
-    let kv = KvRows::Gathered {
-        source: &source,
-        index: &rows,
-        pose: &pose,
-    };
-    let out = attention_rows(&q_rows, kv, invalid.as_deref(), shape);
-    Tensor::<3>::from_data(TensorData::new(out, [b, sq, d]), &device)
-}
-
-/// Where [`attention_rows`] reads each batch row's keys and values `[Sk, 2d]`.
-#[derive(Debug, Clone, Copy)]
-enum KvRows<'a> {
-    /// `[B, Sk, 2d]`, row-major.
-    Dense(&'a [f32]),
-    /// Row b, key j: `source [N, 2d]` at `index[b * Sk + j]` plus `pose [B, Sk, 2d]`.
-    Gathered {
-        source: &'a [f32],
-        index: &'a [usize],
-        pose: &'a [f32],
-    },
-}
-
-/// The sizes of one [`attention_rows`] call.
-#[derive(Debug, Clone, Copy)]
-struct AttentionShape {
-    batch: usize,
-    queries: usize,
-    keys: usize,
-    heads: usize,
-    /// d: the heads' widths together.
-    width: usize,
-}
-
-/// [`multi_head_attention`] on row-major slices: `q [B, Sq, d]`, each row's keys and
-/// values `[Sk, 2d]` as `kv_rows` holds them, `invalid [B, Sk]`; batch rows side by side
-/// on rayon's pool.
-fn attention_rows(
-    q: &[f32],
-    kv_rows: KvRows<'_>,
-    invalid: Option<&[bool]>,
-    shape: AttentionShape,
-) -> Vec<f32> {
-    use rayon::prelude::*;
-    let AttentionShape {
-        batch,
-        queries: sq,
-        keys: sk,
-        heads,
-        width: d,
-    } = shape;
-    let dk = d / heads;
     let scale = 1.0 / (dk as f32).sqrt();
-    let mut out = vec![0.0f32; batch * sq * d];
-    if sq == 0 || d == 0 {
-        return out;
+    let rows_per_batch = h * sq;
+    let softmax = |(row, values): (usize, &mut [f32])| {
+        let mask = invalid
+            .as_deref()
+            .and_then(|m| m.get((row / rows_per_batch) * sk..(row / rows_per_batch + 1) * sk));
+        let ignored = |j: usize| mask.is_some_and(|m| m[j]);
+        let mut max = f32::NEG_INFINITY;
+        for (j, x) in values.iter_mut().enumerate() {
+            *x *= scale;
+            if !ignored(j) && *x > max {
+                max = *x;
+            }
+        }
+        let mut sum = 0.0f32;
+        for (j, x) in values.iter_mut().enumerate() {
+            *x = if ignored(j) { 0.0 } else { (*x - max).exp() };
+            sum += *x;
+        }
+        let norm = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+        for x in values.iter_mut() {
+            *x *= norm;
+        }
+    };
+    {
+        use rayon::prelude::*;
+        weights
+            .par_chunks_mut(sk.max(1))
+            .enumerate()
+            .with_min_len(256)
+            .for_each(softmax);
     }
-    // Enough rows to a task that a hand-off is worth it (a few thousand multiply-adds).
-    let per_task = (4096 / (sq * sk * d).max(1)).max(1);
-    let width = 2 * d;
-    out.par_chunks_mut(sq * d)
-        .enumerate()
-        .with_min_len(per_task)
-        .for_each_init(
-            || RowScratch {
-                kv: Vec::with_capacity(sk * width),
-                keys: vec![0.0; dk * sk],
-                scores: vec![0.0; sk],
-                keep: vec![0.0; sk],
-            },
-            |scratch, (row, out)| {
-                let q = &q[row * sq * d..(row + 1) * sq * d];
-                let kv: &[f32] = match kv_rows {
-                    KvRows::Dense(kv) => &kv[row * sk * width..(row + 1) * sk * width],
-                    KvRows::Gathered {
-                        source,
-                        index,
-                        pose,
-                    } => {
-                        scratch.kv.clear();
-                        let pose = &pose[row * sk * width..(row + 1) * sk * width];
-                        for (&i, pose) in index[row * sk..(row + 1) * sk]
-                            .iter()
-                            .zip(pose.chunks_exact(width))
-                        {
-                            let token = &source[i * width..(i + 1) * width];
-                            scratch
-                                .kv
-                                .extend(token.iter().zip(pose).map(|(t, p)| t + p));
-                        }
-                        &scratch.kv
-                    }
-                };
-                // 1 for the keys attended to, 0 for those ignored.
-                for (j, keep) in scratch.keep.iter_mut().enumerate() {
-                    let ignored = invalid.is_some_and(|m| m[row * sk + j]);
-                    *keep = if ignored { 0.0 } else { 1.0 };
-                }
-                if scratch.keep.iter().all(|&k| k == 0.0) {
-                    // Every key ignored: zeros, as the output already holds.
-                    return;
-                }
-                for h in 0..heads {
-                    // This head's keys transposed, `[dk, Sk]`: a query's scores are then
-                    // dk multiply-adds over all the keys at once, not Sk dot products.
-                    for (j, token) in kv.chunks_exact(width).enumerate() {
-                        for (t, &k) in token[h * dk..(h + 1) * dk].iter().enumerate() {
-                            scratch.keys[t * sk + j] = k;
-                        }
-                    }
-                    for i in 0..sq {
-                        let query = &q[i * d + h * dk..i * d + (h + 1) * dk];
-                        let scores = &mut scratch.scores;
-                        scores.fill(0.0);
-                        for (&qt, keys) in query.iter().zip(scratch.keys.chunks_exact(sk)) {
-                            let qt = qt * scale;
-                            for (s, &k) in scores.iter_mut().zip(keys) {
-                                *s += qt * k;
-                            }
-                        }
-                        let mut max = f32::NEG_INFINITY;
-                        for (&s, &keep) in scores.iter().zip(&scratch.keep) {
-                            max = if keep > 0.0 { max.max(s) } else { max };
-                        }
-                        let mut sum = 0.0f32;
-                        for (s, &keep) in scores.iter_mut().zip(&scratch.keep) {
-                            *s = if keep > 0.0 { exp_fast(*s - max) } else { 0.0 };
-                            sum += *s;
-                        }
-                        let norm = 1.0 / sum;
-                        let out = &mut out[i * d + h * dk..i * d + (h + 1) * dk];
-                        for (&w, token) in scores.iter().zip(kv.chunks_exact(width)) {
-                            let w = w * norm;
-                            let value = &token[d + h * dk..d + (h + 1) * dk];
-                            for (o, &v) in out.iter_mut().zip(value) {
-                                *o += w * v;
-                            }
-                        }
-                    }
-                }
-            },
-        );
-    out
-}
-
-/// The per-task buffers of [`attention_rows`].
-struct RowScratch {
-    /// A gathered row's keys and values `[Sk, 2d]`.
-    kv: Vec<f32>,
-    /// One head's keys, transposed `[dk, Sk]`.
-    keys: Vec<f32>,
-    /// One query's scores, then its weights `[Sk]`.
-    scores: Vec<f32>,
-    /// 1 for each key attended to, 0 for each ignored `[Sk]`.
-    keep: Vec<f32>,
+    let weights = Tensor::<4>::from_data(TensorData::new(weights, [b, h, sq, sk]), &device);
+    weights.matmul(v)
 }
 
 /// Multi-head attention on burn's fused attention op, with a key padding mask.
