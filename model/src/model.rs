@@ -17,9 +17,7 @@ use crate::config::{
     PathForm, RELPOSE_FEATURES,
 };
 use crate::features::{BatchTensors, IntentionTensors, POSITION_SCALE, REFERENCE_SPACING_M};
-use crate::nn::{
-    CrossMemory, DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding,
-};
+use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
 use crate::primitives::PrimitiveAutoencoder;
 use crate::scene::{SceneEncoderLayer, SceneTensors};
 
@@ -130,87 +128,6 @@ pub struct Selection {
     pub logits: Option<Tensor<2>>,
     /// The intentions kept `[B, L]`, in decoding order.
     pub selected: Tensor<2, Int>,
-}
-
-/// What the decoder reads of the encoded tokens ([`LampModel::decode_selected`]).
-// A few of these a forward pass: their size does not matter.
-#[allow(clippy::large_enum_variant)]
-#[derive(Debug, Clone)]
-pub enum DecoderMemory {
-    /// Each target's context tokens `[B, S, d]` (slot 0 the target itself).
-    Tokens(Tensor<3>),
-    /// The scene backbone, served ([`LampModel::encode_scene_for_decoding`]): the same
-    /// context, already projected to every decoder layer's keys and values.
-    Projected {
-        /// `[B, 1, d]`: each target's own context token (what the selector reads).
-        targets: Tensor<3>,
-        /// `[B * S]`: each target's S context tokens, as rows of the scene's tokens.
-        context: Tensor<1, Int>,
-        /// Per decoder layer: its cross-attention's keys and values of the scene's tokens
-        /// `[N, 2d]`, and those that each context slot's pose adds `[B, S, 2d]`.
-        layers: Vec<(Tensor<2>, Tensor<3>)>,
-    },
-}
-
-impl DecoderMemory {
-    /// The number of targets B.
-    pub fn targets(&self) -> usize {
-        match self {
-            DecoderMemory::Tokens(memory) => memory.dims()[0],
-            DecoderMemory::Projected { targets, .. } => targets.dims()[0],
-        }
-    }
-
-    /// Each target's own token `[B, 1, d]` (context slot 0).
-    pub fn target_tokens(&self) -> Tensor<3> {
-        match self {
-            DecoderMemory::Tokens(memory) => memory.clone().narrow(1, 0, 1),
-            DecoderMemory::Projected { targets, .. } => targets.clone(),
-        }
-    }
-
-    /// Targets `first..first + len` alone.
-    pub fn narrow(&self, first: usize, len: usize) -> DecoderMemory {
-        match self {
-            DecoderMemory::Tokens(memory) => {
-                DecoderMemory::Tokens(memory.clone().narrow(0, first, len))
-            }
-            DecoderMemory::Projected {
-                targets,
-                context,
-                layers,
-            } => {
-                let slots = context.dims()[0] / targets.dims()[0].max(1);
-                DecoderMemory::Projected {
-                    targets: targets.clone().narrow(0, first, len),
-                    context: context.clone().narrow(0, first * slots, len * slots),
-                    layers: layers
-                        .iter()
-                        .map(|(token_kv, pose_kv)| {
-                            (token_kv.clone(), pose_kv.clone().narrow(0, first, len))
-                        })
-                        .collect(),
-                }
-            }
-        }
-    }
-
-    /// What each of `layers` decoder layers' cross-attention reads, in order.
-    fn cross(&self, layers: usize) -> Vec<CrossMemory> {
-        match self {
-            DecoderMemory::Tokens(memory) => vec![CrossMemory::Tokens(memory.clone()); layers],
-            DecoderMemory::Projected {
-                context, layers, ..
-            } => layers
-                .iter()
-                .map(|(token_kv, pose_kv)| CrossMemory::Gathered {
-                    source_kv: token_kv.clone(),
-                    index: context.clone(),
-                    pose_kv: pose_kv.clone(),
-                })
-                .collect(),
-        }
-    }
 }
 
 /// The intentions `selected [B, L]` of each target's own `[B, K, ..]` intentions.
@@ -406,105 +323,6 @@ impl LampModel {
     /// then each target's context tokens with their pose in its frame, as
     /// `(memory [B, M, d], invalid [B, M])` in the slots [`LampModel::encode`] gives.
     pub fn encode_scene(&self, scene: &SceneTensors) -> (Tensor<3>, Tensor<2, Bool>) {
-        let (x, parts) = self.scene_tokens(scene);
-        let d = self.config.d_model;
-        let [b, m] = scene.context_invalid.dims();
-        // Each target's context, its targets in parts side by side as above.
-        let memory = crate::scene::in_parts(b, parts, |first, len| {
-            let memory = x
-                .clone()
-                .select(0, scene.context.clone().narrow(0, first * m, len * m))
-                .reshape([len, m, d]);
-            let mut memory = match &self.context_pose {
-                Some(proj) => {
-                    let pose = scene.context_pose.clone().narrow(0, first, len);
-                    memory + linear_rows(proj, self.embed_pose(pose))
-                }
-                None => memory,
-            };
-            if !self.target_context.is_empty() {
-                let invalid = scene.context_invalid.clone().narrow(0, first, len);
-                for layer in &self.target_context {
-                    memory = layer.forward_first(memory, invalid.clone());
-                }
-            }
-            memory
-        });
-        (memory, scene.context_invalid.clone())
-    }
-
-    /// [`LampModel::encode_scene`] as the decoder reads it. Serving a scene backbone whose
-    /// context tokens are the scene's tokens plus their embedded pose (no
-    /// `target_context` layers), the context tokens are never built: the decoder
-    /// layers' keys and values are projected once per scene token and once per context
-    /// pose, and each target gathers its own ([`DecoderMemory::Projected`]); by linearity
-    /// the same keys and values, at a fraction of the work. Otherwise the tokens.
-    pub fn encode_scene_for_decoding(
-        &self,
-        scene: &SceneTensors,
-    ) -> (DecoderMemory, Tensor<2, Bool>) {
-        let proj = match &self.context_pose {
-            Some(proj) if self.serving && self.target_context.is_empty() => proj,
-            _ => {
-                let (memory, invalid) = self.encode_scene(scene);
-                return (DecoderMemory::Tokens(memory), invalid);
-            }
-        };
-        let (x, parts) = self.scene_tokens(scene);
-        let d = self.config.d_model;
-        let [b, m] = scene.context_invalid.dims();
-        let embedded = crate::scene::in_parts(b, parts, |first, len| {
-            self.embed_pose(scene.context_pose.clone().narrow(0, first, len))
-        });
-        let width = embedded.dims()[2];
-        // Slot 0, the target itself: its context token, as `encode_scene` builds it.
-        let own = scene
-            .context
-            .clone()
-            .reshape([b, m])
-            .narrow(1, 0, 1)
-            .reshape([b]);
-        let targets = x.clone().select(0, own).reshape([b, 1, d])
-            + linear_rows(proj, embedded.clone().narrow(1, 0, 1));
-        // key_value(x + proj(e)) = key_value(x) + e W_proj W_kv + b_proj W_kv.
-        let layers = self
-            .decoder
-            .iter()
-            .map(|layer| {
-                let kv = &layer.cross_attn.key_value;
-                let w_kv = kv.weight.val();
-                let w_pose = proj.weight.val().matmul(w_kv.clone());
-                let b_pose = proj
-                    .bias
-                    .as_ref()
-                    .map(|bias| bias.val().reshape([1, d]).matmul(w_kv));
-                let token_kv = kv.forward(x.clone());
-                let pose_kv = crate::scene::in_parts(b, parts, |first, len| {
-                    let rows = embedded
-                        .clone()
-                        .narrow(0, first, len)
-                        .reshape([len * m, width])
-                        .matmul(w_pose.clone());
-                    let rows = match &b_pose {
-                        Some(bias) => rows + bias.clone(),
-                        None => rows,
-                    };
-                    rows.reshape([len, m, 2 * d])
-                });
-                (token_kv, pose_kv)
-            })
-            .collect();
-        let memory = DecoderMemory::Projected {
-            targets,
-            context: scene.context.clone(),
-            layers,
-        };
-        (memory, scene.context_invalid.clone())
-    }
-
-    /// Every token of the scene backbone, encoded (`[N, d]`, normed), and the number of
-    /// parts serving splits its ops into.
-    fn scene_tokens(&self, scene: &SceneTensors) -> (Tensor<2>, usize) {
         let d = self.config.d_model;
         let encode_agents = || {
             self.agent_encoder
@@ -532,8 +350,12 @@ impl LampModel {
         // The empty piece of a scene without map tokens is left out.
         let map = map.reshape([p, d]).narrow(0, 0, scene.map_tokens);
         let mut x = Tensor::cat(vec![agents.reshape([a, d]), map], 0);
+        let embed = |pose: Tensor<3>| match &self.relpose {
+            Some(mlp) => relu(mlp.forward(pose)),
+            None => pose,
+        };
         let neighbour_pose = crate::scene::in_parts(x.dims()[0], parts, |first, len| {
-            self.embed_pose(scene.neighbour_pose.clone().narrow(0, first, len))
+            embed(scene.neighbour_pose.clone().narrow(0, first, len))
         });
         for layer in &self.scene_encoder {
             x = layer.forward_in_parts(
@@ -544,16 +366,30 @@ impl LampModel {
                 parts,
             );
         }
-        (self.encoder_norm.forward(x), parts)
-    }
-
-    /// Relative poses `[.., RELPOSE_FEATURES]` embedded by the scene backbone's pose MLP
-    /// (unchanged without one).
-    fn embed_pose(&self, pose: Tensor<3>) -> Tensor<3> {
-        match &self.relpose {
-            Some(mlp) => relu(mlp.forward(pose)),
-            None => pose,
-        }
+        let x = self.encoder_norm.forward(x);
+        let [b, m] = scene.context_invalid.dims();
+        // Each target's context, its targets in parts side by side as above.
+        let memory = crate::scene::in_parts(b, parts, |first, len| {
+            let memory = x
+                .clone()
+                .select(0, scene.context.clone().narrow(0, first * m, len * m))
+                .reshape([len, m, d]);
+            let mut memory = match &self.context_pose {
+                Some(proj) => {
+                    let pose = scene.context_pose.clone().narrow(0, first, len);
+                    memory + linear_rows(proj, embed(pose))
+                }
+                None => memory,
+            };
+            if !self.target_context.is_empty() {
+                let invalid = scene.context_invalid.clone().narrow(0, first, len);
+                for layer in &self.target_context {
+                    memory = layer.forward_first(memory, invalid.clone());
+                }
+            }
+            memory
+        });
+        (memory, scene.context_invalid.clone())
     }
 
     /// What every target of a forward pass shares: the intention queries, their paths
@@ -594,26 +430,25 @@ impl LampModel {
         invalid: Tensor<2, Bool>,
         shared: &SharedQueries,
     ) -> ModelOutput {
-        let memory = DecoderMemory::Tokens(memory);
         let selection = self.select(&memory, shared);
         let own = batch
             .intentions
             .as_ref()
             .map(|own| pick_intentions(own, &selection.selected, self.config.k));
-        self.decode_selected(&memory, invalid, shared, selection, own.as_ref())
+        self.decode_selected(memory, invalid, shared, selection, own.as_ref())
     }
 
     /// The selector (LAMP: the top L of the targets' context against the intention
     /// queries, `spaced_top` where the config spaces them) or every intention (MTR), from
-    /// the encoded tokens `memory`.
-    pub fn select(&self, memory: &DecoderMemory, shared: &SharedQueries) -> Selection {
+    /// the encoded tokens `memory [B, S, d]`.
+    pub fn select(&self, memory: &Tensor<3>, shared: &SharedQueries) -> Selection {
         let config = &self.config;
-        let (b, d) = (memory.targets(), config.d_model);
+        let [b, _, d] = memory.dims();
         let (k, l) = (config.k, config.l);
-        let device = shared.queries.device();
+        let device = memory.device();
         let (logits, selected) = match (&self.selector_context, &shared.selector_keys) {
             (Some(ctx_proj), Some(q)) => {
-                let context = memory.target_tokens().reshape([b, d]);
+                let context = memory.clone().narrow(1, 0, 1).reshape([b, d]);
                 let c = ctx_proj.forward(context);
                 let logits = c
                     .matmul(q.clone().transpose())
@@ -645,37 +480,34 @@ impl LampModel {
         Selection { logits, selected }
     }
 
-    /// The dense future and the decoder for the targets of `memory` (S slots a target,
-    /// padding `invalid [B, S]`) and their `selection`; `intentions`, where given, holds
-    /// each target's own selected intentions `[B, L, ..]` (in the order of the
-    /// selection), otherwise the decoder starts from the shared paths.
+    /// The dense future and the decoder for the targets of `memory [B, S, d]` (padding
+    /// `invalid [B, S]`) and their `selection`; `intentions`, where given, holds each
+    /// target's own selected intentions `[B, L, ..]` (in the order of the selection),
+    /// otherwise the decoder starts from the shared paths.
     pub fn decode_selected(
         &self,
-        memory: &DecoderMemory,
+        memory: Tensor<3>,
         invalid: Tensor<2, Bool>,
         shared: &SharedQueries,
         selection: Selection,
         intentions: Option<&IntentionTensors>,
     ) -> ModelOutput {
         let config = &self.config;
-        let (b, d) = (memory.targets(), config.d_model);
+        let [b, _, d] = memory.dims();
         let a = config.n_agents_ctx;
-        let device = shared.queries.device();
 
-        // Dense future of every context agent (a training loss only; projected memory is
-        // served, and has no agent tokens to read).
-        let dense_future = match memory {
-            DecoderMemory::Tokens(memory) if !self.serving => {
-                let agent_tokens = memory.clone().narrow(1, 0, a);
-                let dense_future = linear_rows(&self.dense_head.hidden, agent_tokens);
-                linear_rows(&self.dense_head.output, relu(dense_future)).reshape([
-                    b,
-                    a,
-                    FUTURE_STEPS,
-                    2,
-                ])
-            }
-            _ => Tensor::zeros([b, a, FUTURE_STEPS, 2], &device),
+        // Dense future of every context agent (a training loss only).
+        let dense_future = if self.serving {
+            Tensor::zeros([b, a, FUTURE_STEPS, 2], &memory.device())
+        } else {
+            let agent_tokens = memory.clone().narrow(1, 0, a);
+            let dense_future = linear_rows(&self.dense_head.hidden, agent_tokens);
+            linear_rows(&self.dense_head.output, relu(dense_future)).reshape([
+                b,
+                a,
+                FUTURE_STEPS,
+                2,
+            ])
         };
 
         let l = config.l;
@@ -728,14 +560,14 @@ impl LampModel {
         // Serving reads only the means and scores: every layer shares one pair of zero
         // spreads (a tensor clone shares its buffer).
         let serving_spread = self.serving.then(|| {
+            let device = memory.device();
             (
                 Tensor::<4>::zeros([b, l, FUTURE_STEPS, 2], &device),
                 Tensor::<3>::zeros([b, l, FUTURE_STEPS], &device),
             )
         });
         let mut layers = Vec::with_capacity(self.decoder.len());
-        let cross = memory.cross(self.decoder.len());
-        for ((layer, head), memory) in self.decoder.iter().zip(&self.heads).zip(cross) {
+        for (layer, head) in self.decoder.iter().zip(&self.heads) {
             let endpoint = path
                 .clone()
                 .narrow(2, FUTURE_STEPS - 1, 1)
@@ -743,7 +575,7 @@ impl LampModel {
             let qpos = self
                 .query_pos
                 .forward(sine_encoding(endpoint, PE_BANDS, PE_MAX_WAVELENGTH));
-            x = layer.forward(x, qpos, memory, invalid.clone());
+            x = layer.forward(x, qpos, memory.clone(), invalid.clone());
             let path_dim = config.head_path_dim();
             let out = if self.serving {
                 path_and_score(head, x.clone(), path_dim)

@@ -241,8 +241,10 @@ impl Attention {
         linear_rows(&self.output, ctx)
     }
 
-    /// `query [B, Sq, d]` attends to keys and values already projected
-    /// ([`CrossMemory::Gathered`]); `key_invalid [B, Sk]` as in [`Attention::forward`].
+    /// `query [B, Sq, d]` attends to keys and values already projected: row b's are
+    /// `source_kv [N, 2d]` (this attention's key and value projection of N shared tokens)
+    /// at `index [B * Sk]`, plus `pose_kv [B, Sk, 2d]` (what each row adds to them, a
+    /// relative pose embedded); `key_invalid [B, Sk]` as in [`Attention::forward`].
     pub fn forward_gathered(
         &self,
         query: Tensor<3>,
@@ -255,43 +257,6 @@ impl Attention {
         let ctx = gathered_attention(q, source_kv, index, pose_kv, self.heads, key_invalid);
         linear_rows(&self.output, ctx)
     }
-
-    /// `query [B, Sq, d]` attends to `memory` with `key_invalid [B, Sk]`.
-    pub fn forward_memory(
-        &self,
-        query: Tensor<3>,
-        memory: CrossMemory,
-        key_invalid: Option<Tensor<2, Bool>>,
-    ) -> Tensor<3> {
-        match memory {
-            CrossMemory::Tokens(memory) => self.forward(query, memory, key_invalid),
-            CrossMemory::Gathered {
-                source_kv,
-                index,
-                pose_kv,
-            } => self.forward_gathered(query, source_kv, index, pose_kv, key_invalid),
-        }
-    }
-}
-
-/// What a cross-attention reads.
-// A few of these a forward pass: their size does not matter.
-#[allow(clippy::large_enum_variant)]
-#[derive(Debug, Clone)]
-pub enum CrossMemory {
-    /// Tokens `[B, Sk, d]`, projected to keys and values by the attention.
-    Tokens(Tensor<3>),
-    /// Keys and values already projected: row b's are `source_kv [N, 2d]` (the attention's
-    /// key and value projection of N shared tokens) at `index [B * Sk]`, plus `pose_kv [B,
-    /// Sk, 2d]` (the same projection of what each row adds to those tokens).
-    Gathered {
-        /// `[N, 2d]`.
-        source_kv: Tensor<2>,
-        /// `[B * Sk]` rows of `source_kv`.
-        index: Tensor<1, Int>,
-        /// `[B, Sk, 2d]`.
-        pose_kv: Tensor<3>,
-    },
 }
 
 /// Pre-norm transformer layer: self-attention over the tokens, then a feed-forward block.
@@ -378,20 +343,18 @@ impl DecoderLayer {
     }
 
     /// `queries [B, L, d]` (with their position embedding `query_pos [B, L, d]` added before
-    /// attention) over `memory` (S tokens a row) with `memory_invalid [B, S]`.
+    /// attention) over `memory [B, S, d]` with `memory_invalid [B, S]`.
     pub fn forward(
         &self,
         queries: Tensor<3>,
         query_pos: Tensor<3>,
-        memory: CrossMemory,
+        memory: Tensor<3>,
         memory_invalid: Tensor<2, Bool>,
     ) -> Tensor<3> {
         let n = self.norm_self.forward(queries.clone()) + query_pos.clone();
         let x = queries + self.self_attn.forward(n.clone(), n, None);
         let n = self.norm_cross.forward(x.clone()) + query_pos;
-        let x = x + self
-            .cross_attn
-            .forward_memory(n, memory, Some(memory_invalid));
+        let x = x + self.cross_attn.forward(n, memory, Some(memory_invalid));
         let n = self.norm_ffn.forward(x.clone());
         x + self.ffn.forward(n)
     }

@@ -20,7 +20,7 @@ use crate::features::{
     featurise_target, stack_intentions, target_frame,
 };
 use crate::frame::AgentFrame;
-use crate::model::{DecoderMemory, LampModel, OutputError, SharedQueries, TargetModes};
+use crate::model::{LampModel, OutputError, SharedQueries, TargetModes};
 use crate::nms::nms_endpoints;
 use crate::scene::{featurise_scene, scene_tensors};
 
@@ -283,13 +283,7 @@ impl ScenePredictor {
             clock.lap(|t| &mut t.encode);
             clock.times.tokens[0] += chunk.len() * config.n_agents_ctx;
             clock.times.tokens[1] += chunk.len() * config.n_polylines;
-            modes.extend(self.decode_targets(
-                DecoderMemory::Tokens(memory),
-                invalid,
-                targets,
-                map,
-                &mut clock,
-            )?);
+            modes.extend(self.decode_targets(memory, invalid, targets, map, &mut clock)?);
         }
         Ok(self.finish(scene, map, outcomes, &decoded, modes, clock))
     }
@@ -347,7 +341,7 @@ impl ScenePredictor {
             let tensors = scene_tensors(config, &[&features], &rows, &self.device);
             clock.times.tokens = [tensors.agent_tokens, tensors.map_tokens];
             clock.lap(|t| &mut t.tensors);
-            let (memory, invalid) = self.model.encode_scene_for_decoding(&tensors);
+            let (memory, invalid) = self.model.encode_scene(&tensors);
             clock.lap(|t| &mut t.encode);
             modes = self.decode_targets(memory, invalid, &decoded, map, &mut clock)?;
         }
@@ -374,7 +368,7 @@ impl ScenePredictor {
     /// too small for burn to spread over the threads itself.
     fn decode_targets(
         &self,
-        memory: DecoderMemory,
+        memory: Tensor<3>,
         invalid: Tensor<2, Bool>,
         targets: &[DecodedTarget],
         map: &(dyn MapContext + Sync),
@@ -385,7 +379,7 @@ impl ScenePredictor {
             .min(b / PARALLEL_DECODE_TARGETS)
             .max(1);
         if parts == 1 {
-            return self.decode_part(&memory, invalid, targets, map, clock);
+            return self.decode_part(memory, invalid, targets, map, clock);
         }
         let per = b.div_ceil(parts);
         let start = Instant::now();
@@ -396,7 +390,7 @@ impl ScenePredictor {
                 let len = per.min(b - first);
                 let mut own = StageClock::default();
                 let modes = self.decode_part(
-                    &memory.narrow(first, len),
+                    memory.clone().narrow(0, first, len),
                     invalid.clone().narrow(0, first, len),
                     &targets[first..first + len],
                     map,
@@ -422,13 +416,13 @@ impl ScenePredictor {
     /// [`ScenePredictor::decode_targets`] of one part of the targets, on this thread.
     fn decode_part(
         &self,
-        memory: &DecoderMemory,
+        memory: Tensor<3>,
         invalid: Tensor<2, Bool>,
         targets: &[DecodedTarget],
         map: &(dyn MapContext + Sync),
         clock: &mut StageClock,
     ) -> Result<Vec<Result<TargetModes, OutputError>>, OutputError> {
-        let selection = self.model.select(memory, &self.queries);
+        let selection = self.model.select(&memory, &self.queries);
         clock.lap(|t| &mut t.decode);
         let align = self.model.config.align_intentions;
         let own = match self.intentions.as_ref() {

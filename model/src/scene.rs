@@ -803,58 +803,6 @@ mod tests {
     }
 
     #[test]
-    fn projected_memory_decodes_as_the_context_tokens_do() {
-        use crate::model::{DecoderMemory, LampModel};
-        let config = scene_config();
-        let device = Device::flex();
-        let mut model = LampModel::new(&config, &device);
-        model.serving = true;
-        let (scene, map) = straight_road_scene(9);
-        let targets: Vec<usize> = (0..scene.agents.len()).collect();
-        let features = featurise_scene(&config, &scene, &targets, &map).unwrap();
-        let rows: Vec<(usize, usize)> = (0..targets.len()).map(|t| (0, t)).collect();
-        let tensors = scene_tensors(&config, &[&features], &rows, &device);
-        let (projected, invalid) = model.encode_scene_for_decoding(&tensors);
-        assert!(matches!(projected, DecoderMemory::Projected { .. }));
-        let (tokens, same_invalid) = model.encode_scene(&tensors);
-        assert_eq!(invalid.dims(), same_invalid.dims());
-        let tokens = DecoderMemory::Tokens(tokens);
-        let shared = model.shared_queries();
-        let worst = |a: Tensor<4>, b: Tensor<4>| (a - b).abs().max().into_scalar::<f32>();
-        // Whole, and in a part of the targets (as serving splits them over the threads).
-        for (p, t) in [
-            (projected.clone(), tokens.clone()),
-            (projected.narrow(3, 4), tokens.narrow(3, 4)),
-        ] {
-            let invalid = match &p {
-                DecoderMemory::Projected { .. } if p.targets() == 4 => {
-                    invalid.clone().narrow(0, 3, 4)
-                }
-                _ => invalid.clone(),
-            };
-            let (sp, st) = (model.select(&p, &shared), model.select(&t, &shared));
-            let kept = |s: &crate::model::Selection| {
-                s.selected
-                    .clone()
-                    .into_data()
-                    .iter::<i64>()
-                    .collect::<Vec<_>>()
-            };
-            assert_eq!(kept(&sp), kept(&st));
-            let a = model.decode_selected(&p, invalid.clone(), &shared, sp, None);
-            let b = model.decode_selected(&t, invalid, &shared, st, None);
-            for (x, y) in a.layers.iter().zip(&b.layers) {
-                assert!(worst(x.mu.clone(), y.mu.clone()) < 1e-4);
-                let scores = (x.scores.clone() - y.scores.clone())
-                    .abs()
-                    .max()
-                    .into_scalar::<f32>();
-                assert!(scores < 1e-4, "{scores}");
-            }
-        }
-    }
-
-    #[test]
     fn the_scene_model_trains_its_scene_encoder() {
         use crate::loss::{TrainingTargets, stage2_loss};
         let device = Device::flex().autodiff();
