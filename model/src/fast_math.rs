@@ -1,6 +1,7 @@
-//! Elementary functions for the serving hot loops (the Frenet refinement, the attention
-//! softmax): branch-free and free of libm calls, so that a loop over an array of them
-//! vectorises, and within a few float ulps of the standard library's.
+//! Elementary functions for the serving hot loop of the Frenet refinement
+//! ([`crate::basis::FrenetRows::refine`]): branch-free and free of libm calls, so that a
+//! loop over an array of them vectorises, and within a few float ulps of the standard
+//! library's.
 
 /// ln(x) for positive normal x, within 2 float ulps of `f32::ln`, without branches or
 /// libm calls: x = m 2^k with m in [sqrt(1/2), sqrt(2)) read off the bits, and ln(m) =
@@ -39,8 +40,8 @@ pub(crate) fn ln_1p_fast(x: f32) -> f32 {
 }
 
 /// e^x within 2 float ulps of `f32::exp` for x in [-87, 88] (x is clamped to
-/// [-87, 88.72]: e^-87 below, +inf from 88.72 on), without branches or libm calls, so that a loop over an array of it
-/// vectorises: x = n ln 2 + r with |r| <= ln 2 / 2, e^r by its Taylor polynomial of
+/// [-87, 88.72]: e^-87 below, +inf from 88.72 on), without branches or libm calls, so
+/// that a loop over an array of it vectorises: x = n ln 2 + r with |r| <= ln 2 / 2, e^r by its Taylor polynomial of
 /// degree 7 (error below r^8 / 8! < 5e-9), times 2^n built in the exponent bits.
 #[inline(always)]
 pub(crate) fn exp_fast(x: f32) -> f32 {
