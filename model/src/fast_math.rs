@@ -3,15 +3,17 @@
 //! loop over an array of them vectorises, and within a few float ulps of the standard
 //! library's.
 
+/// ln 2 in two parts: n * LN2_HI is exact for |n| < 2^12.
+const LN2_HI: f32 = 0.693_359_4;
+/// ln 2 - [`LN2_HI`].
+const LN2_LO: f32 = -2.121_944_4e-4;
+
 /// ln(x) for positive normal x, within 2 float ulps of `f32::ln`, without branches or
 /// libm calls: x = m 2^k with m in [sqrt(1/2), sqrt(2)) read off the bits, and ln(m) =
 /// 2 atanh(s), s = (m - 1) / (m + 1), |s| <= 0.172, by its series to s^9 (error below
 /// 2 s^11 / 11 < 1e-9).
 #[inline(always)]
 pub(crate) fn ln_fast(x: f32) -> f32 {
-    // ln 2 in two parts: k * LN2_HI is exact for |k| < 2^12.
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
     // The bits of sqrt(1/2): x's bits less these, shifted, give k.
     const SQRT_HALF_BITS: u32 = 0x3f35_04f3;
     let bits = x.to_bits();
@@ -41,14 +43,12 @@ pub(crate) fn ln_1p_fast(x: f32) -> f32 {
 
 /// e^x within 2 float ulps of `f32::exp` for x in [-87, 88] (x is clamped to
 /// [-87, 88.72]: e^-87 below, +inf from 88.72 on), without branches or libm calls, so
-/// that a loop over an array of it vectorises: x = n ln 2 + r with |r| <= ln 2 / 2, e^r by its Taylor polynomial of
-/// degree 7 (error below r^8 / 8! < 5e-9), times 2^n built in the exponent bits.
+/// that a loop over an array of it vectorises: x = n ln 2 + r with |r| <= ln 2 / 2, e^r
+/// by its Taylor polynomial of degree 7 (error below r^8 / 8! < 5e-9), times 2^n built
+/// in the exponent bits.
 #[inline(always)]
 pub(crate) fn exp_fast(x: f32) -> f32 {
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
-    // ln 2 in two parts: n * LN2_HI is exact for |n| < 2^12.
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
     // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer.
     const ROUND: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.72);

@@ -95,7 +95,7 @@ impl PolylineEncoder {
 /// its `heads` value heads), ignoring the keys where `key_invalid [B, Sk]` is true; the
 /// heads' outputs side by side, `[B, Sq, d]`. A row with every key ignored attends to
 /// nothing (zeros) when served.
-pub fn multi_head_attention(
+fn multi_head_attention(
     q: Tensor<3>,
     kv: Tensor<3>,
     heads: usize,
@@ -113,21 +113,6 @@ pub fn multi_head_attention(
     head_attention(q, k, v, key_invalid)
         .swap_dims(1, 2)
         .reshape([b, sq, d])
-}
-
-/// [`multi_head_attention`] where row b's keys and values are gathered: `source_kv [N,
-/// 2d]` at `index [B * Sk]`, plus `pose_kv [B, Sk, 2d]` (a relative pose, embedded).
-pub fn gathered_attention(
-    q: Tensor<3>,
-    source_kv: Tensor<2>,
-    index: Tensor<1, Int>,
-    pose_kv: Tensor<3>,
-    heads: usize,
-    key_invalid: Option<Tensor<2, Bool>>,
-) -> Tensor<3> {
-    let [b, sk, width] = pose_kv.dims();
-    let kv = source_kv.select(0, index).reshape([b, sk, width]) + pose_kv;
-    multi_head_attention(q, kv, heads, key_invalid)
 }
 
 /// Scaled dot-product attention of `q [B, h, Sq, dk]` over `k` and `v` `[B, h, Sk, dk]`,
@@ -253,8 +238,10 @@ impl Attention {
         pose_kv: Tensor<3>,
         key_invalid: Option<Tensor<2, Bool>>,
     ) -> Tensor<3> {
+        let [b, sk, width] = pose_kv.dims();
+        let kv = source_kv.select(0, index).reshape([b, sk, width]) + pose_kv;
         let q = linear_rows(&self.query, query);
-        let ctx = gathered_attention(q, source_kv, index, pose_kv, self.heads, key_invalid);
+        let ctx = multi_head_attention(q, kv, self.heads, key_invalid);
         linear_rows(&self.output, ctx)
     }
 }
