@@ -497,8 +497,12 @@ impl LampModel {
         let a = config.n_agents_ctx;
 
         // Dense future of every context agent (a training loss only).
+        // Serving's stand-ins for outputs it never reads are one zero each, broadcast
+        // (a view: nothing of their size is allocated or written).
+        let zeros =
+            |dims: [usize; 4]| Tensor::<4>::zeros([1, 1, 1, 1], &memory.device()).expand(dims);
         let dense_future = if self.serving {
-            Tensor::zeros([b, a, FUTURE_STEPS, 2], &memory.device())
+            zeros([b, a, FUTURE_STEPS, 2])
         } else {
             let agent_tokens = memory.clone().narrow(1, 0, a);
             let dense_future = linear_rows(&self.dense_head.hidden, agent_tokens);
@@ -558,12 +562,11 @@ impl LampModel {
         };
 
         // Serving reads only the means and scores: every layer shares one pair of zero
-        // spreads (a tensor clone shares its buffer).
+        // spreads, broadcast views as above.
         let serving_spread = self.serving.then(|| {
-            let device = memory.device();
             (
-                Tensor::<4>::zeros([b, l, FUTURE_STEPS, 2], &device),
-                Tensor::<3>::zeros([b, l, FUTURE_STEPS], &device),
+                zeros([b, l, FUTURE_STEPS, 2]),
+                Tensor::<3>::zeros([1, 1, 1], &memory.device()).expand([b, l, FUTURE_STEPS]),
             )
         });
         let mut layers = Vec::with_capacity(self.decoder.len());
@@ -982,6 +985,38 @@ mod tests {
         }
         assert_eq!(out.selected.dims(), [targets, config.l]);
         assert_eq!(out.dense_future.dims(), [targets, a, FUTURE_STEPS, 2]);
+        // Served, the same means and scores; the outputs serving never reads keep their
+        // shapes and are zero.
+        let mut served = model.clone().valid();
+        served.serving = true;
+        let out_served = served.forward(&batch);
+        let worst = |x: Tensor<3>, y: Tensor<3>| (x - y).abs().max().into_scalar::<f32>();
+        let zero = |x: Tensor<3>| x.abs().max().into_scalar::<f32>() == 0.0;
+        for (layer, served) in out.layers.iter().zip(&out_served.layers) {
+            let flat = |x: &Tensor<4>| x.clone().reshape([targets * config.l, FUTURE_STEPS, 2]);
+            assert!(worst(flat(&layer.mu), flat(&served.mu)) < 1e-4);
+            assert!(
+                worst(
+                    layer.scores.clone().unsqueeze(),
+                    served.scores.clone().unsqueeze()
+                ) < 1e-4
+            );
+            assert_eq!(
+                served.log_sigma.dims(),
+                [targets, config.l, FUTURE_STEPS, 2]
+            );
+            assert_eq!(served.rho.dims(), [targets, config.l, FUTURE_STEPS]);
+            assert!(zero(flat(&served.log_sigma)) && zero(served.rho.clone()));
+        }
+        assert_eq!(
+            out_served.dense_future.dims(),
+            [targets, a, FUTURE_STEPS, 2]
+        );
+        assert!(zero(out_served.dense_future.reshape([
+            targets * a,
+            FUTURE_STEPS,
+            2
+        ])));
         match config.intention {
             IntentionKind::Lamp => {
                 assert_eq!(

@@ -34,8 +34,10 @@ fn run_stream(
     let mut plan = vec!["plan".to_string()];
     plan.extend(ns.args());
     plan.extend(stream.iter().cloned());
-    plan.extend(["--json", "--ready", "--idle-exit-s", "3"].map(String::from));
-    let planner = Child::spawn("lamp-sim", &plan).unwrap();
+    // No idle exit: under a loaded machine one publisher may start seconds after the
+    // other has finished. The planner is stopped once both have.
+    plan.extend(["--json", "--ready"].map(String::from));
+    let mut planner = Child::spawn("lamp-sim", &plan).unwrap();
     assert_eq!(
         planner.next_line(UP).as_deref(),
         Some("ready"),
@@ -160,8 +162,10 @@ fn two_publishers_numbering_alike_are_told_apart() {
     let mut plan = vec!["plan".to_string()];
     plan.extend(ns.args());
     plan.extend(stream.iter().cloned());
-    plan.extend(["--json", "--ready", "--idle-exit-s", "3"].map(String::from));
-    let planner = Child::spawn("lamp-sim", &plan).unwrap();
+    // No idle exit: under a loaded machine one publisher may start seconds after the
+    // other has finished. The planner is stopped once both have.
+    plan.extend(["--json", "--ready"].map(String::from));
+    let mut planner = Child::spawn("lamp-sim", &plan).unwrap();
     assert_eq!(planner.next_line(UP).as_deref(), Some("ready"));
     let mut publish = vec!["publish".to_string()];
     publish.extend(ns.args());
@@ -171,6 +175,9 @@ fn two_publishers_numbering_alike_are_told_apart() {
     let mut second = Child::spawn("lamp-sim", &publish).unwrap();
     assert!(first.wait_exit(LONG).unwrap().success());
     assert!(second.wait_exit(LONG).unwrap().success());
+    // The daemon's answers to the last scenes are in flight for milliseconds.
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(planner.terminate(LONG).unwrap().success());
     let summary = planner_summary(&planner);
     assert_eq!(summary["errors"], 0, "{summary}");
     assert_eq!(summary["publishers"], 2, "{summary}");
