@@ -34,8 +34,8 @@ fn run_stream(
     let mut plan = vec!["plan".to_string()];
     plan.extend(ns.args());
     plan.extend(stream.iter().cloned());
-    // No idle exit: under a loaded machine one publisher may start seconds after the
-    // other has finished. The planner is stopped once both have.
+    // No idle exit (a loaded machine can outrun its clock): the planner is stopped once
+    // the publisher has finished.
     plan.extend(["--json", "--ready"].map(String::from));
     let mut planner = Child::spawn("lamp-sim", &plan).unwrap();
     assert_eq!(
@@ -58,6 +58,7 @@ fn run_stream(
         publisher.wait_exit(LONG).unwrap().success(),
         "publisher failed"
     );
+    stop_planner(&mut planner);
     let summary = planner_summary(&planner);
     assert_eq!(
         summary["errors"], 0,
@@ -67,6 +68,14 @@ fn run_stream(
 }
 
 /// The JSON summary `lamp-sim plan` prints last, once it has printed it.
+/// Stops the planner once its publishers are done: a second for the daemon's answers to
+/// their last scenes (in flight for milliseconds), then SIGTERM, on which it prints its
+/// summary and exits.
+fn stop_planner(planner: &mut Child) {
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(planner.terminate(LONG).unwrap().success(), "planner failed");
+}
+
 fn planner_summary(planner: &Child) -> Value {
     let lines = planner.lines_until(LONG, |ls| {
         ls.last()
@@ -175,9 +184,7 @@ fn two_publishers_numbering_alike_are_told_apart() {
     let mut second = Child::spawn("lamp-sim", &publish).unwrap();
     assert!(first.wait_exit(LONG).unwrap().success());
     assert!(second.wait_exit(LONG).unwrap().success());
-    // The daemon's answers to the last scenes are in flight for milliseconds.
-    std::thread::sleep(Duration::from_secs(1));
-    assert!(planner.terminate(LONG).unwrap().success());
+    stop_planner(&mut planner);
     let summary = planner_summary(&planner);
     assert_eq!(summary["errors"], 0, "{summary}");
     assert_eq!(summary["publishers"], 2, "{summary}");
