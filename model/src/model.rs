@@ -496,11 +496,12 @@ impl LampModel {
         let [b, _, d] = memory.dims();
         let a = config.n_agents_ctx;
 
-        // Dense future of every context agent (a training loss only).
         // Serving's stand-ins for outputs it never reads are one zero each, broadcast
         // (a view: nothing of their size is allocated or written).
-        let zeros =
-            |dims: [usize; 4]| Tensor::<4>::zeros([1, 1, 1, 1], &memory.device()).expand(dims);
+        let device = memory.device();
+        let zeros = |dims: [usize; 4]| Tensor::<4>::zeros([1, 1, 1, 1], &device).expand(dims);
+
+        // Dense future of every context agent (a training loss only).
         let dense_future = if self.serving {
             zeros([b, a, FUTURE_STEPS, 2])
         } else {
@@ -566,7 +567,7 @@ impl LampModel {
         let serving_spread = self.serving.then(|| {
             (
                 zeros([b, l, FUTURE_STEPS, 2]),
-                Tensor::<3>::zeros([1, 1, 1], &memory.device()).expand([b, l, FUTURE_STEPS]),
+                Tensor::<3>::zeros([1, 1, 1], &device).expand([b, l, FUTURE_STEPS]),
             )
         });
         let mut layers = Vec::with_capacity(self.decoder.len());

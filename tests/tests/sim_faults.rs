@@ -67,7 +67,6 @@ fn run_stream(
     summary
 }
 
-/// The JSON summary `lamp-sim plan` prints last, once it has printed it.
 /// Stops the planner once its publishers are done: a second for the daemon's answers to
 /// their last scenes (in flight for milliseconds), then SIGTERM, on which it prints its
 /// summary and exits.
@@ -76,6 +75,7 @@ fn stop_planner(planner: &mut Child) {
     assert!(planner.terminate(LONG).unwrap().success(), "planner failed");
 }
 
+/// The JSON summary `lamp-sim plan` prints last, once it has printed it.
 fn planner_summary(planner: &Child) -> Value {
     let lines = planner.lines_until(LONG, |ls| {
         ls.last()
