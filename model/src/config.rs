@@ -107,6 +107,12 @@ pub struct ModelConfig {
     pub encoder_layers: usize,
     /// Decoder layers (each refines the paths).
     pub decoder_layers: usize,
+    /// Decoder layers run in serving, the first of them (0: all, as in the paper). Every
+    /// layer is trained to predict (the loss sums over them), so serving may stop after
+    /// the first ones and answer with the last of those: the per-target cost of a scene
+    /// falls by about the share of the layers left out.
+    #[serde(default)]
+    pub serving_decoder_layers: usize,
     /// Hidden width of the PointNet polyline encoders.
     pub polyline_hidden: usize,
     /// Agents in a target's context, the target included (slot 0).
@@ -332,12 +338,17 @@ impl ModelConfig {
     }
 
     /// The config a model serves with: `l` set to the intentions decoded in serving
-    /// ([`ModelConfig::serving_l`], where it is set).
+    /// ([`ModelConfig::serving_l`], where it is set), and `decoder_layers` to the layers
+    /// run in serving ([`ModelConfig::serving_decoder_layers`], where it is set).
     pub fn for_serving(&self) -> ModelConfig {
         let mut serving = self.clone();
         if self.serving_l != 0 {
             serving.l = self.serving_l;
             serving.serving_l = 0;
+        }
+        if self.serving_decoder_layers != 0 {
+            serving.decoder_layers = self.serving_decoder_layers;
+            serving.serving_decoder_layers = 0;
         }
         serving
     }
@@ -485,6 +496,15 @@ impl ModelConfig {
                 format!(
                     "{} must be 0 or lie in {MODES}..={} (modes..=l)",
                     self.serving_l, self.l
+                ),
+            );
+        }
+        if self.serving_decoder_layers > self.decoder_layers {
+            return invalid(
+                "serving_decoder_layers",
+                format!(
+                    "{} must be 0 or lie in 1..={} (decoder_layers)",
+                    self.serving_decoder_layers, self.decoder_layers
                 ),
             );
         }
@@ -736,6 +756,14 @@ mod tests {
         let serving = lamp.for_serving();
         assert_eq!((serving.l, serving.serving_l), (lamp.serving_l, 0));
         assert!(serving.validate().is_ok());
+        // serving_decoder_layers: the layers serving runs, the first of them.
+        let first = ModelConfig {
+            serving_decoder_layers: 1,
+            ..ModelConfig::lamp_scene()
+        }
+        .for_serving();
+        assert_eq!((first.decoder_layers, first.serving_decoder_layers), (1, 0));
+        assert!(first.validate().is_ok());
         // Without serving_l (lamp-s, MTR, the paper), serving decodes what training does.
         for config in [
             ModelConfig::lamp_s(),
@@ -808,6 +836,10 @@ mod tests {
         let mut c = ModelConfig::lamp_s();
         c.serving_l = 2;
         assert!(refused(c, "serving_l"));
+        // Serving runs at most the decoder layers there are.
+        let mut c = ModelConfig::lamp_s();
+        c.serving_decoder_layers = c.decoder_layers + 1;
+        assert!(refused(c, "serving_decoder_layers"));
         let mut c = ModelConfig::mtr_s();
         c.serving_l = 16;
         assert!(refused(c, "`l`"));

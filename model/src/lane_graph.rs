@@ -216,22 +216,37 @@ fn aligned_intentions(
 /// future step.
 struct RouteReference {
     points: Vec<[f32; 2]>,
+    /// Per segment of `points`: its step to the next point and its unit left normal.
+    segments: Vec<[f32; 4]>,
     lateral: [f32; FUTURE_STEPS],
 }
 
 impl RouteReference {
     fn new(route: &RouteLine, frame: &AgentFrame) -> RouteReference {
-        let points = (0..REFERENCE_POINTS)
-            .map(|j| {
-                let (p, _) = route.centerline_at((j as f32 * REFERENCE_SPACING_M) as f64);
-                frame.to_local([p.x as f32, p.y as f32])
+        let points: Vec<[f32; 2]> = route
+            .centerline_points(
+                (0..REFERENCE_POINTS).map(|j| (j as f32 * REFERENCE_SPACING_M) as f64),
+            )
+            .into_iter()
+            .map(|p| frame.to_local([p.x as f32, p.y as f32]))
+            .collect();
+        let segments = points
+            .windows(2)
+            .map(|w| {
+                let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
+                let norm = (dx * dx + dy * dy).sqrt().max(1e-6);
+                [dx, dy, -dy / norm, dx / norm]
             })
             .collect();
         let mut lateral = [0.0f32; FUTURE_STEPS];
         for (t, d) in lateral.iter_mut().enumerate() {
             *d = route.offset_at((t + 1) as f64 * STEP_SECONDS as f64) as f32;
         }
-        RouteReference { points, lateral }
+        RouteReference {
+            points,
+            segments,
+            lateral,
+        }
     }
 
     /// The point `travel` metres along the line at future step `t`, moved by the offset
@@ -242,13 +257,11 @@ impl RouteReference {
         let at = travel.max(0.0) / REFERENCE_SPACING_M;
         let i = (at.floor() as usize).min(last);
         let f = at - i as f32;
-        let (Some(a), Some(b)) = (self.points.get(i), self.points.get(i + 1)) else {
+        let (Some(a), Some(&[dx, dy, nx, ny])) = (self.points.get(i), self.segments.get(i)) else {
             return self.points.first().copied().unwrap_or([0.0, 0.0]);
         };
-        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let norm = (dx * dx + dy * dy).sqrt().max(1e-6);
         let d = self.lateral[t];
-        [a[0] + dx * f - dy / norm * d, a[1] + dy * f + dx / norm * d]
+        [a[0] + dx * f + nx * d, a[1] + dy * f + ny * d]
     }
 }
 

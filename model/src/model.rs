@@ -570,8 +570,11 @@ impl LampModel {
                 Tensor::<3>::zeros([1, 1, 1], &device).expand([b, l, FUTURE_STEPS]),
             )
         });
-        let mut layers = Vec::with_capacity(self.decoder.len());
-        for (layer, head) in self.decoder.iter().zip(&self.heads) {
+        // Serving may run only the first layers (`ModelConfig::for_serving`); training
+        // runs them all.
+        let run = config.decoder_layers.min(self.decoder.len());
+        let mut layers = Vec::with_capacity(run);
+        for (layer, head) in self.decoder.iter().zip(&self.heads).take(run) {
             let endpoint = path
                 .clone()
                 .narrow(2, FUTURE_STEPS - 1, 1)
@@ -1018,6 +1021,18 @@ mod tests {
             FUTURE_STEPS,
             2
         ])));
+        // Served with its first decoder layer alone: that layer's prediction, the rest
+        // not run.
+        let mut first_only = served.clone();
+        first_only.config = ModelConfig {
+            serving_decoder_layers: 1,
+            ..config.clone()
+        }
+        .for_serving();
+        let out_first = first_only.forward(&batch);
+        assert_eq!(out_first.layers.len(), 1);
+        let flat = |x: &Tensor<4>| x.clone().reshape([targets * config.l, FUTURE_STEPS, 2]);
+        assert!(worst(flat(&out.layers[0].mu), flat(&out_first.layers[0].mu)) < 1e-4);
         match config.intention {
             IntentionKind::Lamp => {
                 assert_eq!(

@@ -154,6 +154,41 @@ impl RouteLine {
         (base + dir * (travel - total).max(0.0), dir)
     }
 
+    /// The centerline's points at each of `travels` (metres along the route, in
+    /// nondecreasing order), as [`RouteLine::centerline_at`] places each, in one pass along
+    /// the line instead of a search per point. A travel below the one before it starts
+    /// the pass again, so any order is answered correctly, if more slowly.
+    pub fn centerline_points(&self, travels: impl IntoIterator<Item = f64>) -> Vec<Point2<f64>> {
+        let total = self.stations.last().copied().unwrap_or(0.0);
+        let n = self.line.len();
+        let mut segment_end = 1;
+        let mut previous = f64::NEG_INFINITY;
+        travels
+            .into_iter()
+            .map(|travel| {
+                if !(travel > 0.0 && travel < total && n >= 2) || travel < previous {
+                    segment_end = 1;
+                    previous = f64::NEG_INFINITY;
+                    return self.centerline_at(travel).0;
+                }
+                previous = travel;
+                // The first vertex past `travel`, as `point_at_station` finds it; within
+                // the line the straight-on term of `centerline_at` is zero.
+                while segment_end < n - 1 && self.stations[segment_end] <= travel {
+                    segment_end += 1;
+                }
+                let i = segment_end;
+                let (s0, s1) = (self.stations[i - 1], self.stations[i]);
+                let t = if s1 > s0 {
+                    (travel - s0) / (s1 - s0)
+                } else {
+                    0.0
+                };
+                self.line[i - 1] + (self.line[i] - self.line[i - 1]) * t
+            })
+            .collect()
+    }
+
     /// The agent's offset from the centerline (left positive) `t` seconds from now: the
     /// start offset decaying with a time constant of 1.5 s.
     pub fn offset_at(&self, t: f64) -> f64 {
@@ -365,6 +400,37 @@ mod tests {
     use lamp_map::SyntheticMapConfig;
     use lamp_shared::AgentState;
     use lamp_shared::limits::HISTORY_STEPS;
+
+    #[test]
+    fn centerline_points_are_centerline_at_each_travel() {
+        // A bent line with a zero-length segment, its stations cumulative.
+        let line: Vec<Point2<f64>> = [(0.0, 0.0), (3.0, 0.0), (3.0, 0.0), (5.0, 2.0), (5.5, 7.0)]
+            .iter()
+            .map(|&(x, y)| Point2::new(x, y))
+            .collect();
+        let mut stations = vec![0.0];
+        for w in line.windows(2) {
+            stations.push(stations[stations.len() - 1] + (w[1] - w[0]).norm());
+        }
+        let route = RouteLine {
+            line,
+            stations,
+            offset: 0.3,
+            weight: 1.0,
+        };
+        // In order (through the start, the repeated vertex, and past the end), then
+        // out of order.
+        let travels: Vec<f64> = (0..40)
+            .map(|j| j as f64 * 0.5)
+            .chain([3.0, 1.0, 30.0, 0.0, -1.0, 4.2])
+            .collect();
+        let points = route.centerline_points(travels.iter().copied());
+        assert_eq!(points.len(), travels.len());
+        for (&travel, p) in travels.iter().zip(&points) {
+            let (q, _) = route.centerline_at(travel);
+            assert!((p - q).norm() < 1e-12, "{travel}: {p} against {q}");
+        }
+    }
 
     /// An agent driving along `lane` at `speed`, arriving at `station` now.
     fn agent_on(graph: &LaneGraph, lane: lamp_map::LaneId, station: f64, speed: f64) -> Agent {
