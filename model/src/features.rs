@@ -469,6 +469,11 @@ pub struct IntentionTensors {
     pub travel: Tensor<3>,
     /// `[B, K, 60]`.
     pub lateral: Tensor<3>,
+    /// Serving ([`stack_served_intentions`]): the reference lines, travel and offsets as
+    /// rows on the CPU, which the decoder's Frenet refinement reads and refines in place;
+    /// `reference`, `travel` and `lateral` are then broadcast zeros of their shapes.
+    /// `None` in training.
+    pub rows: Option<crate::basis::FrenetRows>,
 }
 
 /// A map given as plain world-frame polylines (for data without a lane graph); pieces are
@@ -915,42 +920,94 @@ pub fn stack_intentions(
     intentions: &[&TargetIntentions],
     device: &Device,
 ) -> Option<IntentionTensors> {
-    let k = intentions.first()?.len();
-    if k == 0 || intentions.iter().any(|i| i.len() != k) {
-        return None;
-    }
-    let b = intentions.len();
-    let floats = |get: fn(&TargetIntentions) -> &Vec<f32>, per: usize| -> Vec<f32> {
-        let mut out = Vec::with_capacity(b * k * per);
-        for i in intentions {
-            out.extend_from_slice(get(i));
-        }
-        out
-    };
+    let (b, k) = intention_counts(intentions)?;
     Some(IntentionTensors {
-        paths: Tensor::from_data(
-            TensorData::new(
-                floats(|i| &i.paths, FUTURE_STEPS * 2),
-                [b, k, FUTURE_STEPS, 2],
-            ),
-            device,
-        ),
+        paths: stacked_paths(intentions, b, k, device),
         reference: Tensor::from_data(
             TensorData::new(
-                floats(|i| &i.reference, REFERENCE_POINTS * 2),
+                concatenated(intentions, |i| &i.reference),
                 [b, k, REFERENCE_POINTS, 2],
             ),
             device,
         ),
         travel: Tensor::from_data(
-            TensorData::new(floats(|i| &i.travel, FUTURE_STEPS), [b, k, FUTURE_STEPS]),
+            TensorData::new(
+                concatenated(intentions, |i| &i.travel),
+                [b, k, FUTURE_STEPS],
+            ),
             device,
         ),
         lateral: Tensor::from_data(
-            TensorData::new(floats(|i| &i.lateral, FUTURE_STEPS), [b, k, FUTURE_STEPS]),
+            TensorData::new(
+                concatenated(intentions, |i| &i.lateral),
+                [b, k, FUTURE_STEPS],
+            ),
             device,
         ),
+        rows: None,
     })
+}
+
+/// [`stack_intentions`] for serving: the paths as a tensor, the reference lines, travel
+/// and offsets as [`crate::basis::FrenetRows`] on the CPU, where the served decoder reads
+/// them (never as tensors, which would be written and read back).
+pub fn stack_served_intentions(
+    intentions: &[&TargetIntentions],
+    device: &Device,
+) -> Option<IntentionTensors> {
+    let (b, k) = intention_counts(intentions)?;
+    let zeros = |dims: [usize; 3]| Tensor::<3>::zeros([1, 1, 1], device).expand(dims);
+    Some(IntentionTensors {
+        paths: stacked_paths(intentions, b, k, device),
+        reference: Tensor::<4>::zeros([1, 1, 1, 1], device).expand([b, k, REFERENCE_POINTS, 2]),
+        travel: zeros([b, k, FUTURE_STEPS]),
+        lateral: zeros([b, k, FUTURE_STEPS]),
+        rows: Some(crate::basis::FrenetRows {
+            reference: concatenated(intentions, |i| &i.reference),
+            points: REFERENCE_POINTS,
+            spacing: REFERENCE_SPACING_M * POSITION_SCALE,
+            travel: concatenated(intentions, |i| &i.travel),
+            lateral: concatenated(intentions, |i| &i.lateral),
+        }),
+    })
+}
+
+/// Targets and intentions per target of `intentions`, where every target has as many (at
+/// least one).
+fn intention_counts(intentions: &[&TargetIntentions]) -> Option<(usize, usize)> {
+    let k = intentions.first()?.len();
+    if k == 0 || intentions.iter().any(|i| i.len() != k) {
+        return None;
+    }
+    Some((intentions.len(), k))
+}
+
+/// One field of every target's intentions, end to end.
+fn concatenated(
+    intentions: &[&TargetIntentions],
+    get: fn(&TargetIntentions) -> &Vec<f32>,
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(intentions.iter().map(|i| get(i).len()).sum());
+    for i in intentions {
+        out.extend_from_slice(get(i));
+    }
+    out
+}
+
+/// The intentions' paths `[B, K, 60, 2]`.
+fn stacked_paths(
+    intentions: &[&TargetIntentions],
+    b: usize,
+    k: usize,
+    device: &Device,
+) -> Tensor<4> {
+    Tensor::from_data(
+        TensorData::new(
+            concatenated(intentions, |i| &i.paths),
+            [b, k, FUTURE_STEPS, 2],
+        ),
+        device,
+    )
 }
 
 #[cfg(test)]
@@ -1074,6 +1131,39 @@ pub(crate) mod tests {
         assert_eq!(speed_match_factor(f32::INFINITY, 3.0), 1.0);
         // Negative speeds count as standing.
         assert_eq!(speed_match_factor(-5.0, 0.0), 1.0);
+    }
+
+    #[test]
+    fn served_intentions_hold_the_tensors_values_as_rows() {
+        let device = Device::flex();
+        let shared = SharedIntentions::for_config(
+            [straight(5.0), straight(0.0), straight(15.0)].concat(),
+            true,
+        );
+        let (a, b) = (shared.for_speed(3.0), shared.for_speed(12.0));
+        let (a, b) = (a.unaligned_subset(&[2, 0]), b.unaligned_subset(&[1, 2]));
+        let tensors = stack_intentions(&[&a, &b], &device).unwrap();
+        let served = stack_served_intentions(&[&a, &b], &device).unwrap();
+        let values = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap();
+        let rows = served.rows.as_ref().unwrap();
+        assert!(tensors.rows.is_none());
+        assert_eq!(
+            (rows.points, rows.spacing),
+            (REFERENCE_POINTS, REFERENCE_SPACING_M * POSITION_SCALE)
+        );
+        assert_eq!(
+            rows.reference,
+            values(tensors.reference.clone().reshape([4, REFERENCE_POINTS, 2]))
+        );
+        assert_eq!(rows.travel, values(tensors.travel.clone()));
+        assert_eq!(rows.lateral, values(tensors.lateral.clone()));
+        let paths = |t: &IntentionTensors| values(t.paths.clone().reshape([4, FUTURE_STEPS, 2]));
+        assert_eq!(paths(&served), paths(&tensors));
+        // The tensors it stands in for keep their shapes.
+        assert_eq!(served.reference.dims(), tensors.reference.dims());
+        assert_eq!(served.travel.dims(), tensors.travel.dims());
+        // Intentions of different counts stack neither way.
+        assert!(stack_served_intentions(&[&a, &shared.unaligned()], &device).is_none());
     }
 
     #[test]

@@ -163,6 +163,8 @@ fn pick_intentions(
         reference: pick(&own.reference),
         travel: pick_steps(&own.travel),
         lateral: pick_steps(&own.lateral),
+        // The rows of served intentions are the selected ones already.
+        rows: None,
     }
 }
 
@@ -435,7 +437,7 @@ impl LampModel {
             .intentions
             .as_ref()
             .map(|own| pick_intentions(own, &selection.selected, self.config.k));
-        self.decode_selected(memory, invalid, shared, selection, own.as_ref())
+        self.decode_selected(memory, invalid, shared, selection, own)
     }
 
     /// The selector (LAMP: the top L of the targets' context against the intention
@@ -482,7 +484,8 @@ impl LampModel {
 
     /// The dense future and the decoder for the targets of `memory [B, S, d]` (padding
     /// `invalid [B, S]`) and their `selection`; `intentions`, where given, holds each
-    /// target's own selected intentions `[B, L, ..]` (in the order of the selection),
+    /// target's own selected intentions `[B, L, ..]` (in the order of the selection;
+    /// served, their Frenet state as CPU rows: [`crate::features::stack_served_intentions`]),
     /// otherwise the decoder starts from the shared paths.
     pub fn decode_selected(
         &self,
@@ -490,7 +493,7 @@ impl LampModel {
         invalid: Tensor<2, Bool>,
         shared: &SharedQueries,
         selection: Selection,
-        intentions: Option<&IntentionTensors>,
+        mut intentions: Option<IntentionTensors>,
     ) -> ModelOutput {
         let config = &self.config;
         let [b, _, d] = memory.dims();
@@ -529,15 +532,28 @@ impl LampModel {
         // Each target's own (lane-aligned) intentions, where given; for Frenet modes also
         // the reference line of each selected intention, and the travel along it and the
         // offset from it that each layer refines.
+        let served_rows = intentions.as_mut().and_then(|own| own.rows.take());
         let (intention_paths, mut frenet) = match intentions {
             Some(own) => {
+                let m = own.reference.dims()[2];
                 let frenet = (config.path_form == PathForm::Frenet).then(|| {
-                    let m = own.reference.dims()[2];
-                    (
-                        own.reference.clone().reshape([b * l, m, 2]),
-                        own.travel.clone().reshape([b * l, FUTURE_STEPS]),
-                        own.lateral.clone().reshape([b * l, FUTURE_STEPS]),
-                    )
+                    if served_rows.is_some() {
+                        // Served: the state is in the rows; broadcast zeros stand in for
+                        // it (a reshape of the intentions' stand-ins would write them out).
+                        let zeros =
+                            |dims: [usize; 2]| Tensor::<2>::zeros([1, 1], &device).expand(dims);
+                        (
+                            Tensor::<3>::zeros([1, 1, 1], &device).expand([b * l, m, 2]),
+                            zeros([b * l, FUTURE_STEPS]),
+                            zeros([b * l, FUTURE_STEPS]),
+                        )
+                    } else {
+                        (
+                            own.reference.clone().reshape([b * l, m, 2]),
+                            own.travel.clone().reshape([b * l, FUTURE_STEPS]),
+                            own.lateral.clone().reshape([b * l, FUTURE_STEPS]),
+                        )
+                    }
                 });
                 (own.paths.clone(), frenet)
             }
@@ -553,6 +569,7 @@ impl LampModel {
         let mut path = intention_paths.clone();
         // Serving refines the Frenet modes on the CPU (the same formulas).
         let mut frenet_rows = match (self.serving, &frenet) {
+            (true, Some(_)) if served_rows.is_some() => served_rows,
             (true, Some((reference, travel, lateral))) => crate::basis::FrenetRows::read(
                 reference.clone(),
                 REFERENCE_SPACING_M * POSITION_SCALE,

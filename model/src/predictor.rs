@@ -17,7 +17,7 @@ use crate::checkpoint::{self, CheckpointError};
 use crate::config::{Backbone, ModelConfig};
 use crate::features::{
     FeatureError, MapContext, SharedIntentions, TargetFeatures, TargetIntentions, batch_tensors,
-    featurise_target, stack_intentions, target_frame,
+    featurise_target, stack_served_intentions, target_frame,
 };
 use crate::frame::AgentFrame;
 use crate::model::{LampModel, OutputError, SharedQueries, TargetModes};
@@ -455,15 +455,15 @@ impl ScenePredictor {
                     .collect();
                 clock.lap(|t| &mut t.intentions);
                 let aligned: Vec<&TargetIntentions> = aligned.iter().collect();
-                let stacked = stack_intentions(&aligned, &self.device);
+                let stacked = stack_served_intentions(&aligned, &self.device);
                 clock.lap(|t| &mut t.tensors);
                 stacked
             }
             None => None,
         };
-        let out =
-            self.model
-                .decode_selected(memory, invalid, &self.queries, selection, own.as_ref());
+        let out = self
+            .model
+            .decode_selected(memory, invalid, &self.queries, selection, own);
         clock.lap(|t| &mut t.decode);
         let modes = out.final_modes_each()?;
         clock.lap(|t| &mut t.output);
