@@ -568,9 +568,11 @@ impl LampModel {
         };
         let mut path = intention_paths.clone();
         // Serving refines the Frenet modes on the CPU (the same formulas).
-        let mut frenet_rows = match (self.serving, &frenet) {
-            (true, Some(_)) if served_rows.is_some() => served_rows,
-            (true, Some((reference, travel, lateral))) => crate::basis::FrenetRows::read(
+        // Served intentions' rows are refined wherever they are given (their tensors are
+        // only stand-ins).
+        let mut frenet_rows = match (served_rows, self.serving, &frenet) {
+            (Some(rows), _, Some(_)) => Some(rows),
+            (None, true, Some((reference, travel, lateral))) => crate::basis::FrenetRows::read(
                 reference.clone(),
                 REFERENCE_SPACING_M * POSITION_SCALE,
                 travel.clone(),
