@@ -195,6 +195,14 @@ impl StageRow {
     }
 }
 
+/// The largest and the smallest target count measured and the ratio of their p50s (how
+/// a scene's cost grows with its targets); `None` with a single count.
+fn p50_scaling(p50s: &[(usize, f64)]) -> Option<(usize, usize, f64)> {
+    let most = p50s.iter().max_by_key(|r| r.0)?;
+    let fewest = p50s.iter().min_by_key(|r| r.0)?;
+    (most.0 > fewest.0).then(|| (most.0, fewest.0, most.1 / fewest.1))
+}
+
 /// A straight line through the p50s of all target counts (least squares).
 #[derive(Debug, Clone, Copy, serde::Serialize)]
 struct LineFit {
@@ -628,6 +636,10 @@ fn print_text(report: &Report) {
             fit.fixed_ms, fit.per_target_ms
         );
     }
+    let p50s: Vec<(usize, f64)> = report.targets.iter().map(|r| (r.n, r.p50_ms)).collect();
+    if let Some((most, fewest, ratio)) = p50_scaling(&p50s) {
+        println!("{most} targets against {fewest} (p50): {ratio:.2} times");
+    }
     println!(
         "stages, p50 ms (features, lane-aligned intentions, tensors, encoder, selector and \
          decoder, read-back and NMS):"
@@ -701,6 +713,10 @@ mod tests {
         let fit = LineFit::of(&points[..3]).unwrap();
         assert!((fit.fixed_ms - 2.0).abs() < 1e-9 && (fit.per_target_ms - 0.5).abs() < 1e-9);
         assert!(LineFit::of(&points[..1]).is_none());
+        // 128 targets against 8, in any order of the counts; one count has no ratio.
+        let p50s = [(32, 10.0), (128, 21.0), (8, 7.0)];
+        assert_eq!(p50_scaling(&p50s), Some((128, 8, 3.0)));
+        assert_eq!(p50_scaling(&p50s[..1]), None);
     }
 
     #[test]
