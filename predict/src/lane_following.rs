@@ -155,21 +155,36 @@ impl RouteLine {
     }
 
     /// The centerline's points at each of `travels` (metres along the route, in
-    /// nondecreasing order), as [`RouteLine::centerline_at`] places each, in one pass along
-    /// the line instead of a search per point. A travel below the one before it starts
-    /// the pass again, so any order is answered correctly, if more slowly.
+    /// nondecreasing order), as [`RouteLine::centerline_at`] places each: the points of
+    /// [`RouteLine::centerline_along`].
     pub fn centerline_points(&self, travels: impl IntoIterator<Item = f64>) -> Vec<Point2<f64>> {
+        self.centerline_along(travels)
+            .into_iter()
+            .map(|(point, _)| point)
+            .collect()
+    }
+
+    /// The centerline's point and direction at each of `travels` (metres along the route,
+    /// in nondecreasing order), as [`RouteLine::centerline_at`] gives each, in one pass
+    /// along the line instead of a search per point, each segment's direction computed
+    /// once. A travel below the one before it starts the pass again, so any order is
+    /// answered correctly, if more slowly.
+    pub fn centerline_along(
+        &self,
+        travels: impl IntoIterator<Item = f64>,
+    ) -> Vec<(Point2<f64>, Vector2<f64>)> {
         let total = self.stations.last().copied().unwrap_or(0.0);
         let n = self.line.len();
         let mut segment_end = 1;
         let mut previous = f64::NEG_INFINITY;
+        let mut direction: Option<(usize, Vector2<f64>)> = None;
         travels
             .into_iter()
             .map(|travel| {
                 if !(travel > 0.0 && travel < total && n >= 2) || travel < previous {
                     segment_end = 1;
                     previous = f64::NEG_INFINITY;
-                    return self.centerline_at(travel).0;
+                    return self.centerline_at(travel);
                 }
                 previous = travel;
                 // The first vertex past `travel`, as `point_at_station` finds it; within
@@ -184,7 +199,16 @@ impl RouteLine {
                 } else {
                     0.0
                 };
-                self.line[i - 1] + (self.line[i] - self.line[i - 1]) * t
+                let (a, b) = (self.line[i - 1], self.line[i]);
+                let dir = match direction {
+                    Some((segment, dir)) if segment == i - 1 => dir,
+                    _ => {
+                        let dir = lamp_map::geometry::direction(&a, &b, Vector2::x());
+                        direction = Some((i - 1, dir));
+                        dir
+                    }
+                };
+                (a + (b - a) * t, dir)
             })
             .collect()
     }
@@ -212,9 +236,10 @@ impl RouteLine {
     pub fn along(&self, travel: &[f64; FUTURE_STEPS]) -> [[f32; 2]; FUTURE_STEPS] {
         let decay = offset_decay();
         let mut out = [[0.0f32; 2]; FUTURE_STEPS];
-        for (k, o) in out.iter_mut().enumerate() {
+        let centerline = self.centerline_along(travel.iter().copied());
+        for (k, (o, (p, dir))) in out.iter_mut().zip(centerline).enumerate() {
             // `point_at` at t = (k + 1) steps, its decay factor computed once per step.
-            let p = self.point_offset(travel[k], self.offset * decay[k]);
+            let p = p + Vector2::new(-dir.y, dir.x) * (self.offset * decay[k]);
             *o = [p.x as f32, p.y as f32];
         }
         out
@@ -425,10 +450,22 @@ mod tests {
             .chain([3.0, 1.0, 30.0, 0.0, -1.0, 4.2])
             .collect();
         let points = route.centerline_points(travels.iter().copied());
-        assert_eq!(points.len(), travels.len());
-        for (&travel, p) in travels.iter().zip(&points) {
-            let (q, _) = route.centerline_at(travel);
+        let along = route.centerline_along(travels.iter().copied());
+        assert_eq!((points.len(), along.len()), (travels.len(), travels.len()));
+        for ((&travel, p), (_, dir)) in travels.iter().zip(&points).zip(&along) {
+            let (q, expected) = route.centerline_at(travel);
             assert!((p - q).norm() < 1e-12, "{travel}: {p} against {q}");
+            assert!(
+                (dir - expected).norm() < 1e-12,
+                "{travel}: {dir} against {expected}"
+            );
+        }
+        // The points of a travel profile, offset, as point by point.
+        let travel: [f64; FUTURE_STEPS] = std::array::from_fn(|k| (k as f64 * 0.4).min(17.0));
+        let decay = offset_decay();
+        for (k, p) in route.along(&travel).iter().enumerate() {
+            let q = route.point_offset(travel[k], route.offset * decay[k]);
+            assert_eq!(*p, [q.x as f32, q.y as f32], "step {k}");
         }
     }
 
