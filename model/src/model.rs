@@ -535,26 +535,16 @@ impl LampModel {
         let served_rows = intentions.as_mut().and_then(|own| own.rows.take());
         let (intention_paths, mut frenet) = match intentions {
             Some(own) => {
-                let m = own.reference.dims()[2];
-                let frenet = (config.path_form == PathForm::Frenet).then(|| {
-                    if served_rows.is_some() {
-                        // Served: the state is in the rows; broadcast zeros stand in for
-                        // it (a reshape of the intentions' stand-ins would write them out).
-                        let zeros =
-                            |dims: [usize; 2]| Tensor::<2>::zeros([1, 1], &device).expand(dims);
-                        (
-                            Tensor::<3>::zeros([1, 1, 1], &device).expand([b * l, m, 2]),
-                            zeros([b * l, FUTURE_STEPS]),
-                            zeros([b * l, FUTURE_STEPS]),
-                        )
-                    } else {
+                // Served intentions carry their Frenet state as rows (below) instead.
+                let frenet =
+                    (config.path_form == PathForm::Frenet && served_rows.is_none()).then(|| {
+                        let m = own.reference.dims()[2];
                         (
                             own.reference.clone().reshape([b * l, m, 2]),
                             own.travel.clone().reshape([b * l, FUTURE_STEPS]),
                             own.lateral.clone().reshape([b * l, FUTURE_STEPS]),
                         )
-                    }
-                });
+                    });
                 (own.paths.clone(), frenet)
             }
             None => (
@@ -567,12 +557,11 @@ impl LampModel {
             ),
         };
         let mut path = intention_paths.clone();
-        // Serving refines the Frenet modes on the CPU (the same formulas).
-        // Served intentions' rows are refined wherever they are given (their tensors are
-        // only stand-ins).
+        // Serving refines the Frenet modes on the CPU (the same formulas): from the served
+        // intentions' rows wherever they are given, or from the tensors read back.
         let mut frenet_rows = match (served_rows, self.serving, &frenet) {
-            (Some(rows), _, Some(_)) => Some(rows),
-            (None, true, Some((reference, travel, lateral))) => crate::basis::FrenetRows::read(
+            (Some(rows), _, _) if config.path_form == PathForm::Frenet => Some(rows),
+            (_, true, Some((reference, travel, lateral))) => crate::basis::FrenetRows::read(
                 reference.clone(),
                 REFERENCE_SPACING_M * POSITION_SCALE,
                 travel.clone(),
@@ -616,10 +605,11 @@ impl LampModel {
                 Some(rows) => rows.refine(head_path.clone(), config.path_basis),
                 None => None,
             };
-            // `frenet` is only ever set for Frenet modes.
+            // `frenet` is only ever set for Frenet modes (and none for served intentions,
+            // whose state is in their rows).
             let mu = match (config.path_form, config.path_basis, frenet.take(), refined) {
-                (PathForm::Frenet, _, Some(state), Some(mu)) => {
-                    frenet = Some(state);
+                (PathForm::Frenet, _, state, Some(mu)) => {
+                    frenet = state;
                     mu.reshape([b, l, FUTURE_STEPS, 2])
                 }
                 (PathForm::Kinematic, degree, _, _) => {
