@@ -182,6 +182,19 @@ impl TrainConfig {
                 m.data.display()
             );
         }
+        if let Some(m) = config.mix.iter().find(|m| {
+            m.now_steps.is_empty()
+                || m.now_steps
+                    .iter()
+                    .any(|&n| !(MIN_MIX_NOW_STEP..=NOW_STEP).contains(&n))
+        }) {
+            bail!(
+                "{}: [[mix]] {} needs now_steps, each from {MIN_MIX_NOW_STEP} to {NOW_STEP}, got {:?}",
+                path.display(),
+                m.data.display(),
+                m.now_steps
+            );
+        }
         if config.average_epochs > config.stage2.epochs {
             bail!(
                 "{}: average_epochs = {} is more than the {} epochs of [stage2]",
@@ -221,11 +234,27 @@ pub struct MixedData {
     /// How many times each of its targets and futures is used per epoch (at least 1).
     #[serde(default = "one")]
     pub repeat: usize,
+    /// The steps each of its scenarios is seen at as "now" (default: [`NOW_STEP`] alone,
+    /// as the scenarios are evaluated). An earlier now is the same recording a little
+    /// sooner, with a shorter history and a future that ends before the scenario does:
+    /// more distinct samples of scarce real traffic. Each step is at least
+    /// [`MIN_MIX_NOW_STEP`] (a second of history) and at most [`NOW_STEP`] (the latest
+    /// with a whole future in a 110-step scenario); a scenario too short for a step is
+    /// skipped at it.
+    #[serde(default = "default_now_steps")]
+    pub now_steps: Vec<usize>,
 }
 
 fn one() -> usize {
     1
 }
+
+fn default_now_steps() -> Vec<usize> {
+    vec![NOW_STEP]
+}
+
+/// The earliest "now" a `[[mix]]` may use: a second of history (10 steps).
+pub const MIN_MIX_NOW_STEP: usize = 9;
 
 impl MixedData {
     /// The scenarios of this mix, as its filter keeps them.
@@ -346,14 +375,22 @@ impl RunFiles {
     }
 }
 
-/// A scenario as a training scene: the scene at [`NOW_STEP`] and each agent's future.
+/// A scenario as a training scene: the scene at step `now` ([`NOW_STEP`] as evaluated)
+/// and each agent's future (the [`FUTURE_STEPS`] steps after it, where recorded).
 pub fn scene_sample(
     scenario: &Scenario,
+    now: usize,
     map_id: u32,
     map: Arc<lamp_map::LaneGraph>,
 ) -> anyhow::Result<SceneSample> {
+    anyhow::ensure!(
+        now + FUTURE_STEPS < scenario.num_timestamps,
+        "scenario {}: now step {now} leaves less than {FUTURE_STEPS} future steps of its {}",
+        scenario.scenario_id,
+        scenario.num_timestamps
+    );
     let scene = scenario
-        .to_scene(NOW_STEP, map_id)
+        .to_scene(now, map_id)
         .with_context(|| format!("scenario {}", scenario.scenario_id))?;
     let futures = scene
         .agents
@@ -368,8 +405,8 @@ pub fn scene_sample(
                 valid: [false; FUTURE_STEPS],
             };
             for s in &track.object_states {
-                if s.timestep > NOW_STEP && s.timestep <= NOW_STEP + FUTURE_STEPS {
-                    let t = s.timestep - NOW_STEP - 1;
+                if s.timestep > now && s.timestep <= now + FUTURE_STEPS {
+                    let t = s.timestep - now - 1;
                     let p = [s.position[0] as f32, s.position[1] as f32];
                     if p[0].is_finite() && p[1].is_finite() {
                         f.points[t] = p;
@@ -387,20 +424,44 @@ pub fn scene_sample(
     })
 }
 
-/// Loads the scenarios of `dataset` (at most `max`, 0: all) as training scenes; scenarios
-/// that fail to load are skipped with a warning.
+/// Loads the scenarios of `dataset` (at most `max`, 0: all) as training scenes at
+/// [`NOW_STEP`]; scenarios that fail to load are skipped with a warning.
 pub fn load_scenes(dataset: &Dataset, max: usize) -> Vec<SceneSample> {
+    load_scenes_at(dataset, max, &[NOW_STEP])
+}
+
+/// [`load_scenes`] with each scenario seen at each step of `nows` (a scene per scenario
+/// and step, scenario by scenario; `max` counts the scenarios that gave a scene). A
+/// scenario that fails to load, or to become a scene at one of the steps, is skipped
+/// there with a warning.
+pub fn load_scenes_at(dataset: &Dataset, max: usize, nows: &[usize]) -> Vec<SceneSample> {
     let mut out = Vec::new();
+    let mut taken = 0;
     for item in dataset.iter() {
-        if max > 0 && out.len() >= max {
+        if max > 0 && taken >= max {
             break;
         }
-        match item
-            .map_err(anyhow::Error::from)
-            .and_then(|l| scene_sample(&l.scenario, l.entry.map_id, l.map.clone()))
-        {
-            Ok(s) => out.push(s),
-            Err(e) => eprintln!("warning: skipping a scenario: {e:#}"),
+        let loaded = match item {
+            Ok(l) => l,
+            Err(e) => {
+                eprintln!("warning: skipping a scenario: {e:#}");
+                continue;
+            }
+        };
+        let before = out.len();
+        for &now in nows {
+            match scene_sample(
+                &loaded.scenario,
+                now,
+                loaded.entry.map_id,
+                loaded.map.clone(),
+            ) {
+                Ok(s) => out.push(s),
+                Err(e) => eprintln!("warning: skipping a scenario at step {now}: {e:#}"),
+            }
+        }
+        if out.len() > before {
+            taken += 1;
         }
     }
     out
@@ -634,15 +695,16 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
     let mut train_futures = complete_local_futures(&train_scenes);
     let val_futures = complete_local_futures(&val_scenes);
     for mix in &config.mix {
-        let scenes = load_scenes(&mix.dataset()?, 0);
+        let scenes = load_scenes_at(&mix.dataset()?, 0, &mix.now_steps);
         let refs = target_refs(&model_config, &scenes);
         let futures = complete_local_futures(&scenes);
         println!(
-            "mix: {} scenarios ({} targets, {} complete futures) of {}, each used {} times",
+            "mix: {} scenes ({} targets, {} complete futures) of {} at now steps {:?}, each used {} times",
             scenes.len(),
             refs.len(),
             futures.len(),
             mix.data.display(),
+            mix.now_steps,
             mix.repeat
         );
         let base = train_scenes.len();
@@ -1172,6 +1234,70 @@ mod tests {
         ))
         .unwrap();
         assert!(none.mix[0].dataset().is_err());
+    }
+
+    #[test]
+    fn mixed_real_data_is_seen_at_each_of_its_now_steps() {
+        let nuscenes =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/nuscenes-mini");
+        if !nuscenes.is_dir() {
+            eprintln!("skipping: no nuScenes windows at {}", nuscenes.display());
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let write = |now_steps: &str| {
+            let path = dir.path().join("train.toml");
+            let text = format!(
+                "model = \"m.toml\"\ndata = \"d\"\nout = \"o\"\nseed = 1\n\
+                 [[mix]]\ndata = {:?}\ninclude = [\"scene-0061_w000\"]\n{now_steps}\n\
+                 [stage1]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n\
+                 [stage2]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n",
+                nuscenes.display().to_string()
+            );
+            std::fs::write(&path, text).unwrap();
+            TrainConfig::from_file(&path)
+        };
+        // Without the key: the step the scenarios are evaluated at, alone.
+        assert_eq!(write("").unwrap().mix[0].now_steps, vec![NOW_STEP]);
+        for bad in ["now_steps = []", "now_steps = [8, 49]", "now_steps = [50]"] {
+            let err = write(bad).unwrap_err();
+            assert!(format!("{err:#}").contains("needs now_steps"), "{bad}: {err:#}");
+        }
+        let mix = write("now_steps = [29, 49]").unwrap().mix.remove(0);
+        let dataset = mix.dataset().unwrap();
+        let scenes = load_scenes_at(&dataset, 0, &mix.now_steps);
+        assert_eq!(scenes.len(), 2);
+        let scenario = &dataset.iter().next().unwrap().unwrap().scenario;
+        for (scene, now) in scenes.iter().zip([29usize, 49]) {
+            assert_eq!(scene.scene.sequence, now as u64);
+            let targets: Vec<usize> = scene.targets().collect();
+            assert!(!targets.is_empty(), "now {now}");
+            for i in targets {
+                let agent = &scene.scene.agents[i];
+                let track = scenario
+                    .tracks
+                    .iter()
+                    .find(|t| track_id_to_u64(&t.track_id) == agent.track_id)
+                    .unwrap();
+                let at = |step: usize| {
+                    let s = track.state_at(step).unwrap();
+                    [s.position[0] as f32, s.position[1] as f32]
+                };
+                // The history ends at `now`; the future is the 60 steps after it.
+                let (_, last) = agent.last_valid().unwrap();
+                assert_eq!([last.x, last.y], at(now));
+                let future = scene.futures[i].as_ref().unwrap();
+                assert!(future.valid.iter().all(|&v| v));
+                assert_eq!(future.points[0], at(now + 1));
+                assert_eq!(future.points[FUTURE_STEPS - 1], at(now + FUTURE_STEPS));
+            }
+        }
+        // A scenario too short for a step is skipped at it, not at the others.
+        let mut short = scenario.clone();
+        short.num_timestamps = NOW_STEP + FUTURE_STEPS;
+        let map = scenes[0].map.clone();
+        assert!(scene_sample(&short, NOW_STEP, 0, map.clone()).is_err());
+        assert!(scene_sample(&short, 29, 0, map).is_ok());
     }
 
     fn sample_dir() -> Option<PathBuf> {
