@@ -85,6 +85,16 @@ pub struct StageConfig {
     /// How the learning rate changes over the stage's steps.
     #[serde(default)]
     pub lr_schedule: LrSchedule,
+    /// AdamW's decoupled weight decay (at least 0; default [`DEFAULT_WEIGHT_DECAY`]).
+    #[serde(default = "default_weight_decay")]
+    pub weight_decay: f32,
+}
+
+/// AdamW's weight decay where a stage does not set `weight_decay`.
+pub const DEFAULT_WEIGHT_DECAY: f32 = 1e-4;
+
+fn default_weight_decay() -> f32 {
+    DEFAULT_WEIGHT_DECAY
 }
 
 /// Learning-rate schedule of a stage.
@@ -214,6 +224,13 @@ impl TrainConfig {
                 bail!(
                     "{}: [{name}] needs batch_size > 0 and lr > 0",
                     path.display()
+                );
+            }
+            if !(s.weight_decay.is_finite() && s.weight_decay >= 0.0) {
+                bail!(
+                    "{}: [{name}] needs weight_decay >= 0, got {}",
+                    path.display(),
+                    s.weight_decay
                 );
             }
         }
@@ -559,7 +576,7 @@ fn save_checkpoint(
 }
 
 fn new_optimizer(stage: &StageConfig) -> ModuleOptimizer {
-    let mut c = AdamWConfig::new().with_weight_decay(1e-4);
+    let mut c = AdamWConfig::new().with_weight_decay(stage.weight_decay);
     if stage.grad_clip > 0.0 {
         c = c.with_grad_clipping(Some(burn::grad_clipping::GradientClippingConfig::Norm(
             stage.grad_clip,
@@ -1176,6 +1193,7 @@ mod tests {
             grad_clip: 0.0,
             time_limit_minutes: 0.0,
             lr_schedule: LrSchedule::Constant,
+            weight_decay: DEFAULT_WEIGHT_DECAY,
         };
         assert_eq!(s.lr_at(50, 100), 0.01);
         s.lr_schedule = LrSchedule::Cosine;
@@ -1227,6 +1245,26 @@ mod tests {
         ))
         .unwrap_err();
         assert!(format!("{err:#}").contains("repeat >= 1"), "{err:#}");
+        assert_eq!(config.stage2.weight_decay, DEFAULT_WEIGHT_DECAY);
+        let decayed = write(&format!(
+            "{base}{mix}{}",
+            stages.replace(
+                "lr = 0.1\n[stage2]",
+                "lr = 0.1\nweight_decay = 0.01\n[stage2]"
+            )
+        ))
+        .unwrap();
+        assert_eq!(decayed.stage1.weight_decay, 0.01);
+        assert_eq!(decayed.stage2.weight_decay, DEFAULT_WEIGHT_DECAY);
+        let err = write(&format!(
+            "{base}{mix}{}",
+            stages.replace(
+                "lr = 0.1\n[stage2]",
+                "lr = 0.1\nweight_decay = -1.0\n[stage2]"
+            )
+        ))
+        .unwrap_err();
+        assert!(format!("{err:#}").contains("weight_decay >= 0"), "{err:#}");
         let none = write(&format!(
             "{base}{}{stages}",
             mix.replace("scene-0061", "nothing-")
@@ -1261,7 +1299,10 @@ mod tests {
         assert_eq!(write("").unwrap().mix[0].now_steps, vec![NOW_STEP]);
         for bad in ["now_steps = []", "now_steps = [8, 49]", "now_steps = [50]"] {
             let err = write(bad).unwrap_err();
-            assert!(format!("{err:#}").contains("needs now_steps"), "{bad}: {err:#}");
+            assert!(
+                format!("{err:#}").contains("needs now_steps"),
+                "{bad}: {err:#}"
+            );
         }
         let mix = write("now_steps = [29, 49]").unwrap().mix.remove(0);
         let dataset = mix.dataset().unwrap();
@@ -1323,6 +1364,7 @@ mod tests {
             grad_clip: 1.0,
             time_limit_minutes: 0.0,
             lr_schedule: LrSchedule::Constant,
+            weight_decay: DEFAULT_WEIGHT_DECAY,
         };
         TrainConfig {
             model: PathBuf::from(env!("CARGO_MANIFEST_DIR"))
