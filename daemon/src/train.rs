@@ -1206,18 +1206,11 @@ mod tests {
 
     #[test]
     fn mixed_real_data_is_filtered_by_scenario_id_and_repeat_is_checked() {
-        let nuscenes =
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/nuscenes-mini");
-        if !nuscenes.is_dir() {
-            eprintln!("skipping: no nuScenes windows at {}", nuscenes.display());
+        let Some(nuscenes) = nuscenes_dir() else {
             return;
-        }
-        let dir = tempfile::tempdir().unwrap();
-        let write = |text: &str| {
-            let path = dir.path().join("train.toml");
-            std::fs::write(&path, text).unwrap();
-            TrainConfig::from_file(&path)
         };
+        let dir = tempfile::tempdir().unwrap();
+        let write = |text: &str| config_from_text(dir.path(), text);
         let base = "model = \"m.toml\"\ndata = \"d\"\nout = \"o\"\nseed = 1\n";
         let stages = "[stage1]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n[stage2]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n";
         let mix = format!(
@@ -1276,15 +1269,11 @@ mod tests {
 
     #[test]
     fn mixed_real_data_is_seen_at_each_of_its_now_steps() {
-        let nuscenes =
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/nuscenes-mini");
-        if !nuscenes.is_dir() {
-            eprintln!("skipping: no nuScenes windows at {}", nuscenes.display());
+        let Some(nuscenes) = nuscenes_dir() else {
             return;
-        }
+        };
         let dir = tempfile::tempdir().unwrap();
         let write = |now_steps: &str| {
-            let path = dir.path().join("train.toml");
             let text = format!(
                 "model = \"m.toml\"\ndata = \"d\"\nout = \"o\"\nseed = 1\n\
                  [[mix]]\ndata = {:?}\ninclude = [\"scene-0061_w000\"]\n{now_steps}\n\
@@ -1292,8 +1281,7 @@ mod tests {
                  [stage2]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n",
                 nuscenes.display().to_string()
             );
-            std::fs::write(&path, text).unwrap();
-            TrainConfig::from_file(&path)
+            config_from_text(dir.path(), &text)
         };
         // Without the key: the step the scenarios are evaluated at, alone.
         assert_eq!(write("").unwrap().mix[0].now_steps, vec![NOW_STEP]);
@@ -1339,6 +1327,24 @@ mod tests {
         let map = scenes[0].map.clone();
         assert!(scene_sample(&short, NOW_STEP, 0, map.clone()).is_err());
         assert!(scene_sample(&short, 29, 0, map).is_ok());
+    }
+
+    /// The nuScenes windows in the AV2 layout, or `None` (and a note) where they are not.
+    fn nuscenes_dir() -> Option<PathBuf> {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/nuscenes-mini");
+        if dir.is_dir() {
+            Some(dir)
+        } else {
+            eprintln!("skipping: no nuScenes windows at {}", dir.display());
+            None
+        }
+    }
+
+    /// `text` written as `train.toml` in `dir`, read back as a checked training config.
+    fn config_from_text(dir: &Path, text: &str) -> anyhow::Result<TrainConfig> {
+        let path = dir.join("train.toml");
+        std::fs::write(&path, text).unwrap();
+        TrainConfig::from_file(&path)
     }
 
     fn sample_dir() -> Option<PathBuf> {
