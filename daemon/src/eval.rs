@@ -26,12 +26,15 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use lamp_map::LaneGraph;
+use lamp_metrics::paired::{self, PairedRow, PairedScore};
 use lamp_metrics::{
-    AgentMetrics, Aggregator, EvalReport, GroundTruth, MetricsError, agent_metrics, feasibility,
-    normalised_probs, pose_of,
+    AgentMetrics, Aggregator, EvalReport, GroundTruth, MetricsError, Subset, agent_metrics,
+    feasibility, normalised_probs, pose_of,
 };
 use lamp_predict::Predictor;
-use lamp_shared::{AgentPrediction, AgentStatus, FUTURE_STEPS, HISTORY_STEPS, MODES, Scene};
+use lamp_shared::{
+    AgentPrediction, AgentStatus, AgentType, FUTURE_STEPS, HISTORY_STEPS, MODES, Scene,
+};
 use lamp_sim::{Dataset, LoadedScenario, NOW_STEP};
 use serde::Serialize;
 
@@ -191,10 +194,19 @@ const MAX_MAP_INSTANCES: usize = 8;
 struct Evaluated {
     name: String,
     instances: HashMap<PathBuf, Box<dyn Predictor>>,
-    aggregator: Aggregator,
-    unscored: Unscored,
+    tally: Tally,
     timing: PredictorTiming,
     out: Vec<AgentPrediction>,
+}
+
+/// What one predictor's scores add up to: the means, the agents not averaged, and each
+/// scored agent's figures for the paired comparison.
+#[derive(Default)]
+struct Tally {
+    aggregator: Aggregator,
+    unscored: Unscored,
+    /// (scenario number, track id) of each scored agent, its type and figures.
+    agents: HashMap<(usize, u64), (AgentType, PairedScore)>,
 }
 
 /// The name of the reference row that scores the real future itself (`--predictor
@@ -270,19 +282,25 @@ pub(crate) fn predictor_for_map(
     build_predictor(name, &config)
 }
 
-/// Scores the predictions `preds` of one predictor on one scenario.
+/// Scores the predictions `preds` of one predictor on one scenario (the `scenario`-th
+/// evaluated).
 #[allow(clippy::too_many_arguments)]
 fn score(
     loaded: &LoadedScenario,
+    scenario: usize,
     scene: &Scene,
     futures: &[lamp_sim::GroundTruth],
     preds: &[AgentPrediction],
     predictor: &str,
-    aggregator: &mut Aggregator,
-    unscored: &mut Unscored,
+    tally: &mut Tally,
     dump: Option<&mut PredictionDump>,
 ) -> anyhow::Result<()> {
     let graph: &LaneGraph = &loaded.map;
+    let Tally {
+        aggregator,
+        unscored,
+        agents,
+    } = tally;
     let mut dump = dump;
     for future in futures {
         let Some(pred) = preds
@@ -317,6 +335,17 @@ fn score(
         };
         let travel = lamp_metrics::future_travel([current.x, current.y], &gt);
         aggregator.add(future.agent_type, travel, &metrics);
+        agents.insert(
+            (scenario, future.track_id),
+            (
+                future.agent_type,
+                PairedScore {
+                    min_fde: metrics.accuracy.min_fde,
+                    fr: metrics.feasibility.map(|f| f.fr()),
+                    dwf: metrics.dwf,
+                },
+            ),
+        );
         if let Some(d) = dump.as_deref_mut() {
             d.push(&DumpedPrediction {
                 scenario_id: &loaded.scenario.scenario_id,
@@ -359,8 +388,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
         .map(|name| Evaluated {
             name: name.clone(),
             instances: HashMap::new(),
-            aggregator: Aggregator::new(),
-            unscored: Unscored::default(),
+            tally: Tally::default(),
             timing: PredictorTiming::default(),
             out: Vec::new(),
         })
@@ -429,12 +457,12 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
             let t1 = Instant::now();
             score(
                 &loaded,
+                scenarios,
                 &scene,
                 &futures,
                 &e.out,
                 &e.name,
-                &mut e.aggregator,
-                &mut e.unscored,
+                &mut e.tally,
                 dump.as_mut(),
             )?;
             e.timing.predict += t1 - t0;
@@ -452,21 +480,65 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
         dataset: args.data.display().to_string(),
         rows: evaluated
             .iter()
-            .flat_map(|e| e.aggregator.rows(&e.name))
+            .flat_map(|e| e.tally.aggregator.rows(&e.name))
             .chain(
                 evaluated
                     .iter()
-                    .flat_map(|e| e.aggregator.bucket_rows(&e.name)),
+                    .flat_map(|e| e.tally.aggregator.bucket_rows(&e.name)),
             )
             .collect(),
+        paired: paired_rows(&evaluated),
     };
     Ok(EvalOutcome {
         report,
         scenarios,
-        unscored: evaluated.iter().map(|e| e.unscored).collect(),
+        unscored: evaluated.iter().map(|e| e.tally.unscored).collect(),
         timing: evaluated.iter().map(|e| e.timing).collect(),
         load_time,
     })
+}
+
+/// Each predictor after the first against the first, for vehicles and for all types,
+/// over the agents both scored ([`lamp_metrics::paired::compare`]); a subset with fewer
+/// than two such agents has no row.
+fn paired_rows(evaluated: &[Evaluated]) -> Vec<PairedRow> {
+    let Some((first, rest)) = evaluated.split_first() else {
+        return Vec::new();
+    };
+    let mut rows = Vec::new();
+    for other in rest {
+        for subset in Subset::BOTH {
+            // Agents in a fixed order (scenario, then track), so the draws repeat.
+            let mut keys: Vec<(usize, u64)> = first
+                .tally
+                .agents
+                .iter()
+                .filter(|(k, (t, _))| subset.contains(*t) && other.tally.agents.contains_key(k))
+                .map(|(k, _)| *k)
+                .collect();
+            keys.sort_unstable();
+            let scores = |e: &Evaluated| -> Vec<PairedScore> {
+                keys.iter()
+                    .filter_map(|k| e.tally.agents.get(k).map(|(_, s)| *s))
+                    .collect()
+            };
+            if let Ok(comparison) = lamp_metrics::paired::compare(
+                &scores(first),
+                &scores(other),
+                paired::DEFAULT_LEVEL,
+                paired::DEFAULT_DRAWS,
+                paired::DEFAULT_SEED,
+            ) {
+                rows.push(PairedRow {
+                    predictor: other.name.clone(),
+                    baseline: first.name.clone(),
+                    subset,
+                    comparison,
+                });
+            }
+        }
+    }
+    rows
 }
 
 /// Runs `lampd eval`: prints the table as markdown, then what was not scored and the
@@ -491,6 +563,17 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if !failures.is_empty() {
         println!("Why modes fail FR (share of all modes, first rule broken):\n");
         print!("{failures}");
+        println!();
+    }
+    let paired = outcome.report.paired_markdown();
+    if !paired.is_empty() {
+        println!(
+            "Against {} on the agents both scored, with a {:.0} % bootstrap interval over the agents ({} draws):\n",
+            args.predictors[0],
+            paired::DEFAULT_LEVEL * 100.0,
+            paired::DEFAULT_DRAWS
+        );
+        print!("{paired}");
         println!();
     }
     for ((name, u), t) in args

@@ -157,6 +157,37 @@ fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
         "{stdout}"
     );
 
+    // The paired comparison: lane against kinematic (the first named) over the agents
+    // both scored, which here are all of them, so its ratio is that of the two rows.
+    let paired = table["paired"].as_array().unwrap();
+    assert!(!paired.is_empty(), "{table}");
+    for pair in paired {
+        assert_eq!(pair["predictor"], "lane");
+        assert_eq!(pair["baseline"], "kinematic");
+        let subset = pair["subset"].as_str().unwrap();
+        let row = |p: &str| {
+            rows.iter()
+                .find(|r| r["predictor"] == p && r["subset"] == subset)
+                .unwrap()
+        };
+        assert_eq!(pair["agents"].as_u64(), row("lane")["count"].as_u64());
+        let ratio = &pair["min_fde_ratio"];
+        let expected = number(row("lane"), "minFDE6") / number(row("kinematic"), "minFDE6");
+        assert!(
+            (number(ratio, "estimate") - expected).abs() < 1e-9,
+            "{pair}"
+        );
+        assert!(number(ratio, "low") <= number(ratio, "estimate"), "{pair}");
+        assert!(number(ratio, "estimate") <= number(ratio, "high"), "{pair}");
+        let fr = &pair["fr_difference"];
+        let expected = number(row("lane"), "FR") - number(row("kinematic"), "FR");
+        assert!((number(fr, "estimate") - expected).abs() < 1e-9, "{pair}");
+    }
+    assert!(
+        stdout.contains("| predictor | against | subset | agents | minFDE6 ratio |"),
+        "{stdout}"
+    );
+
     // The dump: one entry per predictor and scored agent, world frame.
     let dumped: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&dump).unwrap()).unwrap();

@@ -498,6 +498,10 @@ pub struct EvalReport {
     pub dataset: String,
     /// One row per predictor and subset.
     pub rows: Vec<EvalRow>,
+    /// Each predictor after the first against the first, over the agents both scored
+    /// ([`crate::paired`]); empty with one predictor (and in reports written before it).
+    #[serde(default)]
+    pub paired: Vec<crate::paired::PairedRow>,
 }
 
 /// The columns of the markdown table, in order.
@@ -596,6 +600,42 @@ impl EvalReport {
                 out.push_str(&format!(" {v:.3} |"));
             }
             out.push('\n');
+        }
+        out
+    }
+
+    /// The paired comparisons as markdown: columns predictor, against, subset, agents,
+    /// then the minFDE6 ratio, FR difference and DwF ratio, each as `estimate [low,
+    /// high]`. Empty when the report has none.
+    pub fn paired_markdown(&self) -> String {
+        if self.paired.is_empty() {
+            return String::new();
+        }
+        let mut out = String::from(
+            "| predictor | against | subset | agents | minFDE6 ratio | FR difference | DwF ratio |\n|---|---|---|---:|---:|---:|---:|\n",
+        );
+        let cell = |i: Option<crate::paired::Interval>, decimals: usize| match i {
+            Some(i) => format!(
+                "{:.d$} [{:.d$}, {:.d$}]",
+                i.estimate,
+                i.low,
+                i.high,
+                d = decimals
+            ),
+            None => "-".to_string(),
+        };
+        for row in &self.paired {
+            let c = &row.comparison;
+            out.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} | {} |\n",
+                row.predictor,
+                row.baseline,
+                row.subset.name(),
+                c.agents,
+                cell(Some(c.min_fde_ratio), 3),
+                cell(c.fr_difference, 3),
+                cell(c.dwf_ratio, 3),
+            ));
         }
         out
     }
@@ -779,6 +819,7 @@ mod tests {
     fn empty_subset_gives_null_means() {
         // No agent: count 0, every mean null in JSON and "-" in markdown.
         let report = EvalReport {
+            paired: Vec::new(),
             dataset: "d".into(),
             rows: Aggregator::new().rows("kinematic"),
         };
@@ -801,6 +842,7 @@ mod tests {
         let mut agg = Aggregator::new();
         agg.add(AgentType::Vehicle, None, &m);
         let report = EvalReport {
+            paired: Vec::new(),
             dataset: "synthetic-val".into(),
             rows: agg.rows("lane"),
         };
@@ -851,6 +893,7 @@ mod tests {
         let mut agg = Aggregator::new();
         agg.add(AgentType::Vehicle, Some(5.0), &metrics(1.0, 3.0, 0.5, None));
         let md = EvalReport {
+            paired: Vec::new(),
             dataset: "d".into(),
             rows: agg.rows("kinematic"),
         }
@@ -909,6 +952,7 @@ mod tests {
         // The whole-subset rows are unchanged by the split, and keep no bucket key.
         assert_eq!(agg.row("x", Subset::All).count, 5);
         let report = EvalReport {
+            paired: Vec::new(),
             dataset: "d".into(),
             rows: [agg.rows("x"), rows.clone()].concat(),
         };

@@ -14,6 +14,9 @@
 //! [`agent_metrics`] computes all of them for one agent; an [`Aggregator`] averages them
 //! over agents for vehicles and for all types ([`Subset`]) and gives [`EvalRow`]s, the
 //! rows of the table `lampd eval` prints ([`EvalReport::to_markdown`]) and writes as JSON.
+//! [`paired::compare`] sets one predictor against another over the same agents (the
+//! ratio of their minFDE6, the difference of their FR, the ratio of their DwF), each with
+//! a bootstrap interval, so a gap measured on a few dozen real agents shows its spread.
 //!
 //! ```
 //! use lamp_metrics::{Aggregator, GroundTruth, Modes, Subset, agent_metrics};
@@ -39,6 +42,7 @@ pub mod aggregate;
 pub mod diversity;
 pub mod feasibility;
 pub mod forecast;
+pub mod paired;
 
 pub use accuracy::{Accuracy, MISS_THRESHOLD_M, accuracy};
 pub use aggregate::{
