@@ -87,6 +87,8 @@ impl Window {
 struct AgentTruth {
     id: u64,
     agent_type: AgentType,
+    /// A parked vehicle ([`TrafficConfig::parked_per_km`]): context, never scored.
+    parked: bool,
     window: Window,
 }
 
@@ -174,6 +176,8 @@ pub struct ScenarioGenerator {
     produced: usize,
     /// Storage of the true states of a window, kept from one scenario to the next.
     truth: Vec<AgentTruth>,
+    /// The log's parked vehicles ([`TrafficMap::parked_vehicles`]), standing throughout.
+    parked: Vec<TrueState>,
 }
 
 /// AR(1) noise with a given standard deviation and correlation per step.
@@ -227,6 +231,7 @@ impl ScenarioGenerator {
         seed: u64,
         log: LogInfo,
     ) -> Result<ScenarioGenerator, TrafficError> {
+        let parked = map.parked_vehicles(traffic.parked_per_km, seed);
         let mut t = Traffic::new(map, traffic, seed)?;
         for _ in 0..obs.warmup_steps {
             t.step();
@@ -238,6 +243,7 @@ impl ScenarioGenerator {
             log,
             produced: 0,
             truth: Vec::new(),
+            parked,
         })
     }
 
@@ -293,6 +299,7 @@ impl ScenarioGenerator {
                         let a = &mut truth[seen];
                         a.id = s.id;
                         a.agent_type = s.agent_type;
+                        a.parked = false;
                         a.window.clear();
                         seen += 1;
                         seen - 1
@@ -301,6 +308,22 @@ impl ScenarioGenerator {
                 truth[i].window.push(t, s.into());
                 cursor = i + 1;
             }
+        }
+        // Parked vehicles stand where they are at every step; the sensor model decides
+        // which it sees.
+        for p in &self.parked {
+            if seen == truth.len() {
+                truth.push(AgentTruth::default());
+            }
+            let a = &mut truth[seen];
+            a.id = p.id;
+            a.agent_type = p.agent_type;
+            a.parked = true;
+            a.window.clear();
+            for t in 0..SCENARIO_STEPS {
+                a.window.push(t, p.into());
+            }
+            seen += 1;
         }
         let start =
             self.log.start_timestamp + self.produced as i64 * SCENARIO_STEPS as i64 * STEP_NS;
@@ -312,6 +335,8 @@ impl ScenarioGenerator {
             self.observe_track("AV".to_string(), AgentType::Vehicle, &ego_states, None, 0.3);
         let ego_at_now = ego_states.at(NOW_STEP);
         let mut focal_candidates = Vec::new();
+        // Whether each track is a parked vehicle's.
+        let mut parked = Vec::new();
         for agent in &truth[..seen] {
             let states = &agent.window;
             let Some(track) = self.observe_track(
@@ -330,7 +355,8 @@ impl ScenarioGenerator {
                 (Some(e), Some(s)) => (e.x - s.x).hypot(e.y - s.y) <= self.obs.scored_radius,
                 _ => false,
             };
-            let category = if n == SCENARIO_STEPS && near_now && track.object_type.is_dynamic() {
+            let scorable = !agent.parked && track.object_type.is_dynamic();
+            let category = if n == SCENARIO_STEPS && near_now && scorable {
                 TrackCategory::ScoredTrack
             } else if seen_now && observed >= 10 {
                 TrackCategory::UnscoredTrack
@@ -345,10 +371,11 @@ impl ScenarioGenerator {
                 focal_candidates.push((tracks.len(), vehicle && moved > 10.0, moved > 2.0));
             }
             tracks.push(Track { category, ..track });
+            parked.push(agent.parked);
         }
         self.truth = truth;
         // The focal track: a moving vehicle if any, else a moving scored agent, else any
-        // scored agent, else the longest track.
+        // scored agent, else the longest track that is not a parked vehicle.
         let pick = |c: &[(usize, bool, bool)], f: fn(&(usize, bool, bool)) -> bool| -> Vec<usize> {
             c.iter().filter(|x| f(x)).map(|x| x.0).collect()
         };
@@ -360,7 +387,9 @@ impl ScenarioGenerator {
             pool = focal_candidates.iter().map(|x| x.0).collect();
         }
         let focal = if pool.is_empty() {
-            (0..tracks.len()).max_by_key(|&i| tracks[i].object_states.len())
+            (0..tracks.len())
+                .filter(|&i| !parked[i])
+                .max_by_key(|&i| tracks[i].object_states.len())
         } else {
             Some(pool[self.rng.random_range(0..pool.len())])
         };
@@ -488,6 +517,74 @@ mod tests {
             },
         )
         .unwrap()
+    }
+
+    fn generator_with(traffic: TrafficConfig, seed: u64) -> ScenarioGenerator {
+        let graph = Arc::new(LaneGraph::default_map());
+        let map = Arc::new(TrafficMap::new(graph, &traffic, 1));
+        ScenarioGenerator::new(
+            map,
+            traffic,
+            ObservationConfig::default(),
+            seed,
+            LogInfo {
+                log_id: "log".into(),
+                city: "synthetic".into(),
+                map_id: Some(1),
+                start_timestamp: 1_704_067_200_000_000_000,
+            },
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn parked_vehicles_stand_beside_the_lanes_unscored_in_every_window() {
+        let traffic = TrafficConfig {
+            parked_per_km: 40.0,
+            ..TrafficConfig::default()
+        };
+        let mut g = generator_with(traffic, 9);
+        let parked = g.parked.clone();
+        assert!(parked.len() >= 10, "{} parked", parked.len());
+        let graph = g.traffic().map().graph().clone();
+        for p in &parked {
+            assert!(p.id >= crate::traffic::PARKED_ID_BASE);
+            // Beside a lane, not on one: its nearest centerline is farther than half that
+            // lane's width.
+            let at = Point2::new(p.x, p.y);
+            let nearest = graph.nearest_lane(&at, 20.0).unwrap();
+            let width = graph.lane(nearest.lane_id).unwrap().width;
+            assert!(nearest.distance > width / 2.0, "{p:?} {nearest:?}");
+            assert!(nearest.distance < width / 2.0 + 1.5, "{p:?} {nearest:?}");
+        }
+        let mut seen_parked = 0;
+        for _ in 0..4 {
+            let s = g.next_scenario();
+            for t in &s.tracks {
+                let id: u64 = t.track_id.parse().unwrap_or(0);
+                if id < crate::traffic::PARKED_ID_BASE {
+                    continue;
+                }
+                seen_parked += 1;
+                // Neither scored nor focal, even in a window with no scored track.
+                assert!(
+                    !t.category.is_scored(),
+                    "parked {} is {:?}",
+                    t.track_id,
+                    t.category
+                );
+                assert_ne!(s.focal_track_id, t.track_id);
+                let truth = parked.iter().find(|p| p.id == id).unwrap();
+                for o in &t.object_states {
+                    // Standing where it parked, up to the tracker's noise.
+                    let d = (o.position[0] - truth.x).hypot(o.position[1] - truth.y);
+                    assert!(d < 0.3, "{d}");
+                }
+            }
+        }
+        assert!(seen_parked > 0);
+        // None by default, and the same log without them otherwise.
+        assert!(generator(9).parked.is_empty());
     }
 
     #[test]

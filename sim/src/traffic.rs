@@ -69,6 +69,12 @@ pub struct TrafficConfig {
     /// uniformly in `1 +- speed_spread`, on every desired speed (slow city centres to
     /// arterial roads; real logs move up to 17 m/s and more). 0: every log alike.
     pub speed_spread: f64,
+    /// Parked vehicles per kilometre of curb: standing for a whole log beside the right
+    /// edge of the rightmost vehicle lanes outside junctions, where no other lane is
+    /// ([`TrafficMap::parked_vehicles`]; real recordings are full of them: README,
+    /// "Parked vehicles"). They are context, never scored, and moving traffic passes
+    /// them. 0: none.
+    pub parked_per_km: f64,
 }
 
 impl Default for TrafficConfig {
@@ -91,9 +97,16 @@ impl Default for TrafficConfig {
             yield_speed: 9.0,
             curvature_window: 8.0,
             speed_spread: 0.0,
+            parked_per_km: 0.0,
         }
     }
 }
+
+/// Ids of parked vehicles start here (above any id of moving traffic).
+pub const PARKED_ID_BASE: u64 = 1 << 40;
+
+/// Most parked vehicles per kilometre of curb (one every 6 m).
+pub const MAX_PARKED_PER_KM: f64 = 1000.0 / 6.0;
 
 /// Why traffic cannot run on a map.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -367,6 +380,63 @@ impl TrafficMap {
     pub fn graph(&self) -> &Arc<LaneGraph> {
         &self.graph
     }
+
+    /// Parked vehicles for one log (seeded by `seed`), `per_km` per kilometre of curb on
+    /// average: along each vehicle lane outside junctions with no lane to its right,
+    /// 8 m or more from its ends, one every `1000 / per_km` metres give or take half
+    /// (at least 6 m apart), their middle 0.6 to 1.4 m beyond the lane's right edge and
+    /// their heading the lane's (within 0.05 rad), standing. A spot within half a width
+    /// and a metre of another lane's centerline (a lane the map does not link as a
+    /// neighbour) is left empty, so no parked car stands where traffic drives. Ids from
+    /// [`PARKED_ID_BASE`]. Empty for `per_km` of 0 (or not finite).
+    pub fn parked_vehicles(&self, per_km: f64, seed: u64) -> Vec<TrueState> {
+        if !(per_km.is_finite() && per_km > 0.0) {
+            return Vec::new();
+        }
+        const END_CLEARANCE_M: f64 = 8.0;
+        let spacing = 1000.0 / per_km.min(MAX_PARKED_PER_KM);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9a4c_ed00);
+        let mut out = Vec::new();
+        for info in &self.lanes {
+            if info.lane_type != LaneType::Vehicle || info.is_intersection || info.right.is_some() {
+                continue;
+            }
+            let mut station = END_CLEARANCE_M + rng.random_range(0.0..spacing);
+            while station + END_CLEARANCE_M <= info.length {
+                let seg = info.segments[segment_hint(&info.segments, station, 0)];
+                let along = station - seg.start;
+                let [c, sn] = seg.dir;
+                let lateral = -(info.width / 2.0 + rng.random_range(0.6..1.4));
+                let at = Point2::new(
+                    seg.base.x + along * c - lateral * sn,
+                    seg.base.y + along * sn + lateral * c,
+                );
+                let heading = seg.heading + rng.random_range(-0.05..0.05);
+                station += (spacing * rng.random_range(0.5..1.5)).max(6.0);
+                let in_another_lane = self.graph.lanes_within(&at, 6.0).iter().any(|p| {
+                    p.lane_id != info.id
+                        && self
+                            .graph
+                            .lane(p.lane_id)
+                            .is_some_and(|l| p.distance < l.width / 2.0 + 1.0)
+                });
+                if in_another_lane {
+                    continue;
+                }
+                out.push(TrueState {
+                    id: PARKED_ID_BASE + out.len() as u64,
+                    agent_type: AgentType::Vehicle,
+                    x: at.x,
+                    y: at.y,
+                    heading: lamp_map::geometry::wrap_angle(heading),
+                    vx: 0.0,
+                    vy: 0.0,
+                    lane: None,
+                });
+            }
+        }
+        out
+    }
 }
 
 /// The centerline segment holding `station`, searched forward from `hint` (stations
@@ -527,6 +597,12 @@ impl Traffic {
             if !(0.0..=1.0).contains(&value) {
                 return Err(TrafficError::BadConfig { field, value });
             }
+        }
+        if !(0.0..=MAX_PARKED_PER_KM).contains(&config.parked_per_km) {
+            return Err(TrafficError::BadConfig {
+                field: "parked_per_km",
+                value: config.parked_per_km,
+            });
         }
         if !(0.0..0.9).contains(&config.speed_spread) {
             return Err(TrafficError::BadConfig {
@@ -1595,6 +1671,33 @@ mod tests {
     }
 
     #[test]
+    fn parked_vehicles_line_the_curbs_at_the_asked_density_and_repeat_for_a_seed() {
+        let m = map();
+        let curb_m: f64 = m
+            .lanes
+            .iter()
+            .filter(|l| l.lane_type == LaneType::Vehicle && !l.is_intersection && l.right.is_none())
+            .map(|l| (l.length - 16.0).max(0.0))
+            .sum();
+        let a = m.parked_vehicles(40.0, 3);
+        assert_eq!(a, m.parked_vehicles(40.0, 3));
+        assert_ne!(a, m.parked_vehicles(40.0, 4));
+        // About one per 25 m of usable curb (a few hundred metres of it: a few dozen cars),
+        // less the spots left empty beside other lanes.
+        let per_km = a.len() as f64 / curb_m * 1000.0;
+        assert!(
+            (25.0..=60.0).contains(&per_km),
+            "{per_km} per km over {curb_m} m"
+        );
+        assert!(
+            a.iter()
+                .all(|p| p.vx == 0.0 && p.vy == 0.0 && p.agent_type == AgentType::Vehicle)
+        );
+        assert!(m.parked_vehicles(0.0, 3).is_empty());
+        assert!(m.parked_vehicles(f64::NAN, 3).is_empty());
+    }
+
+    #[test]
     fn bad_config_is_refused() {
         let config = TrafficConfig {
             bus_share: 2.0,
@@ -1607,6 +1710,22 @@ mod tests {
                 ..
             })
         ));
+        for parked in [-1.0, MAX_PARKED_PER_KM + 1.0, f64::NAN] {
+            let config = TrafficConfig {
+                parked_per_km: parked,
+                ..TrafficConfig::default()
+            };
+            assert!(
+                matches!(
+                    Traffic::new(map(), config, 1),
+                    Err(TrafficError::BadConfig {
+                        field: "parked_per_km",
+                        ..
+                    })
+                ),
+                "{parked}"
+            );
+        }
         let empty = Arc::new(TrafficMap::new(
             Arc::new(LaneGraph::empty()),
             &TrafficConfig::default(),
