@@ -81,3 +81,46 @@ fn a_missing_map_file_is_one_line_that_names_it_once() {
     assert!(lines[0].contains("cannot read"), "{err}");
     assert_eq!(lines[0].matches("no-such-map.json").count(), 1, "{err}");
 }
+
+/// The shipped `--config` files of `lamp-sim dataset` (the map generator's
+/// `arterial-map.toml` is a `--maps` file, not one of them).
+const DATASET_CONFIGS: [&str; 3] = ["uncalibrated.toml", "dense.toml", "parked.toml"];
+
+#[test]
+fn every_shipped_dataset_config_writes_a_set_and_parked_vehicles_stay_unscored() {
+    let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/sim");
+    for name in DATASET_CONFIGS {
+        let dir = tempfile::tempdir().unwrap();
+        let out = lamp_sim()
+            .args(["dataset", "--scenarios", "10", "--seed", "5", "--quiet"])
+            .args(["--scenarios-per-log", "5", "--config"])
+            .arg(configs.join(name))
+            .arg("--out")
+            .arg(dir.path())
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let set = Dataset::open(dir.path()).unwrap();
+        assert_eq!(set.entries().len(), 10, "{name}");
+        let mut parked = 0;
+        for loaded in set.iter() {
+            let s = loaded.unwrap().scenario;
+            for t in &s.tracks {
+                let id: u64 = t.track_id.parse().unwrap_or(0);
+                if id >= lamp_sim::traffic::PARKED_ID_BASE {
+                    parked += 1;
+                    assert!(!t.category.is_scored(), "{name}: parked {}", t.track_id);
+                }
+            }
+        }
+        assert_eq!(
+            parked > 0,
+            name == "parked.toml",
+            "{name}: {parked} parked tracks"
+        );
+    }
+}
