@@ -502,21 +502,7 @@ mod tests {
     use lamp_map::{LaneGraph, Point2};
 
     fn generator(seed: u64) -> ScenarioGenerator {
-        let graph = Arc::new(LaneGraph::default_map());
-        let map = Arc::new(TrafficMap::new(graph, &TrafficConfig::default(), 1));
-        ScenarioGenerator::new(
-            map,
-            TrafficConfig::default(),
-            ObservationConfig::default(),
-            seed,
-            LogInfo {
-                log_id: "log".into(),
-                city: "synthetic".into(),
-                map_id: Some(1),
-                start_timestamp: 1_704_067_200_000_000_000,
-            },
-        )
-        .unwrap()
+        generator_with(TrafficConfig::default(), seed)
     }
 
     fn generator_with(traffic: TrafficConfig, seed: u64) -> ScenarioGenerator {
