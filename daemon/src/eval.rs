@@ -499,8 +499,9 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
 }
 
 /// Each predictor after the first against the first, for vehicles and for all types,
-/// over the agents both scored ([`lamp_metrics::paired::compare`]); a subset with fewer
-/// than two such agents has no row.
+/// over the agents both scored ([`lamp_metrics::paired::compare`]). A subset where no
+/// comparison can be made (fewer than two such agents, or the first's errors all zero, as
+/// for `ground-truth`) has no row.
 fn paired_rows(evaluated: &[Evaluated]) -> Vec<PairedRow> {
     let Some((first, rest)) = evaluated.split_first() else {
         return Vec::new();
