@@ -1239,24 +1239,17 @@ mod tests {
         .unwrap_err();
         assert!(format!("{err:#}").contains("repeat >= 1"), "{err:#}");
         assert_eq!(config.stage2.weight_decay, DEFAULT_WEIGHT_DECAY);
-        let decayed = write(&format!(
-            "{base}{mix}{}",
-            stages.replace(
-                "lr = 0.1\n[stage2]",
-                "lr = 0.1\nweight_decay = 0.01\n[stage2]"
-            )
-        ))
-        .unwrap();
+        // The config with one more line at the end of its stage 1.
+        let with_stage1 = |line: &str| {
+            write(&format!(
+                "{base}{mix}{}",
+                stages.replace("lr = 0.1\n[stage2]", &format!("lr = 0.1\n{line}\n[stage2]"))
+            ))
+        };
+        let decayed = with_stage1("weight_decay = 0.01").unwrap();
         assert_eq!(decayed.stage1.weight_decay, 0.01);
         assert_eq!(decayed.stage2.weight_decay, DEFAULT_WEIGHT_DECAY);
-        let err = write(&format!(
-            "{base}{mix}{}",
-            stages.replace(
-                "lr = 0.1\n[stage2]",
-                "lr = 0.1\nweight_decay = -1.0\n[stage2]"
-            )
-        ))
-        .unwrap_err();
+        let err = with_stage1("weight_decay = -1.0").unwrap_err();
         assert!(format!("{err:#}").contains("weight_decay >= 0"), "{err:#}");
         let none = write(&format!(
             "{base}{}{stages}",

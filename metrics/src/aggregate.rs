@@ -614,14 +614,8 @@ impl EvalReport {
         let mut out = String::from(
             "| predictor | against | subset | agents | minFDE6 ratio | FR difference | DwF ratio |\n|---|---|---|---:|---:|---:|---:|\n",
         );
-        let cell = |i: Option<crate::paired::Interval>, decimals: usize| match i {
-            Some(i) => format!(
-                "{:.d$} [{:.d$}, {:.d$}]",
-                i.estimate,
-                i.low,
-                i.high,
-                d = decimals
-            ),
+        let cell = |i: Option<crate::paired::Interval>| match i {
+            Some(i) => format!("{:.3} [{:.3}, {:.3}]", i.estimate, i.low, i.high),
             None => "-".to_string(),
         };
         for row in &self.paired {
@@ -632,9 +626,9 @@ impl EvalReport {
                 row.baseline,
                 row.subset.name(),
                 c.agents,
-                cell(Some(c.min_fde_ratio), 3),
-                cell(c.fr_difference, 3),
-                cell(c.dwf_ratio, 3),
+                cell(Some(c.min_fde_ratio)),
+                cell(c.fr_difference),
+                cell(c.dwf_ratio),
             ));
         }
         out

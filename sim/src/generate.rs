@@ -176,8 +176,9 @@ pub struct ScenarioGenerator {
     produced: usize,
     /// Storage of the true states of a window, kept from one scenario to the next.
     truth: Vec<AgentTruth>,
-    /// The log's parked vehicles ([`TrafficMap::parked_vehicles`]), standing throughout.
-    parked: Vec<TrueState>,
+    /// The log's parked vehicles ([`TrafficMap::parked_vehicles`]), each standing at
+    /// every step of a window: built once, the same in every window.
+    parked: Vec<AgentTruth>,
 }
 
 /// AR(1) noise with a given standard deviation and correlation per step.
@@ -231,8 +232,25 @@ impl ScenarioGenerator {
         seed: u64,
         log: LogInfo,
     ) -> Result<ScenarioGenerator, TrafficError> {
-        let parked = map.parked_vehicles(traffic.parked_per_km, seed);
+        let per_km = traffic.parked_per_km;
         let mut t = Traffic::new(map, traffic, seed)?;
+        let parked = t
+            .map()
+            .parked_vehicles(per_km, seed)
+            .iter()
+            .map(|p| {
+                let mut window = Window::default();
+                for step in 0..SCENARIO_STEPS {
+                    window.push(step, p.into());
+                }
+                AgentTruth {
+                    id: p.id,
+                    agent_type: p.agent_type,
+                    parked: true,
+                    window,
+                }
+            })
+            .collect();
         for _ in 0..obs.warmup_steps {
             t.step();
         }
@@ -299,7 +317,6 @@ impl ScenarioGenerator {
                         let a = &mut truth[seen];
                         a.id = s.id;
                         a.agent_type = s.agent_type;
-                        a.parked = false;
                         a.window.clear();
                         seen += 1;
                         seen - 1
@@ -308,22 +325,6 @@ impl ScenarioGenerator {
                 truth[i].window.push(t, s.into());
                 cursor = i + 1;
             }
-        }
-        // Parked vehicles stand where they are at every step; the sensor model decides
-        // which it sees.
-        for p in &self.parked {
-            if seen == truth.len() {
-                truth.push(AgentTruth::default());
-            }
-            let a = &mut truth[seen];
-            a.id = p.id;
-            a.agent_type = p.agent_type;
-            a.parked = true;
-            a.window.clear();
-            for t in 0..SCENARIO_STEPS {
-                a.window.push(t, p.into());
-            }
-            seen += 1;
         }
         let start =
             self.log.start_timestamp + self.produced as i64 * SCENARIO_STEPS as i64 * STEP_NS;
@@ -335,9 +336,11 @@ impl ScenarioGenerator {
             self.observe_track("AV".to_string(), AgentType::Vehicle, &ego_states, None, 0.3);
         let ego_at_now = ego_states.at(NOW_STEP);
         let mut focal_candidates = Vec::new();
-        // Whether each track is a parked vehicle's.
+        // Whether each track is a parked vehicle's. The parked vehicles come after the
+        // moving agents; the sensor model decides which it sees.
         let mut parked = Vec::new();
-        for agent in &truth[..seen] {
+        let parked_truth = std::mem::take(&mut self.parked);
+        for agent in truth[..seen].iter().chain(&parked_truth) {
             let states = &agent.window;
             let Some(track) = self.observe_track(
                 agent.id.to_string(),
@@ -374,6 +377,7 @@ impl ScenarioGenerator {
             parked.push(agent.parked);
         }
         self.truth = truth;
+        self.parked = parked_truth;
         // The focal track: a moving vehicle if any, else a moving scored agent, else any
         // scored agent, else the longest track that is not a parked vehicle.
         let pick = |c: &[(usize, bool, bool)], f: fn(&(usize, bool, bool)) -> bool| -> Vec<usize> {
@@ -530,11 +534,20 @@ mod tests {
             ..TrafficConfig::default()
         };
         let mut g = generator_with(traffic, 9);
-        let parked = g.parked.clone();
+        let parked: Vec<(u64, Pose)> = g
+            .parked
+            .iter()
+            .map(|a| (a.id, a.window.at(0).unwrap()))
+            .collect();
         assert!(parked.len() >= 10, "{} parked", parked.len());
         let graph = g.traffic().map().graph().clone();
-        for p in &parked {
-            assert!(p.id >= crate::traffic::PARKED_ID_BASE);
+        for (id, p) in &parked {
+            assert!(*id >= crate::traffic::PARKED_ID_BASE);
+            assert!(
+                g.parked
+                    .iter()
+                    .all(|a| a.window.states.len() == SCENARIO_STEPS)
+            );
             // Beside a lane, not on one: its nearest centerline is farther than half that
             // lane's width.
             let at = Point2::new(p.x, p.y);
@@ -560,7 +573,7 @@ mod tests {
                     t.category
                 );
                 assert_ne!(s.focal_track_id, t.track_id);
-                let truth = parked.iter().find(|p| p.id == id).unwrap();
+                let (_, truth) = parked.iter().find(|(p, _)| *p == id).unwrap();
                 for o in &t.object_states {
                     // Standing where it parked, up to the tracker's noise.
                     let d = (o.position[0] - truth.x).hypot(o.position[1] - truth.y);
