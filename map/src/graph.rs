@@ -286,6 +286,9 @@ pub struct LaneGraph {
     /// Every lane's centerline resampled at one spacing, built by the first
     /// [`LaneGraph::polylines_near`] (the model asks for the same spacing every time).
     pub(crate) resampled: std::sync::OnceLock<ResampledCenterlines>,
+    /// Every lane cut into pieces at one cut, indexed, built by the first
+    /// [`LaneGraph::pieces_near`].
+    pub(crate) pieces: std::sync::OnceLock<crate::query::LanePieces>,
 }
 
 /// Every lane's centerline resampled at `spacing` metres, lane by lane index.
@@ -606,6 +609,7 @@ impl LaneGraph {
             stats,
             max_width,
             resampled: std::sync::OnceLock::new(),
+            pieces: std::sync::OnceLock::new(),
         })
     }
 

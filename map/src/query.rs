@@ -7,7 +7,7 @@ use crate::geometry::{
 };
 use crate::graph::{LaneGraph, LaneId, LaneType, ResampledCenterlines};
 use nalgebra::{Isometry2, Point2, Vector2};
-use rstar::AABB;
+use rstar::{AABB, PointDistance, RTree, RTreeObject};
 
 /// Where a point lies relative to one lane segment's centerline.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -109,30 +109,33 @@ impl LaneGraph {
         max_lanes: usize,
         max_distance: f64,
     ) -> Vec<(u32, LaneProjection)> {
-        let mut out: Vec<(u32, LaneProjection)> = Vec::with_capacity(max_lanes.min(16));
-        if max_lanes == 0 {
-            return out;
+        if max_lanes == 0 || max_distance.is_nan() || max_distance < 0.0 {
+            return Vec::new();
         }
-        let max2 = max_distance * max_distance;
-        for (seg, d2) in self
+        // Every segment within reach, each lane's nearest kept: the same lanes and
+        // projections as walking the segments nearest first, without the walk's heap.
+        let mut nearest: Vec<(f64, u32, u32)> = Vec::new(); // squared distance, lane, segment
+        for seg in self
             .segment_tree
-            .nearest_neighbor_iter_with_distance_2([p.x, p.y])
+            .locate_within_distance([p.x, p.y], max_distance * max_distance)
         {
-            if d2 > max2 {
-                break;
-            }
-            if out.iter().any(|(l, _)| *l == seg.lane) {
-                continue;
-            }
-            out.push((
-                seg.lane,
-                self.project_on_lane_segment(seg.lane, seg.segment, p),
-            ));
-            if out.len() >= max_lanes {
-                break;
+            let d2 = seg.distance_2(&[p.x, p.y]);
+            match nearest.iter_mut().find(|(_, l, _)| *l == seg.lane) {
+                Some(best) => {
+                    if (d2, seg.segment) < (best.0, best.2) {
+                        *best = (d2, seg.lane, seg.segment);
+                    }
+                }
+                None => nearest.push((d2, seg.lane, seg.segment)),
             }
         }
-        out
+        // Nearest first; equal distances (lanes that meet at a fork) in lane order.
+        nearest.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        nearest.truncate(max_lanes);
+        nearest
+            .into_iter()
+            .map(|(_, lane, segment)| (lane, self.project_on_lane_segment(lane, segment, p)))
+            .collect()
     }
 
     /// The lanes nearest to a pose (position and heading), at most `max_lanes`, none
@@ -219,23 +222,15 @@ impl LaneGraph {
             return out;
         }
         let origin = Point2::from(frame.translation.vector);
-        let step = points_per_polyline - 1;
-        let cache = self.resampled.get_or_init(|| ResampledCenterlines {
-            spacing,
-            lanes: self
-                .lanes
-                .iter()
-                .map(|l| resample_spacing(&l.centerline, spacing))
-                .collect(),
-        });
         for (index, _) in self.projections_within(&origin, radius) {
             let lane = &self.lanes[index as usize];
             let fresh;
-            let pts: &[Point2<f64>] = if cache.spacing == spacing {
-                &cache.lanes[index as usize]
-            } else {
-                fresh = resample_spacing(&lane.centerline, spacing);
-                &fresh
+            let pts: &[Point2<f64>] = match self.resampled_at(spacing) {
+                Some(cache) => &cache.lanes[index as usize],
+                None => {
+                    fresh = resample_spacing(&lane.centerline, spacing);
+                    &fresh
+                }
             };
             if pts.len() < 2 {
                 continue;
@@ -254,10 +249,8 @@ impl LaneGraph {
                     crate::geometry::direction(&a, &b, Vector2::x())
                 })
                 .collect();
-            let mut start = 0;
-            let mut piece = 0;
-            while start + 1 < local.len() {
-                let end = (start + step).min(local.len() - 1);
+            for (piece, (start, end)) in piece_ranges(local.len(), points_per_polyline).enumerate()
+            {
                 let points = local[start..=end].to_vec();
                 let distance = points
                     .iter()
@@ -274,8 +267,6 @@ impl LaneGraph {
                         distance,
                     });
                 }
-                start = end;
-                piece += 1;
             }
         }
         out.sort_by(|a, b| {
@@ -286,6 +277,181 @@ impl LaneGraph {
         });
         out.truncate(max_polylines);
         out
+    }
+
+    /// Every lane's centerline resampled at `spacing`, built at the first call; `None`
+    /// where an earlier call fixed another spacing (the model asks for one every time).
+    fn resampled_at(&self, spacing: f64) -> Option<&ResampledCenterlines> {
+        let cache = self.resampled.get_or_init(|| ResampledCenterlines {
+            spacing,
+            lanes: self
+                .lanes
+                .iter()
+                .map(|l| resample_spacing(&l.centerline, spacing))
+                .collect(),
+        });
+        (cache.spacing == spacing).then_some(cache)
+    }
+
+    /// Every lane centerline piece, cut as [`LaneGraph::polylines_near`] cuts them, that
+    /// has a point within `radius` metres of one of the points `at`: world frame, in lane
+    /// order (by id) and then piece order.
+    ///
+    /// This is what the scene backbone reads of the map, and it depends on the map
+    /// alone: the first call cuts every lane of the map into pieces once and indexes them
+    /// in an R*-tree, and later calls with the same cut (the model asks for one) only look
+    /// them up, so a daemon serving scene after scene on one map never cuts it again.
+    /// Another cut is computed afresh each time.
+    pub fn pieces_near(
+        &self,
+        at: &[Point2<f64>],
+        radius: f64,
+        points_per_polyline: usize,
+        spacing: f64,
+    ) -> Vec<LanePiece> {
+        if at.is_empty()
+            || points_per_polyline < 2
+            || spacing <= 0.0
+            || !spacing.is_finite()
+            || radius.is_nan()
+            || radius < 0.0
+        {
+            return Vec::new();
+        }
+        let fresh;
+        let cut = self
+            .pieces
+            .get_or_init(|| self.cut_pieces(points_per_polyline, spacing));
+        let cut = if cut.points_per_polyline == points_per_polyline && cut.spacing == spacing {
+            cut
+        } else {
+            fresh = self.cut_pieces(points_per_polyline, spacing);
+            &fresh
+        };
+        let r2 = radius * radius;
+        let mut taken = vec![false; cut.pieces.len()];
+        for p in at {
+            let square =
+                AABB::from_corners([p.x - radius, p.y - radius], [p.x + radius, p.y + radius]);
+            for b in cut.tree.locate_in_envelope_intersecting(square) {
+                let i = b.piece as usize;
+                if !taken[i]
+                    && cut.pieces[i]
+                        .points
+                        .iter()
+                        .any(|q| (q - p).norm_squared() <= r2)
+                {
+                    taken[i] = true;
+                }
+            }
+        }
+        cut.pieces
+            .iter()
+            .zip(taken)
+            .filter(|(_, t)| *t)
+            .map(|(piece, _)| piece.clone())
+            .collect()
+    }
+
+    /// Every lane's pieces of `points_per_polyline` points at `spacing`, in lane order (by
+    /// id) and then piece order, with their bounding boxes in an R*-tree.
+    fn cut_pieces(&self, points_per_polyline: usize, spacing: f64) -> LanePieces {
+        let mut order: Vec<usize> = (0..self.lanes.len()).collect();
+        order.sort_by_key(|&i| self.lanes[i].id);
+        let mut pieces = Vec::new();
+        for i in order {
+            let lane = &self.lanes[i];
+            let fresh;
+            let pts: &[Point2<f64>] = match self.resampled_at(spacing) {
+                Some(cache) => &cache.lanes[i],
+                None => {
+                    fresh = resample_spacing(&lane.centerline, spacing);
+                    &fresh
+                }
+            };
+            for (piece, (start, end)) in piece_ranges(pts.len(), points_per_polyline).enumerate() {
+                pieces.push(LanePiece {
+                    lane_id: lane.id,
+                    piece,
+                    points: pts[start..=end].to_vec(),
+                });
+            }
+        }
+        let boxes = pieces
+            .iter()
+            .enumerate()
+            .map(|(i, piece)| {
+                let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+                for q in &piece.points {
+                    lo = [lo[0].min(q.x), lo[1].min(q.y)];
+                    hi = [hi[0].max(q.x), hi[1].max(q.y)];
+                }
+                PieceBox {
+                    piece: i as u32,
+                    lo,
+                    hi,
+                }
+            })
+            .collect();
+        LanePieces {
+            points_per_polyline,
+            spacing,
+            pieces,
+            tree: RTree::bulk_load(boxes),
+        }
+    }
+}
+
+/// The index ranges (first and last point, inclusive) of the pieces of `points_per_polyline`
+/// points that a line of `len` points is cut into: consecutive pieces share their end
+/// point, and the last may be shorter.
+fn piece_ranges(len: usize, points_per_polyline: usize) -> impl Iterator<Item = (usize, usize)> {
+    let step = points_per_polyline.saturating_sub(1).max(1);
+    let mut start = 0;
+    std::iter::from_fn(move || {
+        if start + 1 >= len {
+            return None;
+        }
+        let end = (start + step).min(len - 1);
+        let range = (start, end);
+        start = end;
+        Some(range)
+    })
+}
+
+/// A piece of one lane's centerline in the world frame ([`LaneGraph::pieces_near`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LanePiece {
+    /// The lane segment the piece comes from.
+    pub lane_id: LaneId,
+    /// Index of the piece along its lane (0 is the lane's start).
+    pub piece: usize,
+    /// Points, world frame, `spacing` apart (the last gap of a lane may be shorter);
+    /// between 2 and `points_per_polyline` points.
+    pub points: Vec<Point2<f64>>,
+}
+
+/// Every lane of a map cut into pieces once, with the pieces' bounding boxes indexed.
+#[derive(Debug, Clone)]
+pub(crate) struct LanePieces {
+    points_per_polyline: usize,
+    spacing: f64,
+    pieces: Vec<LanePiece>,
+    tree: RTree<PieceBox>,
+}
+
+/// The bounding box of one piece of [`LanePieces`] in its R*-tree.
+#[derive(Debug, Clone)]
+struct PieceBox {
+    piece: u32,
+    lo: [f64; 2],
+    hi: [f64; 2],
+}
+
+impl RTreeObject for PieceBox {
+    type Envelope = AABB<[f64; 2]>;
+    fn envelope(&self) -> Self::Envelope {
+        AABB::from_corners(self.lo, self.hi)
     }
 }
 
@@ -325,5 +491,126 @@ mod tests {
             assert!((nearest - piece.distance).abs() < 1e-9 && piece.distance <= 60.0);
         }
         assert!(at_2.windows(2).all(|w| w[0].distance <= w[1].distance));
+    }
+
+    /// Points spread over the default map: lane starts, middles and ends, a lane's point
+    /// moved off it, and a point far from every lane.
+    fn probe_points(map: &LaneGraph) -> Vec<Point2<f64>> {
+        let mut out = Vec::new();
+        for lane in map.lanes.iter().step_by(7) {
+            let c = &lane.centerline;
+            out.push(c[0]);
+            out.push(c[c.len() / 2]);
+            out.push(c[c.len() - 1]);
+            out.push(c[c.len() / 2] + Vector2::new(1.3, -0.7));
+        }
+        out.push(Point2::new(1.0e5, -1.0e5));
+        out
+    }
+
+    /// A piece's lane, its index along the lane and its points to the micrometre.
+    type PieceKey = (LaneId, usize, Vec<(i64, i64)>);
+
+    #[test]
+    fn pieces_near_are_polylines_nears_pieces_in_the_world_frame() {
+        let map = LaneGraph::default_map();
+        let probes = probe_points(&map);
+        let radius = 40.0;
+        let key = |points: &[Point2<f64>]| -> Vec<(i64, i64)> {
+            points
+                .iter()
+                .map(|q| ((q.x * 1e6).round() as i64, (q.y * 1e6).round() as i64))
+                .collect()
+        };
+        for group in probes.chunks(3) {
+            // Every piece within the radius of one of the group's points, as
+            // polylines_near cuts them around each point, in the world frame.
+            let mut expected: Vec<PieceKey> = Vec::new();
+            for p in group {
+                let frame = Isometry2::new(p.coords, 0.0);
+                for piece in map.polylines_near(&frame, radius, usize::MAX, 10, 2.0) {
+                    let world: Vec<Point2<f64>> = piece
+                        .points
+                        .iter()
+                        .map(|q| frame.transform_point(q))
+                        .collect();
+                    let entry = (piece.lane_id, piece.piece, key(&world));
+                    if !expected.iter().any(|e| e.0 == entry.0 && e.1 == entry.1) {
+                        expected.push(entry);
+                    }
+                }
+            }
+            expected.sort();
+            let got: Vec<PieceKey> = map
+                .pieces_near(group, radius, 10, 2.0)
+                .into_iter()
+                .map(|piece| (piece.lane_id, piece.piece, key(&piece.points)))
+                .collect();
+            // In lane order, then piece order.
+            assert!(got.windows(2).all(|w| (w[0].0, w[0].1) < (w[1].0, w[1].1)));
+            assert_eq!(got, expected, "around {group:?}");
+        }
+        // Far from every lane: nothing; another cut than the cached one: computed afresh.
+        assert!(
+            map.pieces_near(&[Point2::new(1.0e5, 1.0e5)], radius, 10, 2.0)
+                .is_empty()
+        );
+        let p = probes[1];
+        let other = map.pieces_near(&[p], radius, 5, 1.0);
+        assert!(!other.is_empty());
+        assert!(
+            other
+                .iter()
+                .all(|piece| piece.points.len() >= 2 && piece.points.len() <= 5)
+        );
+        let fresh = LaneGraph::default_map().pieces_near(&[p], radius, 5, 1.0);
+        assert_eq!(other, fresh);
+        // Bad input: no pieces, no panic.
+        assert!(map.pieces_near(&[], radius, 10, 2.0).is_empty());
+        assert!(map.pieces_near(&[p], f64::NAN, 10, 2.0).is_empty());
+        assert!(map.pieces_near(&[p], radius, 1, 2.0).is_empty());
+        assert!(map.pieces_near(&[p], radius, 10, 0.0).is_empty());
+    }
+
+    #[test]
+    fn nearest_lanes_are_each_lanes_nearest_projection_nearest_first() {
+        let map = LaneGraph::default_map();
+        for p in probe_points(&map) {
+            for (max_lanes, max_distance) in [(1, 5.0), (3, 8.0), (50, 30.0)] {
+                // Brute force: every lane's nearest point, those within reach.
+                let mut expected: Vec<(f64, LaneId)> = (0..map.lanes.len() as u32)
+                    .map(|lane| {
+                        let segments = map.lanes[lane as usize].centerline.len() - 1;
+                        let best = (0..segments as u32)
+                            .map(|s| map.project_on_lane_segment(lane, s, &p))
+                            .min_by(|a, b| a.distance.total_cmp(&b.distance))
+                            .unwrap();
+                        (best.distance, best.lane_id)
+                    })
+                    .filter(|(d, _)| *d <= max_distance)
+                    .collect();
+                expected.sort_by(|a, b| a.0.total_cmp(&b.0));
+                let got = map.nearest_projections(&p, max_lanes, max_distance);
+                assert_eq!(got.len(), expected.len().min(max_lanes), "at {p:?}");
+                for ((_, g), (d, _)) in got.iter().zip(&expected) {
+                    assert!(
+                        (g.distance - d).abs() < 1e-9,
+                        "at {p:?}: {} against {d}",
+                        g.distance
+                    );
+                }
+                assert!(got.windows(2).all(|w| w[0].1.distance <= w[1].1.distance));
+                let lanes: std::collections::HashSet<u32> = got.iter().map(|(l, _)| *l).collect();
+                assert_eq!(lanes.len(), got.len(), "each lane once");
+            }
+        }
+        assert!(
+            map.nearest_projections(&Point2::new(0.0, 0.0), 0, 10.0)
+                .is_empty()
+        );
+        assert!(
+            map.nearest_projections(&Point2::new(0.0, 0.0), 3, f64::NAN)
+                .is_empty()
+        );
     }
 }

@@ -61,6 +61,67 @@ pub trait MapContext {
         spacing: f32,
     ) -> Vec<MapPolyline>;
 
+    /// Every piece of `points_per_polyline` points at `spacing` metres that has a point
+    /// within `radius` metres of one of the points `at`, in the world frame: what the
+    /// scene backbone reads of the map ([`crate::scene::featurise_scene`]).
+    ///
+    /// The default asks [`MapContext::polylines_near`] once, around the points' centre and
+    /// wide enough to reach them all, and keeps the pieces near one of them. lamp-map's
+    /// lane graph cuts its lanes into pieces once and looks them up in a spatial index
+    /// ([`lamp_map::LaneGraph::pieces_near`]), so the map's share of a scene's features is
+    /// not cut again scene after scene.
+    fn polylines_near_points(
+        &self,
+        at: &[[f32; 2]],
+        radius: f32,
+        points_per_polyline: usize,
+        spacing: f32,
+    ) -> Vec<MapPolyline> {
+        if at.is_empty() {
+            return Vec::new();
+        }
+        let n = at.len() as f32;
+        let centre = [
+            at.iter().map(|p| p[0]).sum::<f32>() / n,
+            at.iter().map(|p| p[1]).sum::<f32>() / n,
+        ];
+        let spread = at
+            .iter()
+            .map(|p| (p[0] - centre[0]).hypot(p[1] - centre[1]))
+            .fold(0.0f32, f32::max);
+        let frame = AgentFrame::new(centre[0], centre[1], 0.0);
+        // A piece's points lie within its length of its middle point: pieces whose middle
+        // is farther than that from every point are skipped unmeasured.
+        let reach = radius + points_per_polyline as f32 * spacing;
+        let mut out = Vec::new();
+        for piece in self.polylines_near(
+            &frame,
+            spread + radius,
+            usize::MAX,
+            points_per_polyline,
+            spacing,
+        ) {
+            if piece.points.is_empty() {
+                continue;
+            }
+            let points: Vec<[f32; 2]> = piece.points.iter().map(|p| frame.to_world(*p)).collect();
+            let mid = points[points.len() / 2];
+            let near = at.iter().any(|t| {
+                (mid[0] - t[0]).powi(2) + (mid[1] - t[1]).powi(2) <= reach * reach
+                    && points
+                        .iter()
+                        .any(|q| (q[0] - t[0]).powi(2) + (q[1] - t[1]).powi(2) <= radius * radius)
+            });
+            if near {
+                out.push(MapPolyline {
+                    points,
+                    kind: piece.kind,
+                });
+            }
+        }
+        out
+    }
+
     /// The model's intentions `shared` aligned to the lanes an agent of type `agent_type`
     /// at the frame's pose can reach, where the map has lanes; `None` (the default): it
     /// has none, and the intentions keep their paths ([`SharedIntentions::unaligned`]).

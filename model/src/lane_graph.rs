@@ -294,6 +294,32 @@ impl MapContext for LaneGraph {
         .collect()
     }
 
+    fn polylines_near_points(
+        &self,
+        at: &[[f32; 2]],
+        radius: f32,
+        points_per_polyline: usize,
+        spacing: f32,
+    ) -> Vec<MapPolyline> {
+        let at: Vec<Point2<f64>> = at
+            .iter()
+            .map(|p| Point2::new(p[0] as f64, p[1] as f64))
+            .collect();
+        LaneGraph::pieces_near(
+            self,
+            &at,
+            radius as f64,
+            points_per_polyline,
+            spacing as f64,
+        )
+        .into_iter()
+        .map(|p| MapPolyline {
+            points: p.points.iter().map(|q| [q.x as f32, q.y as f32]).collect(),
+            kind: PolylineKind::LaneCenterline,
+        })
+        .collect()
+    }
+
     fn lane_aligned_intentions(
         &self,
         frame: &AgentFrame,
@@ -552,6 +578,75 @@ mod tests {
     use burn::prelude::Device;
     use lamp_shared::limits::HISTORY_STEPS;
     use lamp_shared::{Agent, AgentState, AgentType};
+
+    /// The lane graph seen only through `polylines_near`, so that the trait's default
+    /// `polylines_near_points` answers.
+    struct ThroughPolylinesNear<'a>(&'a LaneGraph);
+
+    impl MapContext for ThroughPolylinesNear<'_> {
+        fn polylines_near(
+            &self,
+            frame: &AgentFrame,
+            radius: f32,
+            max_polylines: usize,
+            points_per_polyline: usize,
+            spacing: f32,
+        ) -> Vec<MapPolyline> {
+            <LaneGraph as MapContext>::polylines_near(
+                self.0,
+                frame,
+                radius,
+                max_polylines,
+                points_per_polyline,
+                spacing,
+            )
+        }
+    }
+
+    #[test]
+    fn the_lane_graphs_cut_pieces_are_the_ones_polylines_near_cuts() {
+        let graph = LaneGraph::default_map();
+        let lanes = graph.lanes();
+        // Groups of points: one on a lane, several lanes apart, and one far off the map.
+        let groups: Vec<Vec<[f32; 2]>> = (0..lanes.len())
+            .step_by(11)
+            .map(|i| {
+                let p = lanes[i].point_at(lanes[i].length() / 2.0);
+                let q = lanes[(i * 7 + 3) % lanes.len()].centerline[0];
+                vec![
+                    [p.x as f32, p.y as f32],
+                    [q.x as f32 + 0.5, q.y as f32 - 1.5],
+                ]
+            })
+            .chain([vec![[5.0e4, 5.0e4]]])
+            .collect();
+        let mut compared = 0;
+        for at in &groups {
+            let cut = graph.polylines_near_points(at, 60.0, 10, 2.0);
+            let mut expected =
+                ThroughPolylinesNear(&graph).polylines_near_points(at, 60.0, 10, 2.0);
+            assert_eq!(cut.len(), expected.len(), "around {at:?}");
+            // The same pieces, to float rounding of the world frame, in any order.
+            for piece in &cut {
+                let same =
+                    |other: &MapPolyline| {
+                        other.kind == piece.kind
+                            && other.points.len() == piece.points.len()
+                            && other.points.iter().zip(&piece.points).all(|(a, b)| {
+                                (a[0] - b[0]).abs() < 1e-3 && (a[1] - b[1]).abs() < 1e-3
+                            })
+                    };
+                let found = expected.iter().position(same);
+                assert!(
+                    found.is_some(),
+                    "around {at:?}: a piece polylines_near does not cut"
+                );
+                expected.swap_remove(found.unwrap());
+                compared += 1;
+            }
+        }
+        assert!(compared > 100, "{compared}");
+    }
 
     fn agent_on_lane(graph: &LaneGraph, lane: usize, track_id: u64) -> Agent {
         let l = &graph.lanes()[lane];

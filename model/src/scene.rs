@@ -164,38 +164,27 @@ pub fn featurise_scene(
         });
     }
 
-    // Map pieces near the targets: one query around the targets' centre, wide enough to
-    // reach every target's radius, then those within the radius of a target.
+    // Map pieces near the targets, world frame, each with its distance to the nearest.
     let mut pieces: Vec<(f32, Vec<[f32; 2]>, crate::features::PolylineKind)> = Vec::new();
-    if !target_at.is_empty() {
-        let centre = centre_of(&target_at);
-        let spread = target_at
+    let reach = config.map_radius + config.n_points as f32 * config.polyline_spacing;
+    for piece in map.polylines_near_points(
+        &target_at,
+        config.map_radius,
+        config.n_points,
+        config.polyline_spacing,
+    ) {
+        if piece.points.len() < 2 {
+            continue;
+        }
+        // Its points lie within its length of its middle point.
+        let mid = piece.points[piece.points.len() / 2];
+        let nearest = target_at
             .iter()
-            .map(|p| (p[0] - centre[0]).hypot(p[1] - centre[1]))
-            .fold(0.0f32, f32::max);
-        let frame = AgentFrame::new(centre[0], centre[1], 0.0);
-        let reach = config.map_radius + config.n_points as f32 * config.polyline_spacing;
-        for piece in map.polylines_near(
-            &frame,
-            spread + config.map_radius,
-            usize::MAX,
-            config.n_points,
-            config.polyline_spacing,
-        ) {
-            if piece.points.len() < 2 {
-                continue;
-            }
-            let world: Vec<[f32; 2]> = piece.points.iter().map(|p| frame.to_world(*p)).collect();
-            // Its points lie within its length of its middle point.
-            let mid = world[world.len() / 2];
-            let nearest = target_at
-                .iter()
-                .filter(|t| (mid[0] - t[0]).powi(2) + (mid[1] - t[1]).powi(2) <= reach * reach)
-                .map(|t| nearest_point_distance(&world, *t))
-                .fold(f32::INFINITY, f32::min);
-            if nearest <= config.map_radius {
-                pieces.push((nearest, world, piece.kind));
-            }
+            .filter(|t| (mid[0] - t[0]).powi(2) + (mid[1] - t[1]).powi(2) <= reach * reach)
+            .map(|t| nearest_point_distance(&piece.points, *t))
+            .fold(f32::INFINITY, f32::min);
+        if nearest <= config.map_radius {
+            pieces.push((nearest, piece.points, piece.kind));
         }
     }
     // Nearest a target first (to the centimetre), ties broken by the first point's
