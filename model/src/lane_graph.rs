@@ -265,6 +265,14 @@ impl RouteReference {
     }
 }
 
+/// A lane centerline piece of lamp-map as the model's polyline (f32, same frame).
+fn centerline_piece(points: &[Point2<f64>]) -> MapPolyline {
+    MapPolyline {
+        points: points.iter().map(|q| [q.x as f32, q.y as f32]).collect(),
+        kind: PolylineKind::LaneCenterline,
+    }
+}
+
 impl MapContext for LaneGraph {
     fn lane_following(&self, agent: &Agent) -> Option<AgentPrediction> {
         lamp_predict::lane_following::predict_agent(self, agent)
@@ -286,11 +294,8 @@ impl MapContext for LaneGraph {
             points_per_polyline,
             spacing as f64,
         )
-        .into_iter()
-        .map(|p| MapPolyline {
-            points: p.points.iter().map(|q| [q.x as f32, q.y as f32]).collect(),
-            kind: PolylineKind::LaneCenterline,
-        })
+        .iter()
+        .map(|p| centerline_piece(&p.points))
         .collect()
     }
 
@@ -312,11 +317,8 @@ impl MapContext for LaneGraph {
             points_per_polyline,
             spacing as f64,
         )
-        .into_iter()
-        .map(|p| MapPolyline {
-            points: p.points.iter().map(|q| [q.x as f32, q.y as f32]).collect(),
-            kind: PolylineKind::LaneCenterline,
-        })
+        .iter()
+        .map(|p| centerline_piece(&p.points))
         .collect()
     }
 
