@@ -287,7 +287,7 @@ pub struct LaneGraph {
     /// [`LaneGraph::polylines_near`] (the model asks for the same spacing every time).
     pub(crate) resampled: std::sync::OnceLock<ResampledCenterlines>,
     /// Every lane cut into pieces at one cut, indexed, built by the first
-    /// [`LaneGraph::pieces_near`].
+    /// [`LaneGraph::pieces_near`] or [`LaneGraph::prepare_pieces`].
     pub(crate) pieces: std::sync::OnceLock<crate::query::LanePieces>,
 }
 

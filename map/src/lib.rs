@@ -62,6 +62,6 @@ pub use graph::{
 };
 pub use matching::{StepLaneMatch, TrajectoryLaneMatch, TrajectoryMatchConfig};
 pub use nalgebra::{Isometry2, Point2, Vector2};
-pub use query::{LaneMatch, LanePiece, LaneProjection, MapPolyline};
+pub use query::{LaneMatch, LanePiece, LanePieces, LaneProjection, MapPolyline};
 pub use reach::{LaneRoute, ReachableConfig, ReachableLane, ReachableSet};
 pub use synthetic::{DEFAULT_MAP_SEED, SyntheticMapConfig, SyntheticMapError};

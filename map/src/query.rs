@@ -319,9 +319,9 @@ impl LaneGraph {
             return Vec::new();
         }
         let fresh;
-        let cut = self
-            .pieces
-            .get_or_init(|| self.cut_pieces(points_per_polyline, spacing));
+        let Some(cut) = self.prepare_pieces(points_per_polyline, spacing) else {
+            return Vec::new();
+        };
         let cut = if cut.points_per_polyline == points_per_polyline && cut.spacing == spacing {
             cut
         } else {
@@ -351,6 +351,22 @@ impl LaneGraph {
             .filter(|(_, t)| *t)
             .map(|(piece, _)| piece.clone())
             .collect()
+    }
+
+    /// Cuts every lane into the pieces of [`LaneGraph::pieces_near`] now (and resamples
+    /// the centerlines [`LaneGraph::polylines_near`] reads), unless an earlier call or
+    /// query already did: what a server calls once at start, so that its first scene
+    /// does not pay for the cut. The cut kept is the first one asked for; `None` (and no
+    /// cut) for pieces of fewer than two points or a spacing that is not a positive
+    /// number of metres.
+    pub fn prepare_pieces(&self, points_per_polyline: usize, spacing: f64) -> Option<&LanePieces> {
+        if points_per_polyline < 2 || spacing <= 0.0 || !spacing.is_finite() {
+            return None;
+        }
+        Some(
+            self.pieces
+                .get_or_init(|| self.cut_pieces(points_per_polyline, spacing)),
+        )
     }
 
     /// Every lane's pieces of `points_per_polyline` points at `spacing`, in lane order (by
@@ -431,13 +447,31 @@ pub struct LanePiece {
     pub points: Vec<Point2<f64>>,
 }
 
-/// Every lane of a map cut into pieces once, with the pieces' bounding boxes indexed.
+/// Every lane of a map cut into pieces once, with the pieces' bounding boxes indexed
+/// ([`LaneGraph::prepare_pieces`]).
 #[derive(Debug, Clone)]
-pub(crate) struct LanePieces {
+pub struct LanePieces {
     points_per_polyline: usize,
     spacing: f64,
     pieces: Vec<LanePiece>,
     tree: RTree<PieceBox>,
+}
+
+impl LanePieces {
+    /// How many pieces the map was cut into.
+    pub fn len(&self) -> usize {
+        self.pieces.len()
+    }
+
+    /// Whether the map has no piece (no lane of two points or more).
+    pub fn is_empty(&self) -> bool {
+        self.pieces.is_empty()
+    }
+
+    /// The cut: points per piece and their spacing, metres.
+    pub fn cut(&self) -> (usize, f64) {
+        (self.points_per_polyline, self.spacing)
+    }
 }
 
 /// The bounding box of one piece of [`LanePieces`] in its R*-tree.
@@ -565,6 +599,18 @@ mod tests {
         );
         let fresh = LaneGraph::default_map().pieces_near(&[p], radius, 5, 1.0);
         assert_eq!(other, fresh);
+        // Cut ahead: the same pieces; the first cut asked for is the one kept.
+        let prepared = LaneGraph::default_map();
+        let cut = prepared.prepare_pieces(10, 2.0).unwrap();
+        assert_eq!(cut.cut(), (10, 2.0));
+        assert!(!cut.is_empty() && cut.len() > prepared.lanes.len());
+        assert_eq!(prepared.prepare_pieces(5, 1.0).unwrap().cut(), (10, 2.0));
+        assert_eq!(
+            prepared.pieces_near(&[p], radius, 10, 2.0),
+            map.pieces_near(&[p], radius, 10, 2.0)
+        );
+        assert!(prepared.prepare_pieces(1, 2.0).is_none());
+        assert!(prepared.prepare_pieces(10, f64::INFINITY).is_none());
         // Bad input: no pieces, no panic.
         assert!(map.pieces_near(&[], radius, 10, 2.0).is_empty());
         assert!(map.pieces_near(&[p], f64::NAN, 10, 2.0).is_empty());
