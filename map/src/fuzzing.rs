@@ -7,8 +7,8 @@ use crate::{Isometry2, LaneGraph, Vector2};
 
 /// Loads `data` as an Argoverse 2 map file: it must give a graph or an error, never a
 /// panic; a graph must hold the loader's bounds, and the queries the model and the
-/// metrics run on it (nearest lanes, drivable area, map polylines, reachable lanes and
-/// routes) must answer, within bounded work.
+/// metrics run on it (nearest lanes, drivable area, map polylines and pieces, reachable
+/// lanes and routes) must answer, within bounded work.
 pub fn check_map_json(data: &[u8]) {
     let Ok(graph) = LaneGraph::from_av2_json_bytes("<fuzz>", data) else {
         return;
@@ -43,6 +43,13 @@ pub fn check_map_json(data: &[u8]) {
     let _ = graph.in_drivable_area(&start);
     let polylines = graph.polylines_near(&pose, 50.0, 32, 20, 2.0);
     assert!(polylines.len() <= 32);
+    let beside = crate::Point2::new(start.x + 3.0, start.y - 4.0);
+    let pieces = graph.pieces_near(&[start, beside], 50.0, 20, 2.0);
+    assert!(
+        pieces
+            .iter()
+            .all(|p| p.points.len() >= 2 && p.points.len() <= 20)
+    );
     let reach = graph.reachable_lanes(&pose, 100.0);
     let _ = reach.distance_to(&start);
     let routes = graph.lane_routes(lane.id, 0.0, 200.0, 8);
