@@ -6,6 +6,8 @@ use crate::geometry::{
     segment_heading,
 };
 use crate::graph::{LaneGraph, LaneId, LaneType, ResampledCenterlines};
+use std::borrow::Cow;
+
 use nalgebra::{Isometry2, Point2, Vector2};
 use rstar::{AABB, PointDistance, RTree, RTreeObject};
 
@@ -224,14 +226,7 @@ impl LaneGraph {
         let origin = Point2::from(frame.translation.vector);
         for (index, _) in self.projections_within(&origin, radius) {
             let lane = &self.lanes[index as usize];
-            let fresh;
-            let pts: &[Point2<f64>] = match self.resampled_at(spacing) {
-                Some(cache) => &cache.lanes[index as usize],
-                None => {
-                    fresh = resample_spacing(&lane.centerline, spacing);
-                    &fresh
-                }
-            };
+            let pts = self.resampled_lane(index as usize, spacing);
             if pts.len() < 2 {
                 continue;
             }
@@ -293,6 +288,15 @@ impl LaneGraph {
         (cache.spacing == spacing).then_some(cache)
     }
 
+    /// Lane `index`'s centerline resampled at `spacing`: the kept copy when it is at that
+    /// spacing ([`LaneGraph::resampled_at`]), else resampled now.
+    fn resampled_lane(&self, index: usize, spacing: f64) -> Cow<'_, [Point2<f64>]> {
+        match self.resampled_at(spacing) {
+            Some(cache) => Cow::Borrowed(&cache.lanes[index]),
+            None => Cow::Owned(resample_spacing(&self.lanes[index].centerline, spacing)),
+        }
+    }
+
     /// Every lane centerline piece, cut as [`LaneGraph::polylines_near`] cuts them, that
     /// has a point within `radius` metres of one of the points `at`: world frame, in lane
     /// order (by id) and then piece order.
@@ -309,19 +313,14 @@ impl LaneGraph {
         points_per_polyline: usize,
         spacing: f64,
     ) -> Vec<LanePiece> {
-        if at.is_empty()
-            || points_per_polyline < 2
-            || spacing <= 0.0
-            || !spacing.is_finite()
-            || radius.is_nan()
-            || radius < 0.0
-        {
+        if at.is_empty() || radius.is_nan() || radius < 0.0 {
             return Vec::new();
         }
-        let fresh;
+        // `None` for a cut of fewer than two points or a spacing that is no length.
         let Some(cut) = self.prepare_pieces(points_per_polyline, spacing) else {
             return Vec::new();
         };
+        let fresh;
         let cut = if cut.points_per_polyline == points_per_polyline && cut.spacing == spacing {
             cut
         } else {
@@ -377,14 +376,7 @@ impl LaneGraph {
         let mut pieces = Vec::new();
         for i in order {
             let lane = &self.lanes[i];
-            let fresh;
-            let pts: &[Point2<f64>] = match self.resampled_at(spacing) {
-                Some(cache) => &cache.lanes[i],
-                None => {
-                    fresh = resample_spacing(&lane.centerline, spacing);
-                    &fresh
-                }
-            };
+            let pts = self.resampled_lane(i, spacing);
             for (piece, (start, end)) in piece_ranges(pts.len(), points_per_polyline).enumerate() {
                 pieces.push(LanePiece {
                     lane_id: lane.id,

@@ -509,11 +509,14 @@ impl std::fmt::Debug for LampPredictor {
 }
 
 impl LampPredictor {
-    /// The predictor of a loaded model on `map`; the map is cut into the model's pieces
-    /// here ([`LaneGraph::prepare_pieces`]), so that the first scene does not pay for it.
+    /// The predictor of a loaded model on `map`; a scene-backbone model's map is cut into
+    /// its pieces here ([`LaneGraph::prepare_pieces`]), so that the first scene does not
+    /// pay for it.
     pub fn new(inner: ScenePredictor, map: Arc<LaneGraph>) -> LampPredictor {
         let config = inner.config();
-        map.prepare_pieces(config.n_points, config.polyline_spacing as f64);
+        if config.backbone == crate::config::Backbone::Scene {
+            map.prepare_pieces(config.n_points, config.polyline_spacing as f64);
+        }
         LampPredictor { inner, map }
     }
 
