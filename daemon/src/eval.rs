@@ -28,14 +28,14 @@ use anyhow::Context;
 use lamp_map::LaneGraph;
 use lamp_metrics::paired::{self, PairedRow, PairedScore};
 use lamp_metrics::{
-    AgentMetrics, Aggregator, EvalReport, GroundTruth, MetricsError, Subset, agent_metrics,
-    feasibility, normalised_probs, pose_of,
+    AgentMetrics, Aggregator, EvalReport, GroundTruth, MetricsError, Subset, TravelBucket,
+    agent_metrics, feasibility, normalised_probs, pose_of,
 };
 use lamp_predict::Predictor;
 use lamp_shared::{
     AgentPrediction, AgentStatus, AgentType, FUTURE_STEPS, HISTORY_STEPS, MODES, Scene,
 };
-use lamp_sim::{Dataset, LoadedScenario, NOW_STEP};
+use lamp_sim::{Dataset, LoadedScenario, NOW_STEP, Targets};
 use serde::Serialize;
 
 use crate::config::ServeConfig;
@@ -70,6 +70,12 @@ pub struct EvalArgs {
     /// Write every scored prediction, with its ground truth, as JSON to this file.
     #[arg(long)]
     pub dump_predictions: Option<PathBuf>,
+    /// Which agents to predict and score: `scored`, the Argoverse 2 benchmark's scored and
+    /// focal tracks, or `full-tracks`, those and every other road user (vehicle,
+    /// pedestrian, motorcyclist, cyclist, bus) tracked at the current step and through
+    /// the whole future, such as parked cars: more agents from a small real set.
+    #[arg(long, value_enum, default_value_t = TargetsArg::Scored)]
+    pub targets: TargetsArg,
     /// Evaluate only the first N scenarios.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -79,6 +85,24 @@ pub struct EvalArgs {
     /// No progress bar.
     #[arg(long)]
     pub no_progress: bool,
+}
+
+/// The agents `lampd eval --targets` scores (lamp-sim's [`Targets`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum TargetsArg {
+    /// The benchmark's scored and focal tracks.
+    Scored,
+    /// Every road user tracked at the current step and through the whole future.
+    FullTracks,
+}
+
+impl From<TargetsArg> for Targets {
+    fn from(t: TargetsArg) -> Targets {
+        match t {
+            TargetsArg::Scored => Targets::Scored,
+            TargetsArg::FullTracks => Targets::FullTracks,
+        }
+    }
 }
 
 /// Counts of scored agents that were not averaged, per predictor.
@@ -137,6 +161,9 @@ struct DumpedPrediction<'a> {
     predictor: &'a str,
     /// The agent's type, as the table's type rows name it.
     agent_type: &'static str,
+    /// Whether the benchmark scores the track (scored or focal); `false` only for the
+    /// agents that `--targets full-tracks` adds.
+    scored: bool,
     /// How far the agent really travels over the future, metres (the bucket rows' measure);
     /// `null` where the ground truth has too many gaps to say.
     travel: Option<f64>,
@@ -205,8 +232,9 @@ struct Evaluated {
 struct Tally {
     aggregator: Aggregator,
     unscored: Unscored,
-    /// (scenario number, track id) of each scored agent, its type and figures.
-    agents: HashMap<(usize, u64), (AgentType, PairedScore)>,
+    /// (scenario number, track id) of each scored agent, its type, its band of future
+    /// travel and its figures.
+    agents: HashMap<(usize, u64), (AgentType, Option<TravelBucket>, PairedScore)>,
 }
 
 /// The name of the reference row that scores the real future itself (`--predictor
@@ -339,6 +367,7 @@ fn score(
             (scenario, future.track_id),
             (
                 future.agent_type,
+                travel.map(TravelBucket::of),
                 PairedScore {
                     min_fde: metrics.accuracy.min_fde,
                     fr: metrics.feasibility.map(|f| f.fr()),
@@ -352,6 +381,7 @@ fn score(
                 track_id: &future.track_id_str,
                 predictor,
                 agent_type: future.agent_type.av2_name(),
+                scored: future.category.is_scored(),
                 travel,
                 modes: pred.modes.iter().map(|m| m.to_vec()).collect(),
                 probs: normalised_probs(&pred.probs)?.to_vec(),
@@ -417,11 +447,12 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
     let mut loading = Instant::now();
     for item in dataset.iter() {
         let loaded = item.context("reading a scenario of the data set")?;
+        let targets = Targets::from(args.targets);
         let scene = loaded
             .scenario
-            .to_scene(NOW_STEP, loaded.entry.map_id)
+            .to_scene_for(NOW_STEP, loaded.entry.map_id, targets)
             .with_context(|| format!("scenario {}", loaded.entry.scenario_id))?;
-        let futures = loaded.scenario.ground_truth(NOW_STEP);
+        let futures = loaded.scenario.ground_truth_for(NOW_STEP, targets);
         load_time += loading.elapsed();
         for e in &mut evaluated {
             let t0 = if e.name == GROUND_TRUTH {
@@ -478,6 +509,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
     }
     let report = EvalReport {
         dataset: args.data.display().to_string(),
+        targets: Some(Targets::from(args.targets).as_str().to_string()),
         rows: evaluated
             .iter()
             .flat_map(|e| e.tally.aggregator.rows(&e.name))
@@ -499,28 +531,38 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
 }
 
 /// Each predictor after the first against the first, for vehicles and for all types,
-/// over the agents both scored ([`lamp_metrics::paired::compare`]). A subset where no
-/// comparison can be made (fewer than two such agents, or the first's errors all zero, as
-/// for `ground-truth`) has no row.
+/// then for vehicles in each band of future travel, over the agents both scored
+/// ([`lamp_metrics::paired::compare`]). A subset where no comparison can be made (fewer
+/// than two such agents, or the first's errors all zero, as for `ground-truth`) has no
+/// row.
 fn paired_rows(evaluated: &[Evaluated]) -> Vec<PairedRow> {
     let Some((first, rest)) = evaluated.split_first() else {
         return Vec::new();
     };
+    let groups = Subset::BOTH.iter().map(|&subset| (subset, None)).chain(
+        TravelBucket::ALL
+            .iter()
+            .map(|&band| (Subset::Vehicles, Some(band))),
+    );
     let mut rows = Vec::new();
     for other in rest {
-        for subset in Subset::BOTH {
+        for (subset, band) in groups.clone() {
             // Agents in a fixed order (scenario, then track), so the draws repeat.
             let mut keys: Vec<(usize, u64)> = first
                 .tally
                 .agents
                 .iter()
-                .filter(|(k, (t, _))| subset.contains(*t) && other.tally.agents.contains_key(k))
+                .filter(|(k, (t, b, _))| {
+                    subset.contains(*t)
+                        && (band.is_none() || *b == band)
+                        && other.tally.agents.contains_key(k)
+                })
                 .map(|(k, _)| *k)
                 .collect();
             keys.sort_unstable();
             let scores = |e: &Evaluated| -> Vec<PairedScore> {
                 keys.iter()
-                    .filter_map(|k| e.tally.agents.get(k).map(|(_, s)| *s))
+                    .filter_map(|k| e.tally.agents.get(k).map(|(_, _, s)| *s))
                     .collect()
             };
             if let Ok(comparison) = lamp_metrics::paired::compare(
@@ -534,6 +576,7 @@ fn paired_rows(evaluated: &[Evaluated]) -> Vec<PairedRow> {
                     predictor: other.name.clone(),
                     baseline: first.name.clone(),
                     subset,
+                    bucket: band.map(|b| b.name().to_string()),
                     comparison,
                 });
             }
@@ -547,8 +590,10 @@ fn paired_rows(evaluated: &[Evaluated]) -> Vec<PairedRow> {
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let outcome = evaluate(&args)?;
     println!(
-        "{} scenarios of {}\n",
-        outcome.scenarios, outcome.report.dataset
+        "{} scenarios of {}, agents scored: {}\n",
+        outcome.scenarios,
+        outcome.report.dataset,
+        Targets::from(args.targets).as_str()
     );
     print!("{}", outcome.report.to_markdown());
     println!();

@@ -158,16 +158,23 @@ fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
     );
 
     // The paired comparison: lane against kinematic (the first named) over the agents
-    // both scored, which here are all of them, so its ratio is that of the two rows.
+    // both scored, which here are all of them, so its ratio is that of the two rows (of
+    // the whole subset, or of the band of travel the pair names).
     let paired = table["paired"].as_array().unwrap();
     assert!(!paired.is_empty(), "{table}");
+    assert!(paired.iter().any(|p| p.get("bucket").is_some()), "{table}");
     for pair in paired {
         assert_eq!(pair["predictor"], "lane");
         assert_eq!(pair["baseline"], "kinematic");
         let subset = pair["subset"].as_str().unwrap();
+        let bucket = pair.get("bucket");
+        if bucket.is_some() {
+            assert_eq!(subset, "vehicles", "{pair}");
+        }
         let row = |p: &str| {
-            rows.iter()
-                .find(|r| r["predictor"] == p && r["subset"] == subset)
+            all_rows
+                .iter()
+                .find(|r| r["predictor"] == p && r["subset"] == subset && r.get("bucket") == bucket)
                 .unwrap()
         };
         assert_eq!(pair["agents"].as_u64(), row("lane")["count"].as_u64());
@@ -184,7 +191,7 @@ fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
         assert!((number(fr, "estimate") - expected).abs() < 1e-9, "{pair}");
     }
     assert!(
-        stdout.contains("| predictor | against | subset | agents | minFDE6 ratio |"),
+        stdout.contains("| predictor | against | subset | bucket | agents | minFDE6 ratio |"),
         "{stdout}"
     );
 
@@ -271,4 +278,71 @@ fn the_ground_truth_row_scores_the_real_future_itself() {
     }
     // Real vehicles on a real AV2 map drive in its drivable area.
     assert!(number(&row("ground-truth", "vehicles"), "DAC") > 0.5);
+}
+
+/// `--targets full-tracks`: the benchmark's agents keep their figures, and every other
+/// road user tracked through the whole future (parked and far-off cars) is scored too.
+#[test]
+fn full_tracks_score_every_fully_observed_road_user_besides_the_scored_ones() {
+    let Some(data) = av2_sample() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let run = |targets: &str| -> (serde_json::Value, Vec<serde_json::Value>) {
+        let json = dir.path().join(format!("{targets}.json"));
+        let dump = dir.path().join(format!("{targets}-predictions.json"));
+        let out = Command::new(env!("CARGO_BIN_EXE_lampd"))
+            .args(["eval", "--no-progress", "--predictor", "kinematic"])
+            .args(["--predictor", "lane", "--targets", targets, "--data"])
+            .arg(&data)
+            .arg("--json")
+            .arg(&json)
+            .arg("--dump-predictions")
+            .arg(&dump)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "lampd eval failed: {stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            stdout.contains(&format!("agents scored: {targets}")),
+            "{stdout}"
+        );
+        let table: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(table["targets"], targets);
+        let dumped: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&dump).unwrap()).unwrap();
+        (table, dumped["scenarios"].as_array().unwrap().clone())
+    };
+    let (scored_table, scored) = run("scored");
+    let (full_table, full) = run("full-tracks");
+    let count = |table: &serde_json::Value| {
+        table["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["predictor"] == "lane" && r["subset"] == "all" && r.get("bucket").is_none())
+            .unwrap()["count"]
+            .as_u64()
+            .unwrap()
+    };
+    assert!(count(&full_table) > count(&scored_table));
+    assert!(scored.iter().all(|e| e["scored"] == true));
+    let added: Vec<&serde_json::Value> = full.iter().filter(|e| e["scored"] == false).collect();
+    assert!(!added.is_empty());
+    // Every added agent has its whole future.
+    for e in &added {
+        assert!(
+            e["gt"].as_array().unwrap().iter().all(|p| !p.is_null()),
+            "{e}"
+        );
+    }
+    // The benchmark's agents are predicted and scored as before.
+    let benchmark: Vec<&serde_json::Value> = full.iter().filter(|e| e["scored"] == true).collect();
+    assert_eq!(benchmark.len(), scored.len());
+    for e in &scored {
+        assert!(benchmark.contains(&e), "{e} changed with more targets");
+    }
 }

@@ -496,6 +496,11 @@ pub struct EvalRow {
 pub struct EvalReport {
     /// The data set evaluated (its folder name or path as given).
     pub dataset: String,
+    /// Which of its agents were scored (`lampd eval --targets`: `scored`, the benchmark's
+    /// agents, or `full-tracks`, every fully observed road user); absent in reports
+    /// written before the choice existed, which scored the benchmark's agents.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub targets: Option<String>,
     /// One row per predictor and subset.
     pub rows: Vec<EvalRow>,
     /// Each predictor after the first against the first, over the agents both scored
@@ -612,7 +617,7 @@ impl EvalReport {
             return String::new();
         }
         let mut out = String::from(
-            "| predictor | against | subset | agents | minFDE6 ratio | FR difference | DwF ratio |\n|---|---|---|---:|---:|---:|---:|\n",
+            "| predictor | against | subset | bucket | agents | minFDE6 ratio | FR difference | DwF ratio |\n|---|---|---|---|---:|---:|---:|---:|\n",
         );
         let cell = |i: Option<crate::paired::Interval>| match i {
             Some(i) => format!("{:.3} [{:.3}, {:.3}]", i.estimate, i.low, i.high),
@@ -621,10 +626,11 @@ impl EvalReport {
         for row in &self.paired {
             let c = &row.comparison;
             out.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 row.predictor,
                 row.baseline,
                 row.subset.name(),
+                row.bucket.as_deref().unwrap_or(""),
                 c.agents,
                 cell(Some(c.min_fde_ratio)),
                 cell(c.fr_difference),
@@ -814,6 +820,7 @@ mod tests {
         // No agent: count 0, every mean null in JSON and "-" in markdown.
         let report = EvalReport {
             paired: Vec::new(),
+            targets: None,
             dataset: "d".into(),
             rows: Aggregator::new().rows("kinematic"),
         };
@@ -837,6 +844,7 @@ mod tests {
         agg.add(AgentType::Vehicle, None, &m);
         let report = EvalReport {
             paired: Vec::new(),
+            targets: None,
             dataset: "synthetic-val".into(),
             rows: agg.rows("lane"),
         };
@@ -888,6 +896,7 @@ mod tests {
         agg.add(AgentType::Vehicle, Some(5.0), &metrics(1.0, 3.0, 0.5, None));
         let md = EvalReport {
             paired: Vec::new(),
+            targets: None,
             dataset: "d".into(),
             rows: agg.rows("kinematic"),
         }
@@ -947,6 +956,7 @@ mod tests {
         assert_eq!(agg.row("x", Subset::All).count, 5);
         let report = EvalReport {
             paired: Vec::new(),
+            targets: None,
             dataset: "d".into(),
             rows: [agg.rows("x"), rows.clone()].concat(),
         };

@@ -88,6 +88,10 @@ pub struct PairedRow {
     pub baseline: String,
     /// The agents compared.
     pub subset: crate::Subset,
+    /// Within the subset, the band of future travel compared (a
+    /// [`crate::TravelBucket::name`]); absent for the whole subset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bucket: Option<String>,
     /// The comparison.
     #[serde(flatten)]
     pub comparison: Comparison,

@@ -52,7 +52,7 @@ pub use replay::{
 };
 pub use scenario::{
     GroundTruth, NOW_STEP, OBSERVED_STEPS, ObjectState, ObjectType, SCENARIO_STEPS, Scenario,
-    SceneConversionError, Track, TrackCategory, track_id_to_u64,
+    SceneConversionError, Targets, Track, TrackCategory, track_id_to_u64,
 };
 pub use synth_dataset::{DatasetSpec, MapSource, WriteDatasetError, split_leaks, write_dataset};
 pub use traffic::{Traffic, TrafficConfig, TrafficError, TrafficMap, TrueState};

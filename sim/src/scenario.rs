@@ -148,6 +148,46 @@ impl TrackCategory {
     }
 }
 
+/// Which tracks of a scenario are predicted and scored at a step.
+///
+/// The Argoverse 2 benchmark scores only its scored and focal tracks, a few per
+/// scenario. A small real set scores more agents when every fully observed road user
+/// counts: the parked and far-off vehicles the benchmark leaves out.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub enum Targets {
+    /// The scored and focal tracks with a state at the step (the benchmark's agents).
+    #[default]
+    Scored,
+    /// Those, and every other track of a dynamic type ([`ObjectType::is_dynamic`]) with
+    /// a state at the step and at each of the `FUTURE_STEPS` steps after it.
+    FullTracks,
+}
+
+impl Targets {
+    /// Whether `track` is predicted and scored at step `now`.
+    pub fn includes(self, track: &Track, now: usize) -> bool {
+        if track.state_at(now).is_none() {
+            return false;
+        }
+        match self {
+            Targets::Scored => track.category.is_scored(),
+            Targets::FullTracks => {
+                track.category.is_scored()
+                    || (track.object_type.is_dynamic()
+                        && (now + 1..=now + FUTURE_STEPS).all(|t| track.state_at(t).is_some()))
+            }
+        }
+    }
+
+    /// The name `lampd eval --targets` takes.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Targets::Scored => "scored",
+            Targets::FullTracks => "full-tracks",
+        }
+    }
+}
+
 /// One state of a track at one step (one row of the scenario parquet).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ObjectState {
@@ -327,11 +367,23 @@ impl Scenario {
     /// steps ending at `now`, as a checked [`Scene`].
     ///
     /// Agents are marked for prediction when their track is scored or focal and has a
-    /// state at `now`. When more than `MAX_AGENTS` tracks qualify, the scene keeps those
+    /// state at `now` ([`Targets::Scored`]; [`Scenario::to_scene_for`] takes the rule).
+    /// When more than `MAX_AGENTS` tracks qualify, the scene keeps those
     /// to predict first, then the nearest to the focal agent (or to the first agent).
     /// `sequence` is set to `now`, `capture_time_ns` to the time of step `now` (clamped
     /// at zero), `map_id` to the argument.
     pub fn to_scene(&self, now: usize, map_id: u32) -> Result<Scene, SceneConversionError> {
+        self.to_scene_for(now, map_id, Targets::Scored)
+    }
+
+    /// [`Scenario::to_scene`] with the agents that `targets` includes marked for
+    /// prediction.
+    pub fn to_scene_for(
+        &self,
+        now: usize,
+        map_id: u32,
+        targets: Targets,
+    ) -> Result<Scene, SceneConversionError> {
         if now >= self.num_timestamps {
             return Err(SceneConversionError::NowOutOfRange {
                 scenario_id: self.scenario_id.clone(),
@@ -399,7 +451,7 @@ impl Scenario {
             if !any {
                 continue;
             }
-            let predict = track.category.is_scored() && history[HISTORY_STEPS - 1].valid;
+            let predict = targets.includes(track, now);
             let id = track_id_to_u64(&track.track_id);
             if let Some((_, other, _)) = agents.iter().find(|(i, _, _)| *i == id) {
                 return Err(SceneConversionError::DuplicateTrackId {
@@ -449,11 +501,18 @@ impl Scenario {
     }
 
     /// The ground-truth futures (`FUTURE_STEPS` steps after `now`) of the scored and focal
-    /// tracks that have a state at `now`, in track order.
+    /// tracks that have a state at `now`, in track order ([`Targets::Scored`];
+    /// [`Scenario::ground_truth_for`] takes the rule).
     pub fn ground_truth(&self, now: usize) -> Vec<GroundTruth> {
+        self.ground_truth_for(now, Targets::Scored)
+    }
+
+    /// [`Scenario::ground_truth`] of the tracks that `targets` includes: the agents that
+    /// [`Scenario::to_scene_for`] marks for prediction with the same rule.
+    pub fn ground_truth_for(&self, now: usize, targets: Targets) -> Vec<GroundTruth> {
         let mut out = Vec::new();
         for track in &self.tracks {
-            if !track.category.is_scored() || track.state_at(now).is_none() {
+            if !targets.includes(track, now) {
                 continue;
             }
             let mut points = [[0.0f32; 2]; FUTURE_STEPS];
@@ -612,6 +671,70 @@ mod tests {
         assert_eq!(gt[0].points[59], [109.0, 2.0]);
         assert!(gt[0].valid.iter().all(|v| *v));
         assert_eq!(gt[1].valid.iter().filter(|v| **v).count(), 30);
+    }
+
+    #[test]
+    fn full_tracks_add_every_fully_observed_road_user() {
+        let mut parked = track("3", TrackCategory::UnscoredTrack, 0..110);
+        parked
+            .object_states
+            .iter_mut()
+            .for_each(|s| s.position = [5.0, 5.0]);
+        let mut cone = track("4", TrackCategory::UnscoredTrack, 0..110);
+        cone.object_type = ObjectType::Static;
+        let mut walker = track("7", TrackCategory::TrackFragment, 20..110);
+        walker.object_type = ObjectType::Pedestrian;
+        let s = scenario(vec![
+            track("1", TrackCategory::FocalTrack, 0..110),
+            track("2", TrackCategory::ScoredTrack, 0..80),
+            parked,
+            cone,
+            track("5", TrackCategory::UnscoredTrack, 0..109),
+            track("6", TrackCategory::UnscoredTrack, 0..40),
+            walker,
+        ]);
+        let ids = |targets: Targets| -> (Vec<String>, Vec<u64>) {
+            let gt = s.ground_truth_for(NOW_STEP, targets);
+            let scene = s.to_scene_for(NOW_STEP, 0, targets).unwrap();
+            let predicted = scene
+                .agents
+                .iter()
+                .filter(|a| a.predict)
+                .map(|a| a.track_id)
+                .collect();
+            (gt.into_iter().map(|g| g.track_id_str).collect(), predicted)
+        };
+        assert_eq!(
+            ids(Targets::Scored),
+            (vec!["1".into(), "2".into()], vec![1, 2])
+        );
+        assert_eq!(
+            s.ground_truth(NOW_STEP),
+            s.ground_truth_for(NOW_STEP, Targets::Scored)
+        );
+        assert_eq!(
+            s.to_scene(NOW_STEP, 0).unwrap(),
+            s.to_scene_for(NOW_STEP, 0, Targets::Scored).unwrap()
+        );
+        // The scored track that ends early stays; the parked car and the pedestrian with a
+        // whole future join; the static object, the track missing its last step and the
+        // one gone before now do not.
+        assert_eq!(
+            ids(Targets::FullTracks),
+            (
+                vec!["1".into(), "2".into(), "3".into(), "7".into()],
+                vec![1, 2, 3, 7]
+            )
+        );
+        let full = s.ground_truth_for(NOW_STEP, Targets::FullTracks);
+        assert!(full[2].valid.iter().all(|v| *v));
+        assert_eq!(full[2].points[59], [5.0, 5.0]);
+        // At a later step no track has a whole future left.
+        assert!(
+            s.ground_truth_for(60, Targets::FullTracks)
+                .iter()
+                .all(|g| g.category.is_scored())
+        );
     }
 
     #[test]
