@@ -54,7 +54,7 @@ pub struct BenchInferArgs {
     #[arg(long, default_value_t = lamp_model::predictor::DEFAULT_MAX_BATCH)]
     pub max_batch: usize,
     /// Weight of lane following's modes in the served ones (0 to 1) instead of the model
-    /// config's `lane_following_weight`; 0 times the model's modes alone.
+    /// config's `lane_following_weight`; 0 times no lane-following mode.
     #[arg(long)]
     pub lane_following_weight: Option<f32>,
     /// Agents in each scene (0: as many as its targets); the first of them are the

@@ -61,7 +61,7 @@ pub struct EvalArgs {
     #[arg(long, requires = "model")]
     pub model_config: Option<PathBuf>,
     /// Weight of lane following's modes in the learned predictors' (0 to 1) instead of
-    /// each model config's `lane_following_weight`; 0 shows the model's modes alone.
+    /// each model config's `lane_following_weight`; 0 leaves lane following's modes out.
     #[arg(long)]
     pub lane_following_weight: Option<f32>,
     /// Also write the table as JSON to this file.

@@ -38,7 +38,7 @@ pub struct PlotSceneArgs {
     #[arg(long, requires = "model")]
     pub model_config: Option<PathBuf>,
     /// Weight of lane following's modes in the learned predictors' (0 to 1) instead of
-    /// each model config's; 0 draws the model's modes alone.
+    /// each model config's; 0 draws no lane-following mode.
     #[arg(long)]
     pub lane_following_weight: Option<f32>,
     /// Output PNG file.

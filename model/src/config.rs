@@ -206,7 +206,7 @@ pub struct ModelConfig {
     /// Endpoint distance under which NMS suppresses a mode, metres.
     pub nms_threshold: f32,
     /// Weight of the lane-following predictor's modes in the served prediction (a
-    /// departure from the paper; 0: off, the model's modes alone). For every road vehicle
+    /// departure from the paper; 0: off, no lane-following mode). For every road vehicle
     /// with a lane at its pose, the model's six modes (probabilities times `1 - w`) and
     /// lane following's six (times `w`) are pooled and NMS keeps six
     /// ([`crate::nms::mix_modes`]): the map prior's own guess, the agent's speed along
@@ -221,6 +221,17 @@ pub struct ModelConfig {
     /// while slots last. 0: off. At most `MODES - 1`.
     #[serde(default)]
     pub cover_routes: usize,
+    /// Standing hold (a departure from the paper, serving only; 0: off): for a target
+    /// slower than this (m/s), the served mode that ends nearest its current position,
+    /// where it ends within `hold_radius` of it, holds that position for the whole
+    /// future ([`crate::nms::hold_standing`]; its probability stays). The decoder's "it
+    /// stays" mode creeps some decimetres; a parked car does not.
+    #[serde(default)]
+    pub hold_speed: f32,
+    /// The standing hold's radius, metres: how near the current position a served mode
+    /// must end to be held.
+    #[serde(default)]
+    pub hold_radius: f32,
     /// Degree of the Bernstein basis that decoded paths (primitives and the residual of
     /// every mode) are built from (see [`crate::basis`]); 0 regresses the 60 points of a
     /// path independently.
@@ -556,6 +567,8 @@ impl ModelConfig {
             );
         }
         for (field, value) in [
+            ("hold_speed", self.hold_speed),
+            ("hold_radius", self.hold_radius),
             ("reach_margin", self.reach_margin),
             ("reach_brake", self.reach_brake),
             ("selection_spacing", self.selection_spacing),
@@ -861,6 +874,14 @@ mod tests {
             let mut c = ModelConfig::lamp_s();
             c.lane_following_weight = w;
             assert!(refused(c, "lane_following_weight"));
+        }
+        for bad in [-1.0, f32::NAN, f32::INFINITY] {
+            let mut c = ModelConfig::lamp_s();
+            c.hold_speed = bad;
+            assert!(refused(c, "hold_speed"));
+            let mut c = ModelConfig::lamp_s();
+            c.hold_radius = bad;
+            assert!(refused(c, "hold_radius"));
         }
         let mut c = ModelConfig::lamp_s();
         c.quantizer = QuantizerKind::Fsq;

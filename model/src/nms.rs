@@ -1,5 +1,6 @@
 //! Non-maximum suppression of predicted modes on their endpoints: the one NMS of the project,
-//! and the mixture of two predictors' modes through it.
+//! the mixture of two predictors' modes through it, and the other rules that shape the
+//! served set of modes (route coverage, the hold of a standing agent).
 
 use lamp_shared::AgentPrediction;
 use lamp_shared::limits::{FUTURE_STEPS, MODES};
@@ -96,6 +97,42 @@ pub fn mix_modes(
         out.probs[mode] = p;
     }
     out
+}
+
+/// The hold of a standing agent: the mode of `prediction` that ends nearest `position`
+/// (the agent's current one, in the modes' frame), where it ends within `radius` metres
+/// of it, becomes `position` held for the whole future; its probability stays. Returns
+/// the mode replaced, or `None` (nothing changed) when no mode ends that near, or for a
+/// radius or position that is not finite.
+///
+/// A learned decoder regresses a standing agent's "it stays" mode with some decimetres
+/// of creep; a parked car stays exactly where it is. Only a mode that already ends
+/// within `radius` moves, so the set's other hypotheses (starting off along a lane) are
+/// left as they are.
+pub fn hold_standing(
+    prediction: &mut AgentPrediction,
+    position: [f32; 2],
+    radius: f32,
+) -> Option<usize> {
+    if !(radius.is_finite() && position.iter().all(|v| v.is_finite())) {
+        return None;
+    }
+    let from = |m: &[[f32; 2]; FUTURE_STEPS]| {
+        let end = m[FUTURE_STEPS - 1];
+        (end[0] - position[0]).hypot(end[1] - position[1])
+    };
+    let (nearest, distance) = prediction
+        .modes
+        .iter()
+        .map(from)
+        .enumerate()
+        .filter(|(_, d)| d.is_finite())
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    if distance >= radius {
+        return None;
+    }
+    prediction.modes[nearest] = [position; FUTURE_STEPS];
+    Some(nearest)
 }
 
 /// Distance (metres) under which a mode covers a route: a route of lane following counts
@@ -271,6 +308,39 @@ mod tests {
         }
         p.probs = probs;
         p
+    }
+
+    #[test]
+    fn a_standing_agents_nearest_mode_is_held_where_it_ends_near_enough() {
+        let mut p = straight(
+            3,
+            [0.4, 5.0, -0.9, 12.0, 20.0, 30.0],
+            [0.1, 0.3, 0.2, 0.2, 0.1, 0.1],
+        );
+        let before = p.clone();
+        // Agent at (0.2, 0): the 0.4 m mode ends 0.2 m away, the nearest.
+        assert_eq!(hold_standing(&mut p, [0.2, 0.0], 1.5), Some(0));
+        assert!(p.modes[0].iter().all(|q| *q == [0.2, 0.0]));
+        assert_eq!(p.probs, before.probs);
+        assert_eq!(&p.modes[1..], &before.modes[1..]);
+        // No mode ends within the radius: nothing changes.
+        let mut q = before.clone();
+        assert_eq!(hold_standing(&mut q, [100.0, 0.0], 1.5), None);
+        assert_eq!(q, before);
+        // Bad radius or position: nothing changes.
+        for (at, r) in [
+            ([0.0, 0.0], f32::NAN),
+            ([f32::NAN, 0.0], 1.5),
+            ([0.0, 0.0], -1.0),
+        ] {
+            let mut q = before.clone();
+            assert_eq!(hold_standing(&mut q, at, r), None);
+            assert_eq!(q, before);
+        }
+        // A non-finite mode is never the nearest.
+        let mut q = before.clone();
+        q.modes[0][FUTURE_STEPS - 1] = [f32::NAN, 0.0];
+        assert_eq!(hold_standing(&mut q, [-0.8, 0.0], 1.5), Some(2));
     }
 
     #[test]

@@ -101,7 +101,7 @@ impl ScenePredictor {
     }
 
     /// The same predictor with lane following's modes mixed in at `weight` instead of
-    /// its config's `lane_following_weight` (0: the model's modes alone), or the refusal
+    /// its config's `lane_following_weight` (0: no lane-following mode), or the refusal
     /// of a weight outside [0, 1].
     pub fn with_lane_following_weight(
         mut self,
@@ -474,8 +474,9 @@ impl ScenePredictor {
     /// their `modes`, into `outcomes` (the targets' slots); then, for road vehicles with
     /// a lane at their pose, lane following's modes mixed in at the config's
     /// `lane_following_weight` ([`crate::nms::mix_modes`]) and, with `cover_routes`, its
-    /// uncovered routes given slots ([`crate::nms::cover_routes`]). Targets side by side
-    /// on the rayon pool.
+    /// uncovered routes given slots ([`crate::nms::cover_routes`]); last, for targets
+    /// slower than `hold_speed`, the standing hold ([`crate::nms::hold_standing`]).
+    /// Targets side by side on the rayon pool.
     fn finish(
         &self,
         scene: &Scene,
@@ -526,6 +527,11 @@ impl ScenePredictor {
                             config.cover_routes,
                         );
                     }
+                }
+                if target.speed < config.hold_speed
+                    && let Some((_, now)) = agent.last_valid()
+                {
+                    crate::nms::hold_standing(&mut prediction, [now.x, now.y], config.hold_radius);
                 }
                 (target.slot, TargetOutcome::Predicted(Box::new(prediction)))
             })
@@ -968,6 +974,65 @@ mod tests {
             }
         }
         assert!(taken > 0 && checked > 0, "taken {taken}, checked {checked}");
+    }
+
+    /// The standing hold: a standing target's mode that ends nearest where it stands
+    /// (within `hold_radius`) holds that position; every other mode, every probability
+    /// and every moving target's prediction are the same as without the hold.
+    #[test]
+    fn a_standing_targets_nearest_mode_holds_its_position() {
+        let graph = lamp_map::LaneGraph::default_map();
+        let mut scene = crate::synthetic::lane_graph_scene(&graph, 8);
+        for agent in scene.agents.iter_mut().take(4) {
+            let now = *agent.last_valid().unwrap().1;
+            for state in agent.history.iter_mut() {
+                *state = lamp_shared::AgentState {
+                    vx: 0.0,
+                    vy: 0.0,
+                    valid: true,
+                    ..now
+                };
+            }
+        }
+        let held = ScenePredictor::default_flex().unwrap();
+        let config = held.config().clone();
+        assert!(config.hold_speed > 0.0 && config.hold_radius > 0.0);
+        let mut off = ScenePredictor::default_flex().unwrap();
+        off.model.config.hold_speed = 0.0;
+        let predict = |p: &ScenePredictor| -> Vec<AgentPrediction> {
+            p.predict_targets(&scene, &graph)
+                .unwrap()
+                .into_iter()
+                .map(|o| match o {
+                    TargetOutcome::Predicted(p) => *p,
+                    _ => panic!("not predicted"),
+                })
+                .collect()
+        };
+        let (with, without) = (predict(&held), predict(&off));
+        let mut holds = 0;
+        for ((agent, w), o) in scene.agents.iter().zip(&with).zip(&without) {
+            assert_eq!(w.probs, o.probs, "track {}", agent.track_id);
+            if agent.speed() >= config.hold_speed {
+                assert_eq!(w, o, "moving track {}", agent.track_id);
+                continue;
+            }
+            let (_, now) = agent.last_valid().unwrap();
+            let at = [now.x, now.y];
+            let changed: Vec<usize> = (0..MODES).filter(|&k| w.modes[k] != o.modes[k]).collect();
+            let near = o.modes.iter().any(|m| {
+                let e = m[FUTURE_STEPS - 1];
+                (e[0] - at[0]).hypot(e[1] - at[1]) < config.hold_radius
+            });
+            if near {
+                assert_eq!(changed.len(), 1, "track {}", agent.track_id);
+                assert!(w.modes[changed[0]].iter().all(|p| *p == at));
+                holds += 1;
+            } else {
+                assert!(changed.is_empty(), "track {}", agent.track_id);
+            }
+        }
+        assert!(holds > 0, "no standing target had a mode to hold");
     }
 
     const GOLDEN_TARGETS: usize = 12;
