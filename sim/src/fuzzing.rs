@@ -3,7 +3,7 @@
 //! corpus and every crash found (`sim/tests/fuzz_corpus.rs`).
 
 use crate::av2_parquet::{MAX_SCENARIO_TIME_NS, ReadScenarioError, ScenarioBounds, ScenarioWriter};
-use crate::scenario::NOW_STEP;
+use crate::scenario::{NOW_STEP, Targets};
 use std::path::Path;
 
 /// Reads `data` as a scenario parquet file: it must give a scenario or an error, never
@@ -47,10 +47,14 @@ pub fn check_scenario_parquet(data: &[u8]) {
     let last = scenario.num_timestamps.saturating_sub(1);
     for now in [0, NOW_STEP.min(last), last] {
         let _ = scenario.timestamp_ns(now);
-        if let Ok(scene) = scenario.to_scene(now, 1) {
-            assert!(scene.agents.len() <= lamp_shared::MAX_AGENTS);
+        for targets in [Targets::Scored, Targets::FullTracks] {
+            if let Ok(scene) = scenario.to_scene_for(now, 1, targets) {
+                assert!(scene.agents.len() <= lamp_shared::MAX_AGENTS);
+            }
+            // At most one future per track.
+            let futures = scenario.ground_truth_for(now, targets);
+            assert!(futures.len() <= scenario.tracks.len());
         }
-        let _ = scenario.ground_truth(now);
     }
     // What was read writes back and reads back the same (NaN compared by bits).
     let mut writer = ScenarioWriter::new();
