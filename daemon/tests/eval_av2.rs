@@ -1,6 +1,7 @@
 //! End to end: `lampd eval` on the real Argoverse 2 sample (one scenario with its map),
 //! through the binary, checking the JSON of the table and of the dumped predictions.
 
+use std::ffi::OsStr;
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -18,6 +19,27 @@ fn av2_sample() -> Option<PathBuf> {
     }
 }
 
+/// Runs `lampd eval` with `args`, checks that it succeeded, and returns what it printed.
+fn lampd_eval<I, S>(args: I) -> String
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<OsStr>,
+{
+    let out = Command::new(env!("CARGO_BIN_EXE_lampd"))
+        .arg("eval")
+        .arg("--no-progress")
+        .args(args)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "lampd eval failed: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 fn number(row: &serde_json::Value, key: &str) -> f64 {
     row[key]
         .as_f64()
@@ -31,25 +53,17 @@ fn eval_on_the_real_sample_writes_the_table_and_the_predictions() {
     let json = dir.path().join("table.json");
     let dump = dir.path().join("predictions.json");
     let predictors = ["kinematic", "lane"];
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_lampd"));
-    cmd.arg("eval")
-        .arg("--data")
-        .arg(&data)
-        .arg("--no-progress");
+    let mut args: Vec<&OsStr> = vec![OsStr::new("--data"), data.as_os_str()];
     for p in predictors {
-        cmd.arg("--predictor").arg(p);
+        args.extend([OsStr::new("--predictor"), OsStr::new(p)]);
     }
-    cmd.arg("--json")
-        .arg(&json)
-        .arg("--dump-predictions")
-        .arg(&dump);
-    let out = cmd.output().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "lampd eval failed: {stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    args.extend([
+        OsStr::new("--json"),
+        json.as_os_str(),
+        OsStr::new("--dump-predictions"),
+        dump.as_os_str(),
+    ]);
+    let stdout = lampd_eval(args);
     // The markdown table has the paper's columns and a row per predictor and subset.
     assert!(stdout.contains(
         "| predictor | subset | count | b-minADE6 | b-minFDE6 | minADE6 | minFDE6 | DAC | FR | APD6 | FPD6 | DwF | MR |"
@@ -236,20 +250,16 @@ fn the_ground_truth_row_scores_the_real_future_itself() {
     let Some(data) = av2_sample() else { return };
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("table.json");
-    let out = Command::new(env!("CARGO_BIN_EXE_lampd"))
-        .args(["eval", "--no-progress", "--predictor", "ground-truth"])
-        .args(["--predictor", "lane", "--data"])
-        .arg(&data)
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "lampd eval failed: {stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = lampd_eval([
+        OsStr::new("--predictor"),
+        OsStr::new("ground-truth"),
+        OsStr::new("--predictor"),
+        OsStr::new("lane"),
+        OsStr::new("--data"),
+        data.as_os_str(),
+        OsStr::new("--json"),
+        json.as_os_str(),
+    ]);
     assert!(stdout.contains("| ground-truth | vehicles |"), "{stdout}");
     let table: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
@@ -289,22 +299,20 @@ fn full_tracks_score_every_fully_observed_road_user_besides_the_scored_ones() {
     let run = |targets: &str| -> (serde_json::Value, Vec<serde_json::Value>) {
         let json = dir.path().join(format!("{targets}.json"));
         let dump = dir.path().join(format!("{targets}-predictions.json"));
-        let out = Command::new(env!("CARGO_BIN_EXE_lampd"))
-            .args(["eval", "--no-progress", "--predictor", "kinematic"])
-            .args(["--predictor", "lane", "--targets", targets, "--data"])
-            .arg(&data)
-            .arg("--json")
-            .arg(&json)
-            .arg("--dump-predictions")
-            .arg(&dump)
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success(),
-            "lampd eval failed: {stdout}\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let stdout = lampd_eval([
+            OsStr::new("--predictor"),
+            OsStr::new("kinematic"),
+            OsStr::new("--predictor"),
+            OsStr::new("lane"),
+            OsStr::new("--targets"),
+            OsStr::new(targets),
+            OsStr::new("--data"),
+            data.as_os_str(),
+            OsStr::new("--json"),
+            json.as_os_str(),
+            OsStr::new("--dump-predictions"),
+            dump.as_os_str(),
+        ]);
         assert!(
             stdout.contains(&format!("agents scored: {targets}")),
             "{stdout}"
