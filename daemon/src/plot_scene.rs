@@ -13,11 +13,11 @@ use anyhow::Context;
 use lamp_map::LaneGraph;
 use lamp_metrics::{GroundTruth, accuracy};
 use lamp_shared::{AgentPrediction, Scene};
-use lamp_sim::{Dataset, LoadedScenario, NOW_STEP, track_id_to_u64};
+use lamp_sim::{Dataset, LoadedScenario, NOW_STEP, Targets, track_id_to_u64};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::eval::predictor_for_map;
+use crate::eval::{TargetsArg, predictor_for_map};
 
 /// Arguments of `lampd plot scene`.
 #[derive(Debug, Clone, clap::Args)]
@@ -41,6 +41,11 @@ pub struct PlotSceneArgs {
     /// each model config's; 0 draws no lane-following mode.
     #[arg(long)]
     pub lane_following_weight: Option<f32>,
+    /// Which agents are predicted and drawn with their real future: `scored` (the
+    /// benchmark's) or `full-tracks` (every road user tracked through the whole future,
+    /// parked cars included), as in `lampd eval --targets`.
+    #[arg(long, value_enum, default_value_t = TargetsArg::Scored)]
+    pub targets: TargetsArg,
     /// Output PNG file.
     #[arg(long)]
     pub out: PathBuf,
@@ -74,6 +79,7 @@ struct Panel<'a> {
     predictor: &'a str,
     preds: &'a [AgentPrediction],
     radius: Option<f64>,
+    targets: Targets,
 }
 
 /// The colour of mode `k` of six (blues to teals).
@@ -123,7 +129,7 @@ fn view(panel: &Panel<'_>) -> ((f64, f64), (f64, f64)) {
                     reach(st.x, st.y);
                 }
             }
-            for g in scenario.ground_truth(NOW_STEP) {
+            for g in scenario.ground_truth_for(NOW_STEP, panel.targets) {
                 if Some(g.track_id) == focal_agent.map(|f| f.track_id) {
                     for (p, _) in g.points.iter().zip(g.valid).filter(|(_, v)| *v) {
                         reach(p[0], p[1]);
@@ -233,7 +239,7 @@ where
     area.fill(&WHITE).map_err(err)?;
     let v = view(panel);
     let scenario = &panel.loaded.scenario;
-    let futures = scenario.ground_truth(NOW_STEP);
+    let futures = scenario.ground_truth_for(NOW_STEP, panel.targets);
     let focal = track_id_to_u64(&scenario.focal_track_id);
     // Title: scenario, predictor, and the focal agent's minFDE6 / minADE6.
     let focal_score = panel
@@ -432,7 +438,7 @@ pub fn plot(args: &PlotSceneArgs) -> anyhow::Result<()> {
         .iter()
         .map(|s| {
             s.scenario
-                .to_scene(NOW_STEP, s.entry.map_id)
+                .to_scene_for(NOW_STEP, s.entry.map_id, args.targets.into())
                 .with_context(|| format!("scenario {}", s.entry.scenario_id))
         })
         .collect::<anyhow::Result<_>>()?;
@@ -474,6 +480,7 @@ pub fn plot(args: &PlotSceneArgs) -> anyhow::Result<()> {
             predictor: predictions[k].1,
             preds: &predictions[k].2,
             radius: args.radius,
+            targets: args.targets.into(),
         },
         predictions.len(),
     )
