@@ -222,14 +222,16 @@ pub struct ModelConfig {
     #[serde(default)]
     pub cover_routes: usize,
     /// Standing hold (a departure from the paper, serving only; 0: off): for a target
-    /// slower than this (m/s), the served mode that ends nearest its current position,
-    /// where it ends within `hold_radius` of it, holds that position for the whole
-    /// future ([`crate::nms::hold_standing`]; its probability stays). The decoder's "it
-    /// stays" mode creeps some decimetres; a parked car does not.
+    /// slower than this (m/s), the served mode that ends nearest its current position
+    /// holds that position for the whole future ([`crate::nms::hold_standing`]; its
+    /// probability stays), where it ends within `hold_radius` of it, or wherever it
+    /// ends when the target has stayed within `hold_radius` of its position through its
+    /// whole observed history ([`crate::nms::stood_still`]). The decoder's "it stays"
+    /// mode creeps some decimetres, or is missing; a parked car stays.
     #[serde(default)]
     pub hold_speed: f32,
     /// The standing hold's radius, metres: how near the current position a served mode
-    /// must end to be held.
+    /// must end to be held, and how far a parked target may have strayed from it.
     #[serde(default)]
     pub hold_radius: f32,
     /// Degree of the Bernstein basis that decoded paths (primitives and the residual of

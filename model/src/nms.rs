@@ -2,8 +2,8 @@
 //! the mixture of two predictors' modes through it, and the other rules that shape the
 //! served set of modes (route coverage, the hold of a standing agent).
 
-use lamp_shared::AgentPrediction;
 use lamp_shared::limits::{FUTURE_STEPS, MODES};
+use lamp_shared::{AgentPrediction, AgentState};
 
 /// Greedy NMS: takes modes by decreasing probability, skipping any whose endpoint lies
 /// within `threshold` metres of an endpoint already taken, until `modes` are taken; if
@@ -101,20 +101,19 @@ pub fn mix_modes(
 
 /// The hold of a standing agent: the mode of `prediction` that ends nearest `position`
 /// (the agent's current one, in the modes' frame), where it ends within `radius` metres
-/// of it, becomes `position` held for the whole future; its probability stays. Returns
-/// the mode replaced, or `None` (nothing changed) when no mode ends that near, or for a
-/// radius or position that is not finite.
+/// of it (any distance for an infinite radius), becomes `position` held for the whole
+/// future; its probability stays. Returns the mode replaced, or `None` (nothing changed)
+/// when no mode ends that near, for a NaN radius or for a position that is not finite.
 ///
 /// A learned decoder regresses a standing agent's "it stays" mode with some decimetres
-/// of creep; a parked car stays exactly where it is. Only a mode that already ends
-/// within `radius` moves, so the set's other hypotheses (starting off along a lane) are
-/// left as they are.
+/// of creep; a parked car stays exactly where it is. Only the one mode moves, so the
+/// set's other hypotheses (starting off along a lane) are left as they are.
 pub fn hold_standing(
     prediction: &mut AgentPrediction,
     position: [f32; 2],
     radius: f32,
 ) -> Option<usize> {
-    if !(radius.is_finite() && position.iter().all(|v| v.is_finite())) {
+    if radius.is_nan() || !position.iter().all(|v| v.is_finite()) {
         return None;
     }
     let from = |m: &[[f32; 2]; FUTURE_STEPS]| {
@@ -133,6 +132,18 @@ pub fn hold_standing(
     }
     prediction.modes[nearest] = [position; FUTURE_STEPS];
     Some(nearest)
+}
+
+/// Whether an agent has stayed within `radius` metres of `position` (its current one)
+/// at every valid step of `history`: standing since it was first seen, as a parked car
+/// or one queued since the tracker found it. `false` without a valid step or for a
+/// radius or position that is not finite.
+pub fn stood_still(history: &[AgentState], position: [f32; 2], radius: f32) -> bool {
+    if !(radius.is_finite() && position.iter().all(|v| v.is_finite())) {
+        return false;
+    }
+    let mut valid = history.iter().filter(|s| s.valid).peekable();
+    valid.peek().is_some() && valid.all(|s| (s.x - position[0]).hypot(s.y - position[1]) < radius)
 }
 
 /// Distance (metres) under which a mode covers a route: a route of lane following counts
@@ -327,6 +338,10 @@ mod tests {
         let mut q = before.clone();
         assert_eq!(hold_standing(&mut q, [100.0, 0.0], 1.5), None);
         assert_eq!(q, before);
+        // An infinite radius holds the nearest mode wherever it ends.
+        let mut q = before.clone();
+        assert_eq!(hold_standing(&mut q, [100.0, 0.0], f32::INFINITY), Some(5));
+        assert!(q.modes[5].iter().all(|p| *p == [100.0, 0.0]));
         // Bad radius or position: nothing changes.
         for (at, r) in [
             ([0.0, 0.0], f32::NAN),
@@ -341,6 +356,30 @@ mod tests {
         let mut q = before.clone();
         q.modes[0][FUTURE_STEPS - 1] = [f32::NAN, 0.0];
         assert_eq!(hold_standing(&mut q, [-0.8, 0.0], 1.5), Some(2));
+    }
+
+    #[test]
+    fn an_agent_stood_still_when_every_valid_step_is_near_where_it_is() {
+        let at = |x: f32, y: f32, valid: bool| AgentState {
+            x,
+            y,
+            valid,
+            ..AgentState::default()
+        };
+        let parked = [at(0.2, 0.0, true), at(0.0, 0.3, true), at(0.0, 0.0, true)];
+        assert!(stood_still(&parked, [0.0, 0.0], 1.5));
+        assert!(!stood_still(&parked, [0.0, 0.0], 0.25));
+        // A step far away counts only where it is valid.
+        let arrived = [at(20.0, 0.0, true), at(0.5, 0.0, true), at(0.0, 0.0, true)];
+        assert!(!stood_still(&arrived, [0.0, 0.0], 1.5));
+        let unseen = [at(20.0, 0.0, false), at(0.5, 0.0, true), at(0.0, 0.0, true)];
+        assert!(stood_still(&unseen, [0.0, 0.0], 1.5));
+        // No valid step, or a bad radius or position: not standing.
+        assert!(!stood_still(&[at(0.0, 0.0, false)], [0.0, 0.0], 1.5));
+        assert!(!stood_still(&[], [0.0, 0.0], 1.5));
+        assert!(!stood_still(&parked, [0.0, 0.0], f32::NAN));
+        assert!(!stood_still(&parked, [0.0, 0.0], f32::INFINITY));
+        assert!(!stood_still(&parked, [f32::NAN, 0.0], 1.5));
     }
 
     #[test]

@@ -475,7 +475,10 @@ impl ScenePredictor {
     /// a lane at their pose, lane following's modes mixed in at the config's
     /// `lane_following_weight` ([`crate::nms::mix_modes`]) and, with `cover_routes`, its
     /// uncovered routes given slots ([`crate::nms::cover_routes`]); last, for targets
-    /// slower than `hold_speed`, the standing hold ([`crate::nms::hold_standing`]).
+    /// slower than `hold_speed`, the standing hold ([`crate::nms::hold_standing`]: within
+    /// `hold_radius`, or wherever the nearest mode ends for a target that has stayed
+    /// within `hold_radius` of its position since it was first seen,
+    /// [`crate::nms::stood_still`]).
     /// Targets side by side on the rayon pool.
     fn finish(
         &self,
@@ -531,7 +534,16 @@ impl ScenePredictor {
                 if target.speed < config.hold_speed
                     && let Some((_, now)) = agent.last_valid()
                 {
-                    crate::nms::hold_standing(&mut prediction, [now.x, now.y], config.hold_radius);
+                    let at = [now.x, now.y];
+                    // One that has not left its spot since it was first seen keeps a mode
+                    // that stays, wherever the model's nearest one ends.
+                    let radius = if crate::nms::stood_still(&agent.history, at, config.hold_radius)
+                    {
+                        f32::INFINITY
+                    } else {
+                        config.hold_radius
+                    };
+                    crate::nms::hold_standing(&mut prediction, at, radius);
                 }
                 (target.slot, TargetOutcome::Predicted(Box::new(prediction)))
             })
@@ -976,16 +988,25 @@ mod tests {
         assert!(taken > 0 && checked > 0, "taken {taken}, checked {checked}");
     }
 
-    /// The standing hold: a standing target's mode that ends nearest where it stands
-    /// (within `hold_radius`) holds that position; every other mode, every probability
-    /// and every moving target's prediction are the same as without the hold.
+    /// The standing hold. A target standing since it was first seen (a parked car) has
+    /// the mode that ends nearest where it stands hold that position, wherever it ended;
+    /// one that arrived moving and stopped, only where that mode ends within
+    /// `hold_radius`. Every other mode, every probability and every moving target's
+    /// prediction are the same as without the hold.
     #[test]
     fn a_standing_targets_nearest_mode_holds_its_position() {
         let graph = lamp_map::LaneGraph::default_map();
-        let mut scene = crate::synthetic::lane_graph_scene(&graph, 8);
-        for agent in scene.agents.iter_mut().take(4) {
+        let mut scene = crate::synthetic::lane_graph_scene(&graph, 12);
+        for (i, agent) in scene.agents.iter_mut().take(8).enumerate() {
             let now = *agent.last_valid().unwrap().1;
-            for state in agent.history.iter_mut() {
+            // The first four stand through their whole history; the next four drove
+            // in and have stood for the last second.
+            let from = if i < 4 {
+                0
+            } else {
+                lamp_shared::HISTORY_STEPS - 10
+            };
+            for state in agent.history[from..].iter_mut() {
                 *state = lamp_shared::AgentState {
                     vx: 0.0,
                     vy: 0.0,
@@ -1010,29 +1031,46 @@ mod tests {
                 .collect()
         };
         let (with, without) = (predict(&held), predict(&off));
-        let mut holds = 0;
-        for ((agent, w), o) in scene.agents.iter().zip(&with).zip(&without) {
+        let (mut parked, mut stopped, mut left, mut replaced) = (0, 0, 0, 0);
+        for (i, ((agent, w), o)) in scene.agents.iter().zip(&with).zip(&without).enumerate() {
             assert_eq!(w.probs, o.probs, "track {}", agent.track_id);
             if agent.speed() >= config.hold_speed {
+                assert!(i >= 8);
                 assert_eq!(w, o, "moving track {}", agent.track_id);
                 continue;
             }
             let (_, now) = agent.last_valid().unwrap();
             let at = [now.x, now.y];
             let changed: Vec<usize> = (0..MODES).filter(|&k| w.modes[k] != o.modes[k]).collect();
-            let near = o.modes.iter().any(|m| {
+            let distance = |m: &[[f32; 2]; FUTURE_STEPS]| {
                 let e = m[FUTURE_STEPS - 1];
-                (e[0] - at[0]).hypot(e[1] - at[1]) < config.hold_radius
-            });
-            if near {
-                assert_eq!(changed.len(), 1, "track {}", agent.track_id);
-                assert!(w.modes[changed[0]].iter().all(|p| *p == at));
-                holds += 1;
+                (e[0] - at[0]).hypot(e[1] - at[1])
+            };
+            let nearest = (0..MODES)
+                .min_by(|&a, &b| distance(&o.modes[a]).total_cmp(&distance(&o.modes[b])))
+                .unwrap();
+            if i < 4 || distance(&o.modes[nearest]) < config.hold_radius {
+                // Lane following's mode for a standing car may stand already.
+                assert!(
+                    changed.is_empty() || changed == [nearest],
+                    "track {}",
+                    agent.track_id
+                );
+                assert!(w.modes[nearest].iter().all(|p| *p == at));
+                replaced += changed.len();
+                if i < 4 {
+                    parked += 1;
+                } else {
+                    stopped += 1;
+                }
             } else {
                 assert!(changed.is_empty(), "track {}", agent.track_id);
+                left += 1;
             }
         }
-        assert!(holds > 0, "no standing target had a mode to hold");
+        assert_eq!(parked, 4);
+        assert_eq!(stopped + left, 4, "{stopped} held, {left} left");
+        assert!(replaced > 0, "the hold changed no mode");
     }
 
     const GOLDEN_TARGETS: usize = 12;
