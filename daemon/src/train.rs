@@ -40,7 +40,7 @@ use lamp_model::train::{
     futures_tensor, kmeans,
 };
 use lamp_shared::limits::{FUTURE_STEPS, MODES};
-use lamp_sim::{Dataset, NOW_STEP, Scenario, Split, track_id_to_u64};
+use lamp_sim::{Dataset, NOW_STEP, Scenario, Split, Targets, track_id_to_u64};
 
 /// Arguments of `lampd train`.
 #[derive(Debug, clap::Args)]
@@ -260,6 +260,12 @@ pub struct MixedData {
     /// skipped at it.
     #[serde(default = "default_now_steps")]
     pub now_steps: Vec<usize>,
+    /// Which of its agents are training targets: `"scored"` (the default: the
+    /// benchmark's scored and focal tracks) or `"full-tracks"` (also every other road
+    /// user tracked at the step and through the whole future, parked cars included;
+    /// `lampd eval --targets`).
+    #[serde(default)]
+    pub targets: Targets,
 }
 
 fn one() -> usize {
@@ -393,12 +399,14 @@ impl RunFiles {
 }
 
 /// A scenario as a training scene: the scene at step `now` ([`NOW_STEP`] as evaluated)
-/// and each agent's future (the [`FUTURE_STEPS`] steps after it, where recorded).
+/// and each agent's future (the [`FUTURE_STEPS`] steps after it, where recorded), the
+/// agents that `targets` includes marked for prediction (training targets).
 pub fn scene_sample(
     scenario: &Scenario,
     now: usize,
     map_id: u32,
     map: Arc<lamp_map::LaneGraph>,
+    targets: Targets,
 ) -> anyhow::Result<SceneSample> {
     anyhow::ensure!(
         now + FUTURE_STEPS < scenario.num_timestamps,
@@ -407,7 +415,7 @@ pub fn scene_sample(
         scenario.num_timestamps
     );
     let scene = scenario
-        .to_scene(now, map_id)
+        .to_scene_for(now, map_id, targets)
         .with_context(|| format!("scenario {}", scenario.scenario_id))?;
     let futures = scene
         .agents
@@ -444,14 +452,20 @@ pub fn scene_sample(
 /// Loads the scenarios of `dataset` (at most `max`, 0: all) as training scenes at
 /// [`NOW_STEP`]; scenarios that fail to load are skipped with a warning.
 pub fn load_scenes(dataset: &Dataset, max: usize) -> Vec<SceneSample> {
-    load_scenes_at(dataset, max, &[NOW_STEP])
+    load_scenes_at(dataset, max, &[NOW_STEP], Targets::Scored)
 }
 
 /// [`load_scenes`] with each scenario seen at each step of `nows` (a scene per scenario
-/// and step, scenario by scenario; `max` counts the scenarios that gave a scene). A
+/// and step, scenario by scenario; `max` counts the scenarios that gave a scene), the
+/// agents that `targets` includes marked for prediction. A
 /// scenario that fails to load, or to become a scene at one of the steps, is skipped
 /// there with a warning.
-pub fn load_scenes_at(dataset: &Dataset, max: usize, nows: &[usize]) -> Vec<SceneSample> {
+pub fn load_scenes_at(
+    dataset: &Dataset,
+    max: usize,
+    nows: &[usize],
+    targets: Targets,
+) -> Vec<SceneSample> {
     let mut out = Vec::new();
     let mut taken = 0;
     for item in dataset.iter() {
@@ -472,6 +486,7 @@ pub fn load_scenes_at(dataset: &Dataset, max: usize, nows: &[usize]) -> Vec<Scen
                 now,
                 loaded.entry.map_id,
                 loaded.map.clone(),
+                targets,
             ) {
                 Ok(s) => out.push(s),
                 Err(e) => eprintln!("warning: skipping a scenario at step {now}: {e:#}"),
@@ -712,7 +727,7 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
     let mut train_futures = complete_local_futures(&train_scenes);
     let val_futures = complete_local_futures(&val_scenes);
     for mix in &config.mix {
-        let scenes = load_scenes_at(&mix.dataset()?, 0, &mix.now_steps);
+        let scenes = load_scenes_at(&mix.dataset()?, 0, &mix.now_steps, mix.targets);
         let refs = target_refs(&model_config, &scenes);
         let futures = complete_local_futures(&scenes);
         println!(
@@ -1287,7 +1302,7 @@ mod tests {
         }
         let mix = write("now_steps = [29, 49]").unwrap().mix.remove(0);
         let dataset = mix.dataset().unwrap();
-        let scenes = load_scenes_at(&dataset, 0, &mix.now_steps);
+        let scenes = load_scenes_at(&dataset, 0, &mix.now_steps, mix.targets);
         assert_eq!(scenes.len(), 2);
         let scenario = &dataset.iter().next().unwrap().unwrap().scenario;
         for (scene, now) in scenes.iter().zip([29usize, 49]) {
@@ -1318,8 +1333,26 @@ mod tests {
         let mut short = scenario.clone();
         short.num_timestamps = NOW_STEP + FUTURE_STEPS;
         let map = scenes[0].map.clone();
-        assert!(scene_sample(&short, NOW_STEP, 0, map.clone()).is_err());
-        assert!(scene_sample(&short, 29, 0, map).is_ok());
+        assert!(scene_sample(&short, NOW_STEP, 0, map.clone(), Targets::Scored).is_err());
+        assert!(scene_sample(&short, 29, 0, map, Targets::Scored).is_ok());
+        // Every fully tracked road user as a target: the scored ones and more.
+        assert_eq!(mix.targets, Targets::Scored);
+        let full = write("targets = \"full-tracks\"").unwrap().mix.remove(0);
+        assert_eq!(full.targets, Targets::FullTracks);
+        let more = load_scenes_at(&dataset, 0, &[NOW_STEP], full.targets);
+        let fewer = load_scenes_at(&dataset, 0, &[NOW_STEP], Targets::Scored);
+        let ids = |s: &SceneSample| -> Vec<u64> {
+            s.targets().map(|i| s.scene.agents[i].track_id).collect()
+        };
+        let (more, fewer) = (ids(&more[0]), ids(&fewer[0]));
+        assert!(
+            more.len() > fewer.len(),
+            "{} against {}",
+            more.len(),
+            fewer.len()
+        );
+        assert!(fewer.iter().all(|id| more.contains(id)));
+        assert!(write("targets = \"everyone\"").is_err());
     }
 
     /// The nuScenes windows in the AV2 layout, or `None` (and a note) where they are not.

@@ -153,7 +153,10 @@ impl TrackCategory {
 /// The Argoverse 2 benchmark scores only its scored and focal tracks, a few per
 /// scenario. A small real set scores more agents when every fully observed road user
 /// counts: the parked and far-off vehicles the benchmark leaves out.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
 pub enum Targets {
     /// The scored and focal tracks with a state at the step (the benchmark's agents).
     #[default]
