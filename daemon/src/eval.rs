@@ -74,8 +74,8 @@ pub struct EvalArgs {
     /// focal tracks, or `full-tracks`, those and every other road user (vehicle,
     /// pedestrian, motorcyclist, cyclist, bus) tracked at the current step and through
     /// the whole future, such as parked cars: more agents from a small real set.
-    #[arg(long, value_enum, default_value_t = TargetsArg::Scored)]
-    pub targets: TargetsArg,
+    #[arg(long, value_enum, default_value_t = Targets::Scored)]
+    pub targets: Targets,
     /// Evaluate only the first N scenarios.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -85,24 +85,6 @@ pub struct EvalArgs {
     /// No progress bar.
     #[arg(long)]
     pub no_progress: bool,
-}
-
-/// The agents `lampd eval --targets` scores (lamp-sim's [`Targets`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum TargetsArg {
-    /// The benchmark's scored and focal tracks.
-    Scored,
-    /// Every road user tracked at the current step and through the whole future.
-    FullTracks,
-}
-
-impl From<TargetsArg> for Targets {
-    fn from(t: TargetsArg) -> Targets {
-        match t {
-            TargetsArg::Scored => Targets::Scored,
-            TargetsArg::FullTracks => Targets::FullTracks,
-        }
-    }
 }
 
 /// Counts of scored agents that were not averaged, per predictor.
@@ -447,7 +429,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
     let mut loading = Instant::now();
     for item in dataset.iter() {
         let loaded = item.context("reading a scenario of the data set")?;
-        let targets = Targets::from(args.targets);
+        let targets = args.targets;
         let scene = loaded
             .scenario
             .to_scene_for(NOW_STEP, loaded.entry.map_id, targets)
@@ -509,7 +491,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
     }
     let report = EvalReport {
         dataset: args.data.display().to_string(),
-        targets: Some(Targets::from(args.targets).as_str().to_string()),
+        targets: Some(args.targets.as_str().to_string()),
         rows: evaluated
             .iter()
             .flat_map(|e| e.tally.aggregator.rows(&e.name))
@@ -593,7 +575,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         "{} scenarios of {}, agents scored: {}\n",
         outcome.scenarios,
         outcome.report.dataset,
-        Targets::from(args.targets).as_str()
+        args.targets.as_str()
     );
     print!("{}", outcome.report.to_markdown());
     println!();

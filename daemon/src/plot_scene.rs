@@ -17,7 +17,7 @@ use lamp_sim::{Dataset, LoadedScenario, NOW_STEP, Targets, track_id_to_u64};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::eval::{TargetsArg, predictor_for_map};
+use crate::eval::predictor_for_map;
 
 /// Arguments of `lampd plot scene`.
 #[derive(Debug, Clone, clap::Args)]
@@ -44,8 +44,8 @@ pub struct PlotSceneArgs {
     /// Which agents are predicted and drawn with their real future: `scored` (the
     /// benchmark's) or `full-tracks` (every road user tracked through the whole future,
     /// parked cars included), as in `lampd eval --targets`.
-    #[arg(long, value_enum, default_value_t = TargetsArg::Scored)]
-    pub targets: TargetsArg,
+    #[arg(long, value_enum, default_value_t = Targets::Scored)]
+    pub targets: Targets,
     /// Output PNG file.
     #[arg(long)]
     pub out: PathBuf,
@@ -438,7 +438,7 @@ pub fn plot(args: &PlotSceneArgs) -> anyhow::Result<()> {
         .iter()
         .map(|s| {
             s.scenario
-                .to_scene_for(NOW_STEP, s.entry.map_id, args.targets.into())
+                .to_scene_for(NOW_STEP, s.entry.map_id, args.targets)
                 .with_context(|| format!("scenario {}", s.entry.scenario_id))
         })
         .collect::<anyhow::Result<_>>()?;
@@ -480,7 +480,7 @@ pub fn plot(args: &PlotSceneArgs) -> anyhow::Result<()> {
             predictor: predictions[k].1,
             preds: &predictions[k].2,
             radius: args.radius,
-            targets: args.targets.into(),
+            targets: args.targets,
         },
         predictions.len(),
     )

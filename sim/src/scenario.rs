@@ -153,16 +153,29 @@ impl TrackCategory {
 /// The Argoverse 2 benchmark scores only its scored and focal tracks, a few per
 /// scenario. A small real set scores more agents when every fully observed road user
 /// counts: the parked and far-off vehicles the benchmark leaves out.
+///
+/// The same names serve `lampd eval --targets`, `lampd plot scene --targets` and a
+/// training config's `[[mix]] targets`.
 #[derive(
-    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
 )]
 #[serde(rename_all = "kebab-case")]
 pub enum Targets {
     /// The scored and focal tracks with a state at the step (the benchmark's agents).
     #[default]
     Scored,
-    /// Those, and every other track of a dynamic type ([`ObjectType::is_dynamic`]) with
-    /// a state at the step and at each of the `FUTURE_STEPS` steps after it.
+    /// Those, and every other road user's track (vehicle, pedestrian, motorcyclist,
+    /// cyclist or bus: `ObjectType::is_dynamic`) with a state at the step and at each of
+    /// the 60 future steps after it.
     FullTracks,
 }
 
