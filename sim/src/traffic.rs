@@ -71,7 +71,7 @@ pub struct TrafficConfig {
     pub speed_spread: f64,
     /// Parked vehicles per kilometre of curb: standing for a whole log beside the right
     /// edge of the rightmost vehicle lanes outside junctions, where no other lane is
-    /// ([`TrafficMap::parked_vehicles`]; real recordings are full of them: README,
+    /// ([`TrafficMap::parked_vehicles`]; real recordings are full of them: EXPERIMENTS.md,
     /// "Dense traffic, parked vehicles and the NMS threshold"). They are context, never
     /// scored, and moving traffic passes them. 0: none.
     pub parked_per_km: f64,
