@@ -252,6 +252,12 @@ pub struct ModelConfig {
     /// nearest others by position).
     #[serde(default = "default_scene_neighbours")]
     pub scene_neighbours: usize,
+    /// Scene backbone: most agent tokens among a token's `scene_neighbours` (0: no cap,
+    /// the nearest tokens whatever they are). Past the cap, the next nearest map pieces
+    /// take the agents' places, so a target in a dense real scene (parked cars in rows)
+    /// still sees its lanes as the sparse training scenes taught it to.
+    #[serde(default)]
+    pub scene_agent_neighbours: usize,
     /// Scene backbone: width of the relative-pose embedding of a pair of tokens.
     #[serde(default = "default_relpose_hidden")]
     pub relpose_hidden: usize,
@@ -449,6 +455,7 @@ impl ModelConfig {
             ("primitive_hidden", self.primitive_hidden, 4096),
             ("prior_points", self.prior_points, FUTURE_STEPS),
             ("scene_neighbours", self.scene_neighbours, 256),
+            ("scene_agent_neighbours", self.scene_agent_neighbours, 256),
             ("relpose_hidden", self.relpose_hidden, 1024),
             ("scene_polylines", self.scene_polylines, 8192),
             ("target_context_layers", self.target_context_layers, 64),
@@ -815,6 +822,7 @@ mod tests {
             ("d_model", "d_model = 1000000000"),
             ("n_points", "n_points = 100000"),
             ("scene_neighbours", "scene_neighbours = 1000000"),
+            ("scene_agent_neighbours", "scene_agent_neighbours = 1000000"),
         ] {
             let key = text.split(' ').next().unwrap_or_default();
             let body: String = LAMP_SCENE_TOML

@@ -226,41 +226,23 @@ pub fn featurise_scene(
         f.poses.push(pose);
     }
 
-    // Each token's nearest tokens, itself first.
-    let k = config.scene_neighbours;
-    // Nearest first to the centimetre, then in token order: independent of the world frame.
-    // Rows in parallel on rayon's pool (the one the forward pass runs on).
+    // Each token's nearest tokens, itself first. Rows in parallel on rayon's pool (the one
+    // the forward pass runs on).
     let poses = &f.poses;
-    let rows: Vec<Vec<usize>> = poses
-        .par_iter()
-        .enumerate()
-        .map(|(i, pose)| {
-            let mut order: Vec<(i64, usize)> = poses
-                .iter()
-                .enumerate()
-                .map(|(j, q)| {
-                    let d =
-                        ((q.at[0] - pose.at[0]).powi(2) + (q.at[1] - pose.at[1]).powi(2)).sqrt();
-                    // Itself always first.
-                    (
-                        if j == i {
-                            -1
-                        } else {
-                            (d * 100.0).round() as i64
-                        },
-                        j,
-                    )
-                })
-                .collect();
-            let take = k.min(order.len());
-            if take < order.len() {
-                order.select_nth_unstable(take);
-            }
-            order.truncate(take);
-            order.sort_unstable();
-            order.into_iter().map(|(_, j)| j).collect()
+    let agent_tokens = f.agent_indices.len();
+    let rows: Vec<Vec<usize>> = (0..poses.len())
+        .into_par_iter()
+        .map(|i| {
+            nearest_tokens(
+                poses,
+                i,
+                config.scene_neighbours,
+                agent_tokens,
+                config.scene_agent_neighbours,
+            )
         })
         .collect();
+    let k = config.scene_neighbours;
     for (i, row) in rows.iter().enumerate() {
         for slot in 0..k {
             let (j, invalid) = match row.get(slot) {
@@ -381,6 +363,93 @@ pub struct SceneTensors {
     pub agent_tokens: usize,
     /// Map tokens P (without the empty piece).
     pub map_tokens: usize,
+}
+
+/// The `k` tokens token `i` attends to: itself first, then the others nearest first (to
+/// the centimetre, then in token order, so the choice does not depend on the world
+/// frame). The first `agent_tokens` of `poses` are agents, the rest map pieces. With
+/// `agent_cap` above 0, at most that many of the others are agents while map pieces
+/// remain to take their places; past the map pieces, the next nearest agents fill the
+/// row.
+fn nearest_tokens(
+    poses: &[TokenPose],
+    i: usize,
+    k: usize,
+    agent_tokens: usize,
+    agent_cap: usize,
+) -> Vec<usize> {
+    let Some(pose) = poses.get(i) else {
+        return Vec::new();
+    };
+    let key = |j: usize, q: &TokenPose| {
+        let d = ((q.at[0] - pose.at[0]).powi(2) + (q.at[1] - pose.at[1]).powi(2)).sqrt();
+        ((d * 100.0).round() as i64, j)
+    };
+    // The `take` nearest of `order`, nearest first.
+    let nearest = |mut order: Vec<(i64, usize)>, take: usize| {
+        if take < order.len() {
+            order.select_nth_unstable(take);
+        }
+        order.truncate(take);
+        order.sort_unstable();
+        order
+    };
+    let others = k.saturating_sub(1);
+    let mut row = Vec::with_capacity(k);
+    if k > 0 {
+        row.push(i);
+    }
+    if agent_cap == 0 || agent_cap >= others {
+        let order = poses
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != i)
+            .map(|(j, q)| key(j, q))
+            .collect();
+        row.extend(nearest(order, others).into_iter().map(|(_, j)| j));
+        return row;
+    }
+    let of_kind = |agents: bool| {
+        let order = poses
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != i && (j < agent_tokens) == agents)
+            .map(|(j, q)| key(j, q))
+            .collect();
+        nearest(order, others)
+    };
+    let (agents, pieces) = (of_kind(true), of_kind(false));
+    // Merged nearest first, agents up to the cap; then the agents past it, should the
+    // pieces run out.
+    let (mut a, mut p) = (0, 0);
+    let mut chosen: Vec<(i64, usize)> = Vec::with_capacity(others);
+    while chosen.len() < others {
+        let next_agent = agents.get(a).filter(|_| a < agent_cap);
+        match (next_agent, pieces.get(p)) {
+            (Some(x), Some(y)) if x <= y => {
+                chosen.push(*x);
+                a += 1;
+            }
+            (_, Some(y)) => {
+                chosen.push(*y);
+                p += 1;
+            }
+            (Some(x), None) => {
+                chosen.push(*x);
+                a += 1;
+            }
+            (None, None) => match agents.get(a) {
+                Some(x) => {
+                    chosen.push(*x);
+                    a += 1;
+                }
+                None => break,
+            },
+        }
+    }
+    chosen.sort_unstable();
+    row.extend(chosen.into_iter().map(|(_, j)| j));
+    row
 }
 
 /// Stacks `scenes` into tensors on `device`; `rows` gives the batch's targets in order,
@@ -652,6 +721,35 @@ mod tests {
         );
         assert!(r[2].abs() < 1e-5 && (r[3] + 1.0).abs() < 1e-5, "{r:?}");
         assert!((r[4] - 20f32.sqrt() * s).abs() < 1e-5);
+    }
+
+    #[test]
+    fn a_tokens_neighbours_hold_at_most_the_capped_agents_while_pieces_remain() {
+        // Tokens 0..6 are agents 1 m apart along x from token 0; 6..10 map pieces from
+        // 3.5 m on, 2 m apart.
+        let at = |x: f32| TokenPose {
+            at: [x, 0.0],
+            heading: 0.0,
+        };
+        let mut poses: Vec<TokenPose> = (0..6).map(|j| at(j as f32)).collect();
+        poses.extend((0..4).map(|j| at(3.5 + 2.0 * j as f32)));
+        // No cap: itself, then the nearest whatever they are.
+        assert_eq!(nearest_tokens(&poses, 0, 6, 6, 0), vec![0, 1, 2, 3, 6, 4]);
+        // A cap at or past the others is no cap.
+        assert_eq!(nearest_tokens(&poses, 0, 6, 6, 5), vec![0, 1, 2, 3, 6, 4]);
+        // Two agents at most: the next nearest pieces take the others' places, and the
+        // row stays nearest first.
+        assert_eq!(nearest_tokens(&poses, 0, 6, 6, 2), vec![0, 1, 2, 6, 7, 8]);
+        // A piece's own row caps the agents too.
+        assert_eq!(nearest_tokens(&poses, 6, 5, 6, 1), vec![6, 3, 7, 8, 9]);
+        // Past the pieces, the agents beyond the cap fill the row (nearest first).
+        assert_eq!(
+            nearest_tokens(&poses, 0, 8, 6, 2),
+            vec![0, 1, 2, 3, 6, 7, 8, 9]
+        );
+        // Fewer tokens than asked for: all of them, itself first.
+        assert_eq!(nearest_tokens(&poses[..3], 2, 6, 3, 1), vec![2, 1, 0]);
+        assert!(nearest_tokens(&poses, 10, 6, 6, 2).is_empty());
     }
 
     #[test]
