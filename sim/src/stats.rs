@@ -6,8 +6,8 @@
 //! headways, free-flow speeds by lane type, speeds and turning speeds in junctions, how
 //! far scored vehicles travel in the 6 s future, lane changes, how often vehicles stand,
 //! and the tracker's noise (position and heading jitter, velocity against the positions'
-//! own differences). [`DatasetStats::summary`] gives percentiles; [`compare_markdown`]
-//! prints two data sets side by side.
+//! own differences). [`DatasetStats::summary`] gives percentiles; [`stats_markdown`]
+//! prints one data set, or several side by side.
 //!
 //! Kinematics are taken from the tracks' states as recorded (positions, headings,
 //! velocities at 10 Hz), over steps where a track is observed at every step a
@@ -487,84 +487,102 @@ fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
-/// Two data sets' statistics side by side, as markdown: per quantity, samples, p10,
-/// median, p90 and mean of each; then the shares and rates.
-pub fn compare_markdown(names: [&str; 2], stats: [&mut DatasetStats; 2]) -> String {
-    let [a, b] = stats;
-    let mut out = format!(
-        "| quantity | unit | {0} n | {0} p10 / p50 / p90 | {0} mean | {1} n | {1} p10 / p50 / p90 | {1} mean |\n|---|---|---:|---:|---:|---:|---:|---:|\n",
-        names[0], names[1]
-    );
-    let cell = |s: Option<Summary>| match s {
-        Some(s) => format!(
-            "{} | {:.2} / {:.2} / {:.2} | {:.2}",
-            s.n, s.p10, s.p50, s.p90, s.mean
-        ),
-        None => "0 | - | -".to_string(),
-    };
-    for q in Quantity::ALL {
+/// Data sets' statistics side by side (one column group per set, `names[i]` naming
+/// `stats[i]`), as markdown: per quantity, samples, p10, median, p90 and mean of each;
+/// then the shares and rates. Names past the sets are ignored; sets past the names are
+/// named by their place.
+pub fn stats_markdown(names: &[&str], stats: &mut [DatasetStats]) -> String {
+    let names: Vec<String> = (0..stats.len())
+        .map(|i| {
+            names
+                .get(i)
+                .map_or_else(|| format!("set {}", i + 1), |n| n.to_string())
+        })
+        .collect();
+    let mut out = String::from("| quantity | unit |");
+    for name in &names {
         out.push_str(&format!(
-            "| {} | {} | {} | {} |\n",
-            q.name(),
-            q.unit(),
-            cell(a.summary(q)),
-            cell(b.summary(q))
+            " {name} n | {name} p10 / p50 / p90 | {name} mean |"
         ));
     }
-    let (ra, rb) = (a.rates(), b.rates());
-    out.push_str(&format!(
-        "\n| share or rate | {} | {} |\n|---|---:|---:|\n",
-        names[0], names[1]
-    ));
-    let rows: [(&str, f64, f64); 5] = [
-        (
-            "vehicle steps standing (< 0.5 m/s)",
-            ra.standing_step_share,
-            rb.standing_step_share,
+    out.push_str("\n|---|---|");
+    out.push_str(&"---:|---:|---:|".repeat(names.len()));
+    out.push('\n');
+    let cell = |s: Option<Summary>| match s {
+        Some(s) => format!(
+            " {} | {:.2} / {:.2} / {:.2} | {:.2} |",
+            s.n, s.p10, s.p50, s.p90, s.mean
         ),
-        (
-            "full vehicle tracks standing (< 1 m in 11 s)",
-            ra.standing_track_share,
-            rb.standing_track_share,
-        ),
-        (
-            "scored vehicles travelling < 2 m in 6 s",
-            ra.scored_under_2m_share,
-            rb.scored_under_2m_share,
-        ),
-        (
-            "scored vehicles travelling >= 30 m in 6 s",
-            ra.scored_over_30m_share,
-            rb.scored_over_30m_share,
-        ),
-        (
-            "lane changes per moving vehicle-minute",
-            ra.lane_changes_per_minute,
-            rb.lane_changes_per_minute,
-        ),
-    ];
-    for (name, x, y) in rows {
-        out.push_str(&format!("| {name} | {x:.3} | {y:.3} |\n"));
+        None => " 0 | - | - |".to_string(),
+    };
+    for q in Quantity::ALL {
+        out.push_str(&format!("| {} | {} |", q.name(), q.unit()));
+        for s in stats.iter_mut() {
+            out.push_str(&cell(s.summary(q)));
+        }
+        out.push('\n');
     }
-    let mut types: Vec<&str> = ra
-        .type_shares
-        .keys()
-        .chain(rb.type_shares.keys())
-        .copied()
+    let rates: Vec<Rates> = stats.iter().map(|s| s.rates()).collect();
+    out.push_str("\n| share or rate |");
+    for name in &names {
+        out.push_str(&format!(" {name} |"));
+    }
+    out.push_str("\n|---|");
+    out.push_str(&"---:|".repeat(names.len()));
+    out.push('\n');
+    let mut row = |name: &str, values: Vec<String>| {
+        out.push_str(&format!("| {name} |"));
+        for v in values {
+            out.push_str(&format!(" {v} |"));
+        }
+        out.push('\n');
+    };
+    let share = |f: fn(&Rates) -> f64| -> Vec<String> {
+        rates.iter().map(|r| format!("{:.3}", f(r))).collect()
+    };
+    row(
+        "vehicle steps standing (< 0.5 m/s)",
+        share(|r| r.standing_step_share),
+    );
+    row(
+        "full vehicle tracks standing (< 1 m in 11 s)",
+        share(|r| r.standing_track_share),
+    );
+    row(
+        "scored vehicles travelling < 2 m in 6 s",
+        share(|r| r.scored_under_2m_share),
+    );
+    row(
+        "scored vehicles travelling >= 30 m in 6 s",
+        share(|r| r.scored_over_30m_share),
+    );
+    row(
+        "lane changes per moving vehicle-minute",
+        share(|r| r.lane_changes_per_minute),
+    );
+    let mut types: Vec<&str> = rates
+        .iter()
+        .flat_map(|r| r.type_shares.keys().copied())
         .collect();
     types.sort_unstable();
     types.dedup();
     for t in types {
-        out.push_str(&format!(
-            "| share of tracks: {t} | {:.3} | {:.3} |\n",
-            ra.type_shares.get(t).copied().unwrap_or(0.0),
-            rb.type_shares.get(t).copied().unwrap_or(0.0)
-        ));
+        row(
+            &format!("share of tracks: {t}"),
+            rates
+                .iter()
+                .map(|r| format!("{:.3}", r.type_shares.get(t).copied().unwrap_or(0.0)))
+                .collect(),
+        );
     }
-    out.push_str(&format!(
-        "| scenarios read | {} | {} |\n| vehicle tracks | {} | {} |\n",
-        a.scenarios, b.scenarios, ra.vehicle_tracks, rb.vehicle_tracks
-    ));
+    row(
+        "scenarios read",
+        stats.iter().map(|s| s.scenarios.to_string()).collect(),
+    );
+    row(
+        "vehicle tracks",
+        rates.iter().map(|r| r.vehicle_tracks.to_string()).collect(),
+    );
     out
 }
 
@@ -624,10 +642,20 @@ mod tests {
         assert!((rates.standing_track_share - 0.5).abs() < 1e-9);
         assert!((rates.scored_over_30m_share - 0.5).abs() < 1e-9);
         assert!((rates.scored_under_2m_share - 0.5).abs() < 1e-9);
-        let text = compare_markdown(["x", "y"], [&mut stats.clone(), &mut stats]);
+        let text = stats_markdown(&["x", "y"], &mut [stats.clone(), stats.clone()]);
         assert!(
             text.contains("| scored vehicle 6 s travel | m | 2 |"),
             "{text}"
         );
+        assert!(text.contains("| quantity | unit | x n |") && text.contains(" y mean |"));
+        assert!(text.contains("| vehicle tracks | 2 | 2 |"), "{text}");
+        // One set: its columns alone, no empty second set.
+        let alone = stats_markdown(&["x"], &mut [stats]);
+        assert!(alone.contains("| vehicle tracks | 2 |\n"), "{alone}");
+        assert!(
+            alone.contains("| share or rate | x |\n|---|---:|\n"),
+            "{alone}"
+        );
+        assert!(!alone.contains(" y "));
     }
 }

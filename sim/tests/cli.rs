@@ -18,7 +18,7 @@ fn help_lists_every_subcommand() {
     let out = lamp_sim().arg("--help").output().unwrap();
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    for sub in ["dataset", "publish", "plan"] {
+    for sub in ["dataset", "publish", "plan", "stats"] {
         assert!(text.contains(sub), "--help does not list {sub}: {text}");
     }
 }
@@ -123,4 +123,114 @@ fn every_shipped_dataset_config_writes_a_set_and_parked_vehicles_stay_unscored()
             "{name}: {parked} parked tracks"
         );
     }
+}
+
+/// The real Argoverse 2 forecasting sample, or `None` (with a message) when it is missing.
+fn av2_sample() -> Option<std::path::PathBuf> {
+    let dir =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/av2/forecasting");
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!(
+            "skipping: the real Argoverse 2 sample is not at {}",
+            dir.display()
+        );
+        None
+    }
+}
+
+#[test]
+fn stats_prints_synthetic_and_real_traffic_side_by_side_and_plots_them() {
+    let Some(real) = av2_sample() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let synthetic = dir.path().join("synthetic");
+    let made = lamp_sim()
+        .args([
+            "dataset",
+            "--scenarios",
+            "6",
+            "--seed",
+            "11",
+            "--quiet",
+            "--out",
+        ])
+        .arg(&synthetic)
+        .output()
+        .unwrap();
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let png = dir.path().join("stats.png");
+    let out = lamp_sim()
+        .args(["stats", "--data"])
+        .arg(&synthetic)
+        .arg("--against")
+        .arg(&real)
+        .args(["--names", "synthetic,real", "--plot"])
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.starts_with("| quantity | unit | synthetic n | synthetic p10 / p50 / p90 |"),
+        "{text}"
+    );
+    assert!(
+        text.contains("| real n | real p10 / p50 / p90 | real mean |"),
+        "{text}"
+    );
+    // Each set's own figures: 6 synthetic scenarios, the one real one (32 vehicle
+    // tracks, 1,774 observed vehicle speeds).
+    assert!(text.contains("| scenarios read | 6 | 1 |"), "{text}");
+    let speed = text
+        .lines()
+        .find(|l| l.starts_with("| vehicle speed | m/s |"))
+        .unwrap_or_default();
+    let cells: Vec<&str> = speed.split('|').map(str::trim).collect();
+    assert_eq!(cells.len(), 10, "{speed}");
+    assert_eq!(cells[6], "1774", "{speed}");
+    assert_ne!(cells[3], "0", "{speed}");
+    assert_ne!(cells[4], cells[7], "{speed}");
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(
+        bytes.starts_with(b"\x89PNG") && bytes.len() > 20_000,
+        "{}",
+        bytes.len()
+    );
+
+    // One set alone: its columns only.
+    let alone = lamp_sim()
+        .args(["stats", "--data"])
+        .arg(&real)
+        .output()
+        .unwrap();
+    assert!(
+        alone.status.success(),
+        "{}",
+        String::from_utf8_lossy(&alone.stderr)
+    );
+    let alone = String::from_utf8_lossy(&alone.stdout);
+    assert!(alone.contains("| scenarios read | 1 |\n"), "{alone}");
+    assert!(!alone.contains(" - n |"), "{alone}");
+
+    // A folder that holds no data set is refused, named.
+    let missing = dir.path().join("nothing-here");
+    let out = lamp_sim()
+        .args(["stats", "--data"])
+        .arg(&synthetic)
+        .arg("--against")
+        .arg(&missing)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("nothing-here"), "{err}");
 }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use lamp_sim::Dataset;
-use lamp_sim::stats::{DatasetStats, Quantity, compare_markdown};
+use lamp_sim::stats::{DatasetStats, Quantity, stats_markdown};
 use plotters::prelude::*;
 
 /// The font embedded for labels (DejaVu Sans, Bitstream Vera licence, see
@@ -46,32 +46,35 @@ fn folder_name(p: &Path) -> String {
 
 /// Runs `lamp-sim stats`.
 pub fn run(args: StatsArgs) -> anyhow::Result<()> {
-    let mut a = open(&args.data, args.limit)?;
-    let (mut b, b_name) = match &args.against {
-        Some(p) => (open(p, args.limit)?, folder_name(p)),
-        None => (DatasetStats::default(), "-".to_string()),
-    };
-    let names = [
-        args.names
-            .first()
-            .cloned()
-            .unwrap_or_else(|| folder_name(&args.data)),
-        args.names.get(1).cloned().unwrap_or(b_name),
-    ];
-    print!(
-        "{}",
-        compare_markdown([&names[0], &names[1]], [&mut a, &mut b])
-    );
+    let folders: Vec<&Path> = std::iter::once(args.data.as_path())
+        .chain(args.against.as_deref())
+        .collect();
+    let mut stats = Vec::with_capacity(folders.len());
+    for folder in &folders {
+        stats.push(open(folder, args.limit)?);
+    }
+    let names: Vec<String> = folders
+        .iter()
+        .enumerate()
+        .map(|(i, folder)| {
+            args.names
+                .get(i)
+                .cloned()
+                .unwrap_or_else(|| folder_name(folder))
+        })
+        .collect();
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
+    print!("{}", stats_markdown(&names, &mut stats));
     if let Some(out) = &args.plot {
-        plot(out, [&names[0], &names[1]], [&a, &b])?;
+        plot(out, &names, &stats)?;
         println!("wrote {}", out.display());
     }
     Ok(())
 }
 
-/// Histograms of every quantity with samples, the two data sets overlaid (shares of
-/// each one's samples per bin, so sets of different sizes compare).
-fn plot(out: &Path, names: [&str; 2], stats: [&DatasetStats; 2]) -> anyhow::Result<()> {
+/// Histograms of every quantity with samples, the data sets (one or two) overlaid (shares
+/// of each one's samples per bin, so sets of different sizes compare).
+fn plot(out: &Path, names: &[&str], stats: &[DatasetStats]) -> anyhow::Result<()> {
     let err = |e: DrawingAreaErrorKind<_>| anyhow::anyhow!("drawing {}: {e}", out.display());
     plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
         .map_err(|_| anyhow::anyhow!("the embedded font is not a valid TrueType font"))?;
@@ -112,7 +115,7 @@ fn plot(out: &Path, names: [&str; 2], stats: [&DatasetStats; 2]) -> anyhow::Resu
             let n = v.len().max(1) as f64;
             h.iter().map(|c| c / n).collect()
         };
-        let hs = [hist(stats[0]), hist(stats[1])];
+        let hs: Vec<Vec<f64>> = stats.iter().map(hist).collect();
         let top = hs.iter().flatten().copied().fold(0.0, f64::max).max(1e-3) * 1.1;
         let mut chart = ChartBuilder::on(area)
             .caption(format!("{} ({})", q.name(), q.unit()), ("sans-serif", 16))
@@ -141,11 +144,17 @@ fn plot(out: &Path, names: [&str; 2], stats: [&DatasetStats; 2]) -> anyhow::Resu
                 })
                 .collect();
             chart
-                .draw_series(LineSeries::new(pts, colours[k].stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    pts,
+                    colours[k % colours.len()].stroke_width(2),
+                ))
                 .map_err(err)?
-                .label(names[k])
+                .label(names.get(k).copied().unwrap_or("-"))
                 .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 16, y)], colours[k].stroke_width(2))
+                    PathElement::new(
+                        vec![(x, y), (x + 16, y)],
+                        colours[k % colours.len()].stroke_width(2),
+                    )
                 });
         }
         chart
