@@ -22,6 +22,8 @@
 //! assert!(predictor.is_ok());
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod allocator;
 pub mod bench_infer;
 pub mod bench_ipc;
