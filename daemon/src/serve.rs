@@ -69,7 +69,7 @@ pub struct ServeArgs {
     /// Inference worker threads, 0 for inline ([serve] workers).
     #[arg(long)]
     pub workers: Option<usize>,
-    /// Predictor name ([predictor] name).
+    /// Predictor name (the config's `[predictor] name`).
     #[arg(long)]
     pub predictor: Option<String>,
     /// Heartbeat period in ms ([serve] heartbeat_ms).

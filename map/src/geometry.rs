@@ -128,7 +128,7 @@ pub fn resample_spacing(points: &[Point2<f64>], spacing: f64) -> Vec<Point2<f64>
     out
 }
 
-/// Projection of a point onto a segment `a`-`b`: (parameter t in [0,1], squared distance).
+/// Projection of a point onto a segment `a`-`b`: (parameter t in `[0, 1]`, squared distance).
 pub fn project_on_segment(p: &Point2<f64>, a: &Point2<f64>, b: &Point2<f64>) -> (f64, f64) {
     let ab = b - a;
     let len2 = ab.norm_squared();

@@ -97,7 +97,7 @@ pub struct AgentMetrics {
 
 /// Computes every metric of one scored agent from its forecast, its ground truth and,
 /// where a map is there, the feasibility of its modes (see
-/// [`crate::feasibility`] for how that is judged).
+/// [`crate::feasibility`](mod@crate::feasibility) for how that is judged).
 pub fn agent_metrics(
     modes: &Modes,
     probs: &[f32; MODES],

@@ -3,11 +3,11 @@
 //!
 //! For each scored agent, a forecast of [`MODES`](lamp_shared::MODES) = 6 trajectories
 //! ([`Modes`]) of 60 points with probabilities is scored against its [`GroundTruth`]:
-//! - [`accuracy`]: minADE6, minFDE6 (best mode k* by final displacement), miss (> 2 m),
+//! - [`accuracy`](mod@accuracy): minADE6, minFDE6 (best mode k* by final displacement), miss (> 2 m),
 //!   brier-minADE6 and brier-minFDE6 (`+ (1 - p_k*)^2`). Probabilities that do not sum
 //!   to 1 are normalised first ([`normalised_probs`]). Ground truth with gaps: ADE over
 //!   the valid steps, FDE at the last valid step.
-//! - [`diversity`]: APD6 and FPD6; [`diversity_within_feasible`]: DwF.
+//! - [`diversity`](mod@diversity): APD6 and FPD6; [`diversity_within_feasible`]: DwF.
 //! - [`Feasibility`]: per mode, DAC (every point in the drivable area) and FR (DAC plus
 //!   the lane rules), judged against a lane graph.
 //!

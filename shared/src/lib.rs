@@ -6,7 +6,7 @@
 //!   [`SceneStatus`], [`AgentStatus`], [`AgentType`].
 //! - [`service`]: the service names under a configurable namespace ([`ServiceNames`]) and
 //!   the cross-process clock [`monotonic_ns`].
-//! - [`validate`]: a snapshot (in shared memory: each field read once through raw
+//! - [`validate`](mod@validate): a snapshot (in shared memory: each field read once through raw
 //!   pointers, [`Validator::validate_shared`]) into a checked [`Scene`] plus per-target statuses,
 //!   or a precise [`SceneError`]; no byte pattern panics it.
 //! - [`scene`]: the checked plain types every crate past validation works with: the

@@ -3,7 +3,8 @@
 //! Every type is `#[repr(C)]`, holds only integers, floats and arrays of them (no Rust
 //! enum, no `bool`), so every byte pattern is a valid value and reading a sample another
 //! process wrote can never be undefined behaviour. Codes (agent type, statuses) are raw
-//! integers; convert them with [`AgentType::from_code`], [`AgentStatus::from_code`] and
+//! integers; convert them with
+//! [`AgentType::from_code`](crate::scene::AgentType::from_code), [`AgentStatus::from_code`] and
 //! [`SceneStatus::from_code`]. The `type_name` of each type carries a layout version:
 //! a daemon and a client built from different layouts refuse each other when they open
 //! the service (`IncompatibleTypes`) instead of misreading memory.
@@ -155,7 +156,7 @@ impl WireState {
 pub struct WireAgent {
     /// Tracker id, unique within a scene.
     pub track_id: u64,
-    /// [`AgentType`] code.
+    /// [`AgentType`](crate::scene::AgentType) code.
     pub agent_type: u8,
     /// 1 when the daemon should predict this agent; any non-zero value means yes.
     pub predict: u8,
