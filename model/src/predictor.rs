@@ -228,10 +228,13 @@ impl ScenePredictor {
         scene: &Scene,
         map: &(dyn MapContext + Sync),
     ) -> Result<(Vec<TargetOutcome>, StageTimes), OutputError> {
-        match self.model.config.backbone {
+        // On a thread of rayon's pool (the calling thread, when it is one), so that the
+        // many small parallel ops of a scene start as work stolen within the pool, not
+        // each as a job handed in from outside and waited for.
+        rayon::scope(|_| match self.model.config.backbone {
             Backbone::Target => self.predict_per_target(scene, map),
             Backbone::Scene => self.predict_scene(scene, map),
-        }
+        })
     }
 
     /// The per-target backbone: each target's own features, encoded target by target.
