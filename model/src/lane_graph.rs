@@ -823,6 +823,29 @@ mod tests {
         assert!((off[FUTURE_STEPS - 1][1] - bending[FUTURE_STEPS - 1][1]).abs() < 1e-3);
     }
 
+    #[test]
+    fn a_selection_is_aligned_exactly_as_those_intentions_among_all_of_them() {
+        let graph = LaneGraph::default_map();
+        let agent = agent_on_lane(&graph, 0, 1);
+        let (_, last) = agent.last_valid().unwrap();
+        let frame = AgentFrame::of_state(last);
+        // Short and long paths, straight and bending: the routes reach as far as the
+        // longest of them whichever are selected.
+        let mut paths = Vec::new();
+        for speed in [1.5f32, 4.0, 9.0, 16.0, 30.0] {
+            for curvature in [0.0f32, 0.01, -0.02] {
+                paths.extend(arc(speed, curvature));
+            }
+        }
+        let shared = SharedIntentions::new(paths);
+        let all = lane_aligned_intentions(&graph, &frame, AgentType::Vehicle, &shared);
+        for which in [vec![0usize, 1, 2], vec![4, 0], vec![14, 3], vec![2]] {
+            let selected =
+                lane_aligned_selection(&graph, &frame, AgentType::Vehicle, &shared, &which);
+            assert!(selected == all.subset(&which), "{which:?}");
+        }
+    }
+
     fn to_point(p: [f32; 2]) -> Point2<f64> {
         Point2::new(p[0] as f64, p[1] as f64)
     }
