@@ -1,6 +1,7 @@
-//! Elementary functions for the serving hot loop of the Frenet refinement
-//! ([`crate::basis::FrenetRows::refine`]): branch-free and free of libm calls, so that a
-//! loop over an array of them vectorises, and within a few float ulps of the standard
+//! Elementary functions for the serving hot loops (the Frenet refinement,
+//! [`crate::basis::FrenetRows::refine`]; attention's softmax; the per-target distances of
+//! NMS and the selector's spacing): branch-free and free of libm calls, so that a loop
+//! over an array of them vectorises, and within a few float ulps of the standard
 //! library's.
 
 /// ln 2 in two parts: n * LN2_HI is exact for |n| < 2^12.
@@ -64,6 +65,14 @@ pub(crate) fn exp_fast(x: f32) -> f32 {
     p * scale
 }
 
+/// The length of (dx, dy), as `dx.hypot(dy)` within an ulp, without libm's call: for
+/// differences of agent-frame or world-frame points (a map is within 1e7 m), whose
+/// squares cannot overflow.
+#[inline(always)]
+pub(crate) fn length(dx: f32, dy: f32) -> f32 {
+    (dx * dx + dy * dy).sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -104,6 +113,20 @@ mod tests {
         }
         assert_eq!(exp_fast(0.0), 1.0);
         assert!(exp_fast(-1e9) < 1e-37 && exp_fast(1e9) > 1e38);
+    }
+
+    #[test]
+    fn the_length_is_hypot() {
+        for (dx, dy) in [
+            (0.0f32, 0.0f32),
+            (3.0, -4.0),
+            (1e-3, 2e-4),
+            (-2.5e7, 1.0e7),
+            (0.1, 123.456),
+        ] {
+            let (a, b) = (length(dx, dy), dx.hypot(dy));
+            assert!((a - b).abs() <= b * 2.0 * f32::EPSILON, "{dx} {dy}: {a} vs {b}");
+        }
     }
 
     #[test]

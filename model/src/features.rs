@@ -206,7 +206,7 @@ impl TargetIntentions {
         let mut previous = [0.0f32; 2];
         for p in path {
             let (dx, dy) = (p[0] - previous[0], p[1] - previous[1]);
-            let d = dx.hypot(dy);
+            let d = crate::fast_math::length(dx, dy);
             if d > 1e-3 {
                 direction = [dx / d, dy / d];
             }
@@ -511,8 +511,7 @@ pub fn travelled(path: &[[f32; 2]]) -> [f32; FUTURE_STEPS] {
     let mut previous = [0.0f32; 2];
     for (o, p) in out.iter_mut().zip(path) {
         let (dx, dy) = (p[0] - previous[0], p[1] - previous[1]);
-        // Agent-frame metres: no overflow, so no need for libm's slower `hypot`.
-        s += (dx * dx + dy * dy).sqrt();
+        s += crate::fast_math::length(dx, dy);
         *o = s;
         previous = *p;
     }

@@ -942,7 +942,7 @@ fn spaced_top(logits: Tensor<2>, endpoints: Tensor<2>, l: usize, spacing: f32) -
             let e = end(i);
             let near = taken.iter().any(|&j| {
                 let f = end(j);
-                (e[0] - f[0]).hypot(e[1] - f[1]) < spacing
+                crate::fast_math::length(e[0] - f[0], e[1] - f[1]) < spacing
             });
             if near { skipped.push(i) } else { taken.push(i) }
         }

@@ -175,7 +175,7 @@ fn most_redundant(prediction: &AgentPrediction, placed: &[bool; MODES]) -> Optio
                 }
             };
             let (a, b) = (end(i), end(j));
-            let d = (a[0] - b[0]).hypot(a[1] - b[1]);
+            let d = crate::fast_math::length(a[0] - b[0], a[1] - b[1]);
             let closer = best.is_none_or(|(nearest, slot)| {
                 d < nearest
                     || (d == nearest && prediction.probs[candidate] < prediction.probs[slot])
@@ -218,7 +218,7 @@ pub fn cover_routes(
     let near_path = |point: &[f32; 2], path: &[[f32; 2]; FUTURE_STEPS]| {
         path[FUTURE_STEPS / 2..]
             .iter()
-            .any(|q| (q[0] - point[0]).hypot(q[1] - point[1]) < COVER_DISTANCE)
+            .any(|q| crate::fast_math::length(q[0] - point[0], q[1] - point[1]) < COVER_DISTANCE)
     };
     let covers = |a: &[[f32; 2]; FUTURE_STEPS], b: &[[f32; 2]; FUTURE_STEPS]| {
         near_path(&a[last], b) || near_path(&b[last], a)

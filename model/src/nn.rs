@@ -168,7 +168,11 @@ fn head_attention(
         }
         let mut sum = 0.0f32;
         for (j, x) in values.iter_mut().enumerate() {
-            *x = if ignored(j) { 0.0 } else { (*x - max).exp() };
+            *x = if ignored(j) {
+                0.0
+            } else {
+                crate::fast_math::exp_fast(*x - max)
+            };
             sum += *x;
         }
         let norm = if sum > 0.0 { 1.0 / sum } else { 0.0 };
