@@ -125,7 +125,10 @@ mod tests {
             (0.1, 123.456),
         ] {
             let (a, b) = (length(dx, dy), dx.hypot(dy));
-            assert!((a - b).abs() <= b * 2.0 * f32::EPSILON, "{dx} {dy}: {a} vs {b}");
+            assert!(
+                (a - b).abs() <= b * 2.0 * f32::EPSILON,
+                "{dx} {dy}: {a} vs {b}"
+            );
         }
     }
 

@@ -118,7 +118,7 @@ pub fn hold_standing(
     }
     let from = |m: &[[f32; 2]; FUTURE_STEPS]| {
         let end = m[FUTURE_STEPS - 1];
-        (end[0] - position[0]).hypot(end[1] - position[1])
+        crate::fast_math::length(end[0] - position[0], end[1] - position[1])
     };
     let (nearest, distance) = prediction
         .modes
@@ -143,7 +143,8 @@ pub fn stood_still(history: &[AgentState], position: [f32; 2], radius: f32) -> b
         return false;
     }
     let mut valid = history.iter().filter(|s| s.valid).peekable();
-    valid.peek().is_some() && valid.all(|s| (s.x - position[0]).hypot(s.y - position[1]) < radius)
+    valid.peek().is_some()
+        && valid.all(|s| crate::fast_math::length(s.x - position[0], s.y - position[1]) < radius)
 }
 
 /// Distance (metres) under which a mode covers a route: a route of lane following counts

@@ -424,27 +424,18 @@ fn nearest_tokens(
     let (mut a, mut p) = (0, 0);
     let mut chosen: Vec<(i64, usize)> = Vec::with_capacity(others);
     while chosen.len() < others {
-        let next_agent = agents.get(a).filter(|_| a < agent_cap);
-        match (next_agent, pieces.get(p)) {
-            (Some(x), Some(y)) if x <= y => {
-                chosen.push(*x);
-                a += 1;
-            }
-            (_, Some(y)) => {
-                chosen.push(*y);
-                p += 1;
-            }
-            (Some(x), None) => {
-                chosen.push(*x);
-                a += 1;
-            }
-            (None, None) => match agents.get(a) {
-                Some(x) => {
-                    chosen.push(*x);
-                    a += 1;
-                }
-                None => break,
-            },
+        let take_agent = match (agents.get(a), pieces.get(p)) {
+            (Some(x), Some(y)) => a < agent_cap && x <= y,
+            (Some(_), None) => true,
+            (None, Some(_)) => false,
+            (None, None) => break,
+        };
+        if take_agent {
+            chosen.push(agents[a]);
+            a += 1;
+        } else {
+            chosen.push(pieces[p]);
+            p += 1;
         }
     }
     chosen.sort_unstable();

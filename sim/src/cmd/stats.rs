@@ -131,8 +131,10 @@ fn plot(out: &Path, names: &[&str], stats: &[DatasetStats]) -> anyhow::Result<()
             .label_style(("sans-serif", 11))
             .draw()
             .map_err(err)?;
-        for (k, h) in hs.iter().enumerate() {
-            if stats[k].samples(q).is_empty() {
+        for (((h, s), &name), &colour) in
+            hs.iter().zip(stats).zip(names).zip(colours.iter().cycle())
+        {
+            if s.samples(q).is_empty() {
                 continue;
             }
             let pts: Vec<(f64, f64)> = h
@@ -144,17 +146,11 @@ fn plot(out: &Path, names: &[&str], stats: &[DatasetStats]) -> anyhow::Result<()
                 })
                 .collect();
             chart
-                .draw_series(LineSeries::new(
-                    pts,
-                    colours[k % colours.len()].stroke_width(2),
-                ))
+                .draw_series(LineSeries::new(pts, colour.stroke_width(2)))
                 .map_err(err)?
-                .label(names.get(k).copied().unwrap_or("-"))
+                .label(name)
                 .legend(move |(x, y)| {
-                    PathElement::new(
-                        vec![(x, y), (x + 16, y)],
-                        colours[k % colours.len()].stroke_width(2),
-                    )
+                    PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(2))
                 });
         }
         chart
