@@ -4,13 +4,15 @@
 //! when a live daemon already serves the namespace, creates and holds every service of
 //! the namespace, and then loops (on a WaitSet in event mode, spinning in busy-poll
 //! mode):
-//! 1. takes every scene delivered on `<ns>/scene`, keeps the newest (the older ones are
-//!    counted as dropped), and validates it while it still holds the sample, reading
+//! 1. takes every scene delivered on `<ns>/scene`, keeps the newest of each publisher
+//!    (the older ones of the same publisher are counted as dropped; one publisher never
+//!    loses a scene to another's), and validates it while it still holds the sample, reading
 //!    each field once through raw pointers (time
 //!    order per publisher, capture times ahead of its clock refused);
 //! 2. answers a bad scene itself (a set with the scene status and no agents), and hands a
-//!    good one to the inference workers over a crossbeam slot of one: a scene still
-//!    waiting there when a newer one comes is dropped and counted (newest wins). With
+//!    good one to the inference workers over a crossbeam queue holding one waiting scene
+//!    per publisher: a scene still waiting there when a newer one of its publisher comes
+//!    is dropped and counted (newest wins, for each publisher). With
 //!    `workers = 0` it predicts inline;
 //! 3. validates requests on `<ns>/predict` and hands them to the workers over a bounded
 //!    queue ([`REQUEST_QUEUE`]); a request that finds the queue full is answered at once
@@ -331,8 +333,18 @@ impl Shared {
 #[derive(Default)]
 struct Job {
     received_ns: u64,
+    /// The publisher it came from (iceoryx2's id of the sending port): a job waiting for
+    /// a worker is replaced only by a newer one of the same publisher.
+    source: u128,
     validated: Validated,
 }
+
+/// A scene as the IPC thread holds it between receiving and validating.
+type SceneSample = iceoryx2::sample::Sample<ipc::Service, SceneSnapshot, ()>;
+
+/// Most scene samples the daemon's subscriber holds at once (the scene service's
+/// `subscriber_max_borrowed_samples`).
+const SCENE_BORROWED: usize = 2;
 
 /// A request as the IPC thread holds it until its answer is sent.
 type ActiveRequest =
@@ -690,7 +702,7 @@ fn create_services(
         .max_publishers(ipc.max_scene_publishers)
         .max_subscribers(2)
         .subscriber_max_buffer_size(ipc.scene_queue)
-        .subscriber_max_borrowed_samples(2)
+        .subscriber_max_borrowed_samples(SCENE_BORROWED)
         .history_size(0)
         .enable_safe_overflow(true)
         .max_nodes(ipc.max_nodes)
@@ -1068,7 +1080,8 @@ pub fn serve_with(
     });
 
     // Workers.
-    let (job_tx, job_rx) = crossbeam_channel::bounded::<Box<Job>>(1);
+    // One waiting scene per publisher at most (`IpcLoop::hand_over`).
+    let (job_tx, job_rx) = crossbeam_channel::bounded::<Box<Job>>(config.ipc.max_scene_publishers);
     let (recycle_tx, recycle_rx) = crossbeam_channel::unbounded::<Box<Job>>();
     let (request_tx, request_rx) = crossbeam_channel::bounded::<Box<RequestJob>>(REQUEST_QUEUE);
     // Unbounded, but never holds more than the requests handed over.
@@ -1121,6 +1134,8 @@ pub fn serve_with(
         job_rx,
         recycle_rx,
         spare_job: None,
+        held_scenes: Vec::with_capacity(SCENE_BORROWED),
+        waiting_jobs: Vec::with_capacity(config.ipc.max_scene_publishers + 1),
         request_tx,
         answer_rx,
         pending: Vec::new(),
@@ -1260,6 +1275,12 @@ struct IpcLoop<'c> {
     job_rx: Receiver<Box<Job>>,
     recycle_rx: Receiver<Box<Job>>,
     spare_job: Option<Box<Job>>,
+    /// The newest scene of each publisher received in this call of `take_scenes`, in
+    /// the order received (kept here so that a call allocates nothing).
+    held_scenes: Vec<SceneSample>,
+    /// The jobs waiting for a worker, while `hand_over` sorts them (kept, as above).
+    #[allow(clippy::vec_box)]
+    waiting_jobs: Vec<Box<Job>>,
     /// Requests handed to the workers.
     request_tx: Sender<Box<RequestJob>>,
     /// Their answers, back from the workers.
@@ -1437,32 +1458,38 @@ impl IpcLoop<'_> {
             .fetch_add(1, Ordering::Relaxed);
     }
 
-    /// Takes every delivered scene, answers the newest; true when there was one.
+    /// Takes every delivered scene and answers the newest of each publisher; true when
+    /// there was one.
+    ///
+    /// Under load the newest wins, for each publisher alone: a scene is dropped only for
+    /// a newer one of its own publisher, so one publisher never starves another whose
+    /// scenes happen to arrive just before its own. The subscriber may hold only
+    /// [`SCENE_BORROWED`] samples, so when that many publishers' scenes are held, the
+    /// one received first is answered before the next is taken.
     fn take_scenes(&mut self) -> bool {
-        let mut newest = None;
+        let mut held = std::mem::take(&mut self.held_scenes);
+        let mut any = false;
         loop {
+            if held.len() == SCENE_BORROWED {
+                let first = held.remove(0);
+                self.answer_scene(first);
+            }
             match self.services.scene.receive() {
                 Ok(Some(sample)) => {
+                    any = true;
                     self.shared
                         .counters
                         .scenes_received
                         .fetch_add(1, Ordering::Relaxed);
-                    if let Some(older) = newest.replace(sample) {
-                        self.shared
-                            .counters
-                            .scenes_dropped
-                            .fetch_add(1, Ordering::Relaxed);
-                        // A dropped scene is never validated: its publisher and
-                        // sequence number are read here, once each.
-                        let source = older.header().publisher_id().value();
-                        let shared: *const SceneSnapshot = older.payload();
-                        // SAFETY: the sample is held; one volatile read of a plain u64
-                        // inside it (any bit pattern is a valid u64).
-                        let sequence = unsafe {
-                            std::ptr::read_volatile(std::ptr::addr_of!((*shared).header.sequence))
-                        };
-                        self.count_missed(source, sequence);
+                    let source = sample.header().publisher_id().value();
+                    if let Some(i) = held
+                        .iter()
+                        .position(|h| h.header().publisher_id().value() == source)
+                    {
+                        let older = held.remove(i);
+                        self.drop_unread(&older);
                     }
+                    held.push(sample);
                 }
                 Ok(None) => break,
                 Err(e) => {
@@ -1474,9 +1501,33 @@ impl IpcLoop<'_> {
                 }
             }
         }
-        let Some(sample) = newest else {
-            return false;
-        };
+        for sample in held.drain(..) {
+            self.answer_scene(sample);
+        }
+        self.held_scenes = held;
+        any
+    }
+
+    /// Counts a scene dropped for a newer one of its publisher, and the scenes of that
+    /// publisher missed before it. A dropped scene is never validated: its publisher and
+    /// sequence number are read here, once each.
+    fn drop_unread(&mut self, older: &SceneSample) {
+        self.shared
+            .counters
+            .scenes_dropped
+            .fetch_add(1, Ordering::Relaxed);
+        let source = older.header().publisher_id().value();
+        let shared: *const SceneSnapshot = older.payload();
+        // SAFETY: the sample is held; one volatile read of a plain u64 inside it (any
+        // bit pattern is a valid u64).
+        let sequence =
+            unsafe { std::ptr::read_volatile(std::ptr::addr_of!((*shared).header.sequence)) };
+        self.count_missed(source, sequence);
+    }
+
+    /// Validates one received scene and answers it: refused at once, predicted inline
+    /// (`workers = 0`), or handed to the workers.
+    fn answer_scene(&mut self, sample: SceneSample) {
         let received_ns = monotonic_ns();
         // Time order is kept per publisher: iceoryx2's id of the sending port (a
         // restarted publisher has a new one).
@@ -1496,6 +1547,7 @@ impl IpcLoop<'_> {
             .or_else(|| self.recycle_rx.try_recv().ok())
             .unwrap_or_default();
         job.received_ns = received_ns;
+        job.source = stamp.source;
         // SAFETY: the sample is held (mapped, not released) during validation.
         let validation = unsafe {
             self.stream.validate_shared(
@@ -1542,28 +1594,41 @@ impl IpcLoop<'_> {
             }
             Ok(()) => self.hand_over(job),
         }
-        true
     }
 
-    /// Puts a job in the slot; a job still waiting there is dropped (newest wins).
+    /// Puts a job in the queue for the workers. Newest wins, for each publisher alone: a
+    /// job of the same publisher still waiting is dropped, so a busy worker answers every
+    /// publisher's newest scene in turn and no publisher starves another.
     fn hand_over(&mut self, job: Box<Job>) {
-        let mut job = job;
-        loop {
-            match self.job_tx.try_send(job) {
-                Ok(()) => return,
-                Err(TrySendError::Full(back)) => {
-                    job = back;
-                    if let Ok(stale) = self.job_rx.try_recv() {
-                        self.shared
-                            .counters
-                            .scenes_dropped
-                            .fetch_add(1, Ordering::Relaxed);
-                        drop(stale);
-                    }
-                }
-                Err(TrySendError::Disconnected(_)) => return,
+        // The IPC thread is the only sender: what it takes out here, it puts back.
+        let mut waiting = std::mem::take(&mut self.waiting_jobs);
+        while let Ok(queued) = self.job_rx.try_recv() {
+            waiting.push(queued);
+        }
+        if let Some(i) = waiting.iter().position(|w| w.source == job.source) {
+            let stale = waiting.remove(i);
+            self.drop_job(stale);
+        }
+        waiting.push(job);
+        for queued in waiting.drain(..) {
+            match self.job_tx.try_send(queued) {
+                Ok(()) => {}
+                // More publishers waiting than the queue holds (a restarted publisher
+                // has a new id while its old scene may still wait): dropped, counted.
+                Err(TrySendError::Full(back)) => self.drop_job(back),
+                Err(TrySendError::Disconnected(_)) => {}
             }
         }
+        self.waiting_jobs = waiting;
+    }
+
+    /// Counts a waiting job dropped for a newer one; its buffers are kept for reuse.
+    fn drop_job(&mut self, stale: Box<Job>) {
+        self.shared
+            .counters
+            .scenes_dropped
+            .fetch_add(1, Ordering::Relaxed);
+        self.spare_job.get_or_insert(stale);
     }
 
     fn count_published(&self, result: anyhow::Result<()>, received_ns: u64, sequence: u64) {
@@ -2174,6 +2239,104 @@ mod tests {
         stop.store(true, Ordering::Relaxed);
         handle.join().unwrap().unwrap();
         remove_shm(&config);
+    }
+
+    /// Two publishers numbering alike send scenes while the predictor is held at the
+    /// gate: each one's newest scene is answered, and neither starves the other. With
+    /// `workers = 0` the IPC thread itself is held, so the scenes wait together in the
+    /// subscriber's queue; with a worker, they wait in the workers' queue one by one.
+    fn each_publisher_has_its_newest_scene_answered_while_the_predictor_is_busy(workers: usize) {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, &format!("fair{workers}"), workers);
+        let gate = Arc::new(Gate::default());
+        let g = gate.clone();
+        let factory: PredictorFactory =
+            Arc::new(move || Ok(Box::new(Gated { gate: g.clone() }) as Box<dyn Predictor>));
+        let (stop, handle) = start(&config, factory);
+        let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
+        let (held, a, b) = (
+            lamp.scene_publisher().unwrap(),
+            lamp.scene_publisher().unwrap(),
+            lamp.scene_publisher().unwrap(),
+        );
+        // A reader for each publisher's answer, so that waiting for one releases
+        // nothing the other waits for.
+        let (reader_a, reader_b) = (
+            lamp.prediction_reader().unwrap(),
+            lamp.prediction_reader().unwrap(),
+        );
+        let mut status = lamp.status_reader().unwrap();
+        let mut w = held.loan().unwrap();
+        w.set_header(1, monotonic_ns(), 0);
+        w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
+            synthetic::fill_history(0, 5.0, h)
+        })
+        .unwrap();
+        w.publish().unwrap();
+        {
+            let state = lock(&gate.state);
+            let (state, _) = gate
+                .changed
+                .wait_timeout_while(state, WAIT, |s| s.0 < 1)
+                .unwrap();
+            assert_eq!(state.0, 1, "the gated scene never reached the predictor");
+        }
+        // With a worker, each scene is taken in (and handed over) before the next comes.
+        let mut taken = |n: u64| {
+            if workers == 0 {
+                return;
+            }
+            let mut beat = 0;
+            loop {
+                let s = status.wait_newer(beat, WAIT).unwrap();
+                if s.scenes_received >= n {
+                    return;
+                }
+                beat = s.heartbeat;
+            }
+        };
+        publish(&a, 1, false);
+        taken(2);
+        let b1 = publish(&b, 1, false);
+        taken(3);
+        let a2 = publish(&a, 2, false);
+        taken(4);
+        {
+            let mut state = lock(&gate.state);
+            state.1 = true;
+            gate.changed.notify_all();
+        }
+        let set = reader_b.wait_for(b1, WAIT).unwrap();
+        assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+        drop(set);
+        let set = reader_a.wait_for(a2, WAIT).unwrap();
+        assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+        drop(set);
+        // Every scene is answered or counted dropped. A worker's queue drops A's first
+        // scene for its second. The IPC thread drops it only if iceoryx2 hands it both of
+        // A's before B's (it drains one publisher's connection at a time), and otherwise
+        // answers it, holding two samples at most.
+        let s = status.wait_newer(0, WAIT).unwrap();
+        let s = status.wait_newer(s.heartbeat, WAIT).unwrap();
+        assert_eq!(s.scenes_received, 4, "{s:?}");
+        assert_eq!(s.sets_published + s.scenes_dropped, 4, "{s:?}");
+        if workers > 0 {
+            assert_eq!(s.scenes_dropped, 1, "{s:?}");
+        }
+        drop((status, reader_a, reader_b, held, a, b, lamp));
+        stop.store(true, Ordering::SeqCst);
+        handle.join().unwrap().unwrap();
+        remove_shm(&config);
+    }
+
+    #[test]
+    fn each_publisher_has_its_newest_scene_answered_while_the_ipc_thread_predicts() {
+        each_publisher_has_its_newest_scene_answered_while_the_predictor_is_busy(0);
+    }
+
+    #[test]
+    fn each_publisher_has_its_newest_scene_answered_while_the_worker_predicts() {
+        each_publisher_has_its_newest_scene_answered_while_the_predictor_is_busy(1);
     }
 
     #[test]
