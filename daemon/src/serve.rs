@@ -1275,8 +1275,8 @@ struct IpcLoop<'c> {
     job_rx: Receiver<Box<Job>>,
     recycle_rx: Receiver<Box<Job>>,
     spare_job: Option<Box<Job>>,
-    /// The newest scene of each publisher received in this call of `take_scenes`, in
-    /// the order received (kept here so that a call allocates nothing).
+    /// The newest scene of each publisher received in this call of `take_scenes`, in the
+    /// order its publisher was first heard from (kept here so that a call allocates nothing).
     held_scenes: Vec<SceneSample>,
     /// The jobs waiting for a worker, while `hand_over` sorts them (kept, as above).
     #[allow(clippy::vec_box)]
@@ -1482,14 +1482,17 @@ impl IpcLoop<'_> {
                         .scenes_received
                         .fetch_add(1, Ordering::Relaxed);
                     let source = sample.header().publisher_id().value();
-                    if let Some(i) = held
+                    // A newer scene of a held publisher takes its place in line.
+                    match held
                         .iter()
                         .position(|h| h.header().publisher_id().value() == source)
                     {
-                        let older = held.remove(i);
-                        self.drop_unread(&older);
+                        Some(i) => {
+                            let older = std::mem::replace(&mut held[i], sample);
+                            self.drop_unread(&older);
+                        }
+                        None => held.push(sample),
                     }
-                    held.push(sample);
                 }
                 Ok(None) => break,
                 Err(e) => {
@@ -1597,19 +1600,24 @@ impl IpcLoop<'_> {
     }
 
     /// Puts a job in the queue for the workers. Newest wins, for each publisher alone: a
-    /// job of the same publisher still waiting is dropped, so a busy worker answers every
-    /// publisher's newest scene in turn and no publisher starves another.
+    /// job of the same publisher still waiting is dropped and the new one takes its place
+    /// in line, so a busy worker answers every publisher's newest scene in turn and no
+    /// publisher starves another.
     fn hand_over(&mut self, job: Box<Job>) {
         // The IPC thread is the only sender: what it takes out here, it puts back.
         let mut waiting = std::mem::take(&mut self.waiting_jobs);
         while let Ok(queued) = self.job_rx.try_recv() {
             waiting.push(queued);
         }
-        if let Some(i) = waiting.iter().position(|w| w.source == job.source) {
-            let stale = waiting.remove(i);
-            self.drop_job(stale);
+        // A newer scene takes the waiting one's place in line, so a publisher that sends
+        // often does not lose its turn to the others.
+        match waiting.iter().position(|w| w.source == job.source) {
+            Some(i) => {
+                let stale = std::mem::replace(&mut waiting[i], job);
+                self.drop_job(stale);
+            }
+            None => waiting.push(job),
         }
-        waiting.push(job);
         for queued in waiting.drain(..) {
             match self.job_tx.try_send(queued) {
                 Ok(()) => {}

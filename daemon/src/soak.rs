@@ -1,4 +1,5 @@
-//! `lampd soak`: runs `lampd serve`, one `lamp-sim publish` and two `lamp-sim plan`
+//! `lampd soak`: runs `lampd serve`, one `lamp-sim publish` (or `--publishers N` of them
+//! sending alike at once, to show that none starves another) and two `lamp-sim plan`
 //! processes for minutes in a private namespace, samples resident memory
 //! (`/proc/<pid>/status` VmRSS) and the daemon's heartbeat over time, and reports dropped
 //! scenes, publish-to-prediction latency percentiles and memory growth.
@@ -36,9 +37,13 @@ pub struct SoakArgs {
     /// Agents per scene.
     #[arg(long)]
     pub agents: Option<usize>,
-    /// Scenes per second.
+    /// Scenes per second (each publisher's).
     #[arg(long)]
     pub rate: Option<f64>,
+    /// Synthetic publishers sending alike at the same time (1 to 16; not with --chaos):
+    /// the report says how many of each one's scenes the planners saw answered.
+    #[arg(long)]
+    pub publishers: Option<usize>,
     /// Predictor of the daemon (its own default when not given).
     #[arg(long)]
     pub predictor: Option<String>,
@@ -91,8 +96,10 @@ pub struct SoakConfig {
     pub minutes: f64,
     /// Agents per scene.
     pub agents: usize,
-    /// Scenes per second.
+    /// Scenes per second, each publisher's.
     pub rate_hz: f64,
+    /// Synthetic publishers (1 to [`MAX_SOAK_PUBLISHERS`]).
+    pub publishers: usize,
     /// Predictor name ("" for the daemon's default).
     pub predictor: String,
     /// Seconds between memory samples.
@@ -113,6 +120,7 @@ impl Default for SoakConfig {
             minutes: 10.0,
             agents: 64,
             rate_hz: 10.0,
+            publishers: 1,
             predictor: String::new(),
             sample_s: 10.0,
             target_every: 0,
@@ -122,6 +130,9 @@ impl Default for SoakConfig {
         }
     }
 }
+
+/// Most synthetic publishers a soak runs.
+pub const MAX_SOAK_PUBLISHERS: usize = 16;
 
 #[derive(Debug, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -134,6 +145,7 @@ struct SoakFile {
 struct Sample {
     t_s: f64,
     lampd_rss_kib: u64,
+    /// The first publisher's.
     publisher_rss_kib: u64,
     planner1_rss_kib: u64,
     planner2_rss_kib: u64,
@@ -249,6 +261,9 @@ pub fn run(args: SoakArgs) -> anyhow::Result<()> {
     if let Some(v) = args.rate {
         config.rate_hz = v;
     }
+    if let Some(v) = args.publishers {
+        config.publishers = v;
+    }
     if let Some(v) = &args.predictor {
         config.predictor = v.clone();
     }
@@ -269,6 +284,15 @@ pub fn run(args: SoakArgs) -> anyhow::Result<()> {
     }
     if !(config.minutes > 0.0 && config.rate_hz > 0.0 && config.sample_s > 0.0) {
         bail!("soak: minutes, rate and sample_s must be positive");
+    }
+    if !(1..=MAX_SOAK_PUBLISHERS).contains(&config.publishers) {
+        bail!(
+            "soak: publishers = {} is not 1 to {MAX_SOAK_PUBLISHERS}",
+            config.publishers
+        );
+    }
+    if args.chaos && config.publishers > 1 {
+        bail!("soak: --chaos runs one publisher (its accounting follows one stream)");
     }
     let lampd = std::env::current_exe().context("locating lampd")?;
     let sim = lampd.with_file_name("lamp-sim");
@@ -415,30 +439,42 @@ fn soak(
         seconds.to_string(),
         "--json".to_string(),
     ]);
-    let publisher = spawn(sim, &pub_args)?;
+    let mut publishers = Vec::new();
+    for _ in 0..config.publishers {
+        publishers.push(Some(spawn(sim, &pub_args)?));
+    }
+    let publisher_pids: Vec<u32> = publishers.iter().flatten().map(Child::id).collect();
     let pids = [
         children.0[0].id(),
-        publisher.id(),
+        publisher_pids[0],
         planner1.id(),
         planner2.id(),
     ];
     println!(
-        "soak: {:.1} min, {} agents at {} Hz; lampd pid {}, publisher {}, planners {} {}",
-        config.minutes, config.agents, config.rate_hz, pids[0], pids[1], pids[2], pids[3]
+        "soak: {:.1} min, {} agents at {} Hz from {} publisher(s); lampd pid {}, publishers {:?}, planners {} {}",
+        config.minutes,
+        config.agents,
+        config.rate_hz,
+        config.publishers,
+        pids[0],
+        publisher_pids,
+        pids[2],
+        pids[3]
     );
     let start = Instant::now();
     let mut samples: Vec<Sample> = Vec::new();
     let mut next = Duration::from_secs_f64(1.0_f64.min(config.sample_s));
-    let mut publisher = Some(publisher);
-    let mut publisher_out = String::new();
+    let mut publisher_outs = vec![String::new(); publishers.len()];
     loop {
-        let done = publisher
-            .as_mut()
-            .is_some_and(|p| matches!(p.try_wait(), Ok(Some(_))));
-        if done && let Some(p) = publisher.take() {
-            publisher_out = finish(p, Duration::from_secs(5));
+        for (publisher, out) in publishers.iter_mut().zip(publisher_outs.iter_mut()) {
+            let done = publisher
+                .as_mut()
+                .is_some_and(|p| matches!(p.try_wait(), Ok(Some(_))));
+            if done && let Some(p) = publisher.take() {
+                *out = finish(p, Duration::from_secs(5));
+            }
         }
-        if publisher.is_none() {
+        if publishers.iter().all(Option::is_none) {
             break;
         }
         if start.elapsed() >= next {
@@ -468,7 +504,7 @@ fn soak(
             next += Duration::from_secs_f64(config.sample_s);
         }
         if start.elapsed().as_secs_f64() > seconds + 120.0 {
-            bail!("the publisher did not finish in time");
+            bail!("a publisher did not finish in time");
         }
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -479,7 +515,12 @@ fn soak(
     signal(&planner2, libc::SIGTERM);
     let plan1 = last_json(&finish(planner1, Duration::from_secs(10)));
     let plan2 = last_json(&finish(planner2, Duration::from_secs(10)));
-    let published = last_json(&publisher_out);
+    let published: Vec<Option<serde_json::Value>> =
+        publisher_outs.iter().map(|o| last_json(o)).collect();
+    let published_total = published
+        .iter()
+        .map(|p| p.as_ref().and_then(|p| p["published"].as_u64()))
+        .sum::<Option<u64>>();
     let lampd_end = vm_rss_kib(pids[0]);
     if let Some(d) = children.0.first() {
         signal(d, libc::SIGTERM);
@@ -498,8 +539,10 @@ fn soak(
         "minutes": config.minutes,
         "agents": config.agents,
         "rate_hz": config.rate_hz,
+        "publishers": config.publishers,
         "predictor": if config.predictor.is_empty() { "default" } else { config.predictor.as_str() },
-        "published": get(&published, "published"),
+        "published": published_total,
+        "published_each": published.iter().map(|p| get(p, "published")).collect::<Vec<_>>(),
         "daemon_scenes_received": final_status.map(|s| s.scenes_received),
         "daemon_scenes_dropped": final_status.map(|s| s.scenes_dropped),
         "daemon_scenes_missed": final_status.map(|s| s.scenes_missed),
@@ -538,6 +581,9 @@ fn soak(
             p["p999_us"],
             p["max_us"]
         );
+        if config.publishers > 1 {
+            println!("    answers per publisher: {}", answers_per_publisher(p));
+        }
     }
     println!(
         "  lampd resident memory: {} KiB after warm-up, {} KiB at the end ({:+} KiB)",
@@ -552,6 +598,31 @@ fn soak(
     Ok(())
 }
 
+/// A planner summary's answers per publisher (its `streams`), fewest first, as
+/// `count (dropped d)` each: one far below the others is a publisher starved.
+fn answers_per_publisher(planner: &serde_json::Value) -> String {
+    let mut streams: Vec<(u64, u64)> = planner["streams"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|s| {
+            (
+                s["count"].as_u64().unwrap_or(0),
+                s["dropped"].as_u64().unwrap_or(0),
+            )
+        })
+        .collect();
+    streams.sort_unstable();
+    if streams.is_empty() {
+        return "none".to_string();
+    }
+    streams
+        .iter()
+        .map(|(count, dropped)| format!("{count} (dropped {dropped})"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -564,11 +635,21 @@ mod tests {
         assert_eq!(f.soak.sample_s, SoakConfig::default().sample_s);
         let f: SoakFile = toml::from_str("[soak]\nseed = 9\nchaos_every_s = 5.0\n").unwrap();
         assert_eq!((f.soak.seed, f.soak.chaos_every_s), (9, 5.0));
+        assert_eq!(f.soak.publishers, 1);
+        let f: SoakFile = toml::from_str("[soak]\npublishers = 3\n").unwrap();
+        assert_eq!(f.soak.publishers, 3);
         assert!(toml::from_str::<SoakFile>("[soak]\nminuts = 2.0\n").is_err());
         assert!(vm_rss_kib(std::process::id()) > 0);
         assert_eq!(
             last_json("x\n{\"a\": 1}\nnot json\n").unwrap()["a"],
             serde_json::json!(1)
         );
+        let planner = serde_json::json!({"streams": [
+            {"count": 30, "dropped": 1}, {"count": 0, "dropped": 0}]});
+        assert_eq!(
+            answers_per_publisher(&planner),
+            "0 (dropped 0), 30 (dropped 1)"
+        );
+        assert_eq!(answers_per_publisher(&serde_json::json!({})), "none");
     }
 }

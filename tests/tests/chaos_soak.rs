@@ -1,4 +1,4 @@
-//! `lampd soak --chaos` end to end: the real `lampd`, `lamp-sim publish` and two
+//! `lampd soak` end to end, with `--chaos` and with several publishers: the real `lampd`, `lamp-sim publish` and two
 //! `lamp-sim plan` processes (build them first: `cargo build -p lamp-daemon -p
 //! lamp-sim`), killed with SIGKILL at seeded random moments and restarted, the
 //! publisher's fault flags on, in the test's own namespace. Every scene published must be
@@ -80,4 +80,90 @@ fn a_chaos_soak_accounts_for_every_scene_and_survives_every_kind_of_restart() {
     assert_eq!(n(&report["planner_errors"]), 0, "{}", out.stdout);
     assert!(n(&report["planner_sets"]) > 0, "{}", out.stdout);
     assert_eq!(report["daemon_clean_exit"], true, "{}", out.stdout);
+}
+
+/// `lampd soak --publishers 3`: three synthetic publishers numbering their scenes alike
+/// send at once; both planners see answers to every one of them, read right, and the
+/// report counts each publisher's scenes. Only counts are asserted.
+#[test]
+fn a_soak_with_three_publishers_answers_every_one_of_them() {
+    let ns = Namespace::new("soak_publishers");
+    let json = ns.root().join("soak.json");
+    let json_arg = json.display().to_string();
+    let out = run_lampd(
+        &ns,
+        "soak",
+        &[
+            "--publishers",
+            "3",
+            "--minutes",
+            "0.1",
+            "--agents",
+            "16",
+            "--rate",
+            "10",
+            "--predictor",
+            "kinematic",
+            "--sample-s",
+            "1",
+            "--json",
+            &json_arg,
+        ],
+        Duration::from_secs(300),
+    )
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "soak failed\n{}\n{}",
+        out.stdout,
+        out.stderr
+    );
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["publishers"], 3, "{}", out.stdout);
+    let each: Vec<u64> = report["published_each"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p.as_u64().unwrap())
+        .collect();
+    assert_eq!(each.len(), 3, "{}", out.stdout);
+    assert!(each.iter().all(|&p| p > 0), "{}", out.stdout);
+    assert_eq!(
+        report["published"],
+        each.iter().sum::<u64>(),
+        "{}",
+        out.stdout
+    );
+    for planner in report["planners"].as_array().unwrap() {
+        assert_eq!(planner["errors"], 0, "{}", out.stdout);
+        assert_eq!(planner["publishers"], 3, "{}", out.stdout);
+        for stream in planner["streams"].as_array().unwrap() {
+            assert!(stream["count"].as_u64().unwrap() > 0, "{}", out.stdout);
+        }
+    }
+    assert!(
+        out.stdout.contains("answers per publisher:"),
+        "{}",
+        out.stdout
+    );
+}
+
+/// `--chaos` follows one stream: more publishers are refused, by name, before anything
+/// starts.
+#[test]
+fn a_chaos_soak_with_more_than_one_publisher_is_refused() {
+    let ns = Namespace::new("soak_chaos_publishers");
+    let out = run_lampd(
+        &ns,
+        "soak",
+        &["--chaos", "--publishers", "2", "--minutes", "0.1"],
+        Duration::from_secs(60),
+    )
+    .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        out.stderr.contains("--chaos runs one publisher"),
+        "{}",
+        out.stderr
+    );
 }
