@@ -2113,6 +2113,25 @@ mod tests {
         changed: std::sync::Condvar,
     }
 
+    impl Gate {
+        /// How many wait at the gate, once `n` do or after [`WAIT`].
+        fn wait_for_held(&self, n: usize) -> usize {
+            let state = lock(&self.state);
+            let (state, _) = self
+                .changed
+                .wait_timeout_while(state, WAIT, |s| s.0 < n)
+                .unwrap();
+            state.0
+        }
+
+        /// Opens the gate for everyone waiting and to come.
+        fn open(&self) {
+            let mut state = lock(&self.state);
+            state.1 = true;
+            self.changed.notify_all();
+        }
+    }
+
     /// Kinematic-like answers, but a scene with the GATE track waits for the gate.
     struct Gated {
         gate: Arc<Gate>,
@@ -2195,12 +2214,11 @@ mod tests {
             if i == 1 {
                 // Both workers hold a request before more come (predicted inline by the
                 // IPC thread, only one would ever be held).
-                let state = lock(&gate.state);
-                let (state, _) = gate
-                    .changed
-                    .wait_timeout_while(state, WAIT, |s| s.0 < 2)
-                    .unwrap();
-                assert_eq!(state.0, 2, "the two workers do not both hold a request");
+                assert_eq!(
+                    gate.wait_for_held(2),
+                    2,
+                    "the two workers do not both hold a request"
+                );
             }
             if let Ok((_, status)) = rx.recv_timeout(Duration::from_millis(200)) {
                 assert_eq!(status, Some(SceneStatus::Overloaded));
@@ -2226,11 +2244,7 @@ mod tests {
             Some(SceneStatus::TooManyAgents)
         );
         // Open the gate: every accepted request is answered by a worker.
-        {
-            let mut state = lock(&gate.state);
-            state.1 = true;
-            gate.changed.notify_all();
-        }
+        gate.open();
         let accepted = threads.len() - overloaded;
         assert_eq!(accepted, 2 + REQUEST_QUEUE);
         for _ in 0..accepted {
@@ -2281,14 +2295,11 @@ mod tests {
         })
         .unwrap();
         w.publish().unwrap();
-        {
-            let state = lock(&gate.state);
-            let (state, _) = gate
-                .changed
-                .wait_timeout_while(state, WAIT, |s| s.0 < 1)
-                .unwrap();
-            assert_eq!(state.0, 1, "the gated scene never reached the predictor");
-        }
+        assert_eq!(
+            gate.wait_for_held(1),
+            1,
+            "the gated scene never reached the predictor"
+        );
         // With a worker, each scene is taken in (and handed over) before the next comes.
         let mut taken = |n: u64| {
             if workers == 0 {
@@ -2309,11 +2320,7 @@ mod tests {
         taken(3);
         let a2 = publish(&a, 2, false);
         taken(4);
-        {
-            let mut state = lock(&gate.state);
-            state.1 = true;
-            gate.changed.notify_all();
-        }
+        gate.open();
         let set = reader_b.wait_for(b1, WAIT).unwrap();
         assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
         drop(set);
