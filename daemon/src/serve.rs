@@ -17,7 +17,8 @@
 //! 3. validates requests on `<ns>/predict` and hands them to the workers over a bounded
 //!    queue ([`REQUEST_QUEUE`]); a request that finds the queue full is answered at once
 //!    with `Overloaded` (counted in `requests_refused`), so a large request never holds
-//!    up scene intake. A worker predicts it and gives the answer back; the IPC thread,
+//!    up scene intake. A worker predicts it (scenes come first, but right after a scene
+//!    a waiting request does: `next_work`) and gives the answer back; the IPC thread,
 //!    woken by the worker's notification on the request event, writes it into the
 //!    response sample in place (iceoryx2's active requests stay on the thread that
 //!    received them). With `workers = 0` it predicts requests inline;
@@ -919,6 +920,46 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
     }
 }
 
+/// What a worker takes next, waiting for it (spinning when `busy`); `None` once the IPC
+/// thread has closed the scene channel (or, waiting, either channel). Scenes come first,
+/// except right after a scene (`after_scene`), when a waiting request does: so under a
+/// stream of scenes faster than the model, a request still has every other turn and is
+/// answered, instead of waiting behind every newer scene until its client gives up.
+fn next_work(
+    jobs: &Receiver<Box<Job>>,
+    requests: &Receiver<Box<RequestJob>>,
+    busy: bool,
+    after_scene: bool,
+) -> Option<Work> {
+    if busy {
+        loop {
+            if after_scene && let Ok(request) = requests.try_recv() {
+                return Some(Work::Request(request));
+            }
+            match jobs.try_recv() {
+                Ok(job) => return Some(Work::Scene(job)),
+                Err(TryRecvError::Disconnected) => return None,
+                Err(TryRecvError::Empty) => {}
+            }
+            if let Ok(request) = requests.try_recv() {
+                return Some(Work::Request(request));
+            }
+            std::hint::spin_loop();
+        }
+    }
+    if after_scene {
+        crossbeam_channel::select_biased! {
+            recv(requests) -> request => request.ok().map(Work::Request),
+            recv(jobs) -> job => job.ok().map(Work::Scene),
+        }
+    } else {
+        crossbeam_channel::select_biased! {
+            recv(jobs) -> job => job.ok().map(Work::Scene),
+            recv(requests) -> request => request.ok().map(Work::Request),
+        }
+    }
+}
+
 /// One inference worker: its own node and publisher; predicts jobs until the job
 /// channel closes. What it holds is in `held` while it works on it.
 fn worker(index: usize, kit: WorkerKit, held: Arc<Mutex<Held>>, ready: Sender<anyhow::Result<()>>) {
@@ -963,32 +1004,9 @@ fn worker(index: usize, kit: WorkerKit, held: Arc<Mutex<Held>>, ready: Sender<an
         }
     };
     let busy = config.serve.mode == LoopMode::BusyPoll;
-    loop {
-        // Scenes first; a request when no scene waits.
-        let work = if busy {
-            match jobs.try_recv() {
-                Ok(job) => Work::Scene(job),
-                Err(TryRecvError::Disconnected) => break,
-                Err(TryRecvError::Empty) => match requests.try_recv() {
-                    Ok(request) => Work::Request(request),
-                    Err(_) => {
-                        std::hint::spin_loop();
-                        continue;
-                    }
-                },
-            }
-        } else {
-            crossbeam_channel::select_biased! {
-                recv(jobs) -> job => match job {
-                    Ok(job) => Work::Scene(job),
-                    Err(_) => break,
-                },
-                recv(requests) -> request => match request {
-                    Ok(request) => Work::Request(request),
-                    Err(_) => break,
-                },
-            }
-        };
+    let mut after_scene = false;
+    while let Some(work) = next_work(&jobs, &requests, busy, after_scene) {
+        after_scene = matches!(work, Work::Scene(_));
         let job = match work {
             Work::Scene(job) => job,
             Work::Request(mut request) => {
@@ -2106,11 +2124,49 @@ mod tests {
     const GATE: u64 = 777;
 
     /// A gate the [`Gated`] predictor waits at on scenes with the GATE track: how many
-    /// wait there, and whether it is open.
+    /// wait there, and whether it is open; and the sequence number of every scene and
+    /// request the predictor was given, in order.
     #[derive(Default)]
     struct Gate {
         state: Mutex<(usize, bool)>,
         changed: std::sync::Condvar,
+        predicted: Mutex<Vec<u64>>,
+    }
+
+    /// Waits for a heartbeat that counts at least `n` scenes received.
+    fn wait_received(status: &mut lamp_client::StatusReader, n: u64) {
+        let mut beat = 0;
+        loop {
+            let s = status.wait_newer(beat, WAIT).unwrap();
+            if s.scenes_received >= n {
+                return;
+            }
+            beat = s.heartbeat;
+        }
+    }
+
+    /// A request scene of one vehicle, track `track_id`, driving at 10 m/s.
+    fn one_vehicle(sequence: u64, track_id: u64) -> Scene {
+        Scene {
+            sequence,
+            capture_time_ns: monotonic_ns(),
+            map_id: 0,
+            agents: vec![lamp_shared::Agent {
+                track_id,
+                agent_type: lamp_shared::AgentType::Vehicle,
+                predict: true,
+                history: (0..lamp_shared::HISTORY_STEPS)
+                    .map(|k| lamp_shared::AgentState {
+                        x: k as f32,
+                        y: 0.0,
+                        heading: 0.0,
+                        vx: 10.0,
+                        vy: 0.0,
+                        valid: true,
+                    })
+                    .collect(),
+            }],
+        }
     }
 
     impl Gate {
@@ -2146,6 +2202,7 @@ mod tests {
             scene: &Scene,
             out: &mut Vec<AgentPrediction>,
         ) -> Result<(), PredictError> {
+            lock(&self.gate.predicted).push(scene.sequence);
             if scene.agents.iter().any(|a| a.track_id == GATE) {
                 let mut state = lock(&self.gate.state);
                 state.0 += 1;
@@ -2187,26 +2244,7 @@ mod tests {
             threads.push(std::thread::spawn(move || {
                 let lamp = Attachment::attach(&settings).unwrap();
                 let client = lamp.predict_client().unwrap();
-                let scene = Scene {
-                    sequence: 100 + i,
-                    capture_time_ns: monotonic_ns(),
-                    map_id: 0,
-                    agents: vec![lamp_shared::Agent {
-                        track_id: GATE,
-                        agent_type: lamp_shared::AgentType::Vehicle,
-                        predict: true,
-                        history: (0..lamp_shared::HISTORY_STEPS)
-                            .map(|k| lamp_shared::AgentState {
-                                x: k as f32,
-                                y: 0.0,
-                                heading: 0.0,
-                                vx: 10.0,
-                                vy: 0.0,
-                                valid: true,
-                            })
-                            .collect(),
-                    }],
-                };
+                let scene = one_vehicle(100 + i, GATE);
                 let answer = client.predict_once(&scene, WAIT).unwrap();
                 tx.send((answer.header.sequence, answer.scene_status()))
                     .unwrap();
@@ -2302,16 +2340,8 @@ mod tests {
         );
         // With a worker, each scene is taken in (and handed over) before the next comes.
         let mut taken = |n: u64| {
-            if workers == 0 {
-                return;
-            }
-            let mut beat = 0;
-            loop {
-                let s = status.wait_newer(beat, WAIT).unwrap();
-                if s.scenes_received >= n {
-                    return;
-                }
-                beat = s.heartbeat;
+            if workers > 0 {
+                wait_received(&mut status, n);
             }
         };
         publish(&a, 1, false);
@@ -2352,6 +2382,86 @@ mod tests {
     #[test]
     fn each_publisher_has_its_newest_scene_answered_while_the_worker_predicts() {
         each_publisher_has_its_newest_scene_answered_while_the_predictor_is_busy(1);
+    }
+
+    /// A request waiting for a busy worker is predicted right after the scene in hand,
+    /// before a newer scene that waits too: under a stream of scenes faster than the
+    /// model, requests still have every other turn (before, a request waited until no
+    /// scene did, which under such a stream is never).
+    #[test]
+    fn a_waiting_request_is_taken_after_the_scene_in_hand_before_a_newer_scene() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, "turns", 1);
+        let gate = Arc::new(Gate::default());
+        let g = gate.clone();
+        let factory: PredictorFactory =
+            Arc::new(move || Ok(Box::new(Gated { gate: g.clone() }) as Box<dyn Predictor>));
+        let (stop, handle) = start(&config, factory);
+        let settings = config.ipc_settings();
+        let lamp = Attachment::attach(&settings).unwrap();
+        let (held, newer) = (
+            lamp.scene_publisher().unwrap(),
+            lamp.scene_publisher().unwrap(),
+        );
+        let reader = lamp.prediction_reader().unwrap();
+        let mut status = lamp.status_reader().unwrap();
+        // The worker holds a scene at the gate.
+        let mut w = held.loan().unwrap();
+        w.set_header(7, monotonic_ns(), 0);
+        w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
+            synthetic::fill_history(0, 5.0, h)
+        })
+        .unwrap();
+        w.publish().unwrap();
+        assert_eq!(
+            gate.wait_for_held(1),
+            1,
+            "the gated scene never reached the worker"
+        );
+        // Requests, one at a time, until one is refused: then REQUEST_QUEUE wait.
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let mut threads = Vec::new();
+        let mut refused = false;
+        for i in 0..(REQUEST_QUEUE as u64 + 8) {
+            let (settings, tx) = (settings.clone(), tx.clone());
+            threads.push(std::thread::spawn(move || {
+                let lamp = Attachment::attach(&settings).unwrap();
+                let client = lamp.predict_client().unwrap();
+                let answer = client.predict_once(&one_vehicle(100 + i, 1), WAIT).unwrap();
+                tx.send(answer.scene_status()).unwrap();
+            }));
+            if let Ok(status) = rx.recv_timeout(Duration::from_millis(200)) {
+                assert_eq!(status, Some(SceneStatus::Overloaded));
+                refused = true;
+                break;
+            }
+        }
+        assert!(refused, "no request was refused while the worker was held");
+        // A newer scene waits too, taken in before the gate opens.
+        let a1 = publish(&newer, 1, false);
+        wait_received(&mut status, 2);
+        gate.open();
+        let set = reader.wait_for(a1, WAIT).unwrap();
+        assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+        drop(set);
+        for _ in 0..REQUEST_QUEUE {
+            assert_eq!(rx.recv_timeout(WAIT).unwrap(), Some(SceneStatus::Ok));
+        }
+        for t in threads {
+            t.join().unwrap();
+        }
+        let predicted = lock(&gate.predicted).clone();
+        assert_eq!(predicted.len(), 2 + REQUEST_QUEUE, "{predicted:?}");
+        assert_eq!(predicted[0], 7, "{predicted:?}");
+        assert!(
+            predicted[1] >= 100,
+            "a newer scene went before the waiting request: {predicted:?}"
+        );
+        assert_eq!(predicted[2], 1, "{predicted:?}");
+        drop((status, reader, held, newer, lamp));
+        stop.store(true, Ordering::SeqCst);
+        handle.join().unwrap().unwrap();
+        remove_shm(&config);
     }
 
     #[test]
