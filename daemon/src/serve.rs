@@ -1153,6 +1153,7 @@ pub fn serve_with(
         recycle_rx,
         spare_job: None,
         held_scenes: Vec::with_capacity(SCENE_BORROWED),
+        validated_scenes: Vec::with_capacity(config.ipc.max_scene_publishers + 1),
         waiting_jobs: Vec::with_capacity(config.ipc.max_scene_publishers + 1),
         request_tx,
         answer_rx,
@@ -1296,6 +1297,10 @@ struct IpcLoop<'c> {
     /// The newest scene of each publisher received in this call of `take_scenes`, in the
     /// order its publisher was first heard from (kept here so that a call allocates nothing).
     held_scenes: Vec<SceneSample>,
+    /// The scenes validated in this call of `take_scenes`, one per publisher, not yet
+    /// predicted or handed over (kept, as above).
+    #[allow(clippy::vec_box)]
+    validated_scenes: Vec<Box<Job>>,
     /// The jobs waiting for a worker, while `hand_over` sorts them (kept, as above).
     #[allow(clippy::vec_box)]
     waiting_jobs: Vec<Box<Job>>,
@@ -1483,14 +1488,17 @@ impl IpcLoop<'_> {
     /// a newer one of its own publisher, so one publisher never starves another whose
     /// scenes happen to arrive just before its own. The subscriber may hold only
     /// [`SCENE_BORROWED`] samples, so when that many publishers' scenes are held, the
-    /// one received first is answered before the next is taken.
+    /// one received first is validated (copied out) to make room. Nothing is predicted
+    /// before every delivered scene has been taken, so the call ends however many
+    /// publishers send, even when the scenes are predicted inline (`workers = 0`).
     fn take_scenes(&mut self) -> bool {
         let mut held = std::mem::take(&mut self.held_scenes);
+        let mut validated = std::mem::take(&mut self.validated_scenes);
         let mut any = false;
         loop {
             if held.len() == SCENE_BORROWED {
                 let first = held.remove(0);
-                self.answer_scene(first);
+                validated.extend(self.validate_scene(first));
             }
             match self.services.scene.receive() {
                 Ok(Some(sample)) => {
@@ -1509,7 +1517,13 @@ impl IpcLoop<'_> {
                             let older = std::mem::replace(&mut held[i], sample);
                             self.drop_unread(&older);
                         }
-                        None => held.push(sample),
+                        None => {
+                            if let Some(i) = validated.iter().position(|j| j.source == source) {
+                                let stale = validated.remove(i);
+                                self.drop_job(stale);
+                            }
+                            held.push(sample);
+                        }
                     }
                 }
                 Ok(None) => break,
@@ -1523,9 +1537,13 @@ impl IpcLoop<'_> {
             }
         }
         for sample in held.drain(..) {
-            self.answer_scene(sample);
+            validated.extend(self.validate_scene(sample));
+        }
+        for job in validated.drain(..) {
+            self.predict_scene(job);
         }
         self.held_scenes = held;
+        self.validated_scenes = validated;
         any
     }
 
@@ -1546,9 +1564,9 @@ impl IpcLoop<'_> {
         self.count_missed(source, sequence);
     }
 
-    /// Validates one received scene and answers it: refused at once, predicted inline
-    /// (`workers = 0`), or handed to the workers.
-    fn answer_scene(&mut self, sample: SceneSample) {
+    /// Validates one received scene (copies it out) and releases the sample: a refused
+    /// scene is answered at once with its status, a good one is returned as a job.
+    fn validate_scene(&mut self, sample: SceneSample) -> Option<Box<Job>> {
         let received_ns = monotonic_ns();
         // Time order is kept per publisher: iceoryx2's id of the sending port (a
         // restarted publisher has a new one).
@@ -1597,24 +1615,33 @@ impl IpcLoop<'_> {
                 self.publish_own(received_ns, header.sequence, |set| {
                     answer_rejected(set, &header, received_ns, &model_id, e.status())
                 });
-                self.spare_job = Some(job);
+                self.keep_spare(job);
             }
-            Ok(()) if self.config.serve.workers == 0 => {
-                let outcome = predict_guarded(
-                    &mut self.engine,
-                    &job.validated,
-                    &self.kit.factory,
-                    &self.shared,
-                );
-                let engine = &self.engine;
-                let result = self
-                    .own_publisher
-                    .publish(|set| engine.write(set, received_ns, &job.validated, outcome));
-                self.count_published(result, received_ns, job.validated.header.sequence);
-                self.spare_job = Some(job);
-            }
-            Ok(()) => self.hand_over(job),
+            Ok(()) => return Some(job),
         }
+        None
+    }
+
+    /// Predicts a validated scene inline (`workers = 0`) and publishes its set, or hands
+    /// it to the workers.
+    fn predict_scene(&mut self, job: Box<Job>) {
+        if self.config.serve.workers > 0 {
+            self.hand_over(job);
+            return;
+        }
+        let received_ns = job.received_ns;
+        let outcome = predict_guarded(
+            &mut self.engine,
+            &job.validated,
+            &self.kit.factory,
+            &self.shared,
+        );
+        let engine = &self.engine;
+        let result = self
+            .own_publisher
+            .publish(|set| engine.write(set, received_ns, &job.validated, outcome));
+        self.count_published(result, received_ns, job.validated.header.sequence);
+        self.keep_spare(job);
     }
 
     /// Puts a job in the queue for the workers. Newest wins, for each publisher alone: a
@@ -1648,13 +1675,25 @@ impl IpcLoop<'_> {
         self.waiting_jobs = waiting;
     }
 
-    /// Counts a waiting job dropped for a newer one; its buffers are kept for reuse.
+    /// Counts a validated job dropped for a newer one; its buffers are kept for reuse.
     fn drop_job(&mut self, stale: Box<Job>) {
         self.shared
             .counters
             .scenes_dropped
             .fetch_add(1, Ordering::Relaxed);
-        self.spare_job.get_or_insert(stale);
+        self.keep_spare(stale);
+    }
+
+    /// Keeps a job's buffers for the next scene: as the spare one, or, with a spare kept
+    /// already, with those the workers give back (several publishers' scenes may be in
+    /// hand at once).
+    fn keep_spare(&mut self, job: Box<Job>) {
+        match self.spare_job {
+            None => self.spare_job = Some(job),
+            Some(_) => {
+                let _ = self.kit.recycle.send(job);
+            }
+        }
     }
 
     fn count_published(&self, result: anyhow::Result<()>, received_ns: u64, sequence: u64) {
@@ -2357,18 +2396,70 @@ mod tests {
         let set = reader_a.wait_for(a2, WAIT).unwrap();
         assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
         drop(set);
-        // Every scene is answered or counted dropped. A worker's queue drops A's first
-        // scene for its second. The IPC thread drops it only if iceoryx2 hands it both of
-        // A's before B's (it drains one publisher's connection at a time), and otherwise
-        // answers it, holding two samples at most.
+        // A's first scene is dropped for its second, and counted; B's is answered.
         let s = status.wait_newer(0, WAIT).unwrap();
         let s = status.wait_newer(s.heartbeat, WAIT).unwrap();
         assert_eq!(s.scenes_received, 4, "{s:?}");
-        assert_eq!(s.sets_published + s.scenes_dropped, 4, "{s:?}");
-        if workers > 0 {
-            assert_eq!(s.scenes_dropped, 1, "{s:?}");
-        }
+        assert_eq!(s.scenes_dropped, 1, "{s:?}");
+        assert_eq!(s.sets_published, 3, "{s:?}");
         drop((status, reader_a, reader_b, held, a, b, lamp));
+        stop.store(true, Ordering::SeqCst);
+        handle.join().unwrap().unwrap();
+        remove_shm(&config);
+    }
+
+    /// More publishers than the subscriber may hold samples of: with the IPC thread held
+    /// at the gate (`workers = 0`), three publishers send two scenes each. Only each
+    /// one's newest is predicted, and only after all six were taken in, so that a call
+    /// that takes scenes in ends however many publishers keep sending.
+    #[test]
+    fn three_publishers_have_only_their_newest_scenes_predicted_inline() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, "three", 0);
+        let gate = Arc::new(Gate::default());
+        let g = gate.clone();
+        let factory: PredictorFactory =
+            Arc::new(move || Ok(Box::new(Gated { gate: g.clone() }) as Box<dyn Predictor>));
+        let (stop, handle) = start(&config, factory);
+        let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
+        let held = lamp.scene_publisher().unwrap();
+        let publishers: Vec<_> = (0..3).map(|_| lamp.scene_publisher().unwrap()).collect();
+        // A reader for each publisher's answer (waiting for one releases the others).
+        let readers: Vec<_> = (0..3).map(|_| lamp.prediction_reader().unwrap()).collect();
+        let mut status = lamp.status_reader().unwrap();
+        let mut w = held.loan().unwrap();
+        w.set_header(7, monotonic_ns(), 0);
+        w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
+            synthetic::fill_history(0, 5.0, h)
+        })
+        .unwrap();
+        w.publish().unwrap();
+        assert_eq!(
+            gate.wait_for_held(1),
+            1,
+            "the gated scene never reached the predictor"
+        );
+        let mut newest = Vec::new();
+        for sequence in 1..=2 {
+            newest = publishers
+                .iter()
+                .map(|p| publish(p, sequence, false))
+                .collect();
+        }
+        gate.open();
+        for (scene, reader) in newest.into_iter().zip(&readers) {
+            let set = reader.wait_for(scene, WAIT).unwrap();
+            assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
+        }
+        assert_eq!(*lock(&gate.predicted), [7, 2, 2, 2]);
+        let s = status.wait_newer(0, WAIT).unwrap();
+        let s = status.wait_newer(s.heartbeat, WAIT).unwrap();
+        assert_eq!(
+            (s.scenes_received, s.scenes_dropped, s.sets_published),
+            (7, 3, 4),
+            "{s:?}"
+        );
+        drop((status, readers, held, publishers, lamp));
         stop.store(true, Ordering::SeqCst);
         handle.join().unwrap().unwrap();
         remove_shm(&config);
