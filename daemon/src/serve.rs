@@ -2219,12 +2219,35 @@ mod tests {
             state.0
         }
 
+        /// Publishes scene `sequence` with the GATE track on `publisher` and waits until
+        /// the predictor holds it at the gate.
+        fn hold(&self, publisher: &lamp_client::ScenePublisher, sequence: u64) {
+            let mut w = publisher.loan().unwrap();
+            w.set_header(sequence, monotonic_ns(), 0);
+            w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
+                synthetic::fill_history(0, 5.0, h)
+            })
+            .unwrap();
+            w.publish().unwrap();
+            assert_eq!(
+                self.wait_for_held(1),
+                1,
+                "the gated scene never reached the predictor"
+            );
+        }
+
         /// Opens the gate for everyone waiting and to come.
         fn open(&self) {
             let mut state = lock(&self.state);
             state.1 = true;
             self.changed.notify_all();
         }
+    }
+
+    /// Predictors that wait at `gate` on scenes with the GATE track.
+    fn gated(gate: &Arc<Gate>) -> PredictorFactory {
+        let gate = gate.clone();
+        Arc::new(move || Ok(Box::new(Gated { gate: gate.clone() }) as Box<dyn Predictor>))
     }
 
     /// Kinematic-like answers, but a scene with the GATE track waits for the gate.
@@ -2268,9 +2291,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let config = isolated(&dir, "reqq", 2);
         let gate = Arc::new(Gate::default());
-        let g = gate.clone();
-        let factory: PredictorFactory =
-            Arc::new(move || Ok(Box::new(Gated { gate: g.clone() }) as Box<dyn Predictor>));
+        let factory = gated(&gate);
         let (stop, handle) = start(&config, factory);
         let settings = config.ipc_settings();
         // Requests with the GATE track, each from its own thread and client, until one
@@ -2346,11 +2367,11 @@ mod tests {
     /// subscriber's queue; with a worker, they wait in the workers' queue one by one.
     fn each_publisher_has_its_newest_scene_answered_while_the_predictor_is_busy(workers: usize) {
         let dir = tempfile::tempdir().unwrap();
-        let config = isolated(&dir, &format!("fair{workers}"), workers);
+        let mut config = isolated(&dir, &format!("fair{workers}"), workers);
+        // Every reader sees every set: room for all three, whatever order they come in.
+        config.ipc.reader_buffer = 8;
         let gate = Arc::new(Gate::default());
-        let g = gate.clone();
-        let factory: PredictorFactory =
-            Arc::new(move || Ok(Box::new(Gated { gate: g.clone() }) as Box<dyn Predictor>));
+        let factory = gated(&gate);
         let (stop, handle) = start(&config, factory);
         let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
         let (held, a, b) = (
@@ -2365,18 +2386,7 @@ mod tests {
             lamp.prediction_reader().unwrap(),
         );
         let mut status = lamp.status_reader().unwrap();
-        let mut w = held.loan().unwrap();
-        w.set_header(1, monotonic_ns(), 0);
-        w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
-            synthetic::fill_history(0, 5.0, h)
-        })
-        .unwrap();
-        w.publish().unwrap();
-        assert_eq!(
-            gate.wait_for_held(1),
-            1,
-            "the gated scene never reached the predictor"
-        );
+        gate.hold(&held, 1);
         // With a worker, each scene is taken in (and handed over) before the next comes.
         let mut taken = |n: u64| {
             if workers > 0 {
@@ -2410,16 +2420,15 @@ mod tests {
 
     /// More publishers than the subscriber may hold samples of: with the IPC thread held
     /// at the gate (`workers = 0`), three publishers send two scenes each. Only each
-    /// one's newest is predicted, and only after all six were taken in, so that a call
-    /// that takes scenes in ends however many publishers keep sending.
+    /// one's newest is predicted, and the others are counted dropped.
     #[test]
     fn three_publishers_have_only_their_newest_scenes_predicted_inline() {
         let dir = tempfile::tempdir().unwrap();
-        let config = isolated(&dir, "three", 0);
+        let mut config = isolated(&dir, "three", 0);
+        // Every reader sees every set: room for all four, whatever order they come in.
+        config.ipc.reader_buffer = 8;
         let gate = Arc::new(Gate::default());
-        let g = gate.clone();
-        let factory: PredictorFactory =
-            Arc::new(move || Ok(Box::new(Gated { gate: g.clone() }) as Box<dyn Predictor>));
+        let factory = gated(&gate);
         let (stop, handle) = start(&config, factory);
         let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
         let held = lamp.scene_publisher().unwrap();
@@ -2427,18 +2436,7 @@ mod tests {
         // A reader for each publisher's answer (waiting for one releases the others).
         let readers: Vec<_> = (0..3).map(|_| lamp.prediction_reader().unwrap()).collect();
         let mut status = lamp.status_reader().unwrap();
-        let mut w = held.loan().unwrap();
-        w.set_header(7, monotonic_ns(), 0);
-        w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
-            synthetic::fill_history(0, 5.0, h)
-        })
-        .unwrap();
-        w.publish().unwrap();
-        assert_eq!(
-            gate.wait_for_held(1),
-            1,
-            "the gated scene never reached the predictor"
-        );
+        gate.hold(&held, 7);
         let mut newest = Vec::new();
         for sequence in 1..=2 {
             newest = publishers
@@ -2465,6 +2463,88 @@ mod tests {
         remove_shm(&config);
     }
 
+    /// Kinematic-like answers; for every scene or request it predicts, three publishers
+    /// (on a thread of the test's, as ports are not `Send`) each send one more scene
+    /// before it returns: a daemon that three publishers keep busy without end.
+    struct Flooding {
+        more: crossbeam_channel::Sender<crossbeam_channel::Sender<()>>,
+    }
+
+    impl Predictor for Flooding {
+        fn model_id(&self) -> &str {
+            "flooding"
+        }
+        fn predict(
+            &mut self,
+            scene: &Scene,
+            out: &mut Vec<AgentPrediction>,
+        ) -> Result<(), PredictError> {
+            let (sent_tx, sent_rx) = crossbeam_channel::bounded(1);
+            if self.more.send(sent_tx).is_ok() {
+                let _ = sent_rx.recv_timeout(WAIT);
+            }
+            Fake {
+                value: 1.0,
+                bad: None,
+                boom: None,
+            }
+            .predict(scene, out)
+        }
+    }
+
+    /// Inline (`workers = 0`), with three publishers sending more while each scene is
+    /// predicted, the IPC thread still comes back to its loop and answers a request: it
+    /// takes every delivered scene in before it predicts any, so one call to take scenes
+    /// in ends however many publishers keep sending. (Predicting the first of three
+    /// publishers' scenes before the third was taken in, to free a sample, never ended.)
+    #[test]
+    fn three_publishers_sending_without_end_leave_room_for_a_request_inline() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = isolated(&dir, "flood", 0);
+        let settings = config.ipc_settings();
+        let (more_tx, more_rx) = crossbeam_channel::unbounded::<crossbeam_channel::Sender<()>>();
+        let stop_flood = Arc::new(AtomicBool::new(false));
+        let factory: PredictorFactory = Arc::new(move || {
+            Ok(Box::new(Flooding {
+                more: more_tx.clone(),
+            }) as Box<dyn Predictor>)
+        });
+        let (stop, handle) = start(&config, factory);
+        let flood = {
+            let (settings, stop_flood) = (settings.clone(), stop_flood.clone());
+            std::thread::spawn(move || {
+                let lamp = Attachment::attach(&settings).unwrap();
+                let publishers: Vec<_> = (0..3).map(|_| lamp.scene_publisher().unwrap()).collect();
+                let mut sequence = 0;
+                while let Ok(sent) = more_rx.recv() {
+                    if !stop_flood.load(Ordering::SeqCst) {
+                        sequence += 1;
+                        for p in &publishers {
+                            publish(p, sequence, false);
+                        }
+                    }
+                    let _ = sent.send(());
+                }
+                sequence
+            })
+        };
+        let lamp = Attachment::attach(&settings).unwrap();
+        // The first scene sets the flood going.
+        let first = lamp.scene_publisher().unwrap();
+        publish(&first, 1, false);
+        let client = lamp.predict_client().unwrap();
+        let answer = client.predict_once(&one_vehicle(500, 1), WAIT).unwrap();
+        assert_eq!(answer.scene_status(), Some(SceneStatus::Ok));
+        assert_eq!(answer.header.sequence, 500);
+        stop_flood.store(true, Ordering::SeqCst);
+        drop((answer, client, first, lamp));
+        stop.store(true, Ordering::SeqCst);
+        handle.join().unwrap().unwrap();
+        let rounds = flood.join().unwrap();
+        assert!(rounds >= 1, "the publishers never sent");
+        remove_shm(&config);
+    }
+
     #[test]
     fn each_publisher_has_its_newest_scene_answered_while_the_ipc_thread_predicts() {
         each_publisher_has_its_newest_scene_answered_while_the_predictor_is_busy(0);
@@ -2484,9 +2564,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let config = isolated(&dir, "turns", 1);
         let gate = Arc::new(Gate::default());
-        let g = gate.clone();
-        let factory: PredictorFactory =
-            Arc::new(move || Ok(Box::new(Gated { gate: g.clone() }) as Box<dyn Predictor>));
+        let factory = gated(&gate);
         let (stop, handle) = start(&config, factory);
         let settings = config.ipc_settings();
         let lamp = Attachment::attach(&settings).unwrap();
@@ -2497,18 +2575,7 @@ mod tests {
         let reader = lamp.prediction_reader().unwrap();
         let mut status = lamp.status_reader().unwrap();
         // The worker holds a scene at the gate.
-        let mut w = held.loan().unwrap();
-        w.set_header(7, monotonic_ns(), 0);
-        w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
-            synthetic::fill_history(0, 5.0, h)
-        })
-        .unwrap();
-        w.publish().unwrap();
-        assert_eq!(
-            gate.wait_for_held(1),
-            1,
-            "the gated scene never reached the worker"
-        );
+        gate.hold(&held, 7);
         // Requests, one at a time, until one is refused: then REQUEST_QUEUE wait.
         let (tx, rx) = crossbeam_channel::unbounded();
         let mut threads = Vec::new();
