@@ -1547,9 +1547,9 @@ impl IpcLoop<'_> {
         any
     }
 
-    /// Counts a scene dropped for a newer one of its publisher, and the scenes of that
-    /// publisher missed before it. A dropped scene is never validated: its publisher and
-    /// sequence number are read here, once each.
+    /// Counts a scene dropped, while still held, for a newer one of its publisher, and
+    /// the scenes of that publisher missed before it. Such a scene is never validated:
+    /// its publisher and sequence number are read here, once each.
     fn drop_unread(&mut self, older: &SceneSample) {
         self.shared
             .counters
