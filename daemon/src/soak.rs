@@ -585,6 +585,15 @@ fn soak(
             println!("    answers per publisher: {}", answers_per_publisher(p));
         }
     }
+    if let Some(serve_p99) = final_status.map(|s| s.serve_latency.p99_us) {
+        println!(
+            "  daemon receive to publish p99 {serve_p99:.0} us; end to end p99 against it: {}",
+            end_to_end_against(
+                report["planners"].as_array().map_or(&[][..], Vec::as_slice),
+                f64::from(serve_p99)
+            )
+        );
+    }
     println!(
         "  lampd resident memory: {} KiB after warm-up, {} KiB at the end ({:+} KiB)",
         rss_start,
@@ -596,6 +605,19 @@ fn soak(
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+/// Each planner's end-to-end p99 as a multiple of the daemon's own receive-to-publish
+/// p99 in the same run (`1.02 times, 1.03 times`), or `-` where either is missing.
+fn end_to_end_against(planners: &[serde_json::Value], serve_p99_us: f64) -> String {
+    planners
+        .iter()
+        .map(|p| match p["p99_us"].as_f64() {
+            Some(p99) if serve_p99_us > 0.0 => format!("{:.2} times", p99 / serve_p99_us),
+            _ => "-".to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// A planner summary's answers per publisher (its `streams`), fewest first, as
@@ -651,5 +673,11 @@ mod tests {
             "0 (dropped 0), 30 (dropped 1)"
         );
         assert_eq!(answers_per_publisher(&serde_json::json!({})), "none");
+        let planners = [
+            serde_json::json!({"p99_us": 30600}),
+            serde_json::json!({"count": 0}),
+        ];
+        assert_eq!(end_to_end_against(&planners, 30000.0), "1.02 times, -");
+        assert_eq!(end_to_end_against(&planners[..1], 0.0), "-");
     }
 }

@@ -146,6 +146,11 @@ fn a_soak_with_three_publishers_answers_every_one_of_them() {
         "{}",
         out.stdout
     );
+    assert!(
+        out.stdout.contains("daemon receive to publish p99"),
+        "{}",
+        out.stdout
+    );
 }
 
 /// `--chaos` follows one stream: more publishers are refused, by name, before anything
