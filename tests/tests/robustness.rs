@@ -277,10 +277,29 @@ fn two_publishers_numbering_alike_each_get_their_own_answer() {
 }
 
 #[test]
-fn a_128_agent_request_goes_through_a_worker_while_scenes_are_answered() {
+fn a_128_agent_request_goes_through_a_worker_while_scenes_are_taken_in() {
     let ns = Namespace::new("request_worker");
-    let _lampd = spawn_lampd(&ns, &["--predictor", "lamp", "--workers", "2"]).unwrap();
+    // Heartbeats every 2 ms: the IPC thread's own record of the scenes it took in.
+    let _lampd = spawn_lampd(
+        &ns,
+        &[
+            "--predictor",
+            "lamp",
+            "--workers",
+            "2",
+            "--heartbeat-ms",
+            "2",
+        ],
+    )
+    .unwrap();
     wait_for_daemon(&ns, UP).unwrap();
+    // This thread streams scenes; its ports come first, so the stream starts as soon
+    // as the request is sent (on a loaded machine, setting them up once took longer
+    // than the whole request, and no scene was sent during it).
+    let lamp = Attachment::attach(&ns.settings).unwrap();
+    let publisher = lamp.scene_publisher().unwrap();
+    let reader = lamp.prediction_reader().unwrap();
+    let mut status = lamp.status_reader().unwrap();
     // A request of 128 targets for the learned model, from its own thread (ports are
     // not Send), while this thread streams scenes.
     let settings = ns.settings.clone();
@@ -306,33 +325,43 @@ fn a_128_agent_request_goes_through_a_worker_while_scenes_are_answered() {
             .unwrap();
         (answer.header, answer.predictions().len())
     });
-    let lamp = Attachment::attach(&ns.settings).unwrap();
-    let publisher = lamp.scene_publisher().unwrap();
-    let reader = lamp.prediction_reader().unwrap();
-    let mut scenes = Vec::new();
-    let mut seq = 1;
+    // A scene every millisecond, without waiting for its answer: how soon a scene is
+    // answered while a 128-agent request fills both cores is the CPU's to say, but the
+    // IPC thread must keep taking scenes in.
+    let (mut seq, mut beats) = (1, Vec::new());
     while !requester.is_finished() {
-        let set = reader
-            .wait_for(publish(&publisher, seq, monotonic_ns()), LONG)
-            .unwrap();
-        assert_eq!(set.scene_status(), Some(SceneStatus::Ok));
-        scenes.push((set.header.received_time_ns, set.header.finished_time_ns));
+        publish(&publisher, seq, monotonic_ns());
         seq += 1;
+        if let Ok(Some(beat)) = status.latest()
+            && beats.last().is_none_or(|&(t, _)| t != beat.time_ns)
+        {
+            beats.push((beat.time_ns, beat.scenes_received));
+        }
+        std::thread::sleep(Duration::from_millis(1));
     }
     let (request, answered) = requester.join().unwrap();
     assert_eq!(request.scene_status, SceneStatus::Ok.code());
     assert_eq!(answered, MAX_AGENTS);
-    // Scenes the daemon took in after the request and answered before it: the IPC
-    // thread was not predicting the request (inline, none would be).
-    let during = scenes
+    // Two heartbeats sent while the request was predicted, the later one counting more
+    // scenes received: the IPC thread was not predicting the request (inline, it would
+    // send no heartbeat then).
+    let inside: Vec<_> = beats
         .iter()
-        .filter(|(r, f)| *r > request.received_time_ns && *f < request.finished_time_ns)
-        .count();
+        .filter(|(t, _)| *t > request.received_time_ns && *t < request.finished_time_ns)
+        .collect();
     assert!(
-        during > 0,
-        "no scene was taken in while the request was predicted ({} scenes)",
-        scenes.len()
+        inside.windows(2).any(|w| w[1].1 > w[0].1),
+        "no scene was taken in while the request was predicted: {} heartbeats in its {:.1} ms, {} in all, {} scenes sent",
+        inside.len(),
+        (request.finished_time_ns - request.received_time_ns) as f64 / 1e6,
+        beats.len(),
+        seq - 1
     );
+    // And the stream is answered once the request is.
+    let last = reader
+        .wait_for(publish(&publisher, seq, monotonic_ns()), LONG)
+        .unwrap();
+    assert_eq!(last.scene_status(), Some(SceneStatus::Ok));
 }
 
 #[test]
