@@ -56,7 +56,7 @@
 //!    the count goes to the unanswered scenes sent while that daemon was starting, from
 //!    its start to its first heartbeat, which then leave row 2); **in the daemon's pipeline at its last
 //!    heartbeat**: at most `scenes_received - sets_published - scenes_dropped` of that
-//!    heartbeat (received, neither answered nor dropped yet: the worker's slot and the
+//!    heartbeat (received, neither answered nor dropped yet: the workers' queue and the
 //!    scene being predicted) of the rest; **last line of a killed publisher**: at most the
 //!    number of such lines among the rest (perhaps never sent); **missed and counted**:
 //!    at most that heartbeat's `scenes_missed` of the rest (scenes that never reached the

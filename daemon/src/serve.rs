@@ -1981,6 +1981,17 @@ mod tests {
         boom: Option<u64>,
     }
 
+    impl Fake {
+        /// Every point at 1, no bad track, no panic.
+        fn plain() -> Fake {
+            Fake {
+                value: 1.0,
+                bad: None,
+                boom: None,
+            }
+        }
+    }
+
     impl Predictor for Fake {
         fn model_id(&self) -> &str {
             "fake"
@@ -2277,12 +2288,7 @@ mod tests {
                         .unwrap_or_else(|p| p.into_inner());
                 }
             }
-            Fake {
-                value: 1.0,
-                bad: None,
-                boom: None,
-            }
-            .predict(scene, out)
+            Fake::plain().predict(scene, out)
         }
     }
 
@@ -2483,12 +2489,7 @@ mod tests {
             if self.more.send(sent_tx).is_ok() {
                 let _ = sent_rx.recv_timeout(WAIT);
             }
-            Fake {
-                value: 1.0,
-                bad: None,
-                boom: None,
-            }
-            .predict(scene, out)
+            Fake::plain().predict(scene, out)
         }
     }
 
