@@ -322,12 +322,16 @@ impl FrenetRows {
                     // softplus(logit + softplus⁻¹(b)) = ln(1 + e^logit (e^b - 1)): three
                     // transcendentals, not four; past burn's softplus threshold the
                     // argument itself. `b` holds e^b here, `grow` e^logit.
+                    // Both computed and one kept (a select, not a branch: the loop
+                    // vectorises).
                     let base_minus_one = *b - 1.0;
                     let product = grow * base_minus_one;
+                    let linear = logit + ln_fast(base_minus_one);
+                    let soft = ln_1p_fast(product);
                     *b = if product > SOFTPLUS_LINEAR_ABOVE {
-                        logit + ln_fast(base_minus_one)
+                        linear
                     } else {
-                        ln_1p_fast(product)
+                        soft
                     };
                 }
                 let mut travelled = 0.0f32;
@@ -338,17 +342,27 @@ impl FrenetRows {
                 for (d, o) in lateral.iter_mut().zip(offset.iter()) {
                     *d += o * LATERAL_UNIT;
                 }
+                // The reference segment of each step gathered first, so that the
+                // arithmetic on them (a square root and a division a step) vectorises.
                 let inv_spacing = 1.0 / spacing;
+                let mut fraction = [0.0f32; FUTURE_STEPS];
+                let (mut ax, mut ay) = ([0.0f32; FUTURE_STEPS], [0.0f32; FUTURE_STEPS]);
+                let (mut sx, mut sy) = ([0.0f32; FUTURE_STEPS], [0.0f32; FUTURE_STEPS]);
                 for s in 0..FUTURE_STEPS {
                     // Travel never falls below 0, so truncation is the floor.
                     let at = travel[s] * inv_spacing;
                     let i = (at as usize).min(m - 2);
-                    let fraction = at - i as f32;
-                    let (ax, ay) = (line[2 * i], line[2 * i + 1]);
-                    let (sx, sy) = (line[2 * i + 2] - ax, line[2 * i + 3] - ay);
-                    let across = lateral[s] / (sx * sx + sy * sy).sqrt().max(1e-6);
-                    mu[2 * s] = ax + sx * fraction - sy * across;
-                    mu[2 * s + 1] = ay + sy * fraction + sx * across;
+                    fraction[s] = at - i as f32;
+                    (ax[s], ay[s]) = (line[2 * i], line[2 * i + 1]);
+                    (sx[s], sy[s]) = (line[2 * i + 2] - ax[s], line[2 * i + 3] - ay[s]);
+                }
+                let mut across = [0.0f32; FUTURE_STEPS];
+                for s in 0..FUTURE_STEPS {
+                    across[s] = lateral[s] / (sx[s] * sx[s] + sy[s] * sy[s]).sqrt().max(1e-6);
+                }
+                for (s, point) in mu.chunks_exact_mut(2).enumerate() {
+                    point[0] = ax[s] + sx[s] * fraction[s] - sy[s] * across[s];
+                    point[1] = ay[s] + sy[s] * fraction[s] + sx[s] * across[s];
                 }
             });
         Some(Tensor::from_data(

@@ -35,11 +35,9 @@ pub(crate) fn ln_fast(x: f32) -> f32 {
 #[inline(always)]
 pub(crate) fn ln_1p_fast(x: f32) -> f32 {
     let u = 1.0 + x;
-    if u == 1.0 {
-        x
-    } else {
-        ln_fast(u) * x / (u - 1.0)
-    }
+    // Both sides computed, one kept: a select, not a branch, so that loops vectorise.
+    let corrected = ln_fast(u) * x / (u - 1.0);
+    if u == 1.0 { x } else { corrected }
 }
 
 /// e^x within 2 float ulps of `f32::exp` for x in [-87, 88] (x is clamped to
@@ -53,7 +51,8 @@ pub(crate) fn exp_fast(x: f32) -> f32 {
     // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer.
     const ROUND: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.72);
-    let n = (x * LOG2_E + ROUND) - ROUND;
+    let rounded = x * LOG2_E + ROUND;
+    let n = rounded - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let p = 1.0
         + r * (1.0
@@ -61,7 +60,14 @@ pub(crate) fn exp_fast(x: f32) -> f32 {
                 + r * (1.0 / 6.0
                     + r * (1.0 / 24.0
                         + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // 2^n from n's bits in `rounded` (1.5 * 2^23 + n, |n| < 2^22, so n sits in its low
+    // mantissa bits): integer ops alone, where `n as i32`, a saturating float-to-int
+    // conversion, kept every loop over this function from vectorising.
+    let exponent = rounded
+        .to_bits()
+        .wrapping_sub(ROUND.to_bits())
+        .wrapping_add(127);
+    let scale = f32::from_bits(exponent << 23);
     p * scale
 }
 

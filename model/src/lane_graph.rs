@@ -8,7 +8,6 @@ use std::sync::Arc;
 use lamp_map::{Isometry2, LaneGraph, Point2, Vector2};
 use lamp_predict::lane_following::{RouteLine, route_lines};
 use lamp_predict::{PredictError, Predictor};
-use lamp_shared::limits::STEP_SECONDS;
 use lamp_shared::{Agent, AgentPrediction, AgentStatus, AgentType, Scene};
 
 use burn::prelude::*;
@@ -238,10 +237,7 @@ impl RouteReference {
                 [dx, dy, -dy / norm, dx / norm]
             })
             .collect();
-        let mut lateral = [0.0f32; FUTURE_STEPS];
-        for (t, d) in lateral.iter_mut().enumerate() {
-            *d = route.offset_at((t + 1) as f64 * STEP_SECONDS as f64) as f32;
-        }
+        let lateral = route.offsets().map(|d| d as f32);
         RouteReference {
             points,
             segments,
@@ -585,6 +581,7 @@ mod tests {
     use crate::model::LampModel;
     use burn::prelude::Device;
     use lamp_shared::limits::HISTORY_STEPS;
+    use lamp_shared::limits::STEP_SECONDS;
     use lamp_shared::{Agent, AgentState, AgentType};
 
     /// The lane graph seen only through `polylines_near`, so that the trait's default

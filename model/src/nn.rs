@@ -154,26 +154,47 @@ fn head_attention(
     };
     let scale = 1.0 / (dk as f32).sqrt();
     let rows_per_batch = h * sq;
+    // In passes over the row, so that the scaling, the exponentials and the
+    // normalisation vectorise (one loop testing each key's mask ran scalar, and was a
+    // tenth of a dense scene's CPU time); the same values, summed in the same order.
     let softmax = |(row, values): (usize, &mut [f32])| {
+        let batch = row / rows_per_batch;
         let mask = invalid
             .as_deref()
-            .and_then(|m| m.get((row / rows_per_batch) * sk..(row / rows_per_batch + 1) * sk));
-        let ignored = |j: usize| mask.is_some_and(|m| m[j]);
-        let mut max = f32::NEG_INFINITY;
-        for (j, x) in values.iter_mut().enumerate() {
+            .and_then(|m| m.get(batch * sk..(batch + 1) * sk));
+        for x in values.iter_mut() {
             *x *= scale;
-            if !ignored(j) && *x > max {
-                max = *x;
+        }
+        let mut max = f32::NEG_INFINITY;
+        match mask {
+            Some(mask) => {
+                for (&x, &ignored) in values.iter().zip(mask) {
+                    if !ignored && x > max {
+                        max = x;
+                    }
+                }
+            }
+            None => {
+                for &x in values.iter() {
+                    if x > max {
+                        max = x;
+                    }
+                }
+            }
+        }
+        for x in values.iter_mut() {
+            *x = crate::fast_math::exp_fast(*x - max);
+        }
+        if let Some(mask) = mask {
+            for (x, &ignored) in values.iter_mut().zip(mask) {
+                if ignored {
+                    *x = 0.0;
+                }
             }
         }
         let mut sum = 0.0f32;
-        for (j, x) in values.iter_mut().enumerate() {
-            *x = if ignored(j) {
-                0.0
-            } else {
-                crate::fast_math::exp_fast(*x - max)
-            };
-            sum += *x;
+        for &x in values.iter() {
+            sum += x;
         }
         let norm = if sum > 0.0 { 1.0 / sum } else { 0.0 };
         for x in values.iter_mut() {

@@ -178,9 +178,16 @@ impl RouteLine {
         let mut segment_end = 1;
         let mut previous = f64::NEG_INFINITY;
         let mut direction: Option<(usize, Vector2<f64>)> = None;
+        // Past the end the line goes straight on from its last point: that point and
+        // its direction found once (a reference line reaches far past a short route).
+        let mut end: Option<(Point2<f64>, Vector2<f64>)> = None;
         travels
             .into_iter()
             .map(|travel| {
+                if travel >= total && total > 0.0 && n >= 2 {
+                    let (point, dir) = *end.get_or_insert_with(|| self.centerline_at(total));
+                    return (point + dir * (travel - total), dir);
+                }
                 if !(travel > 0.0 && travel < total && n >= 2) || travel < previous {
                     segment_end = 1;
                     previous = f64::NEG_INFINITY;
@@ -217,6 +224,13 @@ impl RouteLine {
     /// start offset decaying with a time constant of 1.5 s.
     pub fn offset_at(&self, t: f64) -> f64 {
         self.offset * offset_decay_at(t)
+    }
+
+    /// [`RouteLine::offset_at`] at each future step (step `k` at `(k + 1)` steps from
+    /// now), from the decay factors computed once.
+    pub fn offsets(&self) -> [f64; FUTURE_STEPS] {
+        let decay = offset_decay();
+        std::array::from_fn(|k| self.offset * decay[k])
     }
 
     /// The point `travel` metres along the route at `t` seconds, offset from the
@@ -459,6 +473,9 @@ mod tests {
                 (dir - expected).norm() < 1e-12,
                 "{travel}: {dir} against {expected}"
             );
+        }
+        for (k, offset) in route.offsets().iter().enumerate() {
+            assert_eq!(*offset, route.offset_at(step_time(k)), "step {k}");
         }
         // The points of a travel profile, offset, as point by point.
         let travel: [f64; FUTURE_STEPS] = std::array::from_fn(|k| (k as f64 * 0.4).min(17.0));
