@@ -2143,6 +2143,15 @@ mod tests {
         (stop, handle)
     }
 
+    /// Stops the daemon [`start`] began and waits for its summary.
+    fn stop_serving(
+        stop: &AtomicBool,
+        handle: std::thread::JoinHandle<anyhow::Result<ServeSummary>>,
+    ) -> ServeSummary {
+        stop.store(true, Ordering::SeqCst);
+        handle.join().unwrap().unwrap()
+    }
+
     const WAIT: Duration = Duration::from_secs(20);
     const BOOM: u64 = 666;
 
@@ -2419,8 +2428,7 @@ mod tests {
         assert_eq!(s.scenes_dropped, 1, "{s:?}");
         assert_eq!(s.sets_published, 3, "{s:?}");
         drop((status, reader_a, reader_b, held, a, b, lamp));
-        stop.store(true, Ordering::SeqCst);
-        handle.join().unwrap().unwrap();
+        stop_serving(&stop, handle);
         remove_shm(&config);
     }
 
@@ -2464,8 +2472,7 @@ mod tests {
             "{s:?}"
         );
         drop((status, readers, held, publishers, lamp));
-        stop.store(true, Ordering::SeqCst);
-        handle.join().unwrap().unwrap();
+        stop_serving(&stop, handle);
         remove_shm(&config);
     }
 
@@ -2539,8 +2546,7 @@ mod tests {
         assert_eq!(answer.header.sequence, 500);
         stop_flood.store(true, Ordering::SeqCst);
         drop((answer, client, first, lamp));
-        stop.store(true, Ordering::SeqCst);
-        handle.join().unwrap().unwrap();
+        stop_serving(&stop, handle);
         let rounds = flood.join().unwrap();
         assert!(rounds >= 1, "the publishers never sent");
         remove_shm(&config);
@@ -2618,8 +2624,7 @@ mod tests {
         );
         assert_eq!(predicted[2], 1, "{predicted:?}");
         drop((status, reader, held, newer, lamp));
-        stop.store(true, Ordering::SeqCst);
-        handle.join().unwrap().unwrap();
+        stop_serving(&stop, handle);
         remove_shm(&config);
     }
 
@@ -2668,8 +2673,7 @@ mod tests {
         assert_eq!(s.last_error(), Some(DaemonErrorCode::WorkerFailed), "{s:?}");
         assert!(s.last_error_time_ns > 0);
         drop((status, reader, publisher, lamp));
-        stop.store(true, Ordering::SeqCst);
-        let summary = handle.join().unwrap().unwrap();
+        let summary = stop_serving(&stop, handle);
         assert_eq!(summary.worker_restarts, 1);
         remove_shm(&config);
     }
@@ -2726,8 +2730,7 @@ mod tests {
         assert_eq!(s.requests_refused, 1, "{s:?}");
         assert_eq!(s.last_error(), Some(DaemonErrorCode::WorkerFailed), "{s:?}");
         drop((status, client, reader, publisher, lamp));
-        stop.store(true, Ordering::SeqCst);
-        handle.join().unwrap().unwrap();
+        stop_serving(&stop, handle);
         remove_shm(&config);
     }
 
@@ -2758,8 +2761,7 @@ mod tests {
             Some(SceneStatus::Ok)
         );
         drop((reader, publisher, lamp));
-        stop.store(true, Ordering::SeqCst);
-        handle.join().unwrap().unwrap();
+        stop_serving(&stop, handle);
         remove_shm(&config);
     }
 }

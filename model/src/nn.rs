@@ -155,8 +155,8 @@ fn head_attention(
     let scale = 1.0 / (dk as f32).sqrt();
     let rows_per_batch = h * sq;
     // In passes over the row, so that the scaling, the exponentials and the
-    // normalisation vectorise (one loop testing each key's mask ran scalar, and was a
-    // tenth of a dense scene's CPU time); the same values, summed in the same order.
+    // normalisation vectorise (one loop testing each key's mask ran scalar, 8 % of a
+    // dense scene's CPU time); the same values, summed in the same order.
     let softmax = |(row, values): (usize, &mut [f32])| {
         let batch = row / rows_per_batch;
         let mask = invalid

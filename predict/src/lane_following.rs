@@ -248,12 +248,12 @@ impl RouteLine {
     /// The points along the route at the travelled distances `travel` (one per future
     /// step).
     pub fn along(&self, travel: &[f64; FUTURE_STEPS]) -> [[f32; 2]; FUTURE_STEPS] {
-        let decay = offset_decay();
+        let offsets = self.offsets();
         let mut out = [[0.0f32; 2]; FUTURE_STEPS];
         let centerline = self.centerline_along(travel.iter().copied());
         for (k, (o, (p, dir))) in out.iter_mut().zip(centerline).enumerate() {
-            // `point_at` at t = (k + 1) steps, its decay factor computed once per step.
-            let p = p + Vector2::new(-dir.y, dir.x) * (self.offset * decay[k]);
+            // `point_at` at t = (k + 1) steps.
+            let p = p + Vector2::new(-dir.y, dir.x) * offsets[k];
             *o = [p.x as f32, p.y as f32];
         }
         out

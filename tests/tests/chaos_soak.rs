@@ -8,48 +8,55 @@
 
 use std::time::Duration;
 
-use lamp_tests::{Namespace, run_lampd};
+use lamp_tests::{Finished, Namespace, run_lampd};
 use serde_json::Value;
 
-#[test]
-fn a_chaos_soak_accounts_for_every_scene_and_survives_every_kind_of_restart() {
-    let ns = Namespace::new("chaos_soak");
-    let json = ns.root().join("chaos.json");
+/// `lampd soak` with `args`, 16 agents at 10 Hz on the kinematic predictor, sampled every
+/// second, in `ns`: its output, once it has succeeded, and its JSON report.
+fn soak(ns: &Namespace, args: &[&str], timeout: Duration) -> (Finished, Value) {
+    let json = ns.root().join("soak.json");
     let json_arg = json.display().to_string();
-    let out = run_lampd(
-        &ns,
-        "soak",
-        &[
-            "--chaos",
-            "--minutes",
-            "0.5",
-            "--agents",
-            "16",
-            "--rate",
-            "10",
-            "--predictor",
-            "kinematic",
-            "--chaos-every-s",
-            "2.5",
-            "--seed",
-            "11",
-            "--sample-s",
-            "1",
-            "--json",
-            &json_arg,
-        ],
-        // Start-ups on a loaded machine, the end's settling: far more than it takes.
-        Duration::from_secs(600),
-    )
-    .unwrap();
+    let mut all = args.to_vec();
+    all.extend([
+        "--agents",
+        "16",
+        "--rate",
+        "10",
+        "--predictor",
+        "kinematic",
+        "--sample-s",
+        "1",
+        "--json",
+        &json_arg,
+    ]);
+    let out = run_lampd(ns, "soak", &all, timeout).unwrap();
     assert!(
         out.status.success(),
         "soak failed\n{}\n{}",
         out.stdout,
         out.stderr
     );
-    let text = std::fs::read_to_string(&json).unwrap();
-    let report: Value = serde_json::from_str(&text).unwrap();
+    let report = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    (out, report)
+}
+
+#[test]
+fn a_chaos_soak_accounts_for_every_scene_and_survives_every_kind_of_restart() {
+    let ns = Namespace::new("chaos_soak");
+    let (out, report) = soak(
+        &ns,
+        &[
+            "--chaos",
+            "--minutes",
+            "0.5",
+            "--chaos-every-s",
+            "2.5",
+            "--seed",
+            "11",
+        ],
+        // Start-ups on a loaded machine, the end's settling: far more than it takes.
+        Duration::from_secs(600),
+    );
     let a = &report["accounting"];
     let n = |v: &Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"));
     assert!(n(&a["published"]) > 0, "{}", out.stdout);
@@ -88,37 +95,11 @@ fn a_chaos_soak_accounts_for_every_scene_and_survives_every_kind_of_restart() {
 #[test]
 fn a_soak_with_three_publishers_answers_every_one_of_them() {
     let ns = Namespace::new("soak_publishers");
-    let json = ns.root().join("soak.json");
-    let json_arg = json.display().to_string();
-    let out = run_lampd(
+    let (out, report) = soak(
         &ns,
-        "soak",
-        &[
-            "--publishers",
-            "3",
-            "--minutes",
-            "0.1",
-            "--agents",
-            "16",
-            "--rate",
-            "10",
-            "--predictor",
-            "kinematic",
-            "--sample-s",
-            "1",
-            "--json",
-            &json_arg,
-        ],
+        &["--publishers", "3", "--minutes", "0.1"],
         Duration::from_secs(300),
-    )
-    .unwrap();
-    assert!(
-        out.status.success(),
-        "soak failed\n{}\n{}",
-        out.stdout,
-        out.stderr
     );
-    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(report["publishers"], 3, "{}", out.stdout);
     let each: Vec<u64> = report["published_each"]
         .as_array()
