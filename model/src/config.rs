@@ -271,6 +271,13 @@ pub struct ModelConfig {
     /// has seen its whole context by then; this gives the scene backbone's the same reach.
     #[serde(default)]
     pub target_context_layers: usize,
+    /// Training only: the probability with which each value of a transformer layer's
+    /// residual branches (attention and feed-forward outputs, in the encoder, the scene
+    /// encoder and the decoder) is dropped while training (the others scaled by
+    /// `1 / (1 - dropout)`), as MTR trains (0: none, as the paper's small models and
+    /// lamp-s). Serving, validation and evaluation never drop.
+    #[serde(default)]
+    pub dropout: f32,
 }
 
 fn default_scene_neighbours() -> usize {
@@ -569,6 +576,12 @@ impl ModelConfig {
                 return invalid(field, format!("{value} must be finite and positive"));
             }
         }
+        if !(0.0..0.9).contains(&self.dropout) {
+            return invalid(
+                "dropout",
+                format!("{} must be at least 0 and below 0.9", self.dropout),
+            );
+        }
         if !(0.0..=1.0).contains(&self.lane_following_weight) {
             return invalid(
                 "lane_following_weight",
@@ -852,6 +865,11 @@ mod tests {
         let mut c = ModelConfig::lamp_s();
         c.l = 2;
         assert!(c.validate().unwrap_err().to_string().contains("`l`"));
+        for dropout in [-0.1, 0.9, f32::NAN] {
+            let mut c = ModelConfig::lamp_s();
+            c.dropout = dropout;
+            assert!(refused(c, "dropout"), "dropout {dropout}");
+        }
         // Serving decodes at most the intentions it was trained with, and MTR all K.
         let mut c = ModelConfig::lamp_s();
         c.serving_l = c.l + 1;

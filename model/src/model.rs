@@ -316,7 +316,7 @@ impl LampModel {
         let invalid =
             Tensor::cat(vec![batch.agent_valid.clone(), batch.map_valid.clone()], 1).bool_not();
         for layer in &self.encoder {
-            x = layer.forward(x, invalid.clone());
+            x = layer.forward(x, invalid.clone(), self.config.dropout);
         }
         (self.encoder_norm.forward(x), invalid)
     }
@@ -366,6 +366,7 @@ impl LampModel {
                 neighbour_pose.clone(),
                 scene.neighbour_invalid.clone(),
                 parts,
+                self.config.dropout,
             );
         }
         let x = self.encoder_norm.forward(x);
@@ -386,7 +387,7 @@ impl LampModel {
             if !self.target_context.is_empty() {
                 let invalid = scene.context_invalid.clone().narrow(0, first, len);
                 for layer in &self.target_context {
-                    memory = layer.forward_first(memory, invalid.clone());
+                    memory = layer.forward_first(memory, invalid.clone(), self.config.dropout);
                 }
             }
             memory
@@ -590,7 +591,7 @@ impl LampModel {
             let qpos = self
                 .query_pos
                 .forward(sine_encoding(endpoint, PE_BANDS, PE_MAX_WAVELENGTH));
-            x = layer.forward(x, qpos, memory.clone(), invalid.clone());
+            x = layer.forward(x, qpos, memory.clone(), invalid.clone(), config.dropout);
             let path_dim = config.head_path_dim();
             let out = if self.serving {
                 path_and_score(head, x.clone(), path_dim)

@@ -1,16 +1,31 @@
 //! Building blocks: MLPs, PointNet polyline encoder, attention layers, positional encoding.
 //!
-//! Everything runs per-token work as one matmul over all tokens of the batch, uses ReLU,
-//! and has no dropout (cheap on a CPU; see the burn notes of the project).
+//! Everything runs per-token work as one matmul over all tokens of the batch and uses
+//! ReLU. Dropout ([`dropout`]) is off unless a config asks for it (`ModelConfig::dropout`),
+//! and then only on the residual branches while training: burn's dropout on every
+//! sublayer more than doubled a training forward on these CPUs.
 
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
+use burn::tensor::Distribution;
 use burn::tensor::activation::relu;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 
 /// Large negative value used to mask before a max-pool.
 const MASKED: f32 = -1.0e9;
+
+/// `x` with each value dropped (set to 0) with probability `p` and the others scaled by
+/// `1 / (1 - p)`, when `x` is on an autodiff device (training); `x` as it is otherwise
+/// (serving, validation) and where `p` is 0. As `burn::nn::Dropout`, without a module.
+pub fn dropout<const D: usize>(x: Tensor<D>, p: f32) -> Tensor<D> {
+    if p <= 0.0 || !x.is_autodiff() {
+        return x;
+    }
+    let keep = 1.0 - f64::from(p);
+    let kept = x.random_like(Distribution::Bernoulli(keep));
+    x * kept * (1.0 / keep)
+}
 
 /// Linear, ReLU, Linear.
 #[derive(Module, Debug)]
@@ -295,27 +310,28 @@ impl EncoderLayer {
         }
     }
 
-    /// `x [B, S, d]` with `invalid [B, S]` (padding) to `[B, S, d]`.
-    pub fn forward(&self, x: Tensor<3>, invalid: Tensor<2, Bool>) -> Tensor<3> {
+    /// `x [B, S, d]` with `invalid [B, S]` (padding) to `[B, S, d]`; `drop`: the
+    /// residual branches' [`dropout`] while training.
+    pub fn forward(&self, x: Tensor<3>, invalid: Tensor<2, Bool>, drop: f32) -> Tensor<3> {
         let n = self.norm_attn.forward(x.clone());
-        let x = x + self.attn.forward(n.clone(), n, Some(invalid));
+        let x = x + dropout(self.attn.forward(n.clone(), n, Some(invalid)), drop);
         let n = self.norm_ffn.forward(x.clone());
-        x + self.ffn.forward(n)
+        x + dropout(self.ffn.forward(n), drop)
     }
 
     /// [`EncoderLayer::forward`] for the first token of each row alone: `x [B, S, d]`
     /// with `invalid [B, S]` to `[B, S, d]` where the first token has attended to all of
     /// its row's valid tokens (itself included) and the others are as given.
-    pub fn forward_first(&self, x: Tensor<3>, invalid: Tensor<2, Bool>) -> Tensor<3> {
+    pub fn forward_first(&self, x: Tensor<3>, invalid: Tensor<2, Bool>, drop: f32) -> Tensor<3> {
         let [b, s, d] = x.dims();
         let n = self.norm_attn.forward(x.clone());
         let first = x.clone().narrow(1, 0, 1);
-        let first = first
-            + self
-                .attn
-                .forward(n.clone().narrow(1, 0, 1), n, Some(invalid));
+        let attended = self
+            .attn
+            .forward(n.clone().narrow(1, 0, 1), n, Some(invalid));
+        let first = first + dropout(attended, drop);
         let normed = self.norm_ffn.forward(first.clone());
-        let first = first + self.ffn.forward(normed);
+        let first = first + dropout(self.ffn.forward(normed), drop);
         if s == 1 {
             return first;
         }
@@ -355,20 +371,23 @@ impl DecoderLayer {
     }
 
     /// `queries [B, L, d]` (with their position embedding `query_pos [B, L, d]` added before
-    /// attention) over `memory [B, S, d]` with `memory_invalid [B, S]`.
+    /// attention) over `memory [B, S, d]` with `memory_invalid [B, S]`; `drop`: the
+    /// residual branches' [`dropout`] while training.
     pub fn forward(
         &self,
         queries: Tensor<3>,
         query_pos: Tensor<3>,
         memory: Tensor<3>,
         memory_invalid: Tensor<2, Bool>,
+        drop: f32,
     ) -> Tensor<3> {
         let n = self.norm_self.forward(queries.clone()) + query_pos.clone();
-        let x = queries + self.self_attn.forward(n.clone(), n, None);
+        let x = queries + dropout(self.self_attn.forward(n.clone(), n, None), drop);
         let n = self.norm_cross.forward(x.clone()) + query_pos;
-        let x = x + self.cross_attn.forward(n, memory, Some(memory_invalid));
+        let attended = self.cross_attn.forward(n, memory, Some(memory_invalid));
+        let x = x + dropout(attended, drop);
         let n = self.norm_ffn.forward(x.clone());
-        x + self.ffn.forward(n)
+        x + dropout(self.ffn.forward(n), drop)
     }
 }
 
@@ -427,7 +446,35 @@ fn sine_encoding_ops<const D: usize>(points: Tensor<D>, freqs: &[f32]) -> Tensor
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::Distribution;
+
+    #[test]
+    fn dropout_drops_only_while_training_and_keeps_the_mean() {
+        let values: Vec<f32> = (0..20_000).map(|i| 1.0 + (i % 7) as f32).collect();
+        let mean: f32 = values.iter().sum::<f32>() / values.len() as f32;
+        let on = |device: &Device| {
+            Tensor::<2>::from_data(TensorData::new(values.clone(), [200, 100]), device)
+        };
+        let serving = Device::flex();
+        let training = serving.clone().autodiff();
+        training.seed(7);
+        let same = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap() == values;
+        assert!(same(dropout(on(&serving), 0.3)), "no dropout off autodiff");
+        assert!(same(dropout(on(&training), 0.0)), "no dropout at p = 0");
+        let dropped = dropout(on(&training), 0.3)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let zeros = dropped.iter().filter(|&&v| v == 0.0).count() as f32 / 20_000.0;
+        assert!((zeros - 0.3).abs() < 0.02, "{zeros} of the values dropped");
+        for (&d, &v) in dropped.iter().zip(&values) {
+            assert!(d == 0.0 || (d - v / 0.7).abs() < 1e-4, "{d} from {v}");
+        }
+        let kept_mean = dropped.iter().sum::<f32>() / 20_000.0;
+        assert!(
+            (kept_mean / mean - 1.0).abs() < 0.03,
+            "{kept_mean} against {mean}"
+        );
+    }
 
     #[test]
     fn the_serving_attention_is_burns_fused_attention() {
@@ -504,8 +551,8 @@ mod tests {
             Tensor::<2, Bool>::from_data(TensorData::new(rows, [b, s]), &device)
         };
         let worst = |a: Tensor<3>, b: Tensor<3>| (a - b).abs().max().into_scalar::<f32>();
-        let full = layer.forward(x.clone(), invalid());
-        let first = layer.forward_first(x.clone(), invalid());
+        let full = layer.forward(x.clone(), invalid(), 0.0);
+        let first = layer.forward_first(x.clone(), invalid(), 0.0);
         assert_eq!(first.dims(), [b, s, d]);
         let head = |t: &Tensor<3>| t.clone().narrow(1, 0, 1);
         let rest = |t: &Tensor<3>| t.clone().narrow(1, 1, s - 1);
@@ -517,7 +564,7 @@ mod tests {
             *v = 100.0;
         }
         let padded = Tensor::<3>::from_data(TensorData::new(values, [b, s, d]), &device);
-        let again = layer.forward_first(padded, invalid());
+        let again = layer.forward_first(padded, invalid(), 0.0);
         assert!(worst(head(&again), head(&first)) < 1e-5);
     }
 }

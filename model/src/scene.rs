@@ -32,7 +32,7 @@ use crate::features::{
     write_polyline_points,
 };
 use crate::frame::AgentFrame;
-use crate::nn::{Attention, Mlp, linear_rows};
+use crate::nn::{Attention, Mlp, dropout, linear_rows};
 
 /// A token's pose: position (metres, world frame) and heading (radians).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -609,15 +609,17 @@ impl SceneEncoderLayer {
     }
 
     /// Tokens `x [N, d]`, each attending to `neighbours [N * K]` with their embedded poses
-    /// `pose [N, K, pose_width]` (`invalid [N, K]`: empty slots), to `[N, d]`.
+    /// `pose [N, K, pose_width]` (`invalid [N, K]`: empty slots), to `[N, d]`; `drop`: the
+    /// residual branches' [`dropout`] while training.
     pub fn forward(
         &self,
         x: Tensor<2>,
         neighbours: Tensor<1, Int>,
         pose: Tensor<3>,
         invalid: Tensor<2, Bool>,
+        drop: f32,
     ) -> Tensor<2> {
-        self.forward_in_parts(x, neighbours, pose, invalid, 1)
+        self.forward_in_parts(x, neighbours, pose, invalid, 1, drop)
     }
 
     /// [`SceneEncoderLayer::forward`], the tokens after the key and value projection
@@ -630,6 +632,7 @@ impl SceneEncoderLayer {
         pose: Tensor<3>,
         invalid: Tensor<2, Bool>,
         parts: usize,
+        drop: f32,
     ) -> Tensor<2> {
         let [n, d] = x.dims();
         let k = invalid.dims()[1];
@@ -648,9 +651,9 @@ impl SceneEncoderLayer {
                     Some(invalid.clone().narrow(0, first, len)),
                 )
                 .reshape([len, d]);
-            let x = x + attended;
+            let x = x + dropout(attended, drop);
             let normed = self.norm_ffn.forward(x.clone());
-            x + self.ffn.forward(normed)
+            x + dropout(self.ffn.forward(normed), drop)
         };
         in_parts(n, parts, rows)
     }
