@@ -12,8 +12,9 @@
 //! 2. answers a bad scene itself (a set with the scene status and no agents), and hands a
 //!    good one to the inference workers over a crossbeam queue holding one waiting scene
 //!    per publisher: a scene still waiting there when a newer one of its publisher comes
-//!    is dropped and counted (newest wins, for each publisher). With
-//!    `workers = 0` it predicts inline;
+//!    is dropped and counted (newest wins, for each publisher), and the publisher
+//!    answered longest ago goes first ([`PublisherTurns`]). With `workers = 0` it
+//!    predicts inline, in the same order;
 //! 3. validates requests on `<ns>/predict` and hands them to the workers over a bounded
 //!    queue ([`REQUEST_QUEUE`]); a request that finds the queue full is answered at once
 //!    with `Overloaded` (counted in `requests_refused`), so a large request never holds
@@ -228,6 +229,71 @@ impl SequenceGaps {
             *oldest = entry;
         }
         0
+    }
+}
+
+/// Whose turn it is among the publishers whose scenes wait to be predicted: each
+/// publisher's last turn, so that the one answered longest ago (or never) goes first.
+/// Without it the queue kept the order scenes came in, and publishers that publish at the
+/// same instant are delivered by iceoryx2 in the same order each time: the first of them
+/// was answered at every period and the others every other one (a soak of three
+/// publishers: 478, 307 and 302 answers of about 600 each). At most
+/// [`MAX_TIME_SOURCES`] publishers are remembered, the one answered longest ago making
+/// room.
+#[derive(Debug, Default)]
+pub struct PublisherTurns {
+    /// (publisher, the turn it was last answered at).
+    last: Vec<(u128, u64)>,
+    /// Turns counted so far.
+    turns: u64,
+    /// The publishers of the jobs put in the workers' queue, in its order.
+    queued: Vec<u128>,
+}
+
+impl PublisherTurns {
+    /// The turn `source` was last answered at; 0 for one never answered.
+    pub fn last_turn(&self, source: u128) -> u64 {
+        self.last.iter().find(|e| e.0 == source).map_or(0, |e| e.1)
+    }
+
+    /// Counts a scene of `source` as taken to be predicted now.
+    pub fn taken(&mut self, source: u128) {
+        self.turns += 1;
+        let turn = self.turns;
+        if let Some(entry) = self.last.iter_mut().find(|e| e.0 == source) {
+            entry.1 = turn;
+        } else if self.last.len() < MAX_TIME_SOURCES {
+            self.last.push((source, turn));
+        } else if let Some(oldest) = self.last.iter_mut().min_by_key(|e| e.1) {
+            *oldest = (source, turn);
+        }
+    }
+
+    /// Notes a job of `source` put in the workers' queue, behind those noted since the
+    /// last [`PublisherTurns::left_in_queue`].
+    pub fn queued(&mut self, source: u128) {
+        self.queued.push(source);
+    }
+
+    /// Of the publishers put in the queue since the last call, counts those whose jobs
+    /// are no longer in it (`left`: true for the publishers still waiting there) as
+    /// taken, in queue order (the workers take from its front), and starts the next
+    /// round of [`PublisherTurns::queued`].
+    pub fn left_in_queue(&mut self, left: impl Fn(u128) -> bool) {
+        let queued = std::mem::take(&mut self.queued);
+        for &source in &queued {
+            if !left(source) {
+                self.taken(source);
+            }
+        }
+        self.queued = queued;
+        self.queued.clear();
+    }
+
+    /// Sorts `items` (their publishers given by `source_of`) so that the publisher
+    /// answered longest ago goes first; those answered alike keep their order.
+    pub fn order<T>(&self, items: &mut [T], source_of: impl Fn(&T) -> u128) {
+        items.sort_by_key(|item| self.last_turn(source_of(item)));
     }
 }
 
@@ -1147,6 +1213,7 @@ pub fn serve_with(
         engine,
         stream: Validator::stream(config.validation_limits()),
         gaps: SequenceGaps::default(),
+        turns: PublisherTurns::default(),
         requests: Validator::independent(config.validation_limits()),
         job_tx,
         job_rx,
@@ -1289,6 +1356,8 @@ struct IpcLoop<'c> {
     stream: Validator,
     /// Each publisher's last sequence number, for the scenes that never arrived.
     gaps: SequenceGaps,
+    /// Each publisher's last turn: the one answered longest ago is predicted first.
+    turns: PublisherTurns,
     requests: Validator,
     job_tx: Sender<Box<Job>>,
     job_rx: Receiver<Box<Job>>,
@@ -1539,8 +1608,16 @@ impl IpcLoop<'_> {
         for sample in held.drain(..) {
             validated.extend(self.validate_scene(sample));
         }
-        for job in validated.drain(..) {
-            self.predict_scene(job);
+        if self.config.serve.workers > 0 {
+            self.hand_over(&mut validated);
+        } else {
+            // Inline, every publisher's scene is predicted now: the one answered longest
+            // ago first.
+            self.turns.order(&mut validated, |job| job.source);
+            for job in validated.drain(..) {
+                self.turns.taken(job.source);
+                self.predict_inline(job);
+            }
         }
         self.held_scenes = held;
         self.validated_scenes = validated;
@@ -1622,13 +1699,8 @@ impl IpcLoop<'_> {
         None
     }
 
-    /// Predicts a validated scene inline (`workers = 0`) and publishes its set, or hands
-    /// it to the workers.
-    fn predict_scene(&mut self, job: Box<Job>) {
-        if self.config.serve.workers > 0 {
-            self.hand_over(job);
-            return;
-        }
+    /// Predicts a validated scene inline (`workers = 0`) and publishes its set.
+    fn predict_inline(&mut self, job: Box<Job>) {
         let received_ns = job.received_ns;
         let outcome = predict_guarded(
             &mut self.engine,
@@ -1644,28 +1716,35 @@ impl IpcLoop<'_> {
         self.keep_spare(job);
     }
 
-    /// Puts a job in the queue for the workers. Newest wins, for each publisher alone: a
-    /// job of the same publisher still waiting is dropped and the new one takes its place
-    /// in line, so a busy worker answers every publisher's newest scene in turn and no
-    /// publisher starves another.
-    fn hand_over(&mut self, job: Box<Job>) {
+    /// Puts the validated jobs of one `take_scenes` in the queue for the workers. Newest
+    /// wins, for each publisher alone: a job of the same publisher still waiting is
+    /// dropped for the new one. The waiting jobs are then ordered by their publishers'
+    /// last turns ([`PublisherTurns`]), so a busy worker answers every publisher's newest
+    /// scene in turn, whatever the phase of their clocks, and no publisher starves another.
+    #[allow(clippy::vec_box)]
+    fn hand_over(&mut self, jobs: &mut Vec<Box<Job>>) {
         // The IPC thread is the only sender: what it takes out here, it puts back.
         let mut waiting = std::mem::take(&mut self.waiting_jobs);
         while let Ok(queued) = self.job_rx.try_recv() {
             waiting.push(queued);
         }
-        // A newer scene takes the waiting one's place in line, so a publisher that sends
-        // often does not lose its turn to the others.
-        match waiting.iter().position(|w| w.source == job.source) {
-            Some(i) => {
-                let stale = std::mem::replace(&mut waiting[i], job);
-                self.drop_job(stale);
+        // What is no longer in the queue, a worker took.
+        self.turns
+            .left_in_queue(|source| waiting.iter().any(|w| w.source == source));
+        for job in jobs.drain(..) {
+            match waiting.iter().position(|w| w.source == job.source) {
+                Some(i) => {
+                    let stale = std::mem::replace(&mut waiting[i], job);
+                    self.drop_job(stale);
+                }
+                None => waiting.push(job),
             }
-            None => waiting.push(job),
         }
+        self.turns.order(&mut waiting, |job| job.source);
         for queued in waiting.drain(..) {
+            let source = queued.source;
             match self.job_tx.try_send(queued) {
-                Ok(()) => {}
+                Ok(()) => self.turns.queued(source),
                 // More publishers waiting than the queue holds (a restarted publisher
                 // has a new id while its old scene may still wait): dropped, counted.
                 Err(TrySendError::Full(back)) => self.drop_job(back),
@@ -2183,11 +2262,12 @@ mod tests {
     const GATE: u64 = 777;
 
     /// A gate the [`Gated`] predictor waits at on scenes with the GATE track: how many
-    /// wait there, and whether it is open; and the sequence number of every scene and
-    /// request the predictor was given, in order.
+    /// came to wait there, whether it is open, and how many may still pass while it is
+    /// closed; and the sequence number of every scene and request the predictor was
+    /// given, in order.
     #[derive(Default)]
     struct Gate {
-        state: Mutex<(usize, bool)>,
+        state: Mutex<(usize, bool, usize)>,
         changed: std::sync::Condvar,
         predicted: Mutex<Vec<u64>>,
     }
@@ -2256,6 +2336,28 @@ mod tests {
             );
         }
 
+        /// Publishes scene `sequence` with the GATE track on `publisher`, not waiting.
+        fn send(&self, publisher: &lamp_client::ScenePublisher, sequence: u64) {
+            let mut w = publisher.loan().unwrap();
+            w.set_header(sequence, monotonic_ns(), 0);
+            w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
+                synthetic::fill_history(0, 5.0, h)
+            })
+            .unwrap();
+            w.publish().unwrap();
+        }
+
+        /// Lets the one scene waiting at the gate pass, and waits until the predictor
+        /// holds the next: the `held`-th to come to the gate.
+        fn pass_one(&self, held: usize) {
+            {
+                let mut state = lock(&self.state);
+                state.2 += 1;
+                self.changed.notify_all();
+            }
+            assert_eq!(self.wait_for_held(held), held, "no next scene at the gate");
+        }
+
         /// Opens the gate for everyone waiting and to come.
         fn open(&self) {
             let mut state = lock(&self.state);
@@ -2289,12 +2391,15 @@ mod tests {
                 let mut state = lock(&self.gate.state);
                 state.0 += 1;
                 self.gate.changed.notify_all();
-                while !state.1 {
+                while !state.1 && state.2 == 0 {
                     state = self
                         .gate
                         .changed
                         .wait(state)
                         .unwrap_or_else(|p| p.into_inner());
+                }
+                if !state.1 {
+                    state.2 -= 1;
                 }
             }
             Fake::plain().predict(scene, out)
@@ -2560,6 +2665,94 @@ mod tests {
     #[test]
     fn each_publisher_has_its_newest_scene_answered_while_the_worker_predicts() {
         each_publisher_has_its_newest_scene_answered_while_the_predictor_is_busy(1);
+    }
+
+    #[test]
+    fn publisher_turns_put_the_one_answered_longest_ago_first_and_stay_bounded() {
+        let mut turns = PublisherTurns::default();
+        let mut waiting = vec![1u128, 2, 3];
+        turns.order(&mut waiting, |&s| s);
+        assert_eq!(
+            waiting,
+            [1, 2, 3],
+            "none answered yet: the order they came in"
+        );
+        for source in waiting {
+            turns.queued(source);
+        }
+        // A worker took 1 and 2; 3 still waits.
+        turns.left_in_queue(|s| s == 3);
+        let mut waiting = vec![1u128, 2, 3];
+        turns.order(&mut waiting, |&s| s);
+        assert_eq!(waiting, [3, 1, 2]);
+        turns.taken(3);
+        turns.taken(1);
+        let mut waiting = vec![1u128, 3, 2];
+        turns.order(&mut waiting, |&s| s);
+        assert_eq!(waiting, [2, 3, 1]);
+        // Publishers come and go: the one answered longest ago is forgotten.
+        for source in 100..100 + MAX_TIME_SOURCES as u128 {
+            turns.taken(source);
+        }
+        assert_eq!(turns.last.len(), MAX_TIME_SOURCES);
+        assert_eq!(turns.last_turn(2), 0, "forgotten");
+        assert!(turns.last_turn(100) > 0);
+    }
+
+    /// Three publishers that publish at the same moments, the worker answering two of
+    /// their scenes a period: the one answered longest ago goes first, so each has its
+    /// turn. In order of arrival (before), the publisher delivered first among those that
+    /// came after the one waiting was answered again before the third (A, B, C, A, B, A:
+    /// in a soak, 478, 307 and 302 answers of about 600 each).
+    #[test]
+    fn publishers_sending_at_the_same_moments_take_turns() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = isolated(&dir, "turns3", 1);
+        config.ipc.reader_buffer = 16;
+        let gate = Arc::new(Gate::default());
+        let (stop, handle) = start(&config, gated(&gate));
+        let lamp = Attachment::attach(&config.ipc_settings()).unwrap();
+        let publishers = [
+            lamp.scene_publisher().unwrap(),
+            lamp.scene_publisher().unwrap(),
+            lamp.scene_publisher().unwrap(),
+        ];
+        let mut status = lamp.status_reader().unwrap();
+        // Scene `round` of publisher `p` (0, 1, 2: A, B, C) is sequence 100 (p + 1) + round.
+        let sequence = |p: u64, round: u64| 100 * (p + 1) + round;
+        let mut received = 0;
+        let mut round = |round: u64, which: &[u64]| {
+            for &p in which {
+                gate.send(&publishers[p as usize], sequence(p, round));
+            }
+            received += which.len() as u64;
+            wait_received(&mut status, received);
+        };
+        round(1, &[0]);
+        assert_eq!(gate.wait_for_held(1), 1, "A1 never reached the worker");
+        round(1, &[1, 2]);
+        gate.pass_one(2); // A1 answered; B1 taken
+        round(2, &[0, 1, 2]); // C1 dropped for C2
+        gate.pass_one(3); // B1 answered; C2 taken
+        gate.pass_one(4); // C2 answered; A2 taken, B2 waits
+        round(3, &[0, 1, 2]); // B2 dropped for B3
+        gate.pass_one(5); // A2 answered; B3 taken
+        gate.pass_one(6); // B3 answered: C3, answered longer ago than A
+        gate.open();
+        let mut s = status.wait_newer(0, WAIT).unwrap();
+        while s.sets_published < 7 {
+            s = status.wait_newer(s.heartbeat, WAIT).unwrap();
+        }
+        let predicted = lock(&gate.predicted).clone();
+        assert_eq!(
+            predicted,
+            [101, 201, 302, 102, 203, 303, 103],
+            "A1 B1 C2 A2 B3, then C3 before A3"
+        );
+        assert_eq!(s.scenes_dropped, 2, "{s:?}");
+        drop((status, publishers, lamp));
+        stop_serving(&stop, handle);
+        remove_shm(&config);
     }
 
     /// A request waiting for a busy worker is predicted right after the scene in hand,
