@@ -2322,13 +2322,7 @@ mod tests {
         /// Publishes scene `sequence` with the GATE track on `publisher` and waits until
         /// the predictor holds it at the gate.
         fn hold(&self, publisher: &lamp_client::ScenePublisher, sequence: u64) {
-            let mut w = publisher.loan().unwrap();
-            w.set_header(sequence, monotonic_ns(), 0);
-            w.push_agent(GATE, lamp_shared::AgentType::Vehicle, true, |h| {
-                synthetic::fill_history(0, 5.0, h)
-            })
-            .unwrap();
-            w.publish().unwrap();
+            self.send(publisher, sequence);
             assert_eq!(
                 self.wait_for_held(1),
                 1,
