@@ -280,14 +280,13 @@ impl PublisherTurns {
     /// taken, in queue order (the workers take from its front), and starts the next
     /// round of [`PublisherTurns::queued`].
     pub fn left_in_queue(&mut self, left: impl Fn(u128) -> bool) {
-        let queued = std::mem::take(&mut self.queued);
-        for &source in &queued {
+        let mut queued = std::mem::take(&mut self.queued);
+        for source in queued.drain(..) {
             if !left(source) {
                 self.taken(source);
             }
         }
         self.queued = queued;
-        self.queued.clear();
     }
 
     /// Sorts `items` (their publishers given by `source_of`) so that the publisher
