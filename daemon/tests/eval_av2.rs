@@ -6,45 +6,13 @@ use std::ffi::OsStr;
 use std::path::PathBuf;
 use std::process::Command;
 
+mod common;
+
+use common::{lampd_eval, number, shared_data};
+
 /// The real AV2 forecasting sample, or `None` (with a message) when it is missing.
 fn av2_sample() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/av2/forecasting");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!(
-            "skipping: the real Argoverse 2 sample is not at {}",
-            dir.display()
-        );
-        None
-    }
-}
-
-/// Runs `lampd eval` with `args`, checks that it succeeded, and returns what it printed.
-fn lampd_eval<I, S>(args: I) -> String
-where
-    I: IntoIterator<Item = S>,
-    S: AsRef<OsStr>,
-{
-    let out = Command::new(env!("CARGO_BIN_EXE_lampd"))
-        .arg("eval")
-        .arg("--no-progress")
-        .args(args)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "lampd eval failed: {stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
-}
-
-fn number(row: &serde_json::Value, key: &str) -> f64 {
-    row[key]
-        .as_f64()
-        .unwrap_or_else(|| panic!("{key} is not a number in {row}"))
+    shared_data("av2/forecasting")
 }
 
 #[test]
