@@ -88,6 +88,35 @@ impl Table {
     fn of(&self, predictor: &str, key: &str) -> f64 {
         number(self.vehicles(predictor, None), key)
     }
+
+    /// Issue 17's accuracy conditions on the vehicles of a real set (`name` in the
+    /// messages): lamp's minFDE6 at most 0.8 times lane following's, mtr's at most lane
+    /// following's.
+    fn assert_learned_models_beat_lane_following(&self, name: &str) {
+        let lamp = self.of("lamp", "minFDE6");
+        let lane = self.of("lane", "minFDE6");
+        let mtr = self.of("mtr", "minFDE6");
+        assert!(
+            lamp <= 0.8 * lane,
+            "{name}: lamp {lamp:.3} against lane following {lane:.3}"
+        );
+        assert!(
+            mtr <= lane,
+            "{name}: mtr {mtr:.3} against lane following {lane:.3}"
+        );
+    }
+
+    /// Issue 17's condition on the vehicles travelling 30 m or more: lamp's minFDE6 below
+    /// lane following's.
+    fn assert_lamp_beats_lane_following_when_travelling_far(&self, name: &str) {
+        let far = |p: &str| number(self.vehicles(p, Some("travel >=30m")), "minFDE6");
+        assert!(
+            far("lamp") < far("lane"),
+            "{name}, 30 m or more: lamp {:.3} against lane following {:.3}",
+            far("lamp"),
+            far("lane")
+        );
+    }
 }
 
 /// Issue 17 on real traffic: lamp's minFDE6 for vehicles at most 0.8 times lane
@@ -114,33 +143,16 @@ fn lamp_beats_lane_following_on_real_traffic_it_never_saw() {
     // The sets README measures: 4 and 25 scored vehicles.
     assert_eq!(av2.of("lamp", "count"), 4.0, "{}", av2.0);
     assert_eq!(nuscenes.of("lamp", "count"), 25.0, "{}", nuscenes.0);
-    for (name, table) in [("AV2", &av2), ("nuScenes", &nuscenes)] {
-        let lamp = table.of("lamp", "minFDE6");
-        let lane = table.of("lane", "minFDE6");
-        let mtr = table.of("mtr", "minFDE6");
-        // README: AV2 1.676 / 2.583, nuScenes 2.367 / 4.326.
-        assert!(
-            lamp <= 0.8 * lane,
-            "{name}: lamp {lamp:.3} against lane following {lane:.3}"
-        );
-        // README: AV2 1.811, nuScenes 3.921.
-        assert!(
-            mtr <= lane,
-            "{name}: mtr {mtr:.3} against lane following {lane:.3}"
-        );
-    }
+    // README: lamp AV2 1.676, nuScenes 2.367; mtr 1.811, 3.921; lane following 2.583,
+    // 4.326.
+    av2.assert_learned_models_beat_lane_following("AV2");
+    nuscenes.assert_learned_models_beat_lane_following("nuScenes");
     // README: 1.000.
     let dac = av2.of("lamp", "DAC");
     assert!(dac >= 0.95, "AV2: lamp's DAC {dac:.3}");
     // README: 2.053 against 4.701 for nuScenes' 16 such vehicles. (AV2's two are equal
     // under both, 2.979: lane following's mode is lamp's best there.)
-    let fast = |p: &str| number(nuscenes.vehicles(p, Some("travel >=30m")), "minFDE6");
-    assert!(
-        fast("lamp") < fast("lane"),
-        "nuScenes, 30 m or more: lamp {:.3} against lane following {:.3}",
-        fast("lamp"),
-        fast("lane")
-    );
+    nuscenes.assert_lamp_beats_lane_following_when_travelling_far("nuScenes");
 }
 
 /// The same on every vehicle tracked through the whole future of those real scenarios
@@ -160,23 +172,8 @@ fn lamp_beats_lane_following_on_every_fully_tracked_real_vehicle() {
     // README: 207 vehicles; lamp 1.036, mtr 1.502, lane following 2.024; of the 41
     // travelling 30 m or more, 2.588, 5.221 and 4.656.
     assert_eq!(table.of("lamp", "count"), 207.0, "{}", table.0);
-    let (lamp, mtr, lane) = (
-        table.of("lamp", "minFDE6"),
-        table.of("mtr", "minFDE6"),
-        table.of("lane", "minFDE6"),
-    );
-    assert!(
-        lamp <= 0.8 * lane,
-        "lamp {lamp:.3}, lane following {lane:.3}"
-    );
-    assert!(mtr <= lane, "mtr {mtr:.3}, lane following {lane:.3}");
-    let fast = |p: &str| number(table.vehicles(p, Some("travel >=30m")), "minFDE6");
-    assert!(
-        fast("lamp") < fast("lane"),
-        "30 m or more: lamp {:.3}, lane following {:.3}",
-        fast("lamp"),
-        fast("lane")
-    );
+    table.assert_learned_models_beat_lane_following("full tracks");
+    table.assert_lamp_beats_lane_following_when_travelling_far("full tracks");
 }
 
 /// Issue 17's synthetic comparison and issue 18's quality gate on seed 2031, which was
