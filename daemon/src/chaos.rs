@@ -1,6 +1,7 @@
-//! `lampd soak --chaos`: the soak's processes (`lampd serve`, one `lamp-sim publish`,
-//! two `lamp-sim plan`) killed with SIGKILL at random moments and restarted, while the
-//! publisher injects its fault flags, and every scene published accounted for.
+//! `lampd soak --chaos`: the soak's processes (`lampd serve`, one `lamp-sim publish` or
+//! `--publishers N` of them, two `lamp-sim plan`) killed with SIGKILL at random moments
+//! and restarted, while the publishers inject their fault flags, and every scene
+//! published accounted for.
 //!
 //! # What happens
 //!
@@ -12,16 +13,20 @@
 //! answer against them), and the chaos events. Events come one at a time, a random
 //! 0.5 to 1.5 times `--chaos-every-s` after the previous restart, until the last quarter
 //! of the run (at most its last 15 s), which runs undisturbed. The kinds take turns in
-//! rounds of three in a random order (so each kind is hit once a round): the publisher,
-//! one of the two planners, or the daemon is killed with SIGKILL, stays down a random
+//! rounds of three in a random order (so each kind is hit once a round): a publisher (one
+//! of the `--publishers N`, drawn), one of the two planners, or the daemon is killed with
+//! SIGKILL, stays down a random
 //! 0 to `--chaos-max-down-s` seconds and is started again with the same flags. A
 //! restarted publisher is a new perception process: a new publisher id, sequences from
-//! 1 again, its own capture clock. A process that exits by itself is a failure: it is
-//! reported (`unexpected exits`) and started again half a second later.
+//! 1 again, its own capture clock. With several publishers they all send the same stream
+//! (the same flags and scenarios, numbered alike, told apart by their ids), so the daemon
+//! serves several perception processes at once while any of them comes and goes. A
+//! process that exits by itself is a failure: it is reported (`unexpected exits`) and
+//! started again half a second later.
 //!
 //! # What is measured
 //!
-//! - The publisher runs with `--print-sent`: before each scene is sent it writes
+//! - Each publisher runs with `--print-sent`: before each scene is sent it writes
 //!   `sent seq=.. t=..` on stdout (line buffered), after a first line with its publisher
 //!   id. The soak reads those lines as they come, so a killed publisher's scenes are
 //!   known: every scene it sent, and perhaps one more (its last line) it did not send.
@@ -219,6 +224,16 @@ pub struct Accounting {
     pub reader_missed_at_least: u64,
 }
 
+/// How a process of `kind` in `slot` is named after its kind in the output: " 2" for the
+/// second planner, and for the second publisher when there are several; "" otherwise.
+fn slot_label(kind: Kind, slot: usize, publishers: usize) -> String {
+    match kind {
+        Kind::Planner => format!(" {}", slot + 1),
+        Kind::Publisher if publishers > 1 => format!(" {}", slot + 1),
+        _ => String::new(),
+    }
+}
+
 fn status_name(code: u32) -> String {
     match SceneStatus::from_code(code) {
         Some(s) => format!("{s:?}"),
@@ -329,7 +344,7 @@ pub fn account(
 pub struct RestartRecord {
     /// What was killed.
     pub kind: Kind,
-    /// Which planner (0 or 1); 0 for the others.
+    /// Which planner (0 or 1) or publisher (0 to N - 1); 0 for the daemon.
     pub slot: usize,
     /// Seconds into the run of the kill.
     pub killed_at_s: f64,
@@ -395,6 +410,12 @@ pub struct ChaosReport {
     pub predictor: String,
     /// The fault flags of the stream.
     pub fault_flags: Vec<String>,
+    /// Publishers sending at once (`--publishers`).
+    pub publishers: usize,
+    /// Scenes each publisher reported, over all its lives (by slot).
+    pub published_per_publisher: Vec<u64>,
+    /// Of those, the ones the soak's reader saw answered (any status), by slot.
+    pub answered_per_publisher: Vec<u64>,
     /// Where every scene went.
     pub accounting: Accounting,
     /// Restarts by kind.
@@ -565,6 +586,8 @@ struct DaemonLife {
 
 #[derive(Debug, Default)]
 struct PublisherLife {
+    /// Which publisher of the soak's N (its slot) this life is.
+    slot: usize,
     id: Option<u64>,
     scenes: Vec<(u64, u64)>,
     killed: bool,
@@ -584,7 +607,8 @@ struct Cast<'a> {
     plan_args: Vec<String>,
     run_end: Instant,
     daemon: Option<Proc>,
-    publisher: Option<Proc>,
+    /// The publishers' processes, one slot each (`--publishers N`).
+    publisher_slots: Vec<Option<Proc>>,
     planners: [Option<Proc>; 2],
     daemons: Vec<DaemonLife>,
     publishers: Vec<PublisherLife>,
@@ -617,8 +641,11 @@ impl Cast<'_> {
                 let mut args = self.publish_args.clone();
                 args.extend(["--duration-s".to_string(), format!("{left:.3}")]);
                 let life = self.publishers.len();
-                self.publishers.push(PublisherLife::default());
-                self.publisher = Some(Proc::spawn(self.sim, &args, life)?);
+                self.publishers.push(PublisherLife {
+                    slot,
+                    ..PublisherLife::default()
+                });
+                self.publisher_slots[slot] = Some(Proc::spawn(self.sim, &args, life)?);
             }
             Kind::Planner => {
                 let life = self.plans.len();
@@ -632,14 +659,14 @@ impl Cast<'_> {
     fn proc_mut(&mut self, kind: Kind, slot: usize) -> &mut Option<Proc> {
         match kind {
             Kind::Daemon => &mut self.daemon,
-            Kind::Publisher => &mut self.publisher,
+            Kind::Publisher => &mut self.publisher_slots[slot],
             Kind::Planner => &mut self.planners[slot],
         }
     }
 
-    /// Reads what the publisher and the planners printed.
+    /// Reads what the publishers and the planners printed.
     fn drain_lines(&mut self) {
-        if let Some(p) = &self.publisher {
+        for p in self.publisher_slots.iter().flatten() {
             let life = &mut self.publishers[p.life];
             while let Ok(line) = p.lines.try_recv() {
                 parse_publisher_line(&line, life);
@@ -867,7 +894,7 @@ pub fn run(
         plan_args,
         run_end: t0 + Duration::from_secs_f64(seconds),
         daemon: None,
-        publisher: None,
+        publisher_slots: (0..config.publishers).map(|_| None).collect(),
         planners: [None, None],
         daemons: Vec::new(),
         publishers: Vec::new(),
@@ -898,13 +925,16 @@ pub fn run(
     cast.start(Kind::Planner, 0)?;
     cast.start(Kind::Planner, 1)?;
     std::thread::sleep(Duration::from_millis(500));
-    cast.start(Kind::Publisher, 0)?;
+    for slot in 0..config.publishers {
+        cast.start(Kind::Publisher, slot)?;
+    }
     let at = |ns: u64| ns.saturating_sub(t0_ns) as f64 / 1e9;
     println!(
-        "chaos soak: {:.1} min, {} agents at {} Hz, seed {}, a kill every {:.1} s on average; faults {}",
+        "chaos soak: {:.1} min, {} agents at {} Hz from {} publisher(s), seed {}, a kill every {:.1} s on average; faults {}",
         config.minutes,
         config.agents,
         config.rate_hz,
+        config.publishers,
         chaos.seed,
         chaos.every_s,
         if faults.is_empty() {
@@ -926,7 +956,7 @@ pub fn run(
     let mut unexpected: BTreeMap<Kind, u64> = BTreeMap::new();
     let sample_every = Duration::from_secs_f64(config.sample_s.clamp(0.05, 1.0));
     let mut next_sample = Instant::now();
-    let mut publisher_done = false;
+    let mut publisher_done = vec![false; config.publishers];
     loop {
         let now = Instant::now();
         cast.drain_lines();
@@ -941,12 +971,10 @@ pub fn run(
             }
         }
         // Processes that exited by themselves.
-        for (kind, slot) in [
-            (Kind::Daemon, 0),
-            (Kind::Publisher, 0),
-            (Kind::Planner, 0),
-            (Kind::Planner, 1),
-        ] {
+        let every_process = std::iter::once((Kind::Daemon, 0))
+            .chain((0..config.publishers).map(|slot| (Kind::Publisher, slot)))
+            .chain([(Kind::Planner, 0), (Kind::Planner, 1)]);
+        for (kind, slot) in every_process {
             let exited = cast.proc_mut(kind, slot).as_mut().is_some_and(Proc::exited);
             if !exited {
                 continue;
@@ -958,7 +986,7 @@ pub fn run(
             if kind == Kind::Publisher && now >= cast.run_end - Duration::from_secs(1) {
                 // Its --duration-s is over: the normal end.
                 cast.ended(kind, &p, ended_ns, "stopped");
-                publisher_done = true;
+                publisher_done[slot] = true;
                 continue;
             }
             cast.ended(kind, &p, ended_ns, "exited");
@@ -994,10 +1022,12 @@ pub fn run(
                 round.shuffle(&mut rng);
             }
             let kind = round.pop().unwrap_or(Kind::Daemon);
-            let slot = if kind == Kind::Planner {
-                rng.random_range(0..2usize)
-            } else {
-                0
+            // (One publisher draws nothing, so a seed's chaos is what it was before
+            // there could be several.)
+            let slot = match kind {
+                Kind::Planner => rng.random_range(0..2usize),
+                Kind::Publisher if config.publishers > 1 => rng.random_range(0..config.publishers),
+                Kind::Publisher | Kind::Daemon => 0,
             };
             let down = Duration::from_secs_f64(rng.random_range(0.0..=chaos.max_down_s));
             if cast.proc_mut(kind, slot).is_some() {
@@ -1008,11 +1038,7 @@ pub fn run(
                     "  t {:7.1} s  kill -9 {}{}, down {:.1} s",
                     at(killed_ns),
                     kind.name(),
-                    if kind == Kind::Planner {
-                        format!(" {}", slot + 1)
-                    } else {
-                        String::new()
-                    },
+                    slot_label(kind, slot, config.publishers),
                     down.as_secs_f64()
                 );
                 pending.push((kind, slot, Instant::now() + down, killed_ns, true));
@@ -1026,24 +1052,29 @@ pub fn run(
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    // The end: the publisher finishes its --duration-s, the daemon answers what it has.
-    let wait_publisher = Instant::now();
-    while !publisher_done && cast.publisher.is_some() {
-        cast.drain_lines();
-        cast.poll_status(&mut status);
-        if cast.publisher.as_mut().is_some_and(Proc::exited) {
-            break;
-        }
-        if wait_publisher.elapsed() > Duration::from_secs(60) {
-            if let Some(p) = cast.publisher.as_mut() {
-                p.terminate(Duration::from_secs(5));
+    // The end: the publishers finish their --duration-s, the daemon answers what it has.
+    let wait_publishers = Instant::now();
+    for (slot, done) in publisher_done.iter().enumerate() {
+        while !done && cast.publisher_slots[slot].is_some() {
+            cast.drain_lines();
+            cast.poll_status(&mut status);
+            if cast.publisher_slots[slot]
+                .as_mut()
+                .is_some_and(Proc::exited)
+            {
+                break;
             }
-            break;
+            if wait_publishers.elapsed() > Duration::from_secs(60) {
+                if let Some(p) = cast.publisher_slots[slot].as_mut() {
+                    p.terminate(Duration::from_secs(5));
+                }
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
         }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    if let Some(p) = cast.publisher.take() {
-        cast.ended(Kind::Publisher, &p, monotonic_ns(), "stopped");
+        if let Some(p) = cast.publisher_slots[slot].take() {
+            cast.ended(Kind::Publisher, &p, monotonic_ns(), "stopped");
+        }
     }
     let end_of_scenes = monotonic_ns();
     // Settled: a heartbeat after the last scene with nothing left in the pipeline.
@@ -1165,6 +1196,27 @@ fn build_report(f: Finished<'_, '_>) -> ChaosReport {
         }
     }
     let accounting = account(&scenes, answers, &windows);
+    let answered: std::collections::HashSet<(u64, u64)> = answers
+        .iter()
+        .map(|a| (a.publisher_id, a.sequence))
+        .collect();
+    let mut published_per_publisher = vec![0u64; cast.publisher_slots.len()];
+    let mut answered_per_publisher = vec![0u64; cast.publisher_slots.len()];
+    for p in &cast.publishers {
+        let (Some(id), Some(published), Some(got)) = (
+            p.id,
+            published_per_publisher.get_mut(p.slot),
+            answered_per_publisher.get_mut(p.slot),
+        ) else {
+            continue;
+        };
+        *published += p.scenes.len() as u64;
+        *got += p
+            .scenes
+            .iter()
+            .filter(|(seq, _)| answered.contains(&(id, *seq)))
+            .count() as u64;
+    }
 
     // Restarts and their gaps.
     let mut seen_sorted: Vec<u64> = answers.iter().map(|a| a.seen_ns).collect();
@@ -1287,6 +1339,9 @@ fn build_report(f: Finished<'_, '_>) -> ChaosReport {
             config.predictor.clone()
         },
         fault_flags: faults,
+        publishers: cast.publisher_slots.len(),
+        published_per_publisher,
+        answered_per_publisher,
         accounting,
         restarts: restarts_by_kind,
         longest_gap_s,
@@ -1347,6 +1402,15 @@ pub fn print_report(r: &ChaosReport) {
     for (name, n) in rows {
         println!("    {name:<48} {n:>7}");
     }
+    if r.publishers > 1 {
+        let each: Vec<String> = r
+            .published_per_publisher
+            .iter()
+            .zip(&r.answered_per_publisher)
+            .map(|(published, answered)| format!("{answered} of {published}"))
+            .collect();
+        println!("  answered per publisher: {}", each.join(", "));
+    }
     println!(
         "  checks: answers to unknown scenes {}, duplicate answers {}, counted drops not matched {}, sets the soak's reader missed >= {}",
         a.answers_to_unknown_scenes,
@@ -1375,11 +1439,7 @@ pub fn print_report(r: &ChaosReport) {
             "    t {:7.1} s  {}{}  down {:.2} s  back after {}",
             x.killed_at_s,
             x.kind.name(),
-            if x.kind == Kind::Planner {
-                format!(" {}", x.slot + 1)
-            } else {
-                String::new()
-            },
+            slot_label(x.kind, x.slot, r.publishers),
             x.down_s,
             x.gap_s.map_or("never".to_string(), |g| format!("{g:.2} s"))
         );

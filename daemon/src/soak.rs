@@ -7,7 +7,7 @@
 //! `lamp-sim` is looked up beside the `lampd` executable (both live in `target/<profile>/`).
 //!
 //! With `--chaos` the same processes are killed with SIGKILL at random moments (seeded
-//! by `--seed`) and restarted while the publisher injects its fault flags, and every
+//! by `--seed`) and restarted while the publishers inject their fault flags, and every
 //! scene published is accounted for: see [`crate::chaos`] for what is done, measured and
 //! how each scene is put in exactly one row.
 //!
@@ -40,8 +40,9 @@ pub struct SoakArgs {
     /// Scenes per second (each publisher's).
     #[arg(long)]
     pub rate: Option<f64>,
-    /// Synthetic publishers sending alike at the same time (1 to 16; not with --chaos):
-    /// the report says how many of each one's scenes the planners saw answered.
+    /// Synthetic publishers sending alike at the same time (1 to 16): the report says how
+    /// many of each one's scenes the planners saw answered (with --chaos, how many the
+    /// soak's reader saw; the chaos kills one of them at a time).
     #[arg(long)]
     pub publishers: Option<usize>,
     /// Predictor of the daemon (its own default when not given).
@@ -290,9 +291,6 @@ pub fn run(args: SoakArgs) -> anyhow::Result<()> {
             "soak: publishers = {} is not 1 to {MAX_SOAK_PUBLISHERS}",
             config.publishers
         );
-    }
-    if args.chaos && config.publishers > 1 {
-        bail!("soak: --chaos runs one publisher (its accounting follows one stream)");
     }
     let lampd = std::env::current_exe().context("locating lampd")?;
     let sim = lampd.with_file_name("lamp-sim");

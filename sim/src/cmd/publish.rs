@@ -52,19 +52,42 @@ pub struct PublishArgs {
 /// 10 Hz); a faster or gappy stream that runs longer may get ahead of the clock.
 const LEAD_HORIZON_SCENES: u64 = 36_000;
 
+/// How much of the stream a run sends, for planning its capture lead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Planned {
+    /// This many scenes (`--count`, or the horizon of an unbounded stream).
+    Scenes(u64),
+    /// Every scene of this many ticks of the rate (`--duration-s`): a burst's scenes are
+    /// sent right after its first one, on no tick of their own, so a run of `n` ticks
+    /// sends more than `n` scenes.
+    Ticks(u64),
+}
+
 /// How far ahead of its earliest send time (from the first scene's) the capture time
-/// of the first `scenes` scenes runs at most, ns: the capture offset of each scene less
+/// of the scenes `planned` runs at most, ns: the capture offset of each scene less
 /// the tick it waits for (scenes in a burst wait for none).
-fn capture_lead_ns(replay: &Replay, scenes: u64, period: Option<Duration>) -> u64 {
+fn capture_lead_ns(replay: &Replay, planned: Planned, period: Option<Duration>) -> u64 {
     let period_ns = period.map_or(0, |p| p.as_nanos() as i64);
-    let start = replay.start_sequence();
     let (mut next_tick, mut sent_at, mut lead) = (0i64, 0i64, 0i64);
-    for seq in start..start.saturating_add(scenes) {
-        if !replay.in_burst(seq) {
+    let (mut scenes, mut ticks) = (0u64, 0u64);
+    let mut seq = replay.start_sequence();
+    loop {
+        let in_burst = replay.in_burst(seq);
+        ticks += u64::from(!in_burst);
+        let done = match planned {
+            Planned::Scenes(n) => scenes >= n,
+            Planned::Ticks(n) => ticks > n,
+        };
+        if done {
+            break;
+        }
+        if !in_burst {
             sent_at = next_tick;
             next_tick = next_tick.saturating_add(period_ns);
         }
         lead = lead.max(replay.capture_offset_ns(seq).saturating_sub(sent_at));
+        scenes += 1;
+        seq += 1;
     }
     lead.max(0) as u64
 }
@@ -92,11 +115,11 @@ pub fn run(args: PublishArgs) -> anyhow::Result<()> {
     // skip frames: start the capture clock far enough back that no planned scene is
     // stamped ahead of the moment it is sent (lampd refuses scenes from the future).
     let planned = if args.count > 0 {
-        args.count
+        Planned::Scenes(args.count)
     } else if args.duration_s > 0.0 && args.rate_hz > 0.0 {
-        (args.duration_s * args.rate_hz).ceil() as u64 + 1
+        Planned::Ticks((args.duration_s * args.rate_hz).ceil() as u64 + 1)
     } else {
-        LEAD_HORIZON_SCENES
+        Planned::Scenes(LEAD_HORIZON_SCENES)
     };
     let lead = capture_lead_ns(&replay, planned, period);
     let time_base =
@@ -174,4 +197,93 @@ pub fn run(args: PublishArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lamp_sim::{FaultPlan, ReplayConfig, ReplaySource};
+
+    /// A `--duration-s` run with bursts and gaps (the chaos soak's stream): every scene
+    /// it sends on its schedule is stamped no later than the moment it is sent. Planning
+    /// the lead over `duration x rate + 1` scenes, as before, left out the scenes the
+    /// bursts add, and a gap after them put their capture times ahead of the clock, which
+    /// lampd refuses (seen as BadHeader answers in a chaos soak).
+    #[test]
+    fn no_scene_of_a_timed_run_is_stamped_ahead_of_when_it_is_sent() {
+        let faults = FaultPlan {
+            burst_every: 56,
+            burst_size: 5,
+            jitter_ms: 60.0,
+            gap_every: 56,
+            gap_steps: 8,
+            ..FaultPlan::default()
+        };
+        let replay = Replay::new(
+            ReplayConfig {
+                source: ReplaySource::Synthetic { scenarios: 1 },
+                agents: 4,
+                target_every: 0,
+                seed: 11,
+            },
+            faults,
+            1,
+        )
+        .unwrap();
+        let rate_hz = 10.0;
+        let period = Duration::from_secs_f64(1.0 / rate_hz);
+        for duration_s in [16.2, 30.0] {
+            let ticks = (duration_s * rate_hz).ceil() as u64 + 1;
+            let lead = capture_lead_ns(&replay, Planned::Ticks(ticks), Some(period)) as i64;
+            // The publisher's schedule: each scene out of a burst waits for the next
+            // tick; the run stops at the first tick at or past its duration.
+            let (mut tick, mut seq, mut sent) = (0i64, replay.start_sequence(), 0u64);
+            let period_ns = period.as_nanos() as i64;
+            loop {
+                let in_burst = replay.in_burst(seq);
+                let sent_at = if in_burst { tick - period_ns } else { tick };
+                if sent_at as f64 >= duration_s * 1e9 {
+                    break;
+                }
+                if !in_burst {
+                    tick += period_ns;
+                }
+                let stamped = replay.capture_offset_ns(seq) - lead;
+                assert!(
+                    stamped <= sent_at,
+                    "{duration_s} s: scene {seq} stamped {} ms ahead",
+                    (stamped - sent_at) as f64 / 1e6
+                );
+                sent += 1;
+                seq += 1;
+            }
+            // More scenes than ticks: what the old planning missed.
+            assert!(sent > ticks, "{duration_s} s: {sent} scenes, {ticks} ticks");
+        }
+    }
+
+    /// `--count` plans exactly its scenes, the bursts among them included.
+    #[test]
+    fn a_counted_run_plans_its_scenes() {
+        let replay = Replay::new(
+            ReplayConfig {
+                source: ReplaySource::Synthetic { scenarios: 1 },
+                agents: 4,
+                target_every: 0,
+                seed: 11,
+            },
+            FaultPlan {
+                gap_every: 3,
+                gap_steps: 10,
+                ..FaultPlan::default()
+            },
+            1,
+        )
+        .unwrap();
+        let period = Some(Duration::from_millis(100));
+        let two = capture_lead_ns(&replay, Planned::Scenes(2), period);
+        let ten = capture_lead_ns(&replay, Planned::Scenes(10), period);
+        // The gaps among the ten put the stream further ahead of its ticks.
+        assert!(ten > two, "{two} {ten}");
+    }
 }
