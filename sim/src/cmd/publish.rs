@@ -204,6 +204,21 @@ mod tests {
     use super::*;
     use lamp_sim::{FaultPlan, ReplayConfig, ReplaySource};
 
+    /// A small synthetic stream with `faults`, from sequence 1.
+    fn replay(faults: FaultPlan) -> Replay {
+        Replay::new(
+            ReplayConfig {
+                source: ReplaySource::Synthetic { scenarios: 1 },
+                agents: 4,
+                target_every: 0,
+                seed: 11,
+            },
+            faults,
+            1,
+        )
+        .unwrap()
+    }
+
     /// A `--duration-s` run with bursts and gaps (the chaos soak's stream): every scene
     /// it sends on its schedule is stamped no later than the moment it is sent. Planning
     /// the lead over `duration x rate + 1` scenes, as before, left out the scenes the
@@ -219,17 +234,7 @@ mod tests {
             gap_steps: 8,
             ..FaultPlan::default()
         };
-        let replay = Replay::new(
-            ReplayConfig {
-                source: ReplaySource::Synthetic { scenarios: 1 },
-                agents: 4,
-                target_every: 0,
-                seed: 11,
-            },
-            faults,
-            1,
-        )
-        .unwrap();
+        let replay = replay(faults);
         let rate_hz = 10.0;
         let period = Duration::from_secs_f64(1.0 / rate_hz);
         for duration_s in [16.2, 30.0] {
@@ -265,21 +270,11 @@ mod tests {
     /// `--count` plans exactly its scenes, the bursts among them included.
     #[test]
     fn a_counted_run_plans_its_scenes() {
-        let replay = Replay::new(
-            ReplayConfig {
-                source: ReplaySource::Synthetic { scenarios: 1 },
-                agents: 4,
-                target_every: 0,
-                seed: 11,
-            },
-            FaultPlan {
-                gap_every: 3,
-                gap_steps: 10,
-                ..FaultPlan::default()
-            },
-            1,
-        )
-        .unwrap();
+        let replay = replay(FaultPlan {
+            gap_every: 3,
+            gap_steps: 10,
+            ..FaultPlan::default()
+        });
         let period = Some(Duration::from_millis(100));
         let two = capture_lead_ns(&replay, Planned::Scenes(2), period);
         let ten = capture_lead_ns(&replay, Planned::Scenes(10), period);
