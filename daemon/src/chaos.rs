@@ -15,8 +15,8 @@
 //! of the run (at most its last 15 s), which runs undisturbed. The kinds take turns in
 //! rounds of three in a random order (so each kind is hit once a round): a publisher (one
 //! of the `--publishers N`, drawn), one of the two planners, or the daemon is killed with
-//! SIGKILL, stays down a random
-//! 0 to `--chaos-max-down-s` seconds and is started again with the same flags. A
+//! SIGKILL, stays down a random 0 to `--chaos-max-down-s` seconds and is started again
+//! with the same flags. A
 //! restarted publisher is a new perception process: a new publisher id, sequences from
 //! 1 again, its own capture clock. With several publishers they all send the same stream
 //! (the same flags and scenarios, numbered alike, told apart by their ids), so the daemon
