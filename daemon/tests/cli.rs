@@ -176,3 +176,48 @@ fn bench_infer_json_splits_the_scene_into_shared_and_per_target_parts() {
         assert!((get("forward_matmul_share") - share).abs() < 1e-9, "{row}");
     }
 }
+
+#[test]
+fn a_checkpoint_with_nan_weights_is_refused_at_start_naming_the_parameter() {
+    let dir = tempfile::tempdir().unwrap();
+    // The shipped lamp-s with its last 64 KiB of weights overwritten by NaN (0xff bytes).
+    let mut bytes = lamp_model::checkpoint::default_checkpoint_bytes().to_vec();
+    let end = bytes.len() - 16;
+    bytes[end - 65_536..end].fill(0xff);
+    let checkpoint = dir.path().join("nan.bpk");
+    std::fs::write(&checkpoint, &bytes).unwrap();
+    let config = dir.path().join("lampd.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[ipc]\nnamespace = \"nan-checkpoint-{}\"\n[predictor]\nname = \"lamp\"\nmodel = {:?}\n",
+            std::process::id(),
+            checkpoint.display().to_string()
+        ),
+    )
+    .unwrap();
+    let mut child = lampd()
+        .arg("serve")
+        .arg("--config")
+        .arg(&config)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Were the checkpoint taken, lampd would serve until stopped: give it a minute.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while child.try_wait().unwrap().is_none() {
+        if std::time::Instant::now() > deadline {
+            child.kill().unwrap();
+            panic!("lampd still serving a NaN checkpoint after 60 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let out = child.wait_with_output().unwrap();
+    assert!(!out.status.success(), "lampd exited 0 on a NaN checkpoint");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("nan.bpk") && err.contains("NaN or infinite") && err.contains("weight"),
+        "{err}"
+    );
+}

@@ -19,6 +19,21 @@ pub enum CheckpointError {
         /// What burn said.
         reason: String,
     },
+    /// A float parameter of the record holds NaN or infinite values: a model loaded from it
+    /// would answer every scene with non-finite trajectories.
+    #[error(
+        "checkpoint {origin}: parameter {parameter} holds {count} of {total} values that are NaN or infinite"
+    )]
+    NonFinite {
+        /// File path, or `<bytes>` / `<default>`.
+        origin: String,
+        /// The parameter's module path (for example `decoder.layers.0.ffn.linear1.weight`).
+        parameter: String,
+        /// Its values that are not finite.
+        count: usize,
+        /// All its values.
+        total: usize,
+    },
     /// Two models to average have different numbers of parameters (another config).
     #[error("averaging checkpoints: the model added has {found} parameters, the mean {expected}")]
     ParameterCount {
@@ -45,6 +60,31 @@ pub enum CheckpointError {
         /// What the OS said.
         source: std::io::Error,
     },
+}
+
+impl CheckpointError {
+    /// The same error, naming `origin` (a file path, or `<default>`) as where the record
+    /// came from.
+    fn with_origin(self, origin: &str) -> Self {
+        match self {
+            CheckpointError::Record { reason, .. } => CheckpointError::Record {
+                origin: origin.to_string(),
+                reason,
+            },
+            CheckpointError::NonFinite {
+                parameter,
+                count,
+                total,
+                ..
+            } => CheckpointError::NonFinite {
+                origin: origin.to_string(),
+                parameter,
+                count,
+                total,
+            },
+            other => other,
+        }
+    }
 }
 
 /// Burnpack bytes of the default lamp-s checkpoint, 256-byte aligned.
@@ -124,12 +164,64 @@ pub fn from_bytes(
         origin: "<bytes>".into(),
         reason: e.to_string(),
     })?;
-    LampModel::new(config, device)
+    let model = LampModel::new(config, device)
         .try_load_record(record)
         .map_err(|e| CheckpointError::Record {
             origin: "<bytes>".into(),
             reason: e.to_string(),
-        })
+        })?;
+    check_finite(&model, "<bytes>")?;
+    Ok(model)
+}
+
+/// Refuses a model with a float parameter that holds NaN or infinite values, naming the
+/// first such parameter by its module path.
+fn check_finite(model: &LampModel, origin: &str) -> Result<(), CheckpointError> {
+    /// Walks the parameters, keeping the module path and the first non-finite one.
+    struct Finite {
+        path: Vec<String>,
+        first: Option<(String, usize, usize)>,
+    }
+    impl ModuleVisitor for Finite {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if self.first.is_some() {
+                return;
+            }
+            // The model's floats are f32 on every backend it runs on.
+            let Ok(values) = param
+                .val()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+            else {
+                return;
+            };
+            let count = values.iter().filter(|v| !v.is_finite()).count();
+            if count > 0 {
+                self.first = Some((self.path.join("."), count, values.len()));
+            }
+        }
+    }
+    let mut finite = Finite {
+        path: Vec::new(),
+        first: None,
+    };
+    model.visit(&mut finite);
+    match finite.first {
+        Some((parameter, count, total)) => Err(CheckpointError::NonFinite {
+            origin: origin.to_string(),
+            parameter,
+            count,
+            total,
+        }),
+        None => Ok(()),
+    }
 }
 
 /// Writes the model's parameters to a `.bpk` file.
@@ -151,13 +243,8 @@ pub fn load_file(
         path: path.display().to_string(),
         source: e,
     })?;
-    let model = from_bytes(config, &bytes, device).map_err(|e| match e {
-        CheckpointError::Record { reason, .. } => CheckpointError::Record {
-            origin: path.display().to_string(),
-            reason,
-        },
-        other => other,
-    })?;
+    let model = from_bytes(config, &bytes, device)
+        .map_err(|e| e.with_origin(&path.display().to_string()))?;
     Ok((model, bytes))
 }
 
@@ -165,13 +252,7 @@ pub fn load_file(
 pub fn default_model(device: &Device) -> Result<(LampModel, String), CheckpointError> {
     let config = ModelConfig::lamp_s();
     let bytes = default_checkpoint_bytes();
-    let model = from_bytes(&config, bytes, device).map_err(|e| match e {
-        CheckpointError::Record { reason, .. } => CheckpointError::Record {
-            origin: "<default>".into(),
-            reason,
-        },
-        other => other,
-    })?;
+    let model = from_bytes(&config, bytes, device).map_err(|e| e.with_origin("<default>"))?;
     Ok((model, model_id(&config, bytes)))
 }
 
@@ -344,6 +425,73 @@ mod tests {
             running_mean(models[0].clone(), &other, 1),
             Err(CheckpointError::ParameterCount { .. } | CheckpointError::ParameterSize { .. })
         ));
+    }
+
+    #[test]
+    fn a_checkpoint_with_a_non_finite_weight_is_refused_naming_the_parameter() {
+        /// Sets one value of the `target`-th float parameter to `value`.
+        struct Poison {
+            index: usize,
+            target: usize,
+            value: f32,
+        }
+        impl ModuleMapper for Poison {
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let index = self.index;
+                self.index += 1;
+                if index != self.target {
+                    return param;
+                }
+                let value = self.value;
+                param.map(|t| {
+                    let dims = t.dims();
+                    let mut values = t.into_data().try_into_vec::<f32>().unwrap();
+                    values[0] = value;
+                    Tensor::from_data(TensorData::new(values, dims), &Device::flex())
+                })
+            }
+        }
+        let device = Device::flex();
+        for value in [f32::NAN, f32::INFINITY] {
+            let model = fresh_lamp_s(&device, 3).map(&mut Poison {
+                index: 0,
+                target: 5,
+                value,
+            });
+            let bytes = to_bytes(model).unwrap();
+            match from_bytes(&ModelConfig::lamp_s(), &bytes, &device) {
+                Err(CheckpointError::NonFinite {
+                    origin,
+                    parameter,
+                    count,
+                    total,
+                }) => {
+                    assert_eq!(origin, "<bytes>");
+                    assert_eq!(count, 1);
+                    assert!(total > 1, "{total}");
+                    assert!(parameter.contains('.'), "a module path: {parameter}");
+                }
+                other => panic!("{value}: expected NonFinite, got {:?}", other.err()),
+            }
+        }
+        // The same file through `load_file` names the file.
+        let dir = std::env::temp_dir().join(format!("lamp-nonfinite-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("nan.bpk");
+        let model = fresh_lamp_s(&device, 3).map(&mut Poison {
+            index: 0,
+            target: 0,
+            value: f32::NAN,
+        });
+        save_file(model, &path).unwrap();
+        let err = load_file(&ModelConfig::lamp_s(), &path, &device)
+            .err()
+            .unwrap();
+        assert!(
+            matches!(&err, CheckpointError::NonFinite { origin, .. } if origin.ends_with("nan.bpk")),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
