@@ -168,10 +168,46 @@ pub fn from_bytes(
         .try_load_record(record)
         .map_err(|e| CheckpointError::Record {
             origin: "<bytes>".into(),
-            reason: e.to_string(),
+            reason: format!(
+                "it does not fit model config `{}`: {}",
+                config.name,
+                shorten_list(&e.to_string())
+            ),
         })?;
     check_finite(&model, "<bytes>")?;
     Ok(model)
+}
+
+/// How many items of a list in one of burn's messages are kept (`[a, b, c]` as
+/// `[a, b, c, ...]`).
+const LISTED_ITEMS: usize = 3;
+
+/// burn's message with a list it ends in (`Apply errors: ["a", "b", ...]`, one item per
+/// parameter) cut to its first [`LISTED_ITEMS`] items and the count of the rest: a config of
+/// another size would otherwise name every parameter of the model, kilobytes on one line.
+/// A message of any other form is returned as it is.
+fn shorten_list(message: &str) -> String {
+    let Some(start) = message.find(": [\"") else {
+        return message.to_string();
+    };
+    let Some(body) = message[start + 3..].strip_suffix(']') else {
+        return message.to_string();
+    };
+    let items: Vec<&str> = body.split("\", \"").collect();
+    if items.len() <= LISTED_ITEMS {
+        return message.to_string();
+    }
+    let shown: Vec<&str> = items[..LISTED_ITEMS]
+        .iter()
+        .map(|item| item.trim_matches('"'))
+        .collect();
+    format!(
+        "{}: {} (and {} more of {})",
+        &message[..start],
+        shown.join("; "),
+        items.len() - LISTED_ITEMS,
+        items.len()
+    )
 }
 
 /// Refuses a model with a float parameter that holds NaN or infinite values, naming the
@@ -495,10 +531,27 @@ mod tests {
     }
 
     #[test]
+    fn a_long_list_in_burns_message_is_cut_to_its_first_items() {
+        let message = r#"Record validation error: Apply errors: ["a.weight: shape mismatch", "b.bias: shape mismatch", "c: x", "d: y", "e: z"]"#;
+        assert_eq!(
+            shorten_list(message),
+            "Record validation error: Apply errors: a.weight: shape mismatch; b.bias: shape mismatch; c: x (and 2 more of 5)"
+        );
+        let short = r#"Missing tensors: ["a", "b"]"#;
+        assert_eq!(shorten_list(short), short);
+        assert_eq!(shorten_list("Syntax(1)"), "Syntax(1)");
+    }
+
+    #[test]
     fn a_checkpoint_of_other_sizes_or_garbage_is_refused() {
         let device = Device::flex();
         let bytes = to_bytes(LampModel::new(&ModelConfig::mtr_s(), &device)).unwrap();
-        assert!(from_bytes(&ModelConfig::lamp_s(), &bytes, &device).is_err());
+        let err = from_bytes(&ModelConfig::lamp_s(), &bytes, &device)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("does not fit model config `lamp-s`"), "{err}");
+        assert!(err.len() < 1000, "{} bytes: {err}", err.len());
         assert!(from_bytes(&ModelConfig::lamp_s(), b"not a burnpack", &device).is_err());
         let err = load_file(
             &ModelConfig::lamp_s(),
