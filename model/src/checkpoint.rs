@@ -543,6 +543,57 @@ mod tests {
     }
 
     #[test]
+    fn damaged_copies_of_the_default_checkpoint_load_or_are_refused_never_panic() {
+        use rand::{Rng, SeedableRng};
+        let device = Device::flex();
+        let config = ModelConfig::lamp_s();
+        let good = default_checkpoint_bytes();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let (mut loaded, mut refused) = (0, 0);
+        for round in 0..120 {
+            let mut bytes = good.to_vec();
+            match round % 4 {
+                // Bytes of the header (the tensor table) overwritten.
+                0 => {
+                    for _ in 0..rng.random_range(1..8) {
+                        let at = rng.random_range(0..4096);
+                        bytes[at] = rng.random();
+                    }
+                }
+                // Cut short.
+                1 => bytes.truncate(rng.random_range(0..good.len())),
+                // A length or offset field made huge.
+                2 => {
+                    let at = rng.random_range(0..256);
+                    bytes[at..at + 4].copy_from_slice(&[0xff, 0xff, 0xff, 0x7f]);
+                }
+                // Weights overwritten with any bits, NaN and infinities among them.
+                _ => {
+                    for _ in 0..rng.random_range(1..64) {
+                        let at = rng.random_range(4096..good.len());
+                        bytes[at] = rng.random();
+                    }
+                }
+            }
+            let result =
+                std::panic::catch_unwind(|| from_bytes(&config, &bytes, &device).map(|_| ()));
+            match result {
+                Ok(Ok(())) => loaded += 1,
+                Ok(Err(e)) => {
+                    assert!(e.to_string().starts_with("checkpoint <bytes>"), "{e}");
+                    refused += 1;
+                }
+                Err(_) => panic!("round {round}: loading a damaged checkpoint panicked"),
+            }
+        }
+        // Both outcomes occur: the damage is neither always harmless nor always fatal.
+        assert!(
+            loaded > 0 && refused > 0,
+            "{loaded} loaded, {refused} refused"
+        );
+    }
+
+    #[test]
     fn a_checkpoint_of_other_sizes_or_garbage_is_refused() {
         let device = Device::flex();
         let bytes = to_bytes(LampModel::new(&ModelConfig::mtr_s(), &device)).unwrap();
