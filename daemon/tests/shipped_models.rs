@@ -5,7 +5,7 @@
 //! stand against issues 17 and 18"); the bounds are the issues' own. So a new checkpoint,
 //! or a change to serving, features or the metrics that loses one of them fails here
 //! instead of in a report. (The conditions they do not meet, the diversity ratio of
-//! issue 17 and lamp-scene's gate on real traffic, are not asserted.)
+//! issue 17 and lamp-scene's gate on the real scored vehicles, are not asserted.)
 
 mod common;
 
@@ -89,6 +89,27 @@ impl Table {
         number(self.vehicles(predictor, None), key)
     }
 
+    /// Issue 18's quality gate on the vehicles of a set (`name` in the messages):
+    /// lamp-scene's minFDE6 within 5 % of lamp-s's, its FR at least lamp-s's minus 0.01,
+    /// its DwF at least 0.95 times lamp-s's.
+    fn assert_lamp_scene_within_the_gate(&self, name: &str) {
+        let (lamp, scene) = (self.of("lamp", "minFDE6"), self.of("lamp-scene", "minFDE6"));
+        assert!(
+            scene <= 1.05 * lamp,
+            "{name}: minFDE6 lamp-scene {scene:.3}, lamp {lamp:.3}"
+        );
+        let (lamp, scene) = (self.of("lamp", "FR"), self.of("lamp-scene", "FR"));
+        assert!(
+            scene >= lamp - 0.01,
+            "{name}: FR lamp-scene {scene:.3}, lamp {lamp:.3}"
+        );
+        let (lamp, scene) = (self.of("lamp", "DwF"), self.of("lamp-scene", "DwF"));
+        assert!(
+            scene >= 0.95 * lamp,
+            "{name}: DwF lamp-scene {scene:.3}, lamp {lamp:.3}"
+        );
+    }
+
     /// Issue 17's accuracy conditions on the vehicles of a real set (`name` in the
     /// messages): lamp's minFDE6 at most 0.8 times lane following's, mtr's at most lane
     /// following's.
@@ -165,7 +186,7 @@ fn lamp_beats_lane_following_on_every_fully_tracked_real_vehicle() {
     };
     let table = Table::eval(
         &real,
-        &["lamp", "mtr", "lane"],
+        &["lamp", "mtr", "lane", "lamp-scene"],
         &["--targets", "full-tracks"],
         &dir.path().join("full.json"),
     );
@@ -174,6 +195,9 @@ fn lamp_beats_lane_following_on_every_fully_tracked_real_vehicle() {
     assert_eq!(table.of("lamp", "count"), 207.0, "{}", table.0);
     table.assert_learned_models_beat_lane_following("full tracks");
     table.assert_lamp_beats_lane_following_when_travelling_far("full tracks");
+    // README: 0.98 / -0.002 / 1.10 (lamp-scene 1.017, FR 0.355, DwF 5.395; lamp-s 1.036,
+    // 0.357, 4.90). Not so on the 29 scored vehicles, which are not asserted.
+    table.assert_lamp_scene_within_the_gate("full tracks");
 }
 
 /// Issue 17's synthetic comparison and issue 18's quality gate on seed 2031, which was
@@ -222,22 +246,6 @@ fn lamp_keeps_its_lead_over_mtr_and_lamp_scene_stays_within_the_gate_on_a_fresh_
     );
     let (lamp, mtr) = (table.of("lamp", "minFDE6"), table.of("mtr", "minFDE6"));
     assert!(lamp <= 1.10 * mtr, "minFDE6: lamp {lamp:.3}, mtr {mtr:.3}");
-    // README: 1.00 / +0.001 / 1.08 (minFDE6 2.286, FR 0.943, DwF 13.35 against 12.32).
-    let scene = |key: &str| table.of("lamp-scene", key);
-    assert!(
-        scene("minFDE6") <= 1.05 * lamp,
-        "minFDE6: lamp-scene {:.3}, lamp {lamp:.3}",
-        scene("minFDE6")
-    );
-    assert!(
-        scene("FR") >= lamp_fr - 0.01,
-        "FR: lamp-scene {:.3}, lamp {lamp_fr:.3}",
-        scene("FR")
-    );
-    let lamp_dwf = table.of("lamp", "DwF");
-    assert!(
-        scene("DwF") >= 0.95 * lamp_dwf,
-        "DwF: lamp-scene {:.3}, lamp {lamp_dwf:.3}",
-        scene("DwF")
-    );
+    // README: 1.00 / +0.001 / 1.09 (minFDE6 2.272, FR 0.943, DwF 13.41 against 12.32).
+    table.assert_lamp_scene_within_the_gate("seed 2031");
 }

@@ -117,11 +117,20 @@ pub struct ModelConfig {
     pub polyline_hidden: usize,
     /// Agents in a target's context, the target included (slot 0).
     pub n_agents_ctx: usize,
+    /// Agents in a target's context in serving (0: `n_agents_ctx`, as trained). Attention
+    /// takes a context of any size, so a model may serve with a wider one than it was
+    /// trained with.
+    #[serde(default)]
+    pub serving_agents_ctx: usize,
     /// Every how many history steps the model sees (1: all 50; 2: 25 steps ending now).
     #[serde(default = "default_history_stride")]
     pub history_stride: usize,
     /// Map polylines in a target's context.
     pub n_polylines: usize,
+    /// Map polylines in a target's context in serving (0: `n_polylines`, as trained), as
+    /// [`ModelConfig::serving_agents_ctx`] for agents.
+    #[serde(default)]
+    pub serving_polylines: usize,
     /// Points per map polyline.
     pub n_points: usize,
     /// Spacing of the resampled map polyline points, metres.
@@ -364,10 +373,20 @@ impl ModelConfig {
     }
 
     /// The config a model serves with: `l` set to the intentions decoded in serving
-    /// ([`ModelConfig::serving_l`], where it is set), and `decoder_layers` to the layers
-    /// run in serving ([`ModelConfig::serving_decoder_layers`], where it is set).
+    /// ([`ModelConfig::serving_l`], where it is set), `decoder_layers` to the layers
+    /// run in serving ([`ModelConfig::serving_decoder_layers`], where it is set), and a
+    /// target's context to its serving size ([`ModelConfig::serving_agents_ctx`],
+    /// [`ModelConfig::serving_polylines`], where they are set).
     pub fn for_serving(&self) -> ModelConfig {
         let mut serving = self.clone();
+        if self.serving_agents_ctx != 0 {
+            serving.n_agents_ctx = self.serving_agents_ctx;
+            serving.serving_agents_ctx = 0;
+        }
+        if self.serving_polylines != 0 {
+            serving.n_polylines = self.serving_polylines;
+            serving.serving_polylines = 0;
+        }
         if self.serving_l != 0 {
             serving.l = self.serving_l;
             serving.serving_l = 0;
@@ -453,6 +472,12 @@ impl ModelConfig {
                 self.n_agents_ctx,
                 lamp_shared::limits::MAX_AGENTS,
             ),
+            (
+                "serving_agents_ctx",
+                self.serving_agents_ctx,
+                lamp_shared::limits::MAX_AGENTS,
+            ),
+            ("serving_polylines", self.serving_polylines, 1024),
             ("history_stride", self.history_stride, HISTORY_STEPS),
             ("n_polylines", self.n_polylines, 1024),
             ("n_points", self.n_points, 256),
@@ -791,6 +816,30 @@ mod tests {
         let serving = lamp.for_serving();
         assert_eq!((serving.l, serving.serving_l), (lamp.serving_l, 0));
         assert!(serving.validate().is_ok());
+        // serving_agents_ctx and serving_polylines: the context a target decodes against.
+        let wider = ModelConfig {
+            serving_agents_ctx: 10,
+            serving_polylines: 24,
+            ..ModelConfig::lamp_s()
+        };
+        let serving = wider.for_serving();
+        assert_eq!((serving.n_agents_ctx, serving.n_polylines), (10, 24));
+        assert_eq!(
+            (serving.serving_agents_ctx, serving.serving_polylines),
+            (0, 0)
+        );
+        assert!(serving.validate().is_ok());
+        let refused = ModelConfig {
+            serving_polylines: 5000,
+            ..ModelConfig::lamp_s()
+        };
+        assert!(matches!(
+            refused.validate(),
+            Err(ConfigError::Invalid {
+                field: "serving_polylines",
+                ..
+            })
+        ));
         // serving_decoder_layers: the layers serving runs, the first of them.
         let first = ModelConfig {
             serving_decoder_layers: 1,
