@@ -578,6 +578,16 @@ pub fn run(args: BenchInferArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `value` with `decimals` decimals and `unit`, or `-` where it could not be measured (the
+/// split into a shared and a per-target part needs two target counts).
+fn fixed(value: f64, decimals: usize, unit: &str) -> String {
+    if value.is_finite() {
+        format!("{value:.decimals$}{unit}")
+    } else {
+        "-".to_string()
+    }
+}
+
 fn print_text(report: &Report) {
     println!(
         "lampd bench infer: model {}  backend {}  params {}  build: {}",
@@ -615,14 +625,14 @@ fn print_text(report: &Report) {
     );
     for r in &report.targets {
         println!(
-            "{:>7} {:>8.2} {:>8.2} {:>9.2} {:>10.3} {:>9.3} {:>6.1}% {:>7.2} {:>9.4} {:>7.2} {:>8.1}% {:>7.2}",
+            "{:>7} {:>8.2} {:>8.2} {:>9} {:>10} {:>9} {:>7} {:>7.2} {:>9.4} {:>7.2} {:>8.1}% {:>7.2}",
             r.n,
             r.p50_ms,
             r.p99_ms,
-            r.shared_ms,
-            r.per_target_ms,
-            r.marginal_ms,
-            100.0 * r.marginal_share,
+            fixed(r.shared_ms, 2, ""),
+            fixed(r.per_target_ms, 3, ""),
+            fixed(r.marginal_ms, 3, ""),
+            fixed(100.0 * r.marginal_share, 1, "%"),
             r.stages.forward_ms,
             r.gflop_per_scene,
             r.forward_gflops,
@@ -700,6 +710,14 @@ fn print_text(report: &Report) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_figure_that_could_not_be_measured_prints_as_a_dash() {
+        assert_eq!(fixed(0.1361, 3, ""), "0.136");
+        assert_eq!(fixed(1.43, 1, "%"), "1.4%");
+        assert_eq!(fixed(f64::NAN, 2, ""), "-");
+        assert_eq!(fixed(f64::NAN, 1, "%"), "-");
+    }
 
     #[test]
     fn the_marginal_cost_is_the_slope_over_neighbouring_counts() {
