@@ -172,6 +172,13 @@ pub struct TrainConfig {
     /// beside the best epoch; `keep = "average"` ends the run with it.
     #[serde(default)]
     pub average_epochs: usize,
+    /// A checkpoint (`.bpk`) of the model config to start from, for a fine-tune (another
+    /// data set, or another context size: a model's weights do not depend on how many
+    /// agents and polylines a target sees). Stage 1 is skipped, so the checkpoint's
+    /// primitives (or MTR anchors) are kept, and stage 2 starts from its parameters with a
+    /// fresh optimizer. Unset: train from scratch.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
     /// Stage 1: the primitive autoencoder (LAMP).
     pub stage1: StageConfig,
     /// Stage 2: end to end.
@@ -781,6 +788,23 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
         );
     } else if !resume {
         let _ = std::fs::remove_file(files.curves());
+    }
+    if state.stage == 1
+        && let Some(init) = &config.init
+    {
+        let (m, _) = checkpoint::load_file(&model_config, init, &device)
+            .with_context(|| format!("init = {}", init.display()))?;
+        model = m;
+        println!(
+            "init: stage 2 starts from {}; stage 1 skipped (its primitives kept)",
+            init.display()
+        );
+        state.stage = 2;
+        state.epoch = 0;
+        state.step = 0;
+        state.step_in_epoch = 0;
+        checkpoint::save_file(model.clone(), &files.model())?;
+        save_state(&files, &state)?;
     }
     let lamp = model_config.intention == IntentionKind::Lamp;
 
@@ -1411,6 +1435,7 @@ mod tests {
             checkpoint_every_steps: 0,
             keep: KeepCheckpoint::Last,
             average_epochs: 0,
+            init: None,
             stage1: stage(epochs, 1e-3),
             stage2: stage(epochs, 1e-3),
         }
@@ -1493,6 +1518,79 @@ mod tests {
         let resumed = train(&more, true).unwrap();
         assert_eq!(resumed.epoch, 5);
         assert_eq!(resumed.step - steps_before, steps_before / 4);
+    }
+
+    /// `init`: a fine-tune skips stage 1 and starts stage 2 from the checkpoint's
+    /// parameters (with a step too small to move them, it ends with them); a checkpoint of
+    /// another config is refused, naming the file.
+    #[test]
+    fn init_fine_tunes_from_a_checkpoint_and_keeps_its_primitives() {
+        let _one = training_lock();
+        let Some(data) = sample_dir() else { return };
+        let first = tempfile::tempdir().unwrap();
+        let config = tiny_config(
+            data.clone(),
+            first.path().to_path_buf(),
+            "configs/lamp-s.toml",
+            4,
+        );
+        train(&config, false).unwrap();
+        let trained = first.path().join("lamp-s.bpk");
+        let out = tempfile::tempdir().unwrap();
+        let mut tune = tiny_config(
+            data.clone(),
+            out.path().to_path_buf(),
+            "configs/lamp-s.toml",
+            2,
+        );
+        tune.init = Some(trained.clone());
+        // A step too small to move anything: what comes out is what went in.
+        tune.stage2.lr = 1e-12;
+        let state = train(&tune, false).unwrap();
+        assert_eq!((state.stage, state.epoch), (3, 2));
+        assert!(curve(out.path(), 1).is_empty(), "stage 1 ran");
+        assert_eq!(curve(out.path(), 2).len(), 2);
+        /// Every float parameter of a model, flattened in the module's order.
+        struct Weights(Vec<f32>);
+        impl burn::module::ModuleVisitor for Weights {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                self.0
+                    .extend(param.val().into_data().try_into_vec::<f32>().unwrap());
+            }
+        }
+        let device = Device::flex();
+        let weights = |path: &Path| {
+            let (m, _) = checkpoint::load_file(&ModelConfig::lamp_s(), path, &device).unwrap();
+            let mut w = Weights(Vec::new());
+            m.visit(&mut w);
+            w.0
+        };
+        let (before, after) = (weights(&trained), weights(&out.path().join("lamp-s.bpk")));
+        assert_eq!(before.len(), after.len());
+        let moved = before
+            .iter()
+            .zip(&after)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(moved < 1e-6, "a parameter moved by {moved}");
+        // A fresh model is nowhere near (so the check above can fail).
+        let mut fresh = Weights(Vec::new());
+        LampModel::new(&ModelConfig::lamp_s(), &device).visit(&mut fresh);
+        let apart = before
+            .iter()
+            .zip(&fresh.0)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(apart > 1e-2, "{apart}");
+        // Another config's checkpoint is refused.
+        let mtr_out = tempfile::tempdir().unwrap();
+        let mut wrong = tiny_config(data, mtr_out.path().to_path_buf(), "configs/mtr-s.toml", 1);
+        wrong.init = Some(trained);
+        let err = format!("{:#}", train(&wrong, false).unwrap_err());
+        assert!(
+            err.contains("init = ") && err.contains("lamp-s.bpk"),
+            "{err}"
+        );
     }
 
     /// The MTR-style config: k-means intentions, stage 2 only; the loss goes down.
