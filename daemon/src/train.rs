@@ -789,27 +789,19 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
     } else if !resume {
         let _ = std::fs::remove_file(files.curves());
     }
-    if state.stage == 1
-        && let Some(init) = &config.init
-    {
-        let (m, _) = checkpoint::load_file(&model_config, init, &device)
-            .with_context(|| format!("init = {}", init.display()))?;
-        model = m;
-        println!(
-            "init: stage 2 starts from {}; stage 1 skipped (its primitives kept)",
-            init.display()
-        );
-        state.stage = 2;
-        state.epoch = 0;
-        state.step = 0;
-        state.step_in_epoch = 0;
-        checkpoint::save_file(model.clone(), &files.model())?;
-        save_state(&files, &state)?;
-    }
     let lamp = model_config.intention == IntentionKind::Lamp;
 
     if state.stage == 1 {
-        if lamp {
+        if let Some(init) = &config.init {
+            // A fine-tune: the checkpoint's primitives (or anchors) and parameters.
+            let (m, _) = checkpoint::load_file(&model_config, init, &device)
+                .with_context(|| format!("init = {}", init.display()))?;
+            model = m;
+            println!(
+                "init: stage 2 starts from {}; stage 1 skipped (its primitives kept)",
+                init.display()
+            );
+        } else if lamp {
             model = stage1(
                 config,
                 &files,
