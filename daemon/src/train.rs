@@ -60,6 +60,10 @@ pub struct TrainArgs {
     /// Override the config's model config (e.g. one of `configs/ablations/`).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Fine-tune from this checkpoint of the model config (the config's `init`): stage 1
+    /// skipped, stage 2 from its parameters.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
 }
 
 /// Settings of one stage.
@@ -700,6 +704,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(m) = args.model {
         config.model = m;
     }
+    if let Some(i) = args.init {
+        config.init = Some(i);
+    }
     train(&config, args.resume).map(|_| ())
 }
 
@@ -713,6 +720,15 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
         .with_context(|| format!("creating {}", files.dir.display()))?;
     let device = Device::flex().autodiff();
     device.seed(config.seed);
+    // A checkpoint to fine-tune from is read first, so that a wrong one is said at once.
+    let mut init_model = match &config.init {
+        Some(init) => Some(
+            checkpoint::load_file(&model_config, init, &device)
+                .with_context(|| format!("init = {}", init.display()))?
+                .0,
+        ),
+        None => None,
+    };
 
     let dataset = Dataset::open(&config.data)
         .with_context(|| format!("opening the data set {}", config.data.display()))?;
@@ -792,10 +808,8 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
     let lamp = model_config.intention == IntentionKind::Lamp;
 
     if state.stage == 1 {
-        if let Some(init) = &config.init {
+        if let (Some(m), Some(init)) = (init_model.take(), &config.init) {
             // A fine-tune: the checkpoint's primitives (or anchors) and parameters.
-            let (m, _) = checkpoint::load_file(&model_config, init, &device)
-                .with_context(|| format!("init = {}", init.display()))?;
             model = m;
             println!(
                 "init: stage 2 starts from {}; stage 1 skipped (its primitives kept)",
