@@ -968,6 +968,88 @@ mod tests {
         assert!(err.to_string().contains("<test>"));
     }
 
+    /// Every key of the shipped configs set to values at and past its bounds (zero, one,
+    /// huge, negative, NaN, another type): each is parsed or refused, never a panic, and
+    /// what is accepted serves with a config that validates too, and can be built.
+    #[test]
+    fn any_value_of_any_key_is_taken_or_refused_and_what_is_taken_serves() {
+        let values = [
+            "0",
+            "1",
+            "2",
+            "6",
+            "7",
+            "64",
+            "4096",
+            "1000000000",
+            "-1",
+            "0.5",
+            "-0.5",
+            "1e30",
+            "nan",
+            "inf",
+            "true",
+            "\"frenet\"",
+            "\"x\"",
+            "[]",
+        ];
+        let (mut taken, mut refused) = (0, 0);
+        for text in [LAMP_S_TOML, LAMP_SCENE_TOML, MTR_S_TOML] {
+            let keys: Vec<&str> = text
+                .lines()
+                .filter(|l| !l.starts_with('#') && !l.starts_with("name") && l.contains(" = "))
+                .filter_map(|l| l.split(" = ").next())
+                .collect();
+            for key in keys {
+                for value in values {
+                    let mutated: String = text
+                        .lines()
+                        .map(|l| {
+                            if l.starts_with(&format!("{key} = ")) {
+                                format!("{key} = {value}\n")
+                            } else {
+                                format!("{l}\n")
+                            }
+                        })
+                        .collect();
+                    match ModelConfig::from_toml_str(&mutated, "<mutated>") {
+                        Ok(config) => {
+                            taken += 1;
+                            let serving = config.for_serving();
+                            assert!(
+                                serving.validate().is_ok(),
+                                "{key} = {value}: serves with an invalid config"
+                            );
+                            // Modest sizes only are built (a width of 4096 is valid, and slow).
+                            if [config.d_model, config.ffn_dim, config.k, config.l]
+                                .iter()
+                                .all(|&n| n <= 256)
+                                && config.encoder_layers <= 8
+                                && config.decoder_layers <= 8
+                            {
+                                let _ = crate::model::LampModel::new(
+                                    &serving,
+                                    &burn::prelude::Device::flex(),
+                                );
+                            }
+                        }
+                        // A value no bound takes names its field.
+                        Err(ConfigError::Invalid { .. }) => refused += 1,
+                        // A value of another type names the file.
+                        Err(e) => {
+                            assert!(e.to_string().contains("<mutated>"), "{key} = {value}: {e}");
+                            refused += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            taken > 100 && refused > 100,
+            "{taken} taken, {refused} refused"
+        );
+    }
+
     #[test]
     fn flops_grow_with_layers() {
         let mut c = ModelConfig::lamp_s();
