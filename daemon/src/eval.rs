@@ -51,7 +51,10 @@ pub struct EvalArgs {
     /// Predictor to evaluate (`kinematic`, `lane`, ...); repeat for a row each.
     /// `ground-truth` (eval only) scores the real future itself as all six modes: its
     /// DAC and FR say how often the recorded traffic passes the feasibility tests on
-    /// its own map.
+    /// its own map. `lamp@CHECKPOINT[@MODEL_CONFIG]` (or `mtr@...`) is that learned
+    /// predictor with its own checkpoint and model config, instead of `--model` and
+    /// `--model-config`, so two checkpoints or two servings of one compare in one run
+    /// (the paired table); the row is named by the whole argument.
     #[arg(long = "predictor", required = true)]
     pub predictors: Vec<String>,
     /// Checkpoint for a learned predictor (instead of its default one).
@@ -200,8 +203,51 @@ const MAX_MAP_INSTANCES: usize = 8;
 
 /// One predictor under evaluation: its instances (one per map, since map-aware
 /// predictors are built for a map, at most [`MAX_MAP_INSTANCES`]), its sums and counts.
+/// One `--predictor` argument: `NAME`, or `NAME@CHECKPOINT[@MODEL_CONFIG]` for a learned
+/// predictor with its own checkpoint and model config.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictorSpec {
+    /// The predictor's name (`lamp`, `lane`, ...).
+    pub name: String,
+    /// Its own checkpoint, instead of `--model`.
+    pub model: Option<PathBuf>,
+    /// Its own model config, instead of `--model-config`.
+    pub model_config: Option<PathBuf>,
+}
+
+impl PredictorSpec {
+    /// Parses one `--predictor` argument.
+    pub fn parse(argument: &str) -> anyhow::Result<PredictorSpec> {
+        let mut parts = argument.split('@');
+        let name = parts.next().unwrap_or_default().to_string();
+        let model = parts.next().map(PathBuf::from);
+        let model_config = parts.next().map(PathBuf::from);
+        anyhow::ensure!(
+            parts.next().is_none(),
+            "--predictor {argument}: expected NAME, NAME@CHECKPOINT or NAME@CHECKPOINT@MODEL_CONFIG"
+        );
+        anyhow::ensure!(
+            !name.is_empty(),
+            "--predictor {argument}: no predictor name"
+        );
+        for (what, path) in [("checkpoint", &model), ("model config", &model_config)] {
+            anyhow::ensure!(
+                path.as_ref().is_none_or(|p| !p.as_os_str().is_empty()),
+                "--predictor {argument}: an empty {what}"
+            );
+        }
+        Ok(PredictorSpec {
+            name,
+            model,
+            model_config,
+        })
+    }
+}
+
 struct Evaluated {
+    /// The row's name: the whole `--predictor` argument.
     name: String,
+    spec: PredictorSpec,
     instances: HashMap<PathBuf, Box<dyn Predictor>>,
     tally: Tally,
     timing: PredictorTiming,
@@ -394,17 +440,21 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
         "the data set {} has no scenario to evaluate",
         args.data.display()
     );
-    let mut evaluated: Vec<Evaluated> = args
-        .predictors
-        .iter()
-        .map(|name| Evaluated {
-            name: name.clone(),
+    let mut evaluated: Vec<Evaluated> = Vec::with_capacity(args.predictors.len());
+    for argument in &args.predictors {
+        anyhow::ensure!(
+            evaluated.iter().all(|e| &e.name != argument),
+            "--predictor {argument} given twice: its rows could not be told apart"
+        );
+        evaluated.push(Evaluated {
+            name: argument.clone(),
+            spec: PredictorSpec::parse(argument)?,
             instances: HashMap::new(),
             tally: Tally::default(),
             timing: PredictorTiming::default(),
             out: Vec::new(),
-        })
-        .collect();
+        });
+    }
     let mut dump = args
         .dump_predictions
         .as_deref()
@@ -437,7 +487,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
         let futures = loaded.scenario.ground_truth_for(NOW_STEP, targets);
         load_time += loading.elapsed();
         for e in &mut evaluated {
-            let t0 = if e.name == GROUND_TRUTH {
+            let t0 = if e.spec.name == GROUND_TRUTH && e.spec.model.is_none() {
                 let t0 = Instant::now();
                 ground_truth_predictions(&scene, &futures, &mut e.out);
                 t0
@@ -445,10 +495,13 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutcome> {
                 let map_file = loaded.entry.map_path.clone();
                 if !e.instances.contains_key(&map_file) {
                     let p = predictor_for_map(
-                        &e.name,
+                        &e.spec.name,
                         &map_file,
-                        args.model.as_deref(),
-                        args.model_config.as_deref(),
+                        e.spec.model.as_deref().or(args.model.as_deref()),
+                        e.spec
+                            .model_config
+                            .as_deref()
+                            .or(args.model_config.as_deref()),
                         args.lane_following_weight,
                     )
                     .with_context(|| format!("building predictor {}", e.name))?;
@@ -637,4 +690,42 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_predictor_argument_names_a_predictor_and_may_bring_its_own_checkpoint_and_config() {
+        let plain = PredictorSpec::parse("lane").unwrap();
+        assert_eq!(
+            plain,
+            PredictorSpec {
+                name: "lane".into(),
+                model: None,
+                model_config: None
+            }
+        );
+        let own =
+            PredictorSpec::parse("lamp@runs/x/lamp-scene.bpk@configs/lamp-scene.toml").unwrap();
+        assert_eq!(own.name, "lamp");
+        assert_eq!(
+            own.model.as_deref(),
+            Some(Path::new("runs/x/lamp-scene.bpk"))
+        );
+        assert_eq!(
+            own.model_config.as_deref(),
+            Some(Path::new("configs/lamp-scene.toml"))
+        );
+        let checkpoint = PredictorSpec::parse("mtr@a.bpk").unwrap();
+        assert_eq!(
+            (checkpoint.model.is_some(), checkpoint.model_config),
+            (true, None)
+        );
+        for bad in ["", "@a.bpk", "lamp@", "lamp@a.bpk@", "lamp@a@b@c"] {
+            let err = PredictorSpec::parse(bad).unwrap_err().to_string();
+            assert!(err.contains("--predictor"), "{bad:?}: {err}");
+        }
+    }
 }

@@ -389,3 +389,75 @@ fn plot_scene_draws_the_benchmarks_agents_or_every_full_track() {
     assert!(!refused.status.success());
     assert!(!dir.path().join("no.png").exists());
 }
+
+/// `--predictor lamp@CHECKPOINT@MODEL_CONFIG` is that checkpoint served with that config,
+/// beside the other predictors of the run: the embedded lamp-scene, named so, gives the
+/// rows of `--predictor lamp-scene` exactly, and the paired table compares the two (a
+/// ratio of 1). A predictor given twice is refused.
+#[test]
+fn a_predictor_with_its_own_checkpoint_and_config_compares_in_the_same_run() {
+    let Some(data) = av2_sample() else { return };
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let own = format!(
+        "lamp@{}@{}",
+        root.join("model/checkpoints/lamp-scene.bpk").display(),
+        root.join("configs/lamp-scene.toml").display()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("table.json");
+    let args: Vec<&OsStr> = vec![
+        OsStr::new("--data"),
+        data.as_os_str(),
+        OsStr::new("--targets"),
+        OsStr::new("full-tracks"),
+        OsStr::new("--predictor"),
+        OsStr::new("lamp-scene"),
+        OsStr::new("--predictor"),
+        OsStr::new(&own),
+        OsStr::new("--predictor"),
+        OsStr::new("lamp"),
+        OsStr::new("--json"),
+        json.as_os_str(),
+    ];
+    lampd_eval(args);
+    let table: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let row = |predictor: &str| {
+        table["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| {
+                r["predictor"] == predictor && r["subset"] == "all" && r.get("bucket").is_none()
+            })
+            .unwrap_or_else(|| panic!("no row of {predictor}: {table}"))
+            .clone()
+    };
+    let (scene, named, lamp_s) = (row("lamp-scene"), row(&own), row("lamp"));
+    for key in ["count", "minADE6", "minFDE6", "DAC", "FR", "DwF"] {
+        assert_eq!(number(&scene, key), number(&named, key), "{key}");
+    }
+    assert_ne!(number(&scene, "minADE6"), number(&lamp_s, "minADE6"));
+    let paired = table["paired"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["predictor"] == own.as_str() && r["subset"] == "all")
+        .unwrap_or_else(|| panic!("no paired row of {own}: {table}"))
+        .clone();
+    assert_eq!(paired["baseline"], "lamp-scene");
+    assert_eq!(
+        number(&paired["min_fde_ratio"], "estimate"),
+        1.0,
+        "{paired}"
+    );
+
+    let out = Command::new(env!("CARGO_BIN_EXE_lampd"))
+        .args(["eval", "--no-progress", "--data"])
+        .arg(&data)
+        .args(["--predictor", "lane", "--predictor", "lane"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("given twice"));
+}
