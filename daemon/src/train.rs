@@ -722,11 +722,12 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
     device.seed(config.seed);
     // A checkpoint to fine-tune from is read first, so that a wrong one is said at once.
     let mut init_model = match &config.init {
-        Some(init) => Some(
+        Some(init) => Some((
             checkpoint::load_file(&model_config, init, &device)
                 .with_context(|| format!("init = {}", init.display()))?
                 .0,
-        ),
+            init,
+        )),
         None => None,
     };
 
@@ -808,7 +809,7 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
     let lamp = model_config.intention == IntentionKind::Lamp;
 
     if state.stage == 1 {
-        if let (Some(m), Some(init)) = (init_model.take(), &config.init) {
+        if let Some((m, init)) = init_model.take() {
             // A fine-tune: the checkpoint's primitives (or anchors) and parameters.
             model = m;
             println!(

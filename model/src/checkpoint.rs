@@ -27,7 +27,7 @@ pub enum CheckpointError {
     NonFinite {
         /// File path, or `<bytes>` / `<default>`.
         origin: String,
-        /// The parameter's module path (for example `decoder.layers.0.ffn.linear1.weight`).
+        /// The parameter's module path (for example `decoder.0.cross_attn.output.weight`).
         parameter: String,
         /// Its values that are not finite.
         count: usize,
@@ -178,8 +178,8 @@ pub fn from_bytes(
     Ok(model)
 }
 
-/// How many items of a list in one of burn's messages are kept (`[a, b, c]` as
-/// `[a, b, c, ...]`).
+/// How many items of a list in one of burn's messages are kept (`["a", "b", "c", "d"]`
+/// as `a; b; c (and 1 more of 4)`).
 const LISTED_ITEMS: usize = 3;
 
 /// burn's message with a list it ends in (`Apply errors: ["a", "b", ...]`, one item per
@@ -229,18 +229,10 @@ fn check_finite(model: &LampModel, origin: &str) -> Result<(), CheckpointError> 
             if self.first.is_some() {
                 return;
             }
-            // The model's floats are f32 on every backend it runs on.
-            let Ok(values) = param
-                .val()
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-            else {
-                return;
-            };
-            let count = values.iter().filter(|v| !v.is_finite()).count();
+            let data = param.val().into_data();
+            let count = data.iter::<f32>().filter(|v| !v.is_finite()).count();
             if count > 0 {
-                self.first = Some((self.path.join("."), count, values.len()));
+                self.first = Some((self.path.join("."), count, data.num_elements()));
             }
         }
     }
