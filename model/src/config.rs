@@ -223,6 +223,14 @@ pub struct ModelConfig {
     /// Applied where the model serves ([`crate::LampPredictor`]), not in training.
     #[serde(default)]
     pub lane_following_weight: f32,
+    /// Weight of the off-route modes (a departure from the paper, serving only; 1: as
+    /// decoded). For a lane driver whose intentions are aligned to lanes
+    /// (`align_intentions`) and of which at least one fits a reachable route, the
+    /// probability of each decoded mode whose intention fits none (it kept its own path,
+    /// often across the kerb) is multiplied by this before NMS; at 0 such a mode is
+    /// served only where too few others are left.
+    #[serde(default = "default_off_route_weight")]
+    pub off_route_weight: f32,
     /// Route coverage (a departure from the paper, with `lane_following_weight`): after
     /// the mixture, up to this many of lane following's routes that no served mode
     /// covers each take the slot of the most redundant mode
@@ -299,6 +307,10 @@ fn default_relpose_hidden() -> usize {
 
 fn default_scene_polylines() -> usize {
     384
+}
+
+fn default_off_route_weight() -> f32 {
+    1.0
 }
 
 fn default_vq_beta() -> f32 {
@@ -607,11 +619,13 @@ impl ModelConfig {
                 format!("{} must be at least 0 and below 0.9", self.dropout),
             );
         }
-        if !(0.0..=1.0).contains(&self.lane_following_weight) {
-            return invalid(
-                "lane_following_weight",
-                format!("{} must be between 0 and 1", self.lane_following_weight),
-            );
+        for (field, value) in [
+            ("lane_following_weight", self.lane_following_weight),
+            ("off_route_weight", self.off_route_weight),
+        ] {
+            if !(0.0..=1.0).contains(&value) {
+                return invalid(field, format!("{value} must be between 0 and 1"));
+            }
         }
         for (field, value) in [
             ("hold_speed", self.hold_speed),
@@ -951,6 +965,9 @@ mod tests {
             let mut c = ModelConfig::lamp_s();
             c.lane_following_weight = w;
             assert!(refused(c, "lane_following_weight"));
+            let mut c = ModelConfig::lamp_s();
+            c.off_route_weight = w;
+            assert!(refused(c, "off_route_weight"));
         }
         for bad in [-1.0, f32::NAN, f32::INFINITY] {
             let mut c = ModelConfig::lamp_s();

@@ -182,6 +182,10 @@ pub struct TargetIntentions {
     pub travel: Vec<f32>,
     /// `[K, 60]`: the offset from the reference line at each step (left positive).
     pub lateral: Vec<f32>,
+    /// `[K]`: whether the intention keeps to the lanes the target can reach: it was
+    /// aligned to a reachable route, or it barely moves (under a metre, for a target
+    /// with routes). False for one that keeps a path of its own that fits no route.
+    pub on_route: Vec<bool>,
 }
 
 impl TargetIntentions {
@@ -239,15 +243,29 @@ impl TargetIntentions {
                 [a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f]
             });
         }
-        self.push_along(&reference, path, &travel, &[0.0; FUTURE_STEPS]);
+        self.push_line(&reference, path, &travel, &[0.0; FUTURE_STEPS]);
+        self.on_route.push(false);
     }
 
     /// Adds an intention that follows a line: `reference` its points every
     /// [`REFERENCE_SPACING_M`] from its start (agent frame, metres; the first
     /// [`REFERENCE_POINTS`] are kept, the last repeated if it has fewer), `path` the
     /// intention's path on it (60 points, metres), driven `travel` metres along it with
-    /// offsets `lateral` (metres).
+    /// offsets `lateral` (metres). The line is a reachable route's: the intention is
+    /// on a route.
     pub fn push_along(
+        &mut self,
+        reference: &[[f32; 2]],
+        path: &[[f32; 2]; FUTURE_STEPS],
+        travel: &[f32; FUTURE_STEPS],
+        lateral: &[f32; FUTURE_STEPS],
+    ) {
+        self.push_line(reference, path, travel, lateral);
+        self.on_route.push(true);
+    }
+
+    /// [`TargetIntentions::push_along`] without its `on_route` flag.
+    fn push_line(
         &mut self,
         reference: &[[f32; 2]],
         path: &[[f32; 2]; FUTURE_STEPS],
@@ -278,16 +296,18 @@ impl TargetIntentions {
         let steps = k * FUTURE_STEPS..(k + 1) * FUTURE_STEPS;
         let reference = k * REFERENCE_POINTS * 2..(k + 1) * REFERENCE_POINTS * 2;
         let points = steps.start * 2..steps.end * 2;
-        if let (Some(p), Some(r), Some(t), Some(d)) = (
+        if let (Some(p), Some(r), Some(t), Some(d), Some(&o)) = (
             from.paths.get(points),
             from.reference.get(reference),
             from.travel.get(steps.clone()),
             from.lateral.get(steps),
+            from.on_route.get(k),
         ) {
             self.paths.extend_from_slice(p);
             self.reference.extend_from_slice(r);
             self.travel.extend_from_slice(t);
             self.lateral.extend_from_slice(d);
+            self.on_route.push(o);
         }
     }
 
@@ -299,6 +319,7 @@ impl TargetIntentions {
             reference: Vec::with_capacity(which.len() * REFERENCE_POINTS * 2),
             travel: Vec::with_capacity(which.len() * FUTURE_STEPS),
             lateral: Vec::with_capacity(which.len() * FUTURE_STEPS),
+            on_route: Vec::with_capacity(which.len()),
         };
         for &k in which {
             out.push_copy(self, k);

@@ -204,7 +204,15 @@ fn aligned_intentions(
                 }
                 out.push_along(&r.points, &on_route, travel, &r.lateral);
             }
-            _ => shared.push_unaligned(&mut out, k),
+            _ => {
+                shared.push_unaligned(&mut out, k);
+                // One that barely moves keeps to its lane without a route to follow.
+                if length < ALIGN_MIN_TRAVEL_M
+                    && let Some(on_route) = out.on_route.last_mut()
+                {
+                    *on_route = true;
+                }
+            }
         }
     }
     out
@@ -809,15 +817,23 @@ mod tests {
                 assert!((a[0] - b[0]).abs() < 1e-3 && (a[1] - b[1]).abs() < 1e-3);
             }
         }
-        // A pedestrian does not drive on lanes: every path stays.
-        let walker =
-            unscaled(&lane_aligned_intentions(&graph, &frame, AgentType::Pedestrian, &paths).paths);
+        // Only the U-turn is off the routes: the standing path keeps to its lane.
+        assert_eq!(intentions.on_route, [true, false, true]);
+        // A pedestrian does not drive on lanes: every path stays, none on a route.
+        let walking = lane_aligned_intentions(&graph, &frame, AgentType::Pedestrian, &paths);
+        let walker = unscaled(&walking.paths);
         assert!((walker[FUTURE_STEPS - 1][1] - bending[FUTURE_STEPS - 1][1]).abs() < 1e-3);
-        // Off the map: no lane, every path stays.
+        assert_eq!(walking.on_route, [false; 3]);
+        // Off the map: no lane, every path stays, none on a route.
         let far = AgentFrame::new(50_000.0, 0.0, 0.0);
-        let off =
-            unscaled(&lane_aligned_intentions(&graph, &far, AgentType::Vehicle, &paths).paths);
+        let off_map = lane_aligned_intentions(&graph, &far, AgentType::Vehicle, &paths);
+        let off = unscaled(&off_map.paths);
         assert!((off[FUTURE_STEPS - 1][1] - bending[FUTURE_STEPS - 1][1]).abs() < 1e-3);
+        assert_eq!(off_map.on_route, [false; 3]);
+        // A selection carries its intentions' flags, in its order.
+        let picked = lane_aligned_selection(&graph, &frame, AgentType::Vehicle, &paths, &[1, 0]);
+        assert_eq!(picked.on_route, [false, true]);
+        assert_eq!(intentions.subset(&[2, 1]).on_route, [true, false]);
     }
 
     #[test]

@@ -811,6 +811,10 @@ pub struct TargetModes {
     pub paths: Vec<[[f32; 2]; FUTURE_STEPS]>,
     /// Softmax of the scores over the L modes.
     pub probs: Vec<f32>,
+    /// Per mode, whether its intention follows a reachable route
+    /// ([`crate::features::TargetIntentions::on_route`]); empty where the intentions are
+    /// not the target's own.
+    pub on_route: Vec<bool>,
 }
 
 /// Why the model output could not be read.
@@ -901,7 +905,11 @@ fn read_target(
             target,
         });
     }
-    Ok(TargetModes { paths, probs: p })
+    Ok(TargetModes {
+        paths,
+        probs: p,
+        on_route: Vec::new(),
+    })
 }
 
 /// The selector's top `l` intentions of each row of `logits` `[B, K]`, taken greedily by

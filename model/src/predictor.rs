@@ -428,6 +428,7 @@ impl ScenePredictor {
         let selection = self.model.select(&memory, &self.queries);
         clock.lap(|t| &mut t.decode);
         let align = self.model.config.align_intentions;
+        let mut on_route: Vec<Vec<bool>> = Vec::new();
         let own = match self.intentions.as_ref() {
             Some(shared) => {
                 let kept = selection
@@ -457,6 +458,7 @@ impl ScenePredictor {
                     })
                     .collect();
                 clock.lap(|t| &mut t.intentions);
+                on_route = aligned.iter().map(|a| a.on_route.clone()).collect();
                 let aligned: Vec<&TargetIntentions> = aligned.iter().collect();
                 let stacked = stack_served_intentions(&aligned, &self.device);
                 clock.lap(|t| &mut t.tensors);
@@ -468,13 +470,21 @@ impl ScenePredictor {
             .model
             .decode_selected(memory, invalid, &self.queries, selection, own);
         clock.lap(|t| &mut t.decode);
-        let modes = out.final_modes_each()?;
+        let mut modes = out.final_modes_each()?;
+        for (m, flags) in modes.iter_mut().zip(on_route) {
+            if let Ok(m) = m
+                && flags.len() == m.paths.len()
+            {
+                m.on_route = flags;
+            }
+        }
         clock.lap(|t| &mut t.output);
         Ok(modes)
     }
 
     /// NMS down to the served modes and the world frame, for the decoded `targets` and
-    /// their `modes`, into `outcomes` (the targets' slots); then, for road vehicles with
+    /// their `modes`, into `outcomes` (the targets' slots), the off-route modes'
+    /// probabilities first times the config's `off_route_weight`; then, for road vehicles with
     /// a lane at their pose, lane following's modes mixed in at the config's
     /// `lane_following_weight` ([`crate::nms::mix_modes`]) and, with `cover_routes`, its
     /// uncovered routes given slots ([`crate::nms::cover_routes`]); last, for targets
@@ -508,8 +518,13 @@ impl ScenePredictor {
                 };
                 let endpoints: Vec<[f32; 2]> =
                     m.paths.iter().map(|p| p[FUTURE_STEPS - 1]).collect();
-                let (chosen, probs) =
-                    nms_endpoints(&endpoints, &m.probs, config.nms_threshold, MODES);
+                let weighted = off_route_weighted(&m, config.off_route_weight);
+                let (chosen, probs) = nms_endpoints(
+                    &endpoints,
+                    weighted.as_deref().unwrap_or(&m.probs),
+                    config.nms_threshold,
+                    MODES,
+                );
                 let mut prediction = AgentPrediction::empty(target.track_id, AgentStatus::Ok);
                 for (mode, (&i, &p)) in chosen.iter().zip(&probs).enumerate() {
                     prediction.modes[mode] = to_world_path(&target.frame, &m.paths[i]);
@@ -748,6 +763,23 @@ pub fn cpu_backend_device(name: &str) -> Option<(Device, &'static str)> {
 
 /// A map shared between predictors on several worker threads.
 pub type SharedMap = Arc<dyn MapContext + Send + Sync>;
+
+/// The probabilities of `m` with those of its off-route modes (whose intention fits no
+/// reachable route) times `weight`, where at least one of its modes is on a route and
+/// the weight changes anything; `None`: the decoded probabilities stand.
+fn off_route_weighted(m: &TargetModes, weight: f32) -> Option<Vec<f32>> {
+    let applies = weight < 1.0
+        && m.on_route.len() == m.probs.len()
+        && m.on_route.iter().any(|&on| on)
+        && m.on_route.iter().any(|&on| !on);
+    applies.then(|| {
+        m.probs
+            .iter()
+            .zip(&m.on_route)
+            .map(|(&p, &on)| if on { p } else { p * weight })
+            .collect()
+    })
+}
 
 #[cfg(test)]
 mod tests {
@@ -1074,6 +1106,65 @@ mod tests {
         assert_eq!(parked, 4);
         assert_eq!(stopped + left, 4, "{stopped} held, {left} left");
         assert!(replaced > 0, "the hold changed no mode");
+    }
+
+    #[test]
+    fn off_route_modes_are_weighted_only_beside_a_mode_on_a_route() {
+        let modes = |on_route: Vec<bool>| TargetModes {
+            paths: vec![[[0.0; 2]; FUTURE_STEPS]; 3],
+            probs: vec![0.5, 0.3, 0.2],
+            on_route,
+        };
+        assert_eq!(
+            off_route_weighted(&modes(vec![true, false, true]), 0.1),
+            Some(vec![0.5, 0.3 * 0.1, 0.2])
+        );
+        // At 1, with every mode on a route or none, or without flags: as decoded.
+        assert_eq!(
+            off_route_weighted(&modes(vec![true, false, true]), 1.0),
+            None
+        );
+        assert_eq!(off_route_weighted(&modes(vec![true; 3]), 0.1), None);
+        assert_eq!(off_route_weighted(&modes(vec![false; 3]), 0.1), None);
+        assert_eq!(off_route_weighted(&modes(Vec::new()), 0.1), None);
+    }
+
+    /// With the shipped lamp-s, a lower off-route weight serves fewer modes that leave
+    /// the drivable area.
+    #[test]
+    fn the_shipped_lamp_s_serves_fewer_modes_off_the_road_at_a_lower_off_route_weight() {
+        let graph = lamp_map::LaneGraph::default_map();
+        let scene = crate::synthetic::lane_graph_scene(&graph, 48);
+        let off_road = |weight: f32| {
+            let mut config = ModelConfig::lamp_s();
+            config.off_route_weight = weight;
+            let bytes = checkpoint::default_checkpoint_bytes();
+            let predictor =
+                ScenePredictor::from_checkpoint_bytes(&config, bytes, Device::flex()).unwrap();
+            let mut count = 0;
+            for outcome in predictor.predict_targets(&scene, &graph).unwrap() {
+                if let TargetOutcome::Predicted(p) = outcome {
+                    count += p
+                        .modes
+                        .iter()
+                        .filter(|m| {
+                            m.iter().any(|q| {
+                                !graph.in_drivable_area(&lamp_map::Point2::new(
+                                    f64::from(q[0]),
+                                    f64::from(q[1]),
+                                ))
+                            })
+                        })
+                        .count();
+                }
+            }
+            count
+        };
+        let (kept, demoted) = (off_road(1.0), off_road(0.0));
+        assert!(
+            demoted < kept,
+            "{demoted} modes off the road, {kept} at weight 1"
+        );
     }
 
     const GOLDEN_TARGETS: usize = 12;
