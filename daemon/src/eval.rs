@@ -201,8 +201,6 @@ impl PredictionDump {
 /// Argoverse 2 layout has a map per scenario, and an instance holds the model weights.
 const MAX_MAP_INSTANCES: usize = 8;
 
-/// One predictor under evaluation: its instances (one per map, since map-aware
-/// predictors are built for a map, at most [`MAX_MAP_INSTANCES`]), its sums and counts.
 /// One `--predictor` argument: `NAME`, or `NAME@CHECKPOINT[@MODEL_CONFIG]` for a learned
 /// predictor with its own checkpoint and model config.
 #[derive(Debug, Clone, PartialEq)]
@@ -244,6 +242,8 @@ impl PredictorSpec {
     }
 }
 
+/// One predictor under evaluation: its instances (one per map, since map-aware
+/// predictors are built for a map, at most [`MAX_MAP_INSTANCES`]), its sums and counts.
 struct Evaluated {
     /// The row's name: the whole `--predictor` argument.
     name: String,
