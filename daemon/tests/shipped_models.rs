@@ -5,8 +5,7 @@
 //! stand against issues 17 and 18"); the bounds are the issues' own. So a new checkpoint,
 //! or a change to serving, features or the metrics that loses one of them fails here
 //! instead of in a report. (The conditions they do not meet, the diversity ratio of
-//! issue 17 and lamp-scene's gate on the real scored vehicles, are not asserted; the FR
-//! part of lamp-scene's gate on seed 2031, missed by 0.001, is held at 0.015.)
+//! issue 17 and lamp-scene's gate on the real scored vehicles, are not asserted.)
 
 mod common;
 
@@ -18,9 +17,6 @@ use common::{lampd_eval, number, shared_data};
 /// The nuScenes scenes never trained or chosen on. The other four of the eight
 /// (0061, 0553, 0916, 1094) are mixed into training by `configs/train.toml`'s `[[mix]]`
 /// and chose among runs and servings.
-/// How far below lamp-s's FR issue 18's gate lets lamp-scene's be.
-const GATE_FR_BELOW: f64 = 0.01;
-
 const HELD_OUT_NUSCENES: [&str; 4] = ["scene-0103", "scene-0655", "scene-1077", "scene-1100"];
 
 /// A folder of links to the real scenarios that were never trained or chosen on: the
@@ -94,9 +90,9 @@ impl Table {
     }
 
     /// Issue 18's quality gate on the vehicles of a set (`name` in the messages):
-    /// lamp-scene's minFDE6 within 5 % of lamp-s's, its FR at least lamp-s's minus
-    /// `fr_below` (the gate's is [`GATE_FR_BELOW`]), its DwF at least 0.95 times lamp-s's.
-    fn assert_lamp_scene_within_the_gate(&self, name: &str, fr_below: f64) {
+    /// lamp-scene's minFDE6 within 5 % of lamp-s's, its FR at least lamp-s's minus 0.01,
+    /// its DwF at least 0.95 times lamp-s's.
+    fn assert_lamp_scene_within_the_gate(&self, name: &str) {
         let (lamp, scene) = (self.of("lamp", "minFDE6"), self.of("lamp-scene", "minFDE6"));
         assert!(
             scene <= 1.05 * lamp,
@@ -104,7 +100,7 @@ impl Table {
         );
         let (lamp, scene) = (self.of("lamp", "FR"), self.of("lamp-scene", "FR"));
         assert!(
-            scene >= lamp - fr_below,
+            scene >= lamp - 0.01,
             "{name}: FR lamp-scene {scene:.3}, lamp {lamp:.3}"
         );
         let (lamp, scene) = (self.of("lamp", "DwF"), self.of("lamp-scene", "DwF"));
@@ -199,9 +195,9 @@ fn lamp_beats_lane_following_on_every_fully_tracked_real_vehicle() {
     assert_eq!(table.of("lamp", "count"), 207.0, "{}", table.0);
     table.assert_learned_models_beat_lane_following("full tracks");
     table.assert_lamp_beats_lane_following_when_travelling_far("full tracks");
-    // README: 0.99 / -0.004 / 1.10 (lamp-scene 1.017, FR 0.356, DwF 5.415; lamp-s 1.023,
-    // 0.360, 4.92). Not so on the 29 scored vehicles, which are not asserted.
-    table.assert_lamp_scene_within_the_gate("full tracks", GATE_FR_BELOW);
+    // README: 0.99 / -0.004 / 1.10 (lamp-scene 1.017, FR 0.357, DwF 5.427; lamp-s 1.023,
+    // 0.361, 4.92). Not so on the 29 scored vehicles, which are not asserted.
+    table.assert_lamp_scene_within_the_gate("full tracks");
 }
 
 /// Issue 17's synthetic comparison and issue 18's quality gate on seed 2031, which was
@@ -242,7 +238,7 @@ fn lamp_keeps_its_lead_over_mtr_and_lamp_scene_stays_within_the_gate_on_a_fresh_
         &dir.path().join("seed-2031.json"),
     );
     assert_eq!(table.of("lamp", "count"), 428.0, "{}", table.0);
-    // README: FR 0.970 against 0.757; minFDE6 2.220 against 2.558.
+    // README: FR 0.975 against 0.761; minFDE6 2.216 against 2.552.
     let (lamp_fr, mtr_fr) = (table.of("lamp", "FR"), table.of("mtr", "FR"));
     assert!(
         lamp_fr >= mtr_fr + 0.10,
@@ -250,9 +246,6 @@ fn lamp_keeps_its_lead_over_mtr_and_lamp_scene_stays_within_the_gate_on_a_fresh_
     );
     let (lamp, mtr) = (table.of("lamp", "minFDE6"), table.of("mtr", "minFDE6"));
     assert!(lamp <= 1.10 * mtr, "minFDE6: lamp {lamp:.3}, mtr {mtr:.3}");
-    // README: 0.99 / -0.011 / 1.07 (minFDE6 2.197, FR 0.959, DwF 13.68 against 12.75).
-    // The FR part of the gate is missed here by 0.001 since the off-route weight raised
-    // lamp-s's FR more than lamp-scene's (EXPERIMENTS.md, "Off-route intentions"); it is
-    // held within 0.015 so that it gets no worse unseen.
-    table.assert_lamp_scene_within_the_gate("seed 2031", 0.015);
+    // README: 0.97 / -0.006 / 1.07 (minFDE6 2.157, FR 0.968, DwF 13.92 against 13.00).
+    table.assert_lamp_scene_within_the_gate("seed 2031");
 }

@@ -2,7 +2,8 @@
 //!
 //! The agent's current lanes are matched by distance and heading; every route along
 //! successor links (and, with a lower weight, from a same-direction neighbour: a lane
-//! change) gives one mode, driven with the agent's speed profile (its current speed with
+//! change, where the agent is fast enough to join it no steeper than about 17 degrees)
+//! gives one mode, driven with the agent's speed profile (its current speed with
 //! its recent acceleration fading out) while its lateral offset from the centerline
 //! decays. A route's weight is its start lane's match quality times one over the number
 //! of choices at each fork. Routes that end within a metre of each other merge; when
@@ -27,6 +28,14 @@ const ACCEL_FADE_S: f64 = 2.0;
 const MAX_SPEED: f64 = 40.0;
 /// Routes whose end points are closer than this (metres) are one mode.
 const MERGE_DISTANCE: f64 = 1.0;
+/// Steepest a mode may close its start offset from a route that the agent is not on,
+/// as lateral metres per metre travelled at the start (about 17 degrees): a route whose
+/// offset, closing with [`OFFSET_DECAY_S`], would need more at the agent's speed is left
+/// out. A standing or slow car does not change lanes sideways.
+const MAX_JOIN_SLOPE: f64 = 0.3;
+/// A route whose start offset is within this (metres) of the nearest route's is one the
+/// agent is on, kept at any speed.
+const ON_ROUTE_MARGIN_M: f64 = 1.0;
 /// Weight factor of a route that starts with a lane change.
 const LANE_CHANGE_WEIGHT: f64 = 0.2;
 /// Speed factors of the padding variants and their weight factors.
@@ -366,6 +375,7 @@ pub fn predict_agent(graph: &LaneGraph, agent: &Agent) -> Option<AgentPrediction
     let travel = travel_profile(speed, accel, 1.0);
     let needed = travel[FUTURE_STEPS - 1] * SPEED_VARIANTS[3].0 + 5.0;
     let mut routes = route_lines(graph, agent.agent_type, &pose, needed);
+    keep_joinable(&mut routes, speed);
     let mut modes: Vec<Mode> = Vec::new();
     for r in &routes {
         push_merged(&mut modes, r.along(&travel), r.weight);
@@ -415,6 +425,21 @@ pub fn predict_agent(graph: &LaneGraph, agent: &Agent) -> Option<AgentPrediction
         }
     }
     Some(pred)
+}
+
+/// Leaves out of `routes` those the agent, at `speed` m/s, is not on and could not join
+/// at most [`MAX_JOIN_SLOPE`] steep: a start offset more than [`ON_ROUTE_MARGIN_M`]
+/// beyond the nearest route's, closing at `offset / OFFSET_DECAY_S` m/s sideways, faster
+/// than `MAX_JOIN_SLOPE * speed`.
+fn keep_joinable(routes: &mut Vec<RouteLine>, speed: f64) {
+    let nearest = routes
+        .iter()
+        .map(|r| r.offset.abs())
+        .fold(f64::INFINITY, f64::min);
+    routes.retain(|r| {
+        let offset = r.offset.abs();
+        offset <= nearest + ON_ROUTE_MARGIN_M || offset / OFFSET_DECAY_S <= MAX_JOIN_SLOPE * speed
+    });
 }
 
 /// Adds a mode, or merges its weight into an existing one that ends within
@@ -565,6 +590,48 @@ mod tests {
         // Travelled distance is near speed times horizon for the base modes.
         let d = ((ends[0][0] - start.x).hypot(ends[0][1] - start.y)) as f64;
         assert!(d > 0.5 * 8.0 * 6.0 && d < 1.5 * 8.0 * 6.0, "travelled {d}");
+    }
+
+    #[test]
+    fn a_slow_agent_is_not_slid_onto_a_lane_it_is_not_on_and_a_fast_one_may_join_it() {
+        let g = graph();
+        // A lane with a same-direction neighbour, long enough for both to be matched.
+        let (lane, _) = g
+            .lanes()
+            .iter()
+            .filter(|l| !l.is_intersection && l.length() > 30.0)
+            .find_map(|l| {
+                let (left, right) = g.lane_change_neighbors(l.id);
+                left.or(right).map(|n| (l, n))
+            })
+            .unwrap();
+        let pose = |agent: &Agent| {
+            let s = agent.last_valid().unwrap().1;
+            Isometry2::new(Vector2::new(s.x as f64, s.y as f64), s.heading as f64)
+        };
+        // Its routes include one from the neighbour, a lane's width away.
+        let crawling = agent_on(&g, lane.id, 10.0, 0.5);
+        let routes = route_lines(&g, AgentType::Vehicle, &pose(&crawling), 60.0);
+        assert!(
+            routes.iter().any(|r| r.offset.abs() > 2.5),
+            "no lane change"
+        );
+        // At 0.5 m/s it keeps only the routes it is on: no mode moves sideways.
+        let mut kept = routes.clone();
+        keep_joinable(&mut kept, 0.5);
+        assert!(!kept.is_empty() && kept.iter().all(|r| r.offset.abs() < 1.0));
+        let p = predict_agent(&g, &crawling).unwrap();
+        let start = crawling.last_valid().unwrap().1;
+        let (sin, cos) = start.heading.sin_cos();
+        for m in &p.modes {
+            let e = m[FUTURE_STEPS - 1];
+            let sideways = -(e[0] - start.x) * sin + (e[1] - start.y) * cos;
+            assert!(sideways.abs() < 1.0, "{e:?} is {sideways} m to the side");
+        }
+        // At 15 m/s the lane change stays among its routes.
+        let mut fast = routes.clone();
+        keep_joinable(&mut fast, 15.0);
+        assert_eq!(fast.len(), routes.len());
     }
 
     #[test]
