@@ -1572,22 +1572,20 @@ mod tests {
             m.visit(&mut w);
             w.0
         };
+        let largest_gap = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max)
+        };
         let (before, after) = (weights(&trained), weights(&out.path().join("lamp-s.bpk")));
         assert_eq!(before.len(), after.len());
-        let moved = before
-            .iter()
-            .zip(&after)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
+        let moved = largest_gap(&before, &after);
         assert!(moved < 1e-6, "a parameter moved by {moved}");
         // A fresh model is nowhere near (so the check above can fail).
         let mut fresh = Weights(Vec::new());
         LampModel::new(&ModelConfig::lamp_s(), &device).visit(&mut fresh);
-        let apart = before
-            .iter()
-            .zip(&fresh.0)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
+        let apart = largest_gap(&before, &fresh.0);
         assert!(apart > 1e-2, "{apart}");
         // Another config's checkpoint is refused.
         let mtr_out = tempfile::tempdir().unwrap();

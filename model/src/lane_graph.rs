@@ -205,9 +205,11 @@ fn aligned_intentions(
                 out.push_along(&r.points, &on_route, travel, &r.lateral);
             }
             _ => {
+                let before = out.len();
                 shared.push_unaligned(&mut out, k);
                 // One that barely moves keeps to its lane without a route to follow.
                 if length < ALIGN_MIN_TRAVEL_M
+                    && out.len() > before
                     && let Some(on_route) = out.on_route.last_mut()
                 {
                     *on_route = true;

@@ -458,9 +458,10 @@ impl ScenePredictor {
                     })
                     .collect();
                 clock.lap(|t| &mut t.intentions);
-                on_route = aligned.iter().map(|a| a.on_route.clone()).collect();
-                let aligned: Vec<&TargetIntentions> = aligned.iter().collect();
-                let stacked = stack_served_intentions(&aligned, &self.device);
+                let refs: Vec<&TargetIntentions> = aligned.iter().collect();
+                let stacked = stack_served_intentions(&refs, &self.device);
+                // The flags go on with the modes; the rest is in the tensors now.
+                on_route = aligned.into_iter().map(|a| a.on_route).collect();
                 clock.lap(|t| &mut t.tensors);
                 stacked
             }
