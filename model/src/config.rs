@@ -226,8 +226,8 @@ pub struct ModelConfig {
     /// Weight of the off-route modes (a departure from the paper, serving only; 1: as
     /// decoded). For a lane driver whose intentions are aligned to lanes
     /// (`align_intentions`) and of which at least one fits a reachable route, the
-    /// probability of each decoded mode whose intention fits none (it kept its own path,
-    /// often across the kerb) is multiplied by this before NMS; at 0 such a mode is
+    /// probability of each decoded mode whose intention travels a metre or more and fits
+    /// none (it kept its own path, often across the kerb) is multiplied by this before NMS; at 0 such a mode is
     /// served only where too few others are left.
     #[serde(default = "default_off_route_weight")]
     pub off_route_weight: f32,
