@@ -227,8 +227,8 @@ pub struct ModelConfig {
     /// decoded). For a lane driver whose intentions are aligned to lanes
     /// (`align_intentions`) and of which at least one fits a reachable route, the
     /// probability of each decoded mode whose intention travels a metre or more and fits
-    /// none (it kept its own path, often across the kerb) is multiplied by this before NMS; at 0 such a mode is
-    /// served only where too few others are left.
+    /// none (it kept its own path, often across the kerb) is multiplied by this before
+    /// NMS; at 0 such a mode is served only where too few others are left.
     #[serde(default = "default_off_route_weight")]
     pub off_route_weight: f32,
     /// Route coverage (a departure from the paper, with `lane_following_weight`): after

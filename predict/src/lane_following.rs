@@ -605,13 +605,10 @@ mod tests {
                 left.or(right).map(|n| (l, n))
             })
             .unwrap();
-        let pose = |agent: &Agent| {
-            let s = agent.last_valid().unwrap().1;
-            Isometry2::new(Vector2::new(s.x as f64, s.y as f64), s.heading as f64)
-        };
         // Its routes include one from the neighbour, a lane's width away.
         let crawling = agent_on(&g, lane.id, 10.0, 0.5);
-        let routes = route_lines(&g, AgentType::Vehicle, &pose(&crawling), 60.0);
+        let (pose, _, _) = motion(&crawling).unwrap();
+        let routes = route_lines(&g, AgentType::Vehicle, &pose, 60.0);
         assert!(
             routes.iter().any(|r| r.offset.abs() > 2.5),
             "no lane change"
