@@ -30,6 +30,11 @@ use crate::scenario::{NOW_STEP, ObjectState, SCENARIO_STEPS, Scenario, Track, Tr
 const DT: f64 = 0.1;
 /// Steps of the windows that accelerations and yaw rates are taken over (0.5 s).
 const RATE_WINDOW: usize = 5;
+/// Steps of the windows that path speeds are taken over, from positions alone (1 s).
+const PATH_WINDOW: usize = 10;
+/// A vehicle at least this fast over the future's first second (30 m in 6 s) counts as
+/// fast for [`Quantity::FastSpeedChange`], m/s.
+const FAST_MPS: f64 = 5.0;
 /// Steps between two lane matches of a track (0.5 s).
 pub const MAP_STRIDE: usize = 5;
 /// Farthest a state may lie from a lane's centerline to be matched to it, metres.
@@ -57,6 +62,16 @@ pub enum Quantity {
     MovingSpeed,
     /// Longitudinal acceleration of vehicles over 0.5 s, m/s^2.
     Acceleration,
+    /// Longitudinal acceleration of moving vehicles from their positions alone: the
+    /// change between two consecutive 1 s path speeds (distance over a second), m/s^2.
+    /// The recorded velocities' noise does not enter it, so it shows how traffic
+    /// speeds up and slows down where [`Quantity::Acceleration`] also shows the
+    /// tracker.
+    PathAcceleration,
+    /// For vehicles observed through the whole future and fast enough to travel 30 m in
+    /// 6 s over its first second: the path speed of the future's last second over that
+    /// of its first (1: steady; under 1: slowing down; over 1: speeding up).
+    FastSpeedChange,
     /// Yaw rate of moving vehicles over 0.5 s, rad/s (absolute).
     YawRate,
     /// Time headway to the vehicle ahead in the same lane corridor, s.
@@ -88,10 +103,12 @@ pub enum Quantity {
 
 impl Quantity {
     /// Every quantity, in table order.
-    pub const ALL: [Quantity; 14] = [
+    pub const ALL: [Quantity; 16] = [
         Quantity::VehicleSpeed,
         Quantity::MovingSpeed,
         Quantity::Acceleration,
+        Quantity::PathAcceleration,
+        Quantity::FastSpeedChange,
         Quantity::YawRate,
         Quantity::Headway,
         Quantity::FreeFlowVehicleLane,
@@ -111,6 +128,8 @@ impl Quantity {
             Quantity::VehicleSpeed => "vehicle speed",
             Quantity::MovingSpeed => "moving speed",
             Quantity::Acceleration => "acceleration",
+            Quantity::PathAcceleration => "acceleration from positions",
+            Quantity::FastSpeedChange => "fast vehicles' 6 s speed change",
             Quantity::YawRate => "yaw rate",
             Quantity::Headway => "time headway",
             Quantity::FreeFlowVehicleLane => "free flow, vehicle lanes",
@@ -128,7 +147,8 @@ impl Quantity {
     /// Its unit.
     pub fn unit(self) -> &'static str {
         match self {
-            Quantity::Acceleration => "m/s^2",
+            Quantity::Acceleration | Quantity::PathAcceleration => "m/s^2",
+            Quantity::FastSpeedChange => "ratio",
             Quantity::YawRate => "rad/s",
             Quantity::StandingHeadingJitter => "rad",
             Quantity::Headway => "s",
@@ -318,6 +338,29 @@ impl DatasetStats {
                     }
                 }
             }
+        }
+        let path_speed = |t: usize| -> Option<f64> {
+            let (a, b) = (at(states, t)?, at(states, t + PATH_WINDOW)?);
+            Some(distance(a.position, b.position) / (PATH_WINDOW as f64 * DT))
+        };
+        for t in 0..states.len() {
+            if let (Some(v0), Some(v1)) = (path_speed(t), path_speed(t + PATH_WINDOW))
+                && v0.max(v1) >= STANDING_MPS
+            {
+                self.push(
+                    Quantity::PathAcceleration,
+                    (v1 - v0) / (PATH_WINDOW as f64 * DT),
+                );
+            }
+        }
+        if states[NOW_STEP..].iter().all(Option::is_some)
+            && let (Some(first), Some(last)) = (
+                path_speed(NOW_STEP),
+                path_speed(SCENARIO_STEPS - 1 - PATH_WINDOW),
+            )
+            && first >= FAST_MPS
+        {
+            self.push(Quantity::FastSpeedChange, last / first);
         }
         if track.category.is_scored() || track.category == TrackCategory::FocalTrack {
             let now = at(states, NOW_STEP);
@@ -634,6 +677,13 @@ mod tests {
         assert!(travel.p10.abs() < 1e-9);
         let accel = stats.summary(Quantity::Acceleration).unwrap();
         assert!(accel.p99.abs() < 1e-9 && accel.p10.abs() < 1e-9);
+        // From positions: the moving one only, steady; the standing one is left out.
+        let path = stats.summary(Quantity::PathAcceleration).unwrap();
+        assert_eq!(path.n, SCENARIO_STEPS - 2 * PATH_WINDOW);
+        assert!(path.p99.abs() < 1e-9 && path.p10.abs() < 1e-9, "{path:?}");
+        let change = stats.summary(Quantity::FastSpeedChange).unwrap();
+        assert_eq!(change.n, 1);
+        assert!((change.p50 - 1.0).abs() < 1e-9, "{change:?}");
         // A straight, steady track has no jitter and its velocity matches its positions.
         assert!(stats.summary(Quantity::PositionJitter).unwrap().p99 < 1e-9);
         assert!(stats.summary(Quantity::VelocityError).unwrap().p99 < 1e-9);
@@ -657,5 +707,51 @@ mod tests {
             "{alone}"
         );
         assert!(!alone.contains(" y "));
+    }
+
+    #[test]
+    fn a_vehicle_braking_through_the_future() {
+        // 10 m/s until now, then braking at 5/6 m/s^2 to 5 m/s at the last step.
+        let decel = 5.0 / 6.0;
+        let now = NOW_STEP as f64 * DT;
+        let mut braking = track("a", ObjectType::Vehicle, TrackCategory::FocalTrack, 10.0);
+        for s in &mut braking.object_states {
+            let t = s.timestep as f64 * DT;
+            let after = (t - now).max(0.0);
+            s.position = [10.0 * t - 0.5 * decel * after * after, 0.0];
+            s.velocity = [10.0 - decel * after, 0.0];
+        }
+        let mut too_slow = braking.clone();
+        too_slow.track_id = "b".into();
+        for s in &mut too_slow.object_states {
+            s.position[0] *= 0.4;
+            s.position[1] = 50.0;
+        }
+        // A fast one not observed through the whole future does not count.
+        let mut lost = track("c", ObjectType::Vehicle, TrackCategory::ScoredTrack, 10.0);
+        lost.object_states.truncate(100);
+        let scenario = Scenario {
+            scenario_id: "s".into(),
+            city: "c".into(),
+            focal_track_id: "a".into(),
+            start_timestamp: 0,
+            end_timestamp: 0,
+            num_timestamps: SCENARIO_STEPS,
+            map_id: None,
+            slice_id: None,
+            tracks: vec![braking, too_slow, lost],
+        };
+        let map = LaneGraph::from_parts("test", Vec::new(), Vec::new(), Vec::new()).unwrap();
+        let mut stats = DatasetStats::default();
+        stats.add_scenario(&scenario, &map);
+        let change = stats.summary(Quantity::FastSpeedChange).unwrap();
+        assert_eq!(change.n, 1, "{change:?}");
+        // Path speeds over the future's first and last seconds: 10 - a/2 and 10 - 5.5 a.
+        let expected = (10.0 - 5.5 * decel) / (10.0 - 0.5 * decel);
+        assert!((change.p50 - expected).abs() < 1e-9, "{change:?} {expected}");
+        // Seconds wholly inside the braking differ by the deceleration.
+        let path = stats.summary(Quantity::PathAcceleration).unwrap();
+        assert!((path.p10 + decel).abs() < 1e-9, "{path:?}");
+        assert!(path.p99.abs() < 1e-9, "{path:?}");
     }
 }

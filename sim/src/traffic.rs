@@ -75,6 +75,11 @@ pub struct TrafficConfig {
     /// "Dense traffic, parked vehicles and the NMS threshold"). They are context, never
     /// scored, and moving traffic passes them. 0: none.
     pub parked_per_km: f64,
+    /// Factor on every lane agent's IDM acceleration and comfortable deceleration
+    /// (vehicles draw 1.2 to 2.0 and 1.8 to 2.5 m/s^2 at 1). Real traffic speeds up and
+    /// slows down more gently than those textbook values: `lamp-sim stats`' acceleration
+    /// rows and fast vehicles' 6 s speed change measure it. In (0, 2].
+    pub accel_scale: f64,
 }
 
 impl Default for TrafficConfig {
@@ -98,6 +103,7 @@ impl Default for TrafficConfig {
             curvature_window: 8.0,
             speed_spread: 0.0,
             parked_per_km: 0.0,
+            accel_scale: 1.0,
         }
     }
 }
@@ -604,6 +610,12 @@ impl Traffic {
                 value: config.parked_per_km,
             });
         }
+        if !(config.accel_scale > 0.0 && config.accel_scale <= 2.0) {
+            return Err(TrafficError::BadConfig {
+                field: "accel_scale",
+                value: config.accel_scale,
+            });
+        }
         if !(0.0..0.9).contains(&config.speed_spread) {
             return Err(TrafficError::BadConfig {
                 field: "speed_spread",
@@ -787,6 +799,8 @@ impl Traffic {
     fn try_spawn_lane_agent(&mut self, lane: u32, station: f64) -> bool {
         let (agent_type, mut idm) = self.random_lane_type();
         idm.speed_factor *= self.pace;
+        idm.accel *= self.config.accel_scale;
+        idm.decel *= self.config.accel_scale;
         let map = self.map.clone();
         let info = &map.lanes[lane as usize];
         if !Self::allowed(agent_type, info.lane_type) {
