@@ -748,7 +748,10 @@ mod tests {
         assert_eq!(change.n, 1, "{change:?}");
         // Path speeds over the future's first and last seconds: 10 - a/2 and 10 - 5.5 a.
         let expected = (10.0 - 5.5 * decel) / (10.0 - 0.5 * decel);
-        assert!((change.p50 - expected).abs() < 1e-9, "{change:?} {expected}");
+        assert!(
+            (change.p50 - expected).abs() < 1e-9,
+            "{change:?} {expected}"
+        );
         // Seconds wholly inside the braking differ by the deceleration.
         let path = stats.summary(Quantity::PathAcceleration).unwrap();
         assert!((path.p10 + decel).abs() < 1e-9, "{path:?}");

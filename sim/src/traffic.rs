@@ -1435,6 +1435,7 @@ impl Traffic {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::collections::BTreeMap;
 
     fn map() -> Arc<TrafficMap> {
         let graph = LaneGraph::default_map();
@@ -1502,6 +1503,49 @@ mod tests {
             mean_vehicle_speed(priority, 400),
         );
         assert!(b > 1.2 * a, "all stops {a:.2} m/s, all priority {b:.2} m/s");
+    }
+
+    /// The 90th percentile of the vehicles' speed change over one second (absolute,
+    /// m/s^2), over a run of `steps` on the default map.
+    fn p90_vehicle_accel(config: TrafficConfig, steps: usize) -> f64 {
+        let mut t = Traffic::new(map(), config, 3).unwrap();
+        let speeds = |t: &Traffic| -> BTreeMap<u64, f64> {
+            t.states()
+                .filter(|s| s.agent_type == AgentType::Vehicle)
+                .map(|s| (s.id, s.vx.hypot(s.vy)))
+                .collect()
+        };
+        let mut accels = Vec::new();
+        let mut before = speeds(&t);
+        for step in 1..=steps {
+            t.step();
+            if step % 10 == 0 {
+                let now = speeds(&t);
+                accels.extend(
+                    now.iter()
+                        .filter_map(|(id, v)| before.get(id).map(|b| (v - b).abs())),
+                );
+                before = now;
+            }
+        }
+        accels.sort_by(f64::total_cmp);
+        accels[accels.len() * 9 / 10]
+    }
+
+    #[test]
+    fn a_smaller_accel_scale_speeds_up_and_slows_down_more_gently() {
+        let gentle = TrafficConfig {
+            accel_scale: 0.5,
+            ..TrafficConfig::default()
+        };
+        let (a, b) = (
+            p90_vehicle_accel(TrafficConfig::default(), 600),
+            p90_vehicle_accel(gentle, 600),
+        );
+        assert!(
+            b < 0.8 * a,
+            "scale 1: {a:.2} m/s^2, scale 0.5: {b:.2} m/s^2"
+        );
     }
 
     #[test]
@@ -1738,6 +1782,22 @@ mod tests {
                     })
                 ),
                 "{parked}"
+            );
+        }
+        for scale in [0.0, -0.5, 2.5, f64::NAN] {
+            let config = TrafficConfig {
+                accel_scale: scale,
+                ..TrafficConfig::default()
+            };
+            assert!(
+                matches!(
+                    Traffic::new(map(), config, 1),
+                    Err(TrafficError::BadConfig {
+                        field: "accel_scale",
+                        ..
+                    })
+                ),
+                "{scale}"
             );
         }
         let empty = Arc::new(TrafficMap::new(
