@@ -84,7 +84,12 @@ fn a_missing_map_file_is_one_line_that_names_it_once() {
 
 /// The shipped `--config` files of `lamp-sim dataset` (the map generator's
 /// `arterial-map.toml` is a `--maps` file, not one of them).
-const DATASET_CONFIGS: [&str; 3] = ["uncalibrated.toml", "dense.toml", "parked.toml"];
+const DATASET_CONFIGS: [&str; 4] = [
+    "uncalibrated.toml",
+    "dense.toml",
+    "parked.toml",
+    "sparse.toml",
+];
 
 #[test]
 fn every_shipped_dataset_config_writes_a_set_and_parked_vehicles_stay_unscored() {
@@ -190,6 +195,13 @@ fn stats_prints_synthetic_and_real_traffic_side_by_side_and_plots_them() {
     // Each set's own figures: 6 synthetic scenarios, the one real one (32 vehicle
     // tracks, 1,774 observed vehicle speeds).
     assert!(text.contains("| scenarios read | 6 | 1 |"), "{text}");
+    // How traffic speeds up and slows down, without the recorded velocities' noise.
+    for row in [
+        "| acceleration from positions | m/s^2 |",
+        "| fast vehicles' 6 s speed change | ratio |",
+    ] {
+        assert!(text.contains(row), "{row}: {text}");
+    }
     let speed = text
         .lines()
         .find(|l| l.starts_with("| vehicle speed | m/s |"))
