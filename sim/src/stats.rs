@@ -651,22 +651,27 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_steady_vehicle_and_a_standing_one() {
-        let scenario = Scenario {
+    /// A scenario of `tracks`, the first of them focal.
+    fn scenario(tracks: Vec<Track>) -> Scenario {
+        Scenario {
             scenario_id: "s".into(),
             city: "c".into(),
-            focal_track_id: "a".into(),
+            focal_track_id: tracks[0].track_id.clone(),
             start_timestamp: 0,
             end_timestamp: 0,
             num_timestamps: SCENARIO_STEPS,
             map_id: None,
             slice_id: None,
-            tracks: vec![
-                track("a", ObjectType::Vehicle, TrackCategory::FocalTrack, 10.0),
-                track("b", ObjectType::Vehicle, TrackCategory::ScoredTrack, 0.0),
-            ],
-        };
+            tracks,
+        }
+    }
+
+    #[test]
+    fn a_steady_vehicle_and_a_standing_one() {
+        let scenario = scenario(vec![
+            track("a", ObjectType::Vehicle, TrackCategory::FocalTrack, 10.0),
+            track("b", ObjectType::Vehicle, TrackCategory::ScoredTrack, 0.0),
+        ]);
         let map = LaneGraph::from_parts("test", Vec::new(), Vec::new(), Vec::new()).unwrap();
         let mut stats = DatasetStats::default();
         stats.add_scenario(&scenario, &map);
@@ -730,17 +735,7 @@ mod tests {
         // A fast one not observed through the whole future does not count.
         let mut lost = track("c", ObjectType::Vehicle, TrackCategory::ScoredTrack, 10.0);
         lost.object_states.truncate(100);
-        let scenario = Scenario {
-            scenario_id: "s".into(),
-            city: "c".into(),
-            focal_track_id: "a".into(),
-            start_timestamp: 0,
-            end_timestamp: 0,
-            num_timestamps: SCENARIO_STEPS,
-            map_id: None,
-            slice_id: None,
-            tracks: vec![braking, too_slow, lost],
-        };
+        let scenario = scenario(vec![braking, too_slow, lost]);
         let map = LaneGraph::from_parts("test", Vec::new(), Vec::new(), Vec::new()).unwrap();
         let mut stats = DatasetStats::default();
         stats.add_scenario(&scenario, &map);

@@ -1768,37 +1768,25 @@ mod tests {
                 ..
             })
         ));
+        let refused = |config: TrafficConfig, name: &str| {
+            matches!(
+                Traffic::new(map(), config, 1),
+                Err(TrafficError::BadConfig { field, .. }) if field == name
+            )
+        };
         for parked in [-1.0, MAX_PARKED_PER_KM + 1.0, f64::NAN] {
             let config = TrafficConfig {
                 parked_per_km: parked,
                 ..TrafficConfig::default()
             };
-            assert!(
-                matches!(
-                    Traffic::new(map(), config, 1),
-                    Err(TrafficError::BadConfig {
-                        field: "parked_per_km",
-                        ..
-                    })
-                ),
-                "{parked}"
-            );
+            assert!(refused(config, "parked_per_km"), "{parked}");
         }
         for scale in [0.0, -0.5, 2.5, f64::NAN] {
             let config = TrafficConfig {
                 accel_scale: scale,
                 ..TrafficConfig::default()
             };
-            assert!(
-                matches!(
-                    Traffic::new(map(), config, 1),
-                    Err(TrafficError::BadConfig {
-                        field: "accel_scale",
-                        ..
-                    })
-                ),
-                "{scale}"
-            );
+            assert!(refused(config, "accel_scale"), "{scale}");
         }
         let empty = Arc::new(TrafficMap::new(
             Arc::new(LaneGraph::empty()),
