@@ -339,24 +339,25 @@ impl DatasetStats {
                 }
             }
         }
-        let path_speed = |t: usize| -> Option<f64> {
-            let (a, b) = (at(states, t)?, at(states, t + PATH_WINDOW)?);
-            Some(distance(a.position, b.position) / (PATH_WINDOW as f64 * DT))
-        };
-        for t in 0..states.len() {
-            if let (Some(v0), Some(v1)) = (path_speed(t), path_speed(t + PATH_WINDOW))
-                && v0.max(v1) >= STANDING_MPS
+        // Path speed over the second from each step (`None` where either end is missing).
+        let window = PATH_WINDOW as f64 * DT;
+        let path_speeds: Vec<Option<f64>> = (0..states.len())
+            .map(|t| {
+                let (a, b) = (at(states, t)?, at(states, t + PATH_WINDOW)?);
+                Some(distance(a.position, b.position) / window)
+            })
+            .collect();
+        for pair in path_speeds.iter().zip(&path_speeds[PATH_WINDOW..]) {
+            if let (Some(v0), Some(v1)) = pair
+                && v0.max(*v1) >= STANDING_MPS
             {
-                self.push(
-                    Quantity::PathAcceleration,
-                    (v1 - v0) / (PATH_WINDOW as f64 * DT),
-                );
+                self.push(Quantity::PathAcceleration, (v1 - v0) / window);
             }
         }
         if states[NOW_STEP..].iter().all(Option::is_some)
             && let (Some(first), Some(last)) = (
-                path_speed(NOW_STEP),
-                path_speed(SCENARIO_STEPS - 1 - PATH_WINDOW),
+                path_speeds[NOW_STEP],
+                path_speeds[SCENARIO_STEPS - 1 - PATH_WINDOW],
             )
             && first >= FAST_MPS
         {
