@@ -183,6 +183,16 @@ pub struct TrainConfig {
     /// fresh optimizer. Unset: train from scratch.
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// Moving traffic oversampled: each training target of the main data set whose
+    /// future travel ([`lamp_metrics::future_travel`], straight line) is at least this
+    /// many metres is used `moving_repeat` times per epoch. 0 (the default): no target is
+    /// repeated. `[[mix]]` data sets keep their own `repeat`.
+    #[serde(default)]
+    pub moving_travel_m: f64,
+    /// How many times per epoch a target travelling at least `moving_travel_m` is used
+    /// (at least 1; 1, the default, uses it once as every other target).
+    #[serde(default = "one")]
+    pub moving_repeat: usize,
     /// Stage 1: the primitive autoencoder (LAMP).
     pub stage1: StageConfig,
     /// Stage 2: end to end.
@@ -214,6 +224,16 @@ impl TrainConfig {
                 path.display(),
                 m.data.display(),
                 m.now_steps
+            );
+        }
+        if config.moving_repeat == 0
+            || !(config.moving_travel_m.is_finite() && config.moving_travel_m >= 0.0)
+        {
+            bail!(
+                "{}: moving_repeat needs to be at least 1 and moving_travel_m a distance of 0 or more, got {} and {}",
+                path.display(),
+                config.moving_repeat,
+                config.moving_travel_m
             );
         }
         if config.average_epochs > config.stage2.epochs {
@@ -531,6 +551,35 @@ fn target_refs(config: &ModelConfig, scenes: &[SceneSample]) -> Vec<TargetRef> {
     refs
 }
 
+/// The targets of `refs` whose future travel ([`lamp_metrics::future_travel`]: the
+/// straight line from the current position to the last observed future point) is at
+/// least `min_travel_m`; targets without a current state or an observed future are left
+/// out.
+fn moving_targets(scenes: &[SceneSample], refs: &[TargetRef], min_travel_m: f64) -> Vec<TargetRef> {
+    refs.iter()
+        .copied()
+        .filter(|r| {
+            let Some(sample) = scenes.get(r.scene) else {
+                return false;
+            };
+            let (Some(agent), Some(Some(future))) = (
+                sample.scene.agents.get(r.agent),
+                sample.futures.get(r.agent),
+            ) else {
+                return false;
+            };
+            let Some((_, now)) = agent.last_valid() else {
+                return false;
+            };
+            let gt = lamp_metrics::GroundTruth {
+                points: future.points,
+                valid: future.valid,
+            };
+            lamp_metrics::future_travel([now.x, now.y], &gt).is_some_and(|d| d >= min_travel_m)
+        })
+        .collect()
+}
+
 /// Reorders shuffled targets so that the targets of one scene come together (the scene
 /// backbone encodes each scene of a batch once): scenes in a random order, each copy of a
 /// repeated target (a `[[mix]]` data set's `repeat`) in a scene group of its own, so the
@@ -750,6 +799,19 @@ pub fn train(config: &TrainConfig, resume: bool) -> anyhow::Result<TrainState> {
     let val_refs = target_refs(&model_config, &val_scenes);
     let mut train_futures = complete_local_futures(&train_scenes);
     let val_futures = complete_local_futures(&val_scenes);
+    if config.moving_travel_m > 0.0 && config.moving_repeat > 1 {
+        let moving = moving_targets(&train_scenes, &train_refs, config.moving_travel_m);
+        println!(
+            "moving traffic: {} of {} training targets travel {} m or more, each used {} times",
+            moving.len(),
+            train_refs.len(),
+            config.moving_travel_m,
+            config.moving_repeat
+        );
+        for _ in 1..config.moving_repeat {
+            train_refs.extend_from_slice(&moving);
+        }
+    }
     for mix in &config.mix {
         let scenes = load_scenes_at(&mix.dataset()?, 0, &mix.now_steps, mix.targets);
         let refs = target_refs(&model_config, &scenes);
@@ -1386,6 +1448,71 @@ mod tests {
         assert!(write("targets = \"everyone\"").is_err());
     }
 
+    #[test]
+    fn moving_targets_are_those_travelling_far_enough_and_bad_keys_are_refused() {
+        let Some(nuscenes) = nuscenes_dir() else {
+            return;
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let write = |keys: &str| {
+            let text = format!(
+                "model = \"m.toml\"\ndata = {:?}\nout = \"o\"\nseed = 1\n{keys}\n\
+                 [stage1]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n\
+                 [stage2]\nepochs = 1\nbatch_size = 1\nlr = 0.1\n",
+                nuscenes.display().to_string()
+            );
+            config_from_text(dir.path(), &text)
+        };
+        let plain = write("").unwrap();
+        assert_eq!((plain.moving_travel_m, plain.moving_repeat), (0.0, 1));
+        for bad in [
+            "moving_repeat = 0",
+            "moving_travel_m = -1.0",
+            "moving_travel_m = nan",
+        ] {
+            let err = write(bad).unwrap_err();
+            assert!(
+                format!("{err:#}").contains("moving_repeat"),
+                "{bad}: {err:#}"
+            );
+        }
+        let config = write("moving_travel_m = 30.0\nmoving_repeat = 3").unwrap();
+        assert_eq!((config.moving_travel_m, config.moving_repeat), (30.0, 3));
+
+        let dataset = Dataset::open(&nuscenes).unwrap();
+        let scenes = load_scenes_at(&dataset, 0, &[NOW_STEP], Targets::FullTracks);
+        let refs: Vec<TargetRef> = scenes
+            .iter()
+            .enumerate()
+            .flat_map(|(scene, s)| s.targets().map(move |agent| TargetRef { scene, agent }))
+            .collect();
+        // The straight line from now to the last future point, computed here directly.
+        let travel = |r: &TargetRef| {
+            let sample = &scenes[r.scene];
+            let (_, now) = sample.scene.agents[r.agent].last_valid().unwrap();
+            let future = sample.futures[r.agent].as_ref().unwrap();
+            let last = (0..FUTURE_STEPS).rev().find(|&t| future.valid[t]).unwrap();
+            let [x, y] = future.points[last];
+            f64::from(x - now.x).hypot(f64::from(y - now.y))
+        };
+        let moving = moving_targets(&scenes, &refs, 30.0);
+        assert!(
+            !moving.is_empty() && moving.len() < refs.len(),
+            "{} of {}",
+            moving.len(),
+            refs.len()
+        );
+        let expected: Vec<TargetRef> = refs.iter().copied().filter(|r| travel(r) >= 30.0).collect();
+        assert_eq!(moving, expected);
+        // At 0 m every target with an observed future counts; a ref out of range never does.
+        assert_eq!(moving_targets(&scenes, &refs, 0.0).len(), refs.len());
+        let stray = TargetRef {
+            scene: scenes.len(),
+            agent: 0,
+        };
+        assert!(moving_targets(&scenes, &[stray], 0.0).is_empty());
+    }
+
     /// The nuScenes windows in the AV2 layout, or `None` (and a note) where they are not.
     fn nuscenes_dir() -> Option<PathBuf> {
         let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/nuscenes-mini");
@@ -1443,6 +1570,8 @@ mod tests {
             keep: KeepCheckpoint::Last,
             average_epochs: 0,
             init: None,
+            moving_travel_m: 0.0,
+            moving_repeat: 1,
             stage1: stage(epochs, 1e-3),
             stage2: stage(epochs, 1e-3),
         }
