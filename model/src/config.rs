@@ -15,6 +15,9 @@ pub const RELPOSE_FEATURES: usize = 5;
 /// Features of the motion of one token in another's frame, after its pose where a config
 /// sets `relpose_velocity`: the velocity x and y (scaled), zero for map pieces.
 pub const RELPOSE_MOTION_FEATURES: usize = 2;
+/// Frequency bands of the sinusoidal encoding of a path endpoint (an intention's, and each
+/// decoder layer's query position): `4 *` this many features (see [`crate::nn::sine_encoding`]).
+pub const ENDPOINT_BANDS: usize = 8;
 /// Parameters of the GMM head per future step: mu_x, mu_y, log sigma_x, log sigma_y, rho.
 pub const GMM_PARAMS: usize = 5;
 
@@ -713,8 +716,11 @@ impl ModelConfig {
         }
     }
 
-    /// Multiply-add FLOPs (2 per multiply-add) of one forward pass for one target,
-    /// counted from the layer shapes: matmuls and attention products, not elementwise ops.
+    /// Multiply-add FLOPs (2 per multiply-add) of one served forward pass for one target
+    /// (what `lampd bench infer` divides by the time), counted from the layer shapes:
+    /// matmuls and attention products, not elementwise ops. Serving computes no dense
+    /// future and only the path and score columns of each decoder head
+    /// (`LampModel::serving`), so neither is counted.
     pub fn flops_per_target(&self) -> u64 {
         let d = self.d_model as u64;
         let h = self.polyline_hidden as u64;
@@ -736,7 +742,6 @@ impl ModelConfig {
         let enc_layer =
             mm(n, d, 3 * d) + mm(n, d, d) + 2 * mm(n, d, n) + mm(n, d, ffn) + mm(n, ffn, d);
         let encoder = self.encoder_layers as u64 * enc_layer;
-        let dense = mm(a, d, 2 * f);
         // Paths from basis coefficients: 2 x degree by degree x 60 per mode.
         let basis = mm(2 * l, self.path_basis as u64, f);
         // Selector: the context against K projected queries.
@@ -744,8 +749,9 @@ impl ModelConfig {
             IntentionKind::Lamp => mm(1, d, k),
             IntentionKind::Mtr => 0,
         };
-        // Decoder layer: self-attention among L, cross-attention to N tokens, FFN,
-        // the query-position embedding of the path endpoint, and the GMM head.
+        // Decoder layer: self-attention among L, cross-attention to N tokens, FFN, the
+        // query-position embedding of the path endpoint (its sine features through an
+        // MLP), and the head's path and score columns.
         let dec_layer = mm(l, d, 3 * d)
             + mm(l, d, d)
             + 2 * mm(l, d, l)
@@ -755,13 +761,13 @@ impl ModelConfig {
             + 2 * mm(l, d, n)
             + mm(l, d, ffn)
             + mm(l, ffn, d)
-            + mm(l, 2, d)
+            + mm(l, 4 * ENDPOINT_BANDS as u64, d)
             + mm(l, d, d)
-            + mm(l, d, self.head_output_dim() as u64)
+            + mm(l, d, self.head_path_dim() as u64 + 1)
             + basis;
         let decoder = self.decoder_layers as u64 * dec_layer;
         match self.backbone {
-            Backbone::Target => agents + map + pos + encoder + dense + selector + decoder,
+            Backbone::Target => agents + map + pos + encoder + selector + decoder,
             // The encoders run once per scene ([`ModelConfig::flops_per_scene`]); each
             // target embeds the pose of its context tokens and decodes.
             Backbone::Scene => {
@@ -777,7 +783,7 @@ impl ModelConfig {
                     + mm(1, d, ffn)
                     + mm(1, ffn, d);
                 let target_context = self.target_context_layers as u64 * target_layer;
-                context + target_context + dense + selector + decoder
+                context + target_context + selector + decoder
             }
         }
     }

@@ -22,7 +22,7 @@ use crate::primitives::PrimitiveAutoencoder;
 use crate::scene::{SceneEncoderLayer, SceneTensors};
 
 /// Frequency bands of the sinusoidal endpoint encoding.
-const PE_BANDS: usize = 8;
+const PE_BANDS: usize = crate::config::ENDPOINT_BANDS;
 /// Longest wavelength of the endpoint encoding, in scaled units (160 m).
 const PE_MAX_WAVELENGTH: f32 = 8.0;
 
