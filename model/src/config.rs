@@ -12,9 +12,6 @@ pub const MAP_POINT_FEATURES: usize = 8;
 /// Features of the pose of one token in another's frame: x, y (scaled), cos and sin of
 /// the heading difference, distance (scaled) (see [`crate::scene`]).
 pub const RELPOSE_FEATURES: usize = 5;
-/// Features of the motion of one token in another's frame, after its pose where a config
-/// sets `relpose_velocity`: the velocity x and y (scaled), zero for map pieces.
-pub const RELPOSE_MOTION_FEATURES: usize = 2;
 /// Frequency bands of the sinusoidal encoding of a path endpoint (an intention's, and each
 /// decoder layer's query position): `4 *` this many features (see [`crate::nn::sine_encoding`]).
 pub const ENDPOINT_BANDS: usize = 8;
@@ -284,14 +281,6 @@ pub struct ModelConfig {
     /// Scene backbone: width of the relative-pose embedding of a pair of tokens.
     #[serde(default = "default_relpose_hidden")]
     pub relpose_hidden: usize,
-    /// Scene backbone: the relative pose of a pair of tokens also carries the other
-    /// token's velocity in this one's frame ([`RELPOSE_MOTION_FEATURES`]; zero for map
-    /// pieces). A token's own history is in its own frame and the pose is added to it, so
-    /// without this a target sees another agent's speed and their relative heading only as
-    /// a sum, never the product that says whether that agent closes on it (false: the
-    /// pose alone, as the shipped checkpoints were trained).
-    #[serde(default)]
-    pub relpose_velocity: bool,
     /// Scene backbone: most map polylines of a scene (those nearest a target first).
     #[serde(default = "default_scene_polylines")]
     pub scene_polylines: usize,
@@ -659,16 +648,6 @@ impl ModelConfig {
         Ok(())
     }
 
-    /// Features of one relative pose of the scene backbone: [`RELPOSE_FEATURES`], and
-    /// [`RELPOSE_MOTION_FEATURES`] more with `relpose_velocity`.
-    pub fn relpose_features(&self) -> usize {
-        if self.relpose_velocity {
-            RELPOSE_FEATURES + RELPOSE_MOTION_FEATURES
-        } else {
-            RELPOSE_FEATURES
-        }
-    }
-
     /// History steps the model sees per agent: every `history_stride`-th, the last included.
     pub fn history_len(&self) -> usize {
         HISTORY_STEPS.div_ceil(self.history_stride.max(1))
@@ -772,8 +751,7 @@ impl ModelConfig {
             // target embeds the pose of its context tokens and decodes.
             Backbone::Scene => {
                 let dr = self.relpose_hidden as u64;
-                let context =
-                    mm(n, self.relpose_features() as u64, dr) + mm(n, dr, dr) + mm(n, dr, d);
+                let context = mm(n, RELPOSE_FEATURES as u64, dr) + mm(n, dr, dr) + mm(n, dr, d);
                 // The target's token over its context: keys and values of every context
                 // token; query, scores, weighted sum, output and feed-forward of one.
                 let target_layer = mm(n, d, 2 * d)
@@ -808,7 +786,7 @@ impl ModelConfig {
         let agent_enc = mm(a * t, AGENT_STEP_FEATURES as u64, h) + mm(a * t, h, h) + mm(a, h, d);
         let points = p * self.n_points as u64;
         let map_enc = mm(points, MAP_POINT_FEATURES as u64, h) + mm(points, h, h) + mm(p, h, d);
-        let relpose = mm(n * kn, self.relpose_features() as u64, dr) + mm(n * kn, dr, dr);
+        let relpose = mm(n * kn, RELPOSE_FEATURES as u64, dr) + mm(n * kn, dr, dr);
         // Scene encoder layer: q, kv and out projections of every token, the pose of each
         // neighbour into keys and values, scores and weighted sum, feed-forward.
         let layer = mm(n, d, 3 * d)

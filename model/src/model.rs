@@ -14,7 +14,7 @@ use lamp_shared::limits::FUTURE_STEPS;
 
 use crate::config::{
     AGENT_STEP_FEATURES, Backbone, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig,
-    PathForm,
+    PathForm, RELPOSE_FEATURES,
 };
 use crate::features::{BatchTensors, IntentionTensors, POSITION_SCALE, REFERENCE_SPACING_M};
 use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
@@ -228,7 +228,7 @@ impl LampModel {
             heads: (0..config.decoder_layers)
                 .map(|_| LinearConfig::new(d, config.head_output_dim()).init(device))
                 .collect(),
-            relpose: scene.then(|| Mlp::new(config.relpose_features(), dr, dr, device)),
+            relpose: scene.then(|| Mlp::new(RELPOSE_FEATURES, dr, dr, device)),
             scene_encoder: (0..if scene { config.encoder_layers } else { 0 })
                 .map(|_| SceneEncoderLayer::new(d, config.heads, config.ffn_dim, dr, device))
                 .collect(),

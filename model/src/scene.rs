@@ -26,9 +26,7 @@ use rayon::prelude::*;
 use lamp_shared::Scene;
 use lamp_shared::limits::HISTORY_STEPS;
 
-use crate::config::{
-    AGENT_STEP_FEATURES, MAP_POINT_FEATURES, ModelConfig, RELPOSE_FEATURES, RELPOSE_MOTION_FEATURES,
-};
+use crate::config::{AGENT_STEP_FEATURES, MAP_POINT_FEATURES, ModelConfig, RELPOSE_FEATURES};
 use crate::features::{
     FeatureError, MapContext, POSITION_SCALE, context_agents, target_frame, write_agent_steps,
     write_polyline_points,
@@ -36,16 +34,13 @@ use crate::features::{
 use crate::frame::AgentFrame;
 use crate::nn::{Attention, Mlp, dropout, linear_rows};
 
-/// A token's pose: position (metres, world frame) and heading (radians), and its
-/// velocity (zero for map pieces).
+/// A token's pose: position (metres, world frame) and heading (radians).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TokenPose {
     /// Position, metres.
     pub at: [f32; 2],
     /// Heading, radians.
     pub heading: f32,
-    /// Velocity, metres a second, world frame.
-    pub velocity: [f32; 2],
 }
 
 /// The pose of `other` in the frame of `of`: x, y (scaled by [`POSITION_SCALE`]), cos and
@@ -57,26 +52,6 @@ pub fn relative_pose(of: &TokenPose, other: &TokenPose) -> [f32; RELPOSE_FEATURE
     let y = (-s * dx + c * dy) * POSITION_SCALE;
     let dh = other.heading - of.heading;
     [x, y, dh.cos(), dh.sin(), x.hypot(y)]
-}
-
-/// The velocity of `other` in the frame of `of`, scaled by [`POSITION_SCALE`] as the
-/// agents' history steps are (`ModelConfig::relpose_velocity`).
-pub fn relative_motion(of: &TokenPose, other: &TokenPose) -> [f32; RELPOSE_MOTION_FEATURES] {
-    let (s, c) = of.heading.sin_cos();
-    let [vx, vy] = other.velocity;
-    [
-        (c * vx + s * vy) * POSITION_SCALE,
-        (-s * vx + c * vy) * POSITION_SCALE,
-    ]
-}
-
-/// Appends to `out` the `config.relpose_features()` features of `other` seen from `of`:
-/// [`relative_pose`], then [`relative_motion`] where the config asks for it.
-fn push_relative(config: &ModelConfig, out: &mut Vec<f32>, of: &TokenPose, other: &TokenPose) {
-    out.extend_from_slice(&relative_pose(of, other));
-    if config.relpose_velocity {
-        out.extend_from_slice(&relative_motion(of, other));
-    }
 }
 
 /// One scene's tokens and each of its targets' context, on the CPU (see the module docs).
@@ -96,8 +71,7 @@ pub struct SceneFeatures {
     pub poses: Vec<TokenPose>,
     /// `[A + P, K]`: the tokens each token attends to (indices into `poses`).
     pub neighbours: Vec<usize>,
-    /// `[A + P, K, config.relpose_features()]`: each neighbour's pose (and motion) in the
-    /// token's frame.
+    /// `[A + P, K, RELPOSE_FEATURES]`: each neighbour's pose in the token's frame.
     pub neighbour_pose: Vec<f32>,
     /// `[A + P, K]`: neighbour slots that hold no token (fewer than K tokens).
     pub neighbour_invalid: Vec<bool>,
@@ -108,8 +82,7 @@ pub struct SceneFeatures {
     /// `[targets, M]`, M = `n_agents_ctx + n_polylines`: each target's context tokens,
     /// its context agents (itself first) in their slots, then its nearest map pieces.
     pub context: Vec<usize>,
-    /// `[targets, M, config.relpose_features()]`: each context token's pose (and motion) in
-    /// the target's frame.
+    /// `[targets, M, RELPOSE_FEATURES]`: each context token's pose in the target's frame.
     pub context_pose: Vec<f32>,
     /// `[targets, M]`: context slots that hold no token.
     pub context_invalid: Vec<bool>,
@@ -188,7 +161,6 @@ pub fn featurise_scene(
         f.poses.push(TokenPose {
             at: own.origin(),
             heading: own.heading(),
-            velocity: [last.vx, last.vy],
         });
     }
 
@@ -243,7 +215,6 @@ pub fn featurise_scene(
         let pose = TokenPose {
             at: world[mid],
             heading: (b[1] - a[1]).atan2(b[0] - a[0]),
-            velocity: [0.0; 2],
         };
         let own = AgentFrame::new(pose.at[0], pose.at[1], pose.heading);
         let local: Vec<[f32; 2]> = world.iter().map(|p| own.to_local(*p)).collect();
@@ -280,7 +251,8 @@ pub fn featurise_scene(
             };
             f.neighbours.push(j);
             f.neighbour_invalid.push(invalid);
-            push_relative(config, &mut f.neighbour_pose, &f.poses[i], &f.poses[j]);
+            f.neighbour_pose
+                .extend_from_slice(&relative_pose(&f.poses[i], &f.poses[j]));
         }
     }
 
@@ -319,16 +291,10 @@ pub fn featurise_scene(
             (slots, count)
         })
         .collect();
-    let width = config.relpose_features();
     for (t, (slots, count)) in contexts.into_iter().enumerate() {
-        let index = targets[t];
-        let velocity = scene.agents[index]
-            .last_valid()
-            .map_or([0.0; 2], |(_, s)| [s.vx, s.vy]);
         let own = TokenPose {
             at: target_at[t],
             heading: f.frames[t].heading(),
-            velocity,
         };
         f.map_context.push(count);
         for slot in slots {
@@ -336,12 +302,13 @@ pub fn featurise_scene(
                 Some(i) => {
                     f.context.push(i);
                     f.context_invalid.push(false);
-                    push_relative(config, &mut f.context_pose, &own, &f.poses[i]);
+                    f.context_pose
+                        .extend_from_slice(&relative_pose(&own, &f.poses[i]));
                 }
                 None => {
                     f.context.push(0);
                     f.context_invalid.push(true);
-                    f.context_pose.extend(std::iter::repeat_n(0.0, width));
+                    f.context_pose.extend_from_slice(&[0.0; RELPOSE_FEATURES]);
                 }
             }
         }
@@ -382,13 +349,13 @@ pub struct SceneTensors {
     pub map_point_valid: Tensor<3, Bool>,
     /// `[(A + P) * K]`: the tokens each token attends to.
     pub neighbours: Tensor<1, Int>,
-    /// `[A + P, K, config.relpose_features()]`.
+    /// `[A + P, K, RELPOSE_FEATURES]`.
     pub neighbour_pose: Tensor<3>,
     /// `[A + P, K]`.
     pub neighbour_invalid: Tensor<2, Bool>,
     /// `[B * M]`: the context tokens of each target of the batch.
     pub context: Tensor<1, Int>,
-    /// `[B, M, config.relpose_features()]`.
+    /// `[B, M, RELPOSE_FEATURES]`.
     pub context_pose: Tensor<3>,
     /// `[B, M]`.
     pub context_invalid: Tensor<2, Bool>,
@@ -522,8 +489,7 @@ pub fn scene_tensors(
     // Neighbours in token order: agents of every scene, then map pieces of every scene.
     let tokens = a_total + p_total;
     let mut neighbours = vec![0i64; tokens * k];
-    let w = config.relpose_features();
-    let mut neighbour_pose = vec![0.0f32; tokens * k * w];
+    let mut neighbour_pose = vec![0.0f32; tokens * k * RELPOSE_FEATURES];
     let mut neighbour_invalid = vec![true; tokens * k];
     for (si, s) in scenes.iter().enumerate() {
         for local in 0..s.poses.len() {
@@ -534,21 +500,26 @@ pub fn scene_tensors(
                     s.neighbours.get(at).map_or(g, |&j| global(si, j)) as i64;
                 neighbour_invalid[g * k + slot] =
                     s.neighbour_invalid.get(at).copied().unwrap_or(true);
-                if let Some(pose) = s.neighbour_pose.get(at * w..(at + 1) * w) {
-                    neighbour_pose[(g * k + slot) * w..][..w].copy_from_slice(pose);
+                if let Some(pose) = s
+                    .neighbour_pose
+                    .get(at * RELPOSE_FEATURES..(at + 1) * RELPOSE_FEATURES)
+                {
+                    neighbour_pose[(g * k + slot) * RELPOSE_FEATURES..][..RELPOSE_FEATURES]
+                        .copy_from_slice(pose);
                 }
             }
         }
     }
     let mut context = Vec::with_capacity(rows.len() * m);
-    let mut context_pose = Vec::with_capacity(rows.len() * m * w);
+    let mut context_pose = Vec::with_capacity(rows.len() * m * RELPOSE_FEATURES);
     let mut context_invalid = Vec::with_capacity(rows.len() * m);
     let mut b = 0;
     for &(si, t) in rows {
         let Some(s) = scenes.get(si) else { continue };
         let (Some(ctx), Some(pose), Some(invalid)) = (
             s.context.get(t * m..(t + 1) * m),
-            s.context_pose.get(t * m * w..(t + 1) * m * w),
+            s.context_pose
+                .get(t * m * RELPOSE_FEATURES..(t + 1) * m * RELPOSE_FEATURES),
             s.context_invalid.get(t * m..(t + 1) * m),
         ) else {
             continue;
@@ -584,13 +555,19 @@ pub fn scene_tensors(
             device,
         ),
         neighbours: Tensor::from_data(TensorData::new(neighbours, [tokens * k]), device),
-        neighbour_pose: Tensor::from_data(TensorData::new(neighbour_pose, [tokens, k, w]), device),
+        neighbour_pose: Tensor::from_data(
+            TensorData::new(neighbour_pose, [tokens, k, RELPOSE_FEATURES]),
+            device,
+        ),
         neighbour_invalid: Tensor::from_data(
             TensorData::new(neighbour_invalid, [tokens, k]),
             device,
         ),
         context: Tensor::from_data(TensorData::new(context, [b * m]), device),
-        context_pose: Tensor::from_data(TensorData::new(context_pose, [b, m, w]), device),
+        context_pose: Tensor::from_data(
+            TensorData::new(context_pose, [b, m, RELPOSE_FEATURES]),
+            device,
+        ),
         context_invalid: Tensor::from_data(TensorData::new(context_invalid, [b, m]), device),
         agent_tokens: a_total,
         map_tokens: p_total,
@@ -724,14 +701,11 @@ mod tests {
         let of = TokenPose {
             at: [10.0, 5.0],
             heading: std::f32::consts::FRAC_PI_2,
-            velocity: [0.0, 3.0],
         };
-        // 4 m ahead along +y (the heading) and 2 m to the right (+x), facing +x, driving
-        // at 5 m/s along +x: to the right in the frame of `of`, whatever `of`'s own speed.
+        // 4 m ahead along +y (the heading) and 2 m to the right (+x), facing +x.
         let other = TokenPose {
             at: [12.0, 9.0],
             heading: 0.0,
-            velocity: [5.0, 0.0],
         };
         let r = relative_pose(&of, &other);
         let s = POSITION_SCALE;
@@ -741,19 +715,6 @@ mod tests {
         );
         assert!(r[2].abs() < 1e-5 && (r[3] + 1.0).abs() < 1e-5, "{r:?}");
         assert!((r[4] - 20f32.sqrt() * s).abs() < 1e-5);
-        let v = relative_motion(&of, &other);
-        assert!(v[0].abs() < 1e-5 && (v[1] + 5.0 * s).abs() < 1e-5, "{v:?}");
-        // Only with `relpose_velocity` do the features carry it.
-        let mut config = scene_config();
-        let mut out = Vec::new();
-        push_relative(&config, &mut out, &of, &other);
-        assert_eq!(out, r.to_vec());
-        config.relpose_velocity = true;
-        out.clear();
-        push_relative(&config, &mut out, &of, &other);
-        assert_eq!(out.len(), config.relpose_features());
-        assert_eq!(out[..RELPOSE_FEATURES], r);
-        assert_eq!(out[RELPOSE_FEATURES..], v);
     }
 
     #[test]
@@ -763,7 +724,6 @@ mod tests {
         let at = |x: f32| TokenPose {
             at: [x, 0.0],
             heading: 0.0,
-            velocity: [0.0; 2],
         };
         let mut poses: Vec<TokenPose> = (0..6).map(|j| at(j as f32)).collect();
         poses.extend((0..4).map(|j| at(3.5 + 2.0 * j as f32)));
@@ -788,15 +748,7 @@ mod tests {
 
     #[test]
     fn scene_tokens_and_contexts_do_not_depend_on_the_world_frame() {
-        for relpose_velocity in [false, true] {
-            tokens_and_contexts_do_not_depend_on_the_world_frame(ModelConfig {
-                relpose_velocity,
-                ..scene_config()
-            });
-        }
-    }
-
-    fn tokens_and_contexts_do_not_depend_on_the_world_frame(config: ModelConfig) {
+        let config = scene_config();
         let (scene, map) = straight_road_scene(12);
         let motion = AgentFrame::new(-321.5, 987.25, 1.3);
         let mut moved = scene.clone();
@@ -822,17 +774,6 @@ mod tests {
         assert_eq!(a.map_count(), b.map_count());
         assert_eq!(a.context_invalid, b.context_invalid);
         assert_eq!(a.neighbour_invalid, b.neighbour_invalid);
-        let width = config.relpose_features();
-        assert_eq!(a.context_pose.len(), a.context_invalid.len() * width);
-        assert_eq!(a.neighbour_pose.len(), a.neighbour_invalid.len() * width);
-        if config.relpose_velocity {
-            // The agents move: some context token's velocity in its target's frame is not 0.
-            assert!(
-                a.context_pose
-                    .chunks_exact(width)
-                    .any(|p| p[RELPOSE_FEATURES].abs() > 1e-3)
-            );
-        }
         for (what, x, y) in [
             ("agents", &a.agents, &b.agents),
             ("map", &a.map, &b.map),
@@ -906,10 +847,6 @@ mod tests {
         use crate::predictor::{ScenePredictor, TargetOutcome};
         for config in [
             scene_config(),
-            ModelConfig {
-                relpose_velocity: true,
-                ..scene_config()
-            },
             ModelConfig {
                 backbone: crate::config::Backbone::Scene,
                 ..ModelConfig::mtr_s()
