@@ -13,16 +13,14 @@ use burn::tensor::activation::relu;
 use lamp_shared::limits::FUTURE_STEPS;
 
 use crate::config::{
-    AGENT_STEP_FEATURES, Backbone, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES, ModelConfig,
-    PathForm, RELPOSE_FEATURES,
+    AGENT_STEP_FEATURES, Backbone, ENDPOINT_BANDS, GMM_PARAMS, IntentionKind, MAP_POINT_FEATURES,
+    ModelConfig, PathForm, RELPOSE_FEATURES,
 };
 use crate::features::{BatchTensors, IntentionTensors, POSITION_SCALE, REFERENCE_SPACING_M};
 use crate::nn::{DecoderLayer, EncoderLayer, Mlp, PolylineEncoder, linear_rows, sine_encoding};
 use crate::primitives::PrimitiveAutoencoder;
 use crate::scene::{SceneEncoderLayer, SceneTensors};
 
-/// Frequency bands of the sinusoidal endpoint encoding.
-const PE_BANDS: usize = crate::config::ENDPOINT_BANDS;
 /// Longest wavelength of the endpoint encoding, in scaled units (160 m).
 const PE_MAX_WAVELENGTH: f32 = 8.0;
 
@@ -217,14 +215,14 @@ impl LampModel {
                     device,
                 ))
             }),
-            endpoint_mlp: Mlp::new(4 * PE_BANDS, d, d, device),
+            endpoint_mlp: Mlp::new(4 * ENDPOINT_BANDS, d, d, device),
             query_proj: LinearConfig::new(config.query_input_dim(), d).init(device),
             selector_context: lamp.then(|| LinearConfig::new(d, d).init(device)),
             selector_query: lamp.then(|| LinearConfig::new(d, d).init(device)),
             decoder: (0..config.decoder_layers)
                 .map(|_| DecoderLayer::new(d, config.heads, config.ffn_dim, device))
                 .collect(),
-            query_pos: Mlp::new(4 * PE_BANDS, d, d, device),
+            query_pos: Mlp::new(4 * ENDPOINT_BANDS, d, d, device),
             heads: (0..config.decoder_layers)
                 .map(|_| LinearConfig::new(d, config.head_output_dim()).init(device))
                 .collect(),
@@ -260,7 +258,7 @@ impl LampModel {
                 let endpoints = paths.clone().narrow(1, FUTURE_STEPS - 1, 1).reshape([k, 2]);
                 let pe = self.endpoint_mlp.forward(sine_encoding(
                     endpoints,
-                    PE_BANDS,
+                    ENDPOINT_BANDS,
                     PE_MAX_WAVELENGTH,
                 ));
                 let q = self.query_proj.forward(Tensor::cat(vec![codes, pe], 1));
@@ -271,7 +269,7 @@ impl LampModel {
                 let device = anchors.device();
                 let pe = self.endpoint_mlp.forward(sine_encoding(
                     anchors.clone(),
-                    PE_BANDS,
+                    ENDPOINT_BANDS,
                     PE_MAX_WAVELENGTH,
                 ));
                 let q = self.query_proj.forward(pe);
@@ -588,9 +586,9 @@ impl LampModel {
                 .clone()
                 .narrow(2, FUTURE_STEPS - 1, 1)
                 .reshape([b, l, 2]);
-            let qpos = self
-                .query_pos
-                .forward(sine_encoding(endpoint, PE_BANDS, PE_MAX_WAVELENGTH));
+            let qpos =
+                self.query_pos
+                    .forward(sine_encoding(endpoint, ENDPOINT_BANDS, PE_MAX_WAVELENGTH));
             x = layer.forward(x, qpos, memory.clone(), invalid.clone(), config.dropout);
             let path_dim = config.head_path_dim();
             let out = if self.serving {
