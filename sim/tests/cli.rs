@@ -84,11 +84,12 @@ fn a_missing_map_file_is_one_line_that_names_it_once() {
 
 /// The shipped `--config` files of `lamp-sim dataset` (the map generator's
 /// `arterial-map.toml` is a `--maps` file, not one of them).
-const DATASET_CONFIGS: [&str; 4] = [
+const DATASET_CONFIGS: [&str; 5] = [
     "uncalibrated.toml",
     "dense.toml",
     "parked.toml",
     "sparse.toml",
+    "through.toml",
 ];
 
 #[test]
